@@ -1,0 +1,46 @@
+"""Reference points for any comparison: standing still and acting at random."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ZeroPolicy:
+    """Commands ``(v, ω) = (0, 0)`` for every follower."""
+
+    def __init__(self, agents, action_space=None) -> None:
+        self.agents = list(agents)
+
+    @classmethod
+    def for_env(cls, env) -> "ZeroPolicy":
+        return cls(env.possible_agents)
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+    def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {agent: np.zeros(2, dtype=np.float32) for agent in observations}
+
+
+class RandomPolicy:
+    """Uniform random ``(v, ω)`` within the action space, from its own seeded generator."""
+
+    def __init__(self, agents, action_space, seed: int | None = None) -> None:
+        self.agents = list(agents)
+        self.low = np.asarray(action_space.low, dtype=np.float32)
+        self.high = np.asarray(action_space.high, dtype=np.float32)
+        self.rng = np.random.default_rng(seed)
+
+    @classmethod
+    def for_env(cls, env, seed: int | None = None) -> "RandomPolicy":
+        agent = env.possible_agents[0]
+        return cls(env.possible_agents, env.action_space(agent), seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+
+    def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {
+            agent: self.rng.uniform(self.low, self.high).astype(np.float32) for agent in observations
+        }

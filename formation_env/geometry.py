@@ -1,0 +1,148 @@
+"""Planar geometry of unicycle robots: frames, output points, charts.
+
+Pure functions on Python floats (scalars are several times faster than small
+numpy arrays on the hot path). Every length is in metres, every angle in
+radians. Notation follows ``navigation-function.md`` §1 and the paper:
+
+* robot *i* has centre ``c_i = (X_i, Y_i)`` (wheel-axle centre) and heading ``θ_i``;
+* its output point is ``p_i = c_i + d (cos θ_i, sin θ_i)``;
+* the leader is referenced by its centre ``c0``, followers by their output points;
+* a chart of a follower's output point is a pair ``(l, ψ)`` of a distance and an angle.
+
+Nothing here imports anything else of the package.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap an angle into ``(-π, π]`` (radians); ``±π`` maps to ``+π`` (spec §5 tie-break)."""
+    wrapped = math.remainder(angle, TWO_PI)  # in [-π, π]
+    return math.pi if wrapped == -math.pi else wrapped
+
+
+def output_point(x: float, y: float, theta: float, d: float) -> tuple[float, float]:
+    """Output point ``p = c + d (cos θ, sin θ)`` of a robot at centre ``(x, y)`` (m)."""
+    return x + d * math.cos(theta), y + d * math.sin(theta)
+
+
+def centre_from_output_point(px: float, py: float, theta: float, d: float) -> tuple[float, float]:
+    """Inverse of :func:`output_point`: the centre of a robot whose output point is ``(px, py)``."""
+    return px - d * math.cos(theta), py - d * math.sin(theta)
+
+
+def to_frame(x: float, y: float, ox: float, oy: float, theta: float) -> tuple[float, float]:
+    """Coordinates of world point ``(x, y)`` in the frame at ``(ox, oy)`` rotated by ``theta``."""
+    c, s = math.cos(theta), math.sin(theta)
+    dx, dy = x - ox, y - oy
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def from_frame(x: float, y: float, ox: float, oy: float, theta: float) -> tuple[float, float]:
+    """World coordinates of point ``(x, y)`` given in the frame at ``(ox, oy)`` rotated by ``theta``."""
+    c, s = math.cos(theta), math.sin(theta)
+    return ox + c * x - s * y, oy + s * x + c * y
+
+
+def output_jacobian(theta: float, d: float) -> tuple[tuple[float, float], tuple[float, float]]:
+    """``J(θ)`` with ``ṗ = J(θ) (v, ω)``: ``[[cos θ, −d sin θ], [sin θ, d cos θ]]``, ``det J = d``."""
+    c, s = math.cos(theta), math.sin(theta)
+    return (c, -d * s), (s, d * c)
+
+
+def unicycle_arc(
+    x: float, y: float, theta: float, v: float, omega: float, dt: float
+) -> tuple[float, float, float]:
+    """Exact unicycle motion for time ``dt`` (s) at constant ``(v, ω)`` (m/s, rad/s).
+
+    The chord of the arc points along the mid-step heading and has length
+    ``v dt sinc(ω dt / 2)``; for ``ω → 0`` it is a straight segment.
+    """
+    half = 0.5 * omega * dt
+    chord = v * dt * (math.sin(half) / half if abs(half) > 1e-9 else 1.0 - half * half / 6.0)
+    mid = theta + half
+    return x + chord * math.cos(mid), y + chord * math.sin(mid), theta + omega * dt
+
+
+# --- charts (l, ψ) of a follower's output point ---------------------------------------
+
+
+def chart_one_parent(
+    px: float, py: float, rx: float, ry: float, parent_theta: float
+) -> tuple[float, float]:
+    """Chart of a follower with one parent, eq. (3): ``l = |p − r|``, ``ψ = arg(p − r) − θ_parent``.
+
+    ``r`` is the parent's reference point (centre if it is the leader, output
+    point otherwise). ``ψ`` is wrapped into ``(−π, π]``.
+    """
+    dx, dy = px - rx, py - ry
+    return math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - parent_theta)
+
+
+def chart_two_parents(
+    px: float, py: float, ax: float, ay: float, bx: float, by: float
+) -> tuple[float, float]:
+    """Chart of a follower with parents ``a`` (leader's role) and ``b`` (follower 1's role).
+
+    ``l = |p − r_b|`` and ``ψ = arg(p − r_b) − arg(r_b − r_a)`` (the spec's ``l21``
+    and ``ψ21 = β21 − β10``), ψ wrapped into ``(−π, π]``. Rotation invariant.
+    """
+    dx, dy = px - bx, py - by
+    return math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - math.atan2(by - ay, bx - ax))
+
+
+def rotate(x: float, y: float, c: float, s: float) -> tuple[float, float]:
+    """Rotate ``(x, y)`` by the angle whose cosine and sine are ``c`` and ``s``."""
+    return c * x - s * y, s * x + c * y
+
+
+def desired_one_parent(
+    rx: float, ry: float, c_parent: float, s_parent: float, ox: float, oy: float
+) -> tuple[float, float]:
+    """Desired output point of a follower with one parent (the goal of chart (3)).
+
+    ``(ox, oy)`` is the desired offset ``p_des − r_des`` in the leader's frame,
+    which in formation is also the parent's frame; it is carried by the
+    parent at ``r`` with heading cosine/sine ``(c_parent, s_parent)``.
+    """
+    dx, dy = rotate(ox, oy, c_parent, s_parent)
+    return rx + dx, ry + dy
+
+
+def desired_two_parents(
+    ax: float, ay: float, bx: float, by: float, oax: float, oay: float, obx: float, oby: float
+) -> tuple[float, float]:
+    """Desired output point of a follower with parents ``a`` and ``b`` (the goal of chart (6)).
+
+    ``(oax, oay)`` and ``(obx, oby)`` are the desired offsets ``p_des − r_a,des`` and
+    ``p_des − r_b,des`` (leader frame). The desired triangle is rotated onto the
+    actual base ``r_a → r_b`` and attached at ``r_b``: distance ``l21des`` from
+    ``b`` at angle ``ψ21des`` from the direction ``a → b``.
+    """
+    ux, uy = bx - ax, by - ay  # actual base r_b − r_a
+    wx, wy = oax - obx, oay - oby  # desired base r_b,des − r_a,des
+    norm = math.hypot(ux, uy) * math.hypot(wx, wy)
+    if norm == 0.0:  # coincident parents: no direction to rotate onto, keep the leader frame
+        c, s = 1.0, 0.0
+    else:
+        c, s = (ux * wx + uy * wy) / norm, (wx * uy - wy * ux) / norm
+    dx, dy = rotate(obx, oby, c, s)
+    return bx + dx, by + dy
+
+
+def overlapping_pair(
+    points: Sequence[Sequence[float]], min_distance: float
+) -> tuple[int, int, float] | None:
+    """The first pair ``(i, j, distance)`` of points closer than ``min_distance`` (m), or ``None``."""
+    for i in range(len(points)):
+        xi, yi = points[i][0], points[i][1]
+        for j in range(i + 1, len(points)):
+            gap = math.hypot(points[j][0] - xi, points[j][1] - yi)
+            if gap < min_distance:
+                return i, j, gap
+    return None

@@ -1,0 +1,592 @@
+"""Leader–follower formation driving of differential-drive robots (PettingZoo).
+
+One leader drives a bounded input program ``u0(t) = (v0, ω0)`` that the
+followers do not know: it is the disturbance. Followers are the agents
+(``follower_1 … follower_n``); each must keep its output point at its place in
+the formation relative to its parents (one or two robots of higher rank).
+Robots are Pololu-3pi-sized unicycles, simulated as rigid discs in pymunk
+(``dynamics="pymunk"``, default) or as exact kinematic arcs
+(``dynamics="kinematic"``). Units: metres, seconds, radians.
+
+Usage::
+
+    from formation_env import leader_follower_v0
+    env = leader_follower_v0.parallel_env(formation="triangle", leader="circle")
+    obs, infos = env.reset(seed=0)
+    while env.agents:
+        actions = {a: env.action_space(a).sample() for a in env.agents}
+        obs, rewards, terms, truncs, infos = env.step(actions)
+
+Action space
+------------
+``Box(low=[-v_max, -ω_max], high=[v_max, ω_max], dtype=float32)``, the same for every
+follower (3pi defaults: 0.5 m/s, 6 rad/s).
+
+===== ====== ======= ===============================================
+index name   unit    meaning
+===== ====== ======= ===============================================
+0     v      m/s     forward speed of the axle centre
+1     ω      rad/s   turn rate (positive: counter-clockwise)
+===== ====== ======= ===============================================
+
+Values outside the box are clipped to it. A NaN or infinite entry, a wrong
+shape or a non-numeric dtype, a missing or an unknown agent raise
+``ValueError`` naming the agent, and leave the env unchanged. The command then
+goes through the drive model (:mod:`formation_env.robot`): wheel speeds,
+saturation by one common factor, dead band, motor lag.
+
+Observation space
+-----------------
+``Box(shape=(16,), dtype=float32)``, the same for every follower; see
+:mod:`formation_env.observation` for bounds.
+
+===== ============== ======= =================================================================
+index name           unit    meaning
+===== ============== ======= =================================================================
+0     mask_1         —       1: parent 1 exists (always 1)
+1-2   ref_1 x, y     m       parent 1's reference point (leader: centre; follower: output
+                             point) relative to the follower's output point, in its frame
+3-4   heading_1      —       cos, sin of parent 1's heading minus the follower's heading
+5-6   goal_1 x, y    m       desired offset of the follower's output point from parent 1's
+                             reference point, leader frame (constant)
+7-13  slot 2         as 0-6  the same for parent 2; all zero (mask 0) with one parent
+14    last v         m/s     the follower's previous (clipped) command
+15    last ω         rad/s
+===== ============== ======= =================================================================
+
+The observation contains no leader velocity. Optional ``pose_noise`` (m) and
+``heading_noise`` (rad) perturb every measured pose once per step, like a
+camera; ``latency`` (control steps) delays the poses the observation is built
+from. Rewards and infos always use the true poses.
+
+Rewards
+-------
+Per follower and step (see :mod:`formation_env.reward` for the relation to
+Leader-to-Formation Stability)::
+
+    r = −[(e_local / error_scale)² + effort_weight ((v/v_max)² + (ω/ω_max)²)] · dt
+        − collision_penalty · [in contact]
+
+Starting state
+--------------
+The leader at the origin heading +x; followers per ``init``: ``"formation"``
+(at their goals, default), ``"random"`` (within 0.5 m of their goals, random
+headings, no overlap, seeded), ``"paper_outside"`` / ``"paper_inside"`` (the
+paper's Fig. 12 / Fig. 13 starts), or a callable
+``f(rng, formation, robot) -> poses``. ``reset(options={"poses": [...]})`` sets
+poses directly.
+
+Episode end
+-----------
+* termination (every agent): two robots in contact (centre distance ``< 2h``)
+  when ``terminate_on_collision`` (default), or a robot's centre outside the
+  arena;
+* truncation (every agent): after ``max_cycles`` steps.
+
+infos
+-----
+Per follower: ``local_error`` (m), ``global_error`` (m), ``chart_error``
+``(l̃ m, ψ̃ rad)``, ``min_center_distance`` (m, to any other robot),
+``collision`` (bool), ``saturated`` (bool: the wheels hit their limit),
+``leader_input`` ``(v0, ω0)``, ``time`` (s).
+
+Arguments
+---------
+=========================== ============================================================
+``formation``               preset name (``triangle``, ``line``, ``column``, ``wedge``,
+                            ``diamond``) or a :class:`~formation_env.FormationSpec`
+``leader``                  program name (``stop``, ``straight``, ``circle``, ``figure8``,
+                            ``stop_and_go``, ``random``, ``waypoints``, ``external``), a
+                            :class:`~formation_env.leaders.LeaderProgram`, or ``f(t)``
+``init``                    see *Starting state*
+``robot``                   :class:`~formation_env.RobotParams` (3pi defaults)
+``dynamics``                ``"pymunk"`` or ``"kinematic"``
+``max_cycles``              steps per episode (1200 = 60 s at the default ``dt``)
+``dt``                      control period (s), default 0.05
+``physics_substeps``        pymunk steps per control step, default 5
+``arena``                   half-width of the square arena (m) or ``None``; default 8
+``walls``                   fence the arena with static walls (pymunk only)
+``pose_noise``, ``heading_noise``, ``latency``  observation noise, see above
+``error_scale``, ``effort_weight``, ``collision_penalty``  reward weights
+``terminate_on_collision``  end the episode on contact (default ``True``)
+``render_mode``             ``None``, ``"human"`` or ``"rgb_array"``
+=========================== ============================================================
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from formation_env.formation import PRESETS, FormationSpec, preset
+from formation_env.leaders import External, LeaderProgram, make_leader
+from formation_env.observation import ObservationModel, reference_points
+from formation_env.reward import FormationErrors, RewardWeights, separations, step_rewards
+from formation_env.robot import DriveModel, RobotParams
+from formation_env.starts import InitFn, check_init_name, make_start
+from formation_env.worlds import KinematicWorld, PymunkWorld
+
+DYNAMICS = ("pymunk", "kinematic")
+RENDER_MODES = ("human", "rgb_array")
+
+
+@dataclass(frozen=True)
+class LeaderFollowerSpec:
+    """Everything a policy may need to know about an env instance (SI units)."""
+
+    formation: FormationSpec
+    robot: RobotParams
+    leader: LeaderProgram
+    dt: float
+    dynamics: str
+    physics_substeps: int
+    max_cycles: int
+    arena: float | None
+    walls: bool
+    reward: RewardWeights
+    pose_noise: float
+    heading_noise: float
+    latency: int
+    terminate_on_collision: bool
+
+    @property
+    def agents(self) -> tuple[str, ...]:
+        return self.formation.agents
+
+
+def _number(name: str, value: Any, *, positive: bool = False, minimum: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be ≥ {minimum}, got {value!r}")
+    return value
+
+
+def _integer(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer ≥ {minimum}, got {value!r}")
+    return int(value)
+
+
+def _flag(name: str, value: Any) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+class LeaderFollowerEnv(ParallelEnv):
+    """The parallel env; see the module docstring for spaces, rewards and arguments."""
+
+    metadata = {
+        "render_modes": list(RENDER_MODES),
+        "name": "leader_follower_v0",
+        "is_parallelizable": True,
+        "render_fps": 20,
+    }
+
+    def __init__(
+        self,
+        formation: str | FormationSpec = "triangle",
+        leader: str | LeaderProgram | Callable[[float], tuple[float, float]] = "circle",
+        init: str | InitFn = "formation",
+        robot: RobotParams | None = None,
+        dynamics: str = "pymunk",
+        max_cycles: int = 1200,
+        dt: float = 0.05,
+        physics_substeps: int = 5,
+        arena: float | None = 8.0,
+        walls: bool = False,
+        pose_noise: float = 0.0,
+        heading_noise: float = 0.0,
+        latency: int = 0,
+        error_scale: float = 0.1,
+        effort_weight: float = 0.01,
+        collision_penalty: float = 10.0,
+        terminate_on_collision: bool = True,
+        render_mode: str | None = None,
+    ) -> None:
+        # --- validate every argument -----------------------------------------------
+        if isinstance(formation, str):
+            formation = preset(formation)
+        elif not isinstance(formation, FormationSpec):
+            raise ValueError(f"formation must be one of {list(PRESETS)} or a FormationSpec, got {formation!r}")
+        robot = RobotParams() if robot is None else robot
+        if not isinstance(robot, RobotParams):
+            raise ValueError(f"robot must be a RobotParams, got {robot!r}")
+        formation.check_robot(robot)
+        if dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics must be one of {list(DYNAMICS)}, got {dynamics!r}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be None or one of {list(RENDER_MODES)}, got {render_mode!r}")
+        max_cycles = _integer("max_cycles", max_cycles, 1)
+        dt = _number("dt", dt, positive=True)
+        physics_substeps = _integer("physics_substeps", physics_substeps, 1)
+        if arena is not None:
+            arena = _number("arena", arena, positive=True)
+        walls = _flag("walls", walls)
+        if walls and arena is None:
+            raise ValueError("walls=True needs an arena half-width, got arena=None")
+        pose_noise = _number("pose_noise", pose_noise, minimum=0.0)
+        heading_noise = _number("heading_noise", heading_noise, minimum=0.0)
+        latency = _integer("latency", latency, 0)
+        weights = RewardWeights(error_scale, effort_weight, collision_penalty)
+        terminate_on_collision = _flag("terminate_on_collision", terminate_on_collision)
+        check_init_name(init, formation)
+        program = make_leader(leader, robot.v_max, robot.omega_max)
+        if arena is not None:
+            extent = max(math.hypot(cx, cy) for cx, cy in formation.desired_centres(robot.d)) + robot.body_radius
+            if extent >= arena:
+                raise ValueError(f"the formation ({extent:.3f} m from the leader) does not fit the arena (half-width {arena} m)")
+
+        self.spec = LeaderFollowerSpec(
+            formation=formation,
+            robot=robot,
+            leader=program,
+            dt=dt,
+            dynamics=dynamics,
+            physics_substeps=physics_substeps,
+            max_cycles=max_cycles,
+            arena=arena,
+            walls=walls,
+            reward=weights,
+            pose_noise=pose_noise,
+            heading_noise=heading_noise,
+            latency=latency,
+            terminate_on_collision=terminate_on_collision,
+        )
+        self.render_mode = render_mode
+        self.init = init
+        self.leader = program
+        self.possible_agents = list(formation.agents)
+        self.agents: list[str] = []
+        self._agent_set = frozenset(self.possible_agents)
+        self._n = formation.n_robots
+
+        # --- the layers of the data path ---------------------------------------------
+        bound = math.inf if arena is None else 2.0 * math.sqrt(2.0) * arena + 1.0
+        self._observer = ObservationModel(formation, robot, bound)
+        self._errors = FormationErrors(formation, robot)
+        self._drive = DriveModel(robot, self._n, dt)
+        if dynamics == "pymunk":
+            self._world: PymunkWorld | KinematicWorld = PymunkWorld(
+                robot, self._n, dt, physics_substeps, arena, walls
+            )
+        else:
+            self._world = KinematicWorld(self._n, dt)
+        self._action_space = spaces.Box(
+            low=np.array([-robot.v_max, -robot.omega_max], dtype=np.float32),
+            high=np.array([robot.v_max, robot.omega_max], dtype=np.float32),
+            dtype=np.float32,
+        )
+        self._v_lim = float(self._action_space.high[0])
+        self._w_lim = float(self._action_space.high[1])
+        w_body = 2.0 * robot.wheel_speed_max / robot.wheel_base
+        pos = math.inf if arena is None else arena + 1.0
+        high = np.tile(np.array([pos, pos, 1.0, 1.0, robot.wheel_speed_max, w_body], dtype=np.float32), self._n)
+        self.state_space = spaces.Box(low=-high, high=high, dtype=np.float32)
+
+        self._rng = np.random.default_rng()
+        self._noise_rng = np.random.default_rng()
+        self._renderer = None
+        self._reset_state()
+
+    # --- PettingZoo API --------------------------------------------------------------
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent: str) -> spaces.Box:
+        self._check_agent(agent)
+        return self._observer.space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent: str) -> spaces.Box:
+        self._check_agent(agent)
+        return self._action_space
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode. ``options``: ``{"init": ...}`` overrides ``init`` for this
+        episode; ``{"poses": [(x, y, θ), ...]}`` (leader first, m and rad) sets the poses."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        options = dict(options or {})
+        unknown = set(options) - {"init", "poses"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: 'init', 'poses'")
+        start_rng, leader_rng, noise_rng = (np.random.default_rng(s) for s in self._rng.integers(0, 2**63, 3))
+        if "poses" in options:
+            poses = options["poses"]
+            init: Any = lambda rng, formation, robot: poses  # noqa: E731 - validated by make_start
+        else:
+            init = options.get("init", self.init)
+            check_init_name(init, self.spec.formation)
+        poses = make_start(init, start_rng, self.spec.formation, self.spec.robot)
+        self.leader.reset(leader_rng)
+        self._noise_rng = noise_rng
+        self._world.reset(poses)
+        self._reset_state()
+        self.agents = self.possible_agents[:]
+        self._update()
+        self._history = deque([self._measure()] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
+        observations = self._observe()
+        infos = self._infos()
+        if self.render_mode == "human":
+            self.render()
+        return observations, infos
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode: call reset() first")
+        v_cmd, w_cmd = self._parse_actions(actions)
+        t = self._cycle * self.spec.dt
+        u0 = self._leader_input(t)
+
+        drive = self._drive
+        v_body, w_body = [0.0] * self._n, [0.0] * self._n
+        v_body[0], w_body[0] = drive.apply(0, u0[0], u0[1])
+        for k in range(1, self._n):
+            v_body[k], w_body[k] = drive.apply(k, v_cmd[k - 1], w_cmd[k - 1])
+        self._world.step(v_body, w_body)
+        self._cycle += 1
+        self._last_v, self._last_w = v_cmd, w_cmd
+        self._v_body, self._w_body = v_body, w_body
+        self._u0 = u0
+
+        self._update()
+        self._history.append(self._measure())
+        observations = self._observe()
+        rewards_list = step_rewards(
+            self._err.local, v_cmd, w_cmd, self._collided[1:], self.spec.reward, self.spec.robot, self.spec.dt
+        )
+        agents = self.agents
+        terminated = (self.spec.terminate_on_collision and any(self._collided)) or self._out_of_arena()
+        truncated = self._cycle >= self.spec.max_cycles
+        rewards = dict(zip(agents, rewards_list))
+        terms = dict.fromkeys(agents, terminated)
+        truncs = dict.fromkeys(agents, truncated and not terminated)
+        infos = self._infos()
+        if terminated or truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return observations, rewards, terms, truncs, infos
+
+    def state(self) -> np.ndarray:
+        """Global state for central critics: per robot (leader first) ``x, y, cos θ, sin θ, v, ω``
+        (m, m/s, rad/s; ``v, ω`` the actual body velocity after the drive model)."""
+        w = self._world
+        flat = []
+        for i in range(self._n):
+            flat += (w.x[i], w.y[i], self._c[i], self._s[i], self._v_body[i], self._w_body[i])
+        return np.array(flat, dtype=np.float32)
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        from formation_env.render import Renderer, Scene
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.render_mode, fps=self.metadata["render_fps"])
+        w = self._world
+        err = self._err
+        scene = Scene(
+            x=list(w.x),
+            y=list(w.y),
+            theta=list(w.theta),
+            body_radius=self.spec.robot.body_radius,
+            d=self.spec.robot.d,
+            parents=[self.spec.formation.parents(k) for k in range(1, self._n)],
+            desired=list(err.desired),
+            arena=self.spec.arena,
+            walls=self.spec.walls,
+            time=self._cycle * self.spec.dt,
+            caption=f"t = {self._cycle * self.spec.dt:5.1f} s   max error {max(err.local):.3f} m",
+        )
+        return self._renderer.render(scene)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # --- extra public API ------------------------------------------------------------
+    def set_leader_input(self, v: float, omega: float) -> None:
+        """Set the leader's input ``(v0, ω0)`` (m/s, rad/s) for the next steps; needs ``leader="external"``."""
+        if not isinstance(self.leader, External):
+            raise RuntimeError(f"set_leader_input needs leader='external'; this env's leader is {self.leader!r}")
+        self.leader.set_input(v, omega)
+
+    def poses(self) -> list[tuple[float, float, float]]:
+        """True pose ``(x, y, θ)`` of every robot, leader first (m, rad)."""
+        w = self._world
+        return list(zip(w.x, w.y, w.theta))
+
+    def desired_points(self) -> list[tuple[float, float]]:
+        """Leader-anchored desired output point of every follower, world frame (m)."""
+        return list(self._err.desired)
+
+    @property
+    def leader_input_sup(self) -> dict[str, float]:
+        """Suprema over the episode of the leader input: ``|v0|`` (m/s), ``|ω0|`` (rad/s) and
+        ``‖u0‖ = sqrt(v0² + ω0²)`` (SI values, as in the LFS inequality)."""
+        return dict(self._u0_sup)
+
+    @property
+    def cycle(self) -> int:
+        """Steps taken in this episode."""
+        return self._cycle
+
+    # --- internals ---------------------------------------------------------------------
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self._agent_set:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+
+    def _reset_state(self) -> None:
+        n_f = self._n - 1
+        self._cycle = 0
+        self._last_v, self._last_w = [0.0] * n_f, [0.0] * n_f
+        self._v_body, self._w_body = [0.0] * self._n, [0.0] * self._n
+        self._u0 = (0.0, 0.0)
+        self._u0_sup = {"v": 0.0, "omega": 0.0, "norm": 0.0}
+        self._drive.reset(self._n)
+        if self._renderer is not None:
+            self._renderer.reset()
+
+    def _parse_actions(self, actions: dict[str, Any]) -> tuple[list[float], list[float]]:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict agent -> (v, ω), got {type(actions).__name__}")
+        if actions.keys() != set(self.agents):
+            missing = [a for a in self.agents if a not in actions]
+            unknown = [a for a in actions if a not in self.agents]
+            parts = []
+            if missing:
+                parts.append(f"missing actions for {missing}")
+            if unknown:
+                parts.append(f"actions for unknown or finished agents {unknown}")
+            raise ValueError("; ".join(parts) + f" (live agents: {self.agents})")
+        v_lim, w_lim = self._v_lim, self._w_lim
+        vs, ws = [], []
+        for agent in self.agents:
+            a = actions[agent]
+            if type(a) is np.ndarray and a.shape == (2,) and a.dtype.kind == "f":
+                v, w = a.tolist()
+            else:
+                v, w = _coerce_action(agent, a)
+            if not (math.isfinite(v) and math.isfinite(w)):
+                raise ValueError(f"action of {agent} is not finite: ({v}, {w})")
+            vs.append(v_lim if v > v_lim else (-v_lim if v < -v_lim else v))
+            ws.append(w_lim if w > w_lim else (-w_lim if w < -w_lim else w))
+        return vs, ws
+
+    def _leader_input(self, t: float) -> tuple[float, float]:
+        w = self._world
+        v0, w0 = self.leader(t, (w.x[0], w.y[0], w.theta[0]))
+        program = self.leader
+        if not (math.isfinite(v0) and math.isfinite(w0)):
+            raise ValueError(f"leader program {program!r} returned a non-finite input ({v0}, {w0}) at t = {t} s")
+        if abs(v0) > program.v_bound + 1e-9 or abs(w0) > program.omega_bound + 1e-9:
+            raise ValueError(
+                f"leader program {program!r} returned ({v0}, {w0}) at t = {t} s, outside its declared bounds"
+            )
+        sup = self._u0_sup
+        if abs(v0) > sup["v"]:
+            sup["v"] = abs(v0)
+        if abs(w0) > sup["omega"]:
+            sup["omega"] = abs(w0)
+        norm = math.hypot(v0, w0)
+        if norm > sup["norm"]:
+            sup["norm"] = norm
+        return v0, w0
+
+    def _update(self) -> None:
+        """Recompute everything derived from the true poses."""
+        w = self._world
+        cos, sin = math.cos, math.sin
+        self._c = c = [cos(t) for t in w.theta]
+        self._s = s = [sin(t) for t in w.theta]
+        self._rx, self._ry = reference_points(w.x, w.y, c, s, self.spec.robot.d)
+        self._err = self._errors.compute(self._rx, self._ry, w.theta, c, s)
+        self._nearest, self._collided = separations(w.x, w.y, 2.0 * self.spec.robot.body_radius)
+
+    def _measure(self) -> tuple:
+        """The poses as the observation sees them: true, or with camera-like noise."""
+        spec = self.spec
+        if spec.pose_noise == 0.0 and spec.heading_noise == 0.0:
+            return self._rx, self._ry, self._c, self._s
+        w = self._world
+        noise = self._noise_rng.standard_normal((3, self._n))
+        x = (np.asarray(w.x) + spec.pose_noise * noise[0]).tolist()
+        y = (np.asarray(w.y) + spec.pose_noise * noise[1]).tolist()
+        th = (np.asarray(w.theta) + spec.heading_noise * noise[2]).tolist()
+        c = [math.cos(t) for t in th]
+        s = [math.sin(t) for t in th]
+        rx, ry = reference_points(x, y, c, s, spec.robot.d)
+        return rx, ry, c, s
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        rx, ry, c, s = self._history[0]
+        obs = self._observer.build(rx, ry, c, s, self._last_v, self._last_w)
+        return {agent: obs[k] for k, agent in enumerate(self.possible_agents) if agent in self.agents}
+
+    def _infos(self) -> dict[str, dict[str, Any]]:
+        err = self._err
+        t = self._cycle * self.spec.dt
+        u0 = self._u0
+        saturated = self._drive.saturated
+        return {
+            agent: {
+                "local_error": err.local[k],
+                "global_error": err.global_[k],
+                "chart_error": err.chart[k],
+                "min_center_distance": self._nearest[k + 1],
+                "collision": self._collided[k + 1],
+                "saturated": saturated[k + 1],
+                "leader_input": u0,
+                "time": t,
+            }
+            for k, agent in enumerate(self.possible_agents)
+            if agent in self.agents
+        }
+
+    def _out_of_arena(self) -> bool:
+        a = self.spec.arena
+        if a is None:
+            return False
+        w = self._world
+        return any(abs(x) > a or abs(y) > a for x, y in zip(w.x, w.y))
+
+
+def _coerce_action(agent: str, a: Any) -> tuple[float, float]:
+    try:
+        arr = np.asarray(a)
+    except Exception as err:  # e.g. ragged sequences
+        raise ValueError(f"action of {agent} is not an array of 2 numbers: {a!r} ({err})") from None
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"action of {agent} must be numeric (float), got dtype {arr.dtype} from {a!r}")
+    if arr.shape != (2,):
+        raise ValueError(f"action of {agent} must have shape (2,) = (v, ω), got shape {arr.shape}")
+    return float(arr[0]), float(arr[1])
+
+
+def parallel_env(**kwargs: Any) -> LeaderFollowerEnv:
+    """The parallel env (:class:`LeaderFollowerEnv`); keyword arguments as in the module docstring."""
+    return LeaderFollowerEnv(**kwargs)
+
+
+def raw_env(**kwargs: Any) -> AECEnv:
+    """The AEC form of the env (via ``parallel_to_aec``)."""
+    return parallel_to_aec(LeaderFollowerEnv(**kwargs))
+
+
+env = raw_env

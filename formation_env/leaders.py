@@ -1,0 +1,300 @@
+"""Leader programs: the bounded input ``u0(t) = (v0, ω0)`` that drives the leader.
+
+The leader is not an agent. Its input is the disturbance of the followers'
+Leader-to-Formation Stability (LFS) problem: followers do not observe it. Every
+program declares bounds ``|v0| ≤ v_bound`` (m/s) and ``|ω0| ≤ omega_bound``
+(rad/s); the environment checks them against the robot's limits and raises if a
+program ever breaks them.
+
+=============== ===================================================================
+name            input
+=============== ===================================================================
+``stop``        ``(0, 0)``
+``straight``    ``(v, 0)``
+``circle``      ``(v, v / radius)``
+``figure8``     a lap of a circle to the left, then a lap to the right, repeated
+``stop_and_go`` ``circle`` for ``go`` s, then stopped for ``stop`` s, repeated
+``random``      smooth sums of sinusoids with random phases and frequencies
+                (seeded by the env); bounded by construction
+``waypoints``   pure pursuit through a list of points at speed ``v``
+callable        ``f(t) -> (v0, ω0)`` (wrap it in :class:`FromCallable` to declare bounds)
+``external``    set each step with ``env.unwrapped.set_leader_input(v0, ω0)`` (a gamepad)
+=============== ===================================================================
+
+Times in seconds, speeds in m/s, turn rates in rad/s, lengths in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+
+class LeaderProgram:
+    """Base class. Subclasses set ``v_bound`` and ``omega_bound`` and implement ``__call__``."""
+
+    name: str = "program"
+    v_bound: float = 0.0
+    omega_bound: float = 0.0
+
+    def reset(self, rng: np.random.Generator) -> None:
+        """Start again at ``t = 0``; random programs draw their parameters from ``rng``."""
+
+    def __call__(self, t: float, pose: tuple[float, float, float]) -> tuple[float, float]:
+        """Leader input at time ``t`` (s) given the leader's pose ``(x, y, θ)``."""
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(v_bound={self.v_bound:g}, omega_bound={self.omega_bound:g})"
+
+
+def _positive(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _non_negative(name: str, value: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+    return float(value)
+
+
+class Stop(LeaderProgram):
+    name = "stop"
+
+    def __call__(self, t, pose):
+        return 0.0, 0.0
+
+
+class Straight(LeaderProgram):
+    name = "straight"
+
+    def __init__(self, v: float = 0.1) -> None:
+        self.v = self.v_bound = _non_negative("v", v)
+
+    def __call__(self, t, pose):
+        return self.v, 0.0
+
+
+class Circle(LeaderProgram):
+    """The paper's leader: a circle of ``radius`` (m) at speed ``v`` (m/s), to the left."""
+
+    name = "circle"
+
+    def __init__(self, v: float = 0.1, radius: float = 1.0) -> None:
+        self.v = self.v_bound = _non_negative("v", v)
+        self.radius = _positive("radius", radius)
+        self.omega = self.omega_bound = self.v / self.radius
+
+    def __call__(self, t, pose):
+        return self.v, self.omega
+
+
+class FigureEight(LeaderProgram):
+    """Two tangent circles of ``radius``: one lap turning left, one lap turning right."""
+
+    name = "figure8"
+
+    def __init__(self, v: float = 0.1, radius: float = 0.75) -> None:
+        self.v = self.v_bound = _positive("v", v)
+        self.radius = _positive("radius", radius)
+        self.omega_bound = self.v / self.radius
+        self.lap = 2.0 * math.pi * self.radius / self.v
+
+    def __call__(self, t, pose):
+        left = int(t // self.lap) % 2 == 0
+        return self.v, (self.omega_bound if left else -self.omega_bound)
+
+
+class StopAndGo(LeaderProgram):
+    """``Circle(v, radius)`` for ``go`` seconds, then stopped for ``stop`` seconds, repeated."""
+
+    name = "stop_and_go"
+
+    def __init__(self, v: float = 0.1, radius: float = 1.0, go: float = 8.0, stop: float = 4.0) -> None:
+        self.v = self.v_bound = _positive("v", v)
+        self.radius = _positive("radius", radius)
+        self.go = _positive("go", go)
+        self.stop = _positive("stop", stop)
+        self.omega_bound = self.v / self.radius
+
+    def __call__(self, t, pose):
+        if t % (self.go + self.stop) < self.go:
+            return self.v, self.omega_bound
+        return 0.0, 0.0
+
+
+class RandomSmooth(LeaderProgram):
+    """Smooth random input: ``v0 = v_mean + v_amp Σ a_k sin(2π f_k t + φ_k)``, likewise ``ω0``.
+
+    Weights ``a_k ≥ 0`` sum to one, so ``|v0 − v_mean| ≤ v_amp`` and ``|ω0| ≤ omega_amp``
+    hold by construction. Frequencies are drawn in ``[f_min, f_max]`` Hz at reset.
+    """
+
+    name = "random"
+
+    def __init__(
+        self,
+        v_mean: float = 0.1,
+        v_amp: float = 0.06,
+        omega_amp: float = 0.4,
+        modes: int = 4,
+        f_min: float = 0.005,
+        f_max: float = 0.05,
+    ) -> None:
+        self.v_mean = _non_negative("v_mean", v_mean)
+        self.v_amp = _non_negative("v_amp", v_amp)
+        self.omega_amp = _non_negative("omega_amp", omega_amp)
+        if isinstance(modes, bool) or not isinstance(modes, int) or modes < 1:
+            raise ValueError(f"modes must be an integer ≥ 1, got {modes!r}")
+        self.modes = modes
+        self.f_min = _positive("f_min", f_min)
+        self.f_max = _positive("f_max", f_max)
+        if self.f_max < self.f_min:
+            raise ValueError(f"f_max ({f_max}) must be ≥ f_min ({f_min})")
+        self.v_bound = self.v_mean + self.v_amp
+        self.omega_bound = self.omega_amp
+        self._terms: tuple[tuple[tuple[float, float, float], ...], ...] = ((), ())
+        self.reset(np.random.default_rng(0))
+
+    def reset(self, rng: np.random.Generator) -> None:
+        terms = []
+        for _ in range(2):
+            w = rng.random(self.modes) + 0.1
+            w /= w.sum()
+            f = rng.uniform(self.f_min, self.f_max, self.modes)
+            phase = rng.uniform(0.0, 2.0 * math.pi, self.modes)
+            terms.append(tuple((float(a), 2.0 * math.pi * float(b), float(c)) for a, b, c in zip(w, f, phase)))
+        self._terms = (terms[0], terms[1])
+
+    def __call__(self, t, pose):
+        tv, tw = self._terms
+        sv = sum(a * math.sin(w * t + p) for a, w, p in tv)
+        sw = sum(a * math.sin(w * t + p) for a, w, p in tw)
+        return self.v_mean + self.v_amp * sv, self.omega_amp * sw
+
+
+class Waypoints(LeaderProgram):
+    """Pure pursuit through ``points`` (m) at speed ``v``; turn rate clipped to ``omega_max``.
+
+    A waypoint counts as reached within ``tolerance`` (m). With ``loop`` the
+    list repeats, otherwise the leader stops at the last point.
+    """
+
+    name = "waypoints"
+
+    def __init__(
+        self,
+        points: Sequence[tuple[float, float]] = ((1.5, 0.0), (1.5, 1.5), (0.0, 1.5), (0.0, 0.0)),
+        v: float = 0.1,
+        omega_max: float = 0.5,
+        tolerance: float = 0.1,
+        loop: bool = True,
+    ) -> None:
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0 or not np.all(np.isfinite(pts)):
+            raise ValueError("points must be a non-empty sequence of finite (x, y) pairs in metres")
+        self.points = [tuple(map(float, p)) for p in pts]
+        self.v = self.v_bound = _positive("v", v)
+        self.omega_bound = _positive("omega_max", omega_max)
+        self.tolerance = _positive("tolerance", tolerance)
+        self.loop = bool(loop)
+        self._target = 0
+
+    def reset(self, rng):
+        self._target = 0
+
+    def __call__(self, t, pose):
+        x, y, theta = pose
+        while True:
+            if self._target >= len(self.points):
+                return 0.0, 0.0
+            tx, ty = self.points[self._target]
+            if math.hypot(tx - x, ty - y) > self.tolerance:
+                break
+            self._target += 1
+            if self.loop and self._target == len(self.points):
+                self._target = 0
+        alpha = math.remainder(math.atan2(ty - y, tx - x) - theta, 2.0 * math.pi)
+        omega = 2.0 * self.v * math.sin(alpha) / max(math.hypot(tx - x, ty - y), self.tolerance)
+        omega = min(self.omega_bound, max(-self.omega_bound, omega))
+        return self.v, omega
+
+
+class FromCallable(LeaderProgram):
+    """A user function ``f(t) -> (v0, ω0)`` with declared bounds (m/s, rad/s)."""
+
+    name = "callable"
+
+    def __init__(self, fn: Callable[[float], tuple[float, float]], v_bound: float, omega_bound: float) -> None:
+        if not callable(fn):
+            raise ValueError(f"fn must be callable, got {fn!r}")
+        self.fn = fn
+        self.v_bound = _non_negative("v_bound", v_bound)
+        self.omega_bound = _non_negative("omega_bound", omega_bound)
+
+    def __call__(self, t, pose):
+        v, w = self.fn(t)
+        return float(v), float(w)
+
+
+class External(LeaderProgram):
+    """Input set from outside, e.g. by a person with a gamepad: :meth:`set_input`.
+
+    The input holds until it is set again; it starts at ``(0, 0)`` on every reset.
+    """
+
+    name = "external"
+
+    def __init__(self, v_bound: float = 0.3, omega_bound: float = 1.5) -> None:
+        self.v_bound = _non_negative("v_bound", v_bound)
+        self.omega_bound = _non_negative("omega_bound", omega_bound)
+        self._u = (0.0, 0.0)
+
+    def reset(self, rng):
+        self._u = (0.0, 0.0)
+
+    def set_input(self, v: float, omega: float) -> None:
+        """Set ``u0 = (v, ω)`` (m/s, rad/s); raises ``ValueError`` if not finite or out of bounds."""
+        v, omega = float(v), float(omega)
+        if not (math.isfinite(v) and math.isfinite(omega)):
+            raise ValueError(f"leader input must be finite, got ({v}, {omega})")
+        if abs(v) > self.v_bound or abs(omega) > self.omega_bound:
+            raise ValueError(
+                f"leader input ({v}, {omega}) outside the bounds |v| ≤ {self.v_bound}, "
+                f"|ω| ≤ {self.omega_bound}"
+            )
+        self._u = (v, omega)
+
+    def __call__(self, t, pose):
+        return self._u
+
+
+PROGRAMS: dict[str, type[LeaderProgram]] = {
+    cls.name: cls for cls in (Stop, Straight, Circle, FigureEight, StopAndGo, RandomSmooth, Waypoints, External)
+}
+
+
+def make_leader(leader: str | LeaderProgram | Callable, v_limit: float, omega_limit: float) -> LeaderProgram:
+    """A leader program from a name, an instance or a callable, checked against robot limits."""
+    if isinstance(leader, LeaderProgram):
+        program = leader
+    elif isinstance(leader, str):
+        if leader not in PROGRAMS:
+            raise ValueError(
+                f"unknown leader program {leader!r}; choose one of {sorted(PROGRAMS)}, "
+                "a LeaderProgram or a callable f(t) -> (v0, ω0)"
+            )
+        program = PROGRAMS[leader]()
+    elif callable(leader):
+        program = FromCallable(leader, v_limit, omega_limit)
+    else:
+        raise ValueError(f"leader must be a program name, a LeaderProgram or a callable, got {leader!r}")
+    if program.v_bound > v_limit + 1e-12 or program.omega_bound > omega_limit + 1e-12:
+        raise ValueError(
+            f"leader program {program!r} exceeds the robot's limits |v| ≤ {v_limit}, |ω| ≤ {omega_limit}"
+        )
+    return program

@@ -1,0 +1,129 @@
+"""The followers' observation: what a policy sees, built from measured poses.
+
+Every follower gets the same ``float32`` vector of :data:`OBS_SIZE` entries,
+expressed in its own body frame with the origin at its own output point ``p``
+(x forward, y to the left). Slot ``k`` (``k = 1, 2``) describes the ``k``-th
+parent; a follower with one parent has its second slot zeroed and masked.
+
+===== ============== ======= =================================================================
+index name           unit    meaning
+===== ============== ======= =================================================================
+0     mask_1         —       1: parent 1 exists (always 1)
+1-2   ref_1 x, y     m       parent 1's reference point (leader: centre; follower: output
+                             point) relative to ``p``, in the follower's frame
+3-4   heading_1      —       cos, sin of parent 1's heading minus the follower's
+5-6   goal_1 x, y    m       desired offset ``p_des − r_des`` of the follower from parent 1,
+                             in the leader's frame (a constant of the formation)
+7-13  slot 2         as 0-6  the same for parent 2, all zero when there is none
+14    last v         m/s     the forward speed the follower commanded at the previous step
+15    last ω         rad/s   the turn rate it commanded at the previous step
+===== ============== ======= =================================================================
+
+An analytic controller can compute its command from this vector alone: the
+charts of ``navigation-function.md`` §2–§3 need only the parents' reference
+points relative to ``p`` (rotation invariance gives the rest), the parent's
+relative heading for one parent, and the desired offsets.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from gymnasium import spaces
+
+from formation_env.formation import FormationSpec
+from formation_env.robot import RobotParams
+
+SLOT_SIZE = 7
+OBS_SIZE = 2 * SLOT_SIZE + 2
+#: index of each field's first entry
+MASK, REF, HEADING, GOAL = 0, 1, 3, 5
+LAST_ACTION = 2 * SLOT_SIZE
+
+
+def reference_points(
+    x: Sequence[float], y: Sequence[float], c: Sequence[float], s: Sequence[float], d: float
+) -> tuple[list[float], list[float]]:
+    """Reference points of every robot: the leader's centre, the followers' output points (m)."""
+    rx = [x[0]] + [x[i] + d * c[i] for i in range(1, len(x))]
+    ry = [y[0]] + [y[i] + d * s[i] for i in range(1, len(y))]
+    return rx, ry
+
+
+class ObservationModel:
+    """Builds every follower's observation from the poses of all robots.
+
+    ``position_bound`` (m) bounds the relative positions and offsets in the
+    space; positions past it (only possible with pose noise at the arena's
+    edge) are clipped to it.
+    """
+
+    def __init__(self, formation: FormationSpec, robot: RobotParams, position_bound: float) -> None:
+        self.formation = formation
+        self.d = robot.d
+        self.n = formation.n_robots
+        self.bound = float(position_bound)
+        # per follower: (parent indices, flat template with masks and goals filled in)
+        self._slots: list[tuple[int, ...]] = []
+        self._templates: list[list[float]] = []
+        for k in range(1, self.n):
+            parents = formation.parents(k)
+            template = [0.0] * OBS_SIZE
+            for slot, (j, (ox, oy)) in enumerate(zip(parents, formation.desired_offsets(k))):
+                base = slot * SLOT_SIZE
+                template[base + MASK] = 1.0
+                template[base + GOAL] = ox
+                template[base + GOAL + 1] = oy
+                if max(abs(ox), abs(oy)) > self.bound:
+                    raise ValueError(
+                        f"follower_{k}'s desired offset ({ox:.3f}, {oy:.3f}) m exceeds the "
+                        f"observation bound {self.bound:.3f} m: the formation does not fit the arena"
+                    )
+            self._slots.append(parents)
+            self._templates.append(template)
+        low = np.full(OBS_SIZE, -1.0, dtype=np.float32)
+        high = np.full(OBS_SIZE, 1.0, dtype=np.float32)
+        for base in (0, SLOT_SIZE):
+            low[base + MASK] = 0.0
+            for idx in (REF, REF + 1, GOAL, GOAL + 1):
+                low[base + idx], high[base + idx] = -self.bound, self.bound
+        low[LAST_ACTION], high[LAST_ACTION] = -robot.v_max, robot.v_max
+        low[LAST_ACTION + 1], high[LAST_ACTION + 1] = -robot.omega_max, robot.omega_max
+        self.space = spaces.Box(low=low, high=high, dtype=np.float32)
+
+    def build(
+        self,
+        rx: Sequence[float],
+        ry: Sequence[float],
+        c: Sequence[float],
+        s: Sequence[float],
+        last_v: Sequence[float],
+        last_omega: Sequence[float],
+    ) -> np.ndarray:
+        """Observations of all followers, shape ``(n_followers, OBS_SIZE)``, ``float32``.
+
+        ``rx, ry`` are every robot's reference point (:func:`reference_points`,
+        leader first), ``c, s`` the cosines and sines of their headings;
+        ``last_v`` and ``last_omega`` the followers' previous commands.
+        """
+        bound = self.bound
+        flat: list[float] = []
+        for k in range(1, self.n):
+            ck, sk = c[k], s[k]
+            px, py = rx[k], ry[k]
+            row = self._templates[k - 1][:]
+            for base, j in zip((0, SLOT_SIZE), self._slots[k - 1]):
+                dx, dy = rx[j] - px, ry[j] - py
+                fx, fy = ck * dx + sk * dy, ck * dy - sk * dx
+                if fx > bound or fx < -bound or fy > bound or fy < -bound:
+                    fx, fy = min(bound, max(-bound, fx)), min(bound, max(-bound, fy))
+                row[base + REF] = fx
+                row[base + REF + 1] = fy
+                row[base + HEADING] = c[j] * ck + s[j] * sk
+                row[base + HEADING + 1] = s[j] * ck - c[j] * sk
+            row[LAST_ACTION] = last_v[k - 1]
+            row[LAST_ACTION + 1] = last_omega[k - 1]
+            flat += row
+        return np.array(flat, dtype=np.float32).reshape(self.n - 1, OBS_SIZE)

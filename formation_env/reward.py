@@ -1,0 +1,161 @@
+"""Formation errors and the LFS-style reward (from true poses, never from noisy ones).
+
+Errors of follower ``k`` (metres):
+
+* **local** — distance of its output point from the point its parents' *actual*
+  poses ask for: one parent carries the desired offset in its own frame
+  (chart (3)); two parents carry the desired triangle on their actual base
+  (chart (6)). This is what the follower's own controller can correct.
+* **global** — distance from the leader-anchored formation ``c0 + R(θ0) p_des``.
+* **chart** — ``(l̃, ψ̃) = (l − l_des, wrap(ψ − ψ_des))`` in the chart of §2
+  (one parent) or of ``(l21, ψ21)`` (two parents); metres and radians.
+
+Reward of follower ``k`` for one control step of ``dt`` seconds::
+
+    r_k = −[ (e_k / error_scale)² + effort_weight ((v/v_max)² + (ω/ω_max)²) ] · dt
+          − collision_penalty · [follower k touches another robot]
+
+Relation to Leader-to-Formation Stability. LFS asks
+``‖x̃(t)‖ ≤ β(‖x̃(0)‖, t) + γ sup_τ ‖u0(τ)‖``: the formation error decays from
+its start (the ``β`` term) and then stays within a gain ``γ`` of the leader's
+input. The return is minus the integral of ``(e/error_scale)²``, an L2 measure
+of the same error signal: a policy that maximises it shrinks both the
+transient and the asymptotic floor ``γ sup ‖u0‖`` for the leader programs it is
+trained on. The effort term keeps commands small where error is already small;
+the collision penalty stands for the safety the navigation functions guarantee.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from formation_env.barriers import OneParentGeometry
+from formation_env.formation import FormationSpec
+from formation_env.geometry import (
+    chart_one_parent,
+    chart_two_parents,
+    desired_one_parent,
+    desired_two_parents,
+    rotate,
+    wrap_angle,
+)
+from formation_env.robot import RobotParams
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the reward (see the module docstring)."""
+
+    error_scale: float = 0.1  #: m; an error of this size costs 1 per second
+    effort_weight: float = 0.01  #: cost per second of full-scale commands
+    collision_penalty: float = 10.0  #: one-off cost of a step in contact
+
+    def __post_init__(self) -> None:
+        for name in ("error_scale", "effort_weight", "collision_penalty"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+            if value < 0 or (name == "error_scale" and value == 0):
+                raise ValueError(f"{name} must be {'> 0' if name == 'error_scale' else '≥ 0'}, got {value!r}")
+
+
+@dataclass
+class Errors:
+    """Errors of every follower at one instant (lists indexed by follower ``k − 1``)."""
+
+    local: list[float]
+    global_: list[float]
+    chart: list[tuple[float, float]]
+    desired: list[tuple[float, float]]  #: leader-anchored desired output points (world, m)
+
+
+class FormationErrors:
+    """Computes :class:`Errors` from reference points and headings of all robots."""
+
+    def __init__(self, formation: FormationSpec, robot: RobotParams) -> None:
+        self.n = formation.n_robots
+        self.parents = [formation.parents(k) for k in range(1, self.n)]
+        self.offsets = [formation.desired_offsets(k) for k in range(1, self.n)]
+        self.goals = [f.desired for f in formation.followers]
+        # chart targets: (l_des, ψ_des) about one parent's heading, or (l21des, ψ21des) for two
+        self.chart_des = [
+            (g.l_des, g.psi_des) if isinstance(g, OneParentGeometry) else (g.l21des, g.psi21des)
+            for g in formation.chart_geometry(robot)
+        ]
+
+    def compute(
+        self,
+        rx: Sequence[float],
+        ry: Sequence[float],
+        theta: Sequence[float],
+        c: Sequence[float],
+        s: Sequence[float],
+    ) -> Errors:
+        """Errors from reference points ``r`` (m), headings and their cosines/sines."""
+        local, global_, chart, desired = [], [], [], []
+        c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
+        for k in range(1, self.n):
+            px, py = rx[k], ry[k]
+            parents = self.parents[k - 1]
+            offsets = self.offsets[k - 1]
+            l_des, psi_des = self.chart_des[k - 1]
+            if len(parents) == 1:
+                j = parents[0]
+                ox, oy = offsets[0]
+                dx, dy = desired_one_parent(rx[j], ry[j], c[j], s[j], ox, oy)
+                l, psi = chart_one_parent(px, py, rx[j], ry[j], theta[j])
+            else:
+                a, b = parents
+                (oax, oay), (obx, oby) = offsets
+                dx, dy = desired_two_parents(rx[a], ry[a], rx[b], ry[b], oax, oay, obx, oby)
+                l, psi = chart_two_parents(px, py, rx[a], ry[a], rx[b], ry[b])
+            local.append(math.hypot(px - dx, py - dy))
+            gx, gy = rotate(self.goals[k - 1][0], self.goals[k - 1][1], c0, s0)
+            gx += x0
+            gy += y0
+            global_.append(math.hypot(px - gx, py - gy))
+            desired.append((gx, gy))
+            chart.append((l - l_des, wrap_angle(psi - psi_des)))
+        return Errors(local, global_, chart, desired)
+
+
+def separations(
+    x: Sequence[float], y: Sequence[float], two_h: float
+) -> tuple[list[float], list[bool]]:
+    """For every robot: the smallest centre distance to another robot (m), and whether it is
+    in contact (centre distance below ``2h``)."""
+    n = len(x)
+    nearest = [math.inf] * n
+    for i in range(n):
+        xi, yi = x[i], y[i]
+        for j in range(i + 1, n):
+            dist = math.hypot(x[j] - xi, y[j] - yi)
+            if dist < nearest[i]:
+                nearest[i] = dist
+            if dist < nearest[j]:
+                nearest[j] = dist
+    return nearest, [dist < two_h for dist in nearest]
+
+
+def step_rewards(
+    errors: Sequence[float],
+    v: Sequence[float],
+    omega: Sequence[float],
+    collided: Sequence[bool],
+    weights: RewardWeights,
+    robot: RobotParams,
+    dt: float,
+) -> list[float]:
+    """Rewards of every follower for one control step (see the module docstring)."""
+    inv_scale2 = 1.0 / (weights.error_scale * weights.error_scale)
+    inv_v2 = 1.0 / (robot.v_max * robot.v_max)
+    inv_w2 = 1.0 / (robot.omega_max * robot.omega_max)
+    effort = weights.effort_weight
+    penalty = weights.collision_penalty
+    out = []
+    for e, vk, wk, hit in zip(errors, v, omega, collided):
+        r = -(e * e * inv_scale2 + effort * (vk * vk * inv_v2 + wk * wk * inv_w2)) * dt
+        out.append(r - penalty if hit else r)
+    return out

@@ -1,0 +1,157 @@
+"""Robot parameters and the differential-drive model.
+
+Defaults describe a Pololu 3pi (see the package README). Values marked
+*estimate* have no primary source: calibrate them for real robots.
+
+The drive model turns a commanded ``(v, ω)`` (m/s, rad/s) into the body velocity
+the robot really has, once per control step:
+
+1. wheel speeds ``v_R = v + ω L/2``, ``v_L = v − ω L/2`` (m/s);
+2. saturation of both wheels by **one common factor** so ``|v_R|, |v_L| ≤ wheel_speed_max``
+   (keeps the curvature of the path, spec §6);
+3. dead band (static friction): a wheel commanded below ``dead_band`` does not turn;
+4. first-order motor lag with time constant ``motor_lag`` (exact discretisation
+   for a zero-order hold over the control period);
+5. back to ``v = (v_R + v_L)/2``, ``ω = (v_R − v_L)/L``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Physical parameters of one differential-drive robot (SI units).
+
+    Attributes:
+        body_radius: radius ``h`` of the body disc (m). 3pi: 0.0475.
+        d: offset of the output point ahead of the axle centre (m). The paper: 0.04.
+        wheel_base: distance ``L`` between the wheels (m). 3pi: 0.08 (*estimate*).
+        wheel_radius: wheel radius (m). 3pi: 0.017.
+        wheel_speed_max: top speed of each wheel's rim (m/s). 0.5 is half the 3pi's top speed.
+        v_max: limit of the commanded forward speed (m/s); bounds the action space.
+        omega_max: limit of the commanded turn rate (rad/s); bounds the action space.
+        mass: mass (kg). 3pi with four AAA cells: about 0.13 (*estimate*).
+        traction_force: largest force the wheels' grip can exert on the floor (N),
+            about ``μ m g`` with ``μ ≈ 0.6`` (*estimate*). Bounds pushes in the physics.
+        motor_lag: time constant of the wheels' first-order lag (s) (*estimate*); 0 = none.
+        dead_band: wheel speed below which a commanded wheel does not move (m/s),
+            from static friction (*estimate*); 0 = none.
+    """
+
+    body_radius: float = 0.0475
+    d: float = 0.04
+    wheel_base: float = 0.08
+    wheel_radius: float = 0.017
+    wheel_speed_max: float = 0.5
+    v_max: float = 0.5
+    omega_max: float = 6.0
+    mass: float = 0.13
+    traction_force: float = 0.8
+    motor_lag: float = 0.05
+    dead_band: float = 0.01
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"RobotParams.{f.name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"RobotParams.{f.name} must be finite, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
+            if f.name in ("motor_lag", "dead_band"):
+                if value < 0:
+                    raise ValueError(f"RobotParams.{f.name} must be ≥ 0, got {value!r}")
+            elif value <= 0:
+                raise ValueError(f"RobotParams.{f.name} must be > 0, got {value!r}")
+        if self.dead_band >= self.wheel_speed_max:
+            raise ValueError(
+                f"RobotParams.dead_band ({self.dead_band}) must be below wheel_speed_max "
+                f"({self.wheel_speed_max}), or the robot cannot move"
+            )
+
+    @classmethod
+    def ideal(cls, **overrides: float) -> RobotParams:
+        """A 3pi-sized robot with no motor lag and no dead band: the paper's unicycle."""
+        return cls(**{"motor_lag": 0.0, "dead_band": 0.0, **overrides})
+
+    def replace(self, **changes: float) -> RobotParams:
+        """A copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @property
+    def traction_torque(self) -> float:
+        """Largest yaw torque the wheels can exert (N·m): traction at half the wheel base."""
+        return self.traction_force * 0.5 * self.wheel_base
+
+
+def wheel_speeds(v: float, omega: float, wheel_base: float) -> tuple[float, float]:
+    """``(v_R, v_L)`` (m/s) for a body velocity ``(v, ω)``."""
+    half = 0.5 * omega * wheel_base
+    return v + half, v - half
+
+
+def body_velocity(v_right: float, v_left: float, wheel_base: float) -> tuple[float, float]:
+    """``(v, ω)`` for wheel rim speeds ``(v_R, v_L)`` (m/s)."""
+    return 0.5 * (v_right + v_left), (v_right - v_left) / wheel_base
+
+
+def saturate_common(a: float, b: float, limit: float) -> tuple[float, float, float]:
+    """Scale ``(a, b)`` by one factor so that ``|a|, |b| ≤ limit``; returns ``(a', b', factor)``.
+
+    ``factor`` is 1 when nothing saturates, else in ``(0, 1)``.
+    """
+    peak = max(abs(a), abs(b))
+    if peak <= limit:
+        return a, b, 1.0
+    factor = limit / peak
+    return a * factor, b * factor, factor
+
+
+class DriveModel:
+    """The wheels of ``n`` robots: saturation, dead band and lag (see the module docstring).
+
+    State: the wheels' actual rim speeds. ``apply`` advances them by one control
+    period and returns the body velocity the world should integrate.
+    """
+
+    __slots__ = ("robot", "dt", "alpha", "right", "left", "saturated")
+
+    def __init__(self, robot: RobotParams, n: int, dt: float) -> None:
+        self.robot = robot
+        self.dt = dt
+        self.alpha = 1.0 if robot.motor_lag == 0.0 else -math.expm1(-dt / robot.motor_lag)
+        self.right = [0.0] * n
+        self.left = [0.0] * n
+        self.saturated = [False] * n
+
+    def reset(self, n: int | None = None) -> None:
+        n = len(self.right) if n is None else n
+        self.right = [0.0] * n
+        self.left = [0.0] * n
+        self.saturated = [False] * n
+
+    def apply(self, i: int, v: float, omega: float) -> tuple[float, float]:
+        """Advance robot ``i``'s wheels under command ``(v, ω)``; return its body ``(v, ω)``."""
+        robot = self.robot
+        right, left = wheel_speeds(v, omega, robot.wheel_base)
+        right, left, factor = saturate_common(right, left, robot.wheel_speed_max)
+        self.saturated[i] = factor < 1.0
+        band = robot.dead_band
+        if abs(right) < band:
+            right = 0.0
+        if abs(left) < band:
+            left = 0.0
+        alpha = self.alpha
+        r = self.right[i]
+        l = self.left[i]
+        r += alpha * (right - r)
+        l += alpha * (left - l)
+        self.right[i] = r
+        self.left[i] = l
+        return body_velocity(r, l, robot.wheel_base)

@@ -1,0 +1,136 @@
+"""Rigid-body world in pymunk: differential-drive robots with top-down friction.
+
+Each robot is a dynamic disc (radius ``h``, mass ``m``) pulled by a kinematic
+*control body* through two constraints, the top-down friction pattern of
+pymunk's ``tank.py`` example:
+
+* a ``PivotJoint`` at the axle centre with ``max_bias = 0`` (velocity only) and
+  ``max_force = traction_force``: the centre's velocity follows the control
+  body's, which always points along the heading, so the robot cannot slip
+  sideways unless something pushes it harder than its wheels grip;
+* a ``GearJoint`` with ``max_bias = 0`` and ``max_force = traction_torque``: the
+  turn rate follows the control body's.
+
+Robots collide with each other (and with optional arena walls) as ordinary
+pymunk circles, so they push with bounded force and do not interpenetrate.
+
+Chipmunk integrates positions *before* it solves velocities: a velocity set now
+moves the body during the next substep, when its heading has already turned
+by ``ω·dt``. The control velocity is therefore aimed along the heading the
+body will have mid-way through the substep in which it is used, with the arc's
+chord length: in free motion every substep is then an exact unicycle arc, one
+substep late. A new ``pymunk.Space`` is built at every reset (Chipmunk caches
+contact impulses, so reusing one would break replay).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import pymunk
+
+from formation_env.robot import RobotParams
+
+#: Chipmunk's defaults assume pixels; in metres the allowed overlap must be tiny.
+COLLISION_SLOP = 2e-4  # m
+SOLVER_ITERATIONS = 10
+
+
+class PymunkWorld:
+    """``n`` robots in a fresh pymunk space; ``dt`` is the control period (s).
+
+    ``substeps`` physics steps of ``dt / substeps`` run per control step.
+    ``arena`` is the half-width (m) of a square centred at the origin; with
+    ``walls`` it is fenced by static segments.
+    """
+
+    def __init__(
+        self,
+        robot: RobotParams,
+        n: int,
+        dt: float,
+        substeps: int = 5,
+        arena: float | None = None,
+        walls: bool = False,
+    ) -> None:
+        self.robot = robot
+        self.n = n
+        self.dt = dt
+        self.substeps = substeps
+        self.h = dt / substeps
+        self.arena = arena
+        self.walls = walls
+        self.x = [0.0] * n
+        self.y = [0.0] * n
+        self.theta = [0.0] * n
+        self.space: pymunk.Space | None = None
+        self.bodies: list[pymunk.Body] = []
+        self.controls: list[pymunk.Body] = []
+
+    def reset(self, poses: Sequence[tuple[float, float, float]]) -> None:
+        robot = self.robot
+        space = pymunk.Space()
+        space.collision_slop = COLLISION_SLOP
+        space.iterations = SOLVER_ITERATIONS
+        moment = pymunk.moment_for_circle(robot.mass, 0.0, robot.body_radius)
+        self.bodies, self.controls = [], []
+        for x, y, theta in poses:
+            body = pymunk.Body(robot.mass, moment)
+            body.position = (float(x), float(y))
+            body.angle = float(theta)
+            shape = pymunk.Circle(body, robot.body_radius)
+            shape.friction = 0.3
+            shape.elasticity = 0.0
+            control = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            control.position = body.position
+            pivot = pymunk.PivotJoint(control, body, (0.0, 0.0), (0.0, 0.0))
+            pivot.max_bias = 0.0
+            pivot.max_force = robot.traction_force
+            gear = pymunk.GearJoint(control, body, 0.0, 1.0)
+            gear.max_bias = 0.0
+            gear.max_force = robot.traction_torque
+            space.add(body, shape, control, pivot, gear)
+            self.bodies.append(body)
+            self.controls.append(control)
+        if self.walls and self.arena is not None:
+            a = self.arena
+            corners = [(-a, -a), (a, -a), (a, a), (-a, a)]
+            for k in range(4):
+                wall = pymunk.Segment(space.static_body, corners[k], corners[(k + 1) % 4], 0.005)
+                wall.friction = 0.3
+                space.add(wall)
+        self.space = space
+        self._read()
+
+    def step(self, v: Sequence[float], omega: Sequence[float]) -> None:
+        h = self.h
+        half_h = 0.5 * h
+        bodies, controls, space = self.bodies, self.controls, self.space
+        for _ in range(self.substeps):
+            for i in range(self.n):
+                body = bodies[i]
+                w = omega[i]
+                # heading mid-way through the next substep's position update (see module docstring)
+                mid = body.angle + body.angular_velocity * h + w * half_h
+                half = w * half_h
+                chord = v[i] * (math.sin(half) / half if abs(half) > 1e-9 else 1.0)
+                control = controls[i]
+                control.velocity = (chord * math.cos(mid), chord * math.sin(mid))
+                control.angular_velocity = w
+            space.step(h)
+        self._read()
+
+    def _read(self) -> None:
+        x, y, theta = self.x, self.y, self.theta
+        for i, body in enumerate(self.bodies):
+            x[i], y[i] = body.position
+            theta[i] = body.angle
+
+    def speeds(self) -> list[tuple[float, float, float]]:
+        """Each body's ``(vx, vy, ω)`` in the world frame (m/s, rad/s)."""
+        return [(b.velocity.x, b.velocity.y, b.angular_velocity) for b in self.bodies]
+
+    def close(self) -> None:
+        self.space = None
+        self.bodies, self.controls = [], []
