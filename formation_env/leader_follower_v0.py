@@ -117,6 +117,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -322,8 +323,8 @@ class LeaderFollowerEnv(ParallelEnv):
             self._rng = np.random.default_rng(seed)
         options = dict(options or {})
         unknown = set(options) - {"init", "poses"}
-        if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: 'init', 'poses'")
+        if unknown:  # other envs' options are ignored (as Gymnasium does), but not silently
+            warnings.warn(f"reset ignores unknown options {sorted(unknown)}; it knows 'init' and 'poses'", stacklevel=2)
         start_rng, leader_rng, noise_rng = (np.random.default_rng(s) for s in self._rng.integers(0, 2**63, 3))
         if "poses" in options:
             poses = options["poses"]
