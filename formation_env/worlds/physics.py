@@ -19,7 +19,15 @@ moves the body during the next substep, when its heading has already turned
 by ``ω·dt``. The control velocity is therefore aimed along the heading the
 body will have mid-way through the substep in which it is used, with the arc's
 chord length: in free motion every substep is then an exact unicycle arc, one
-substep late. A new ``pymunk.Space`` is built at every reset (Chipmunk caches
+substep late.
+
+Contacts are found after each substep's position update, so two robots closing
+at speed ``u`` may overlap by up to ``u · dt / substeps`` before the contact
+pushes them apart (40 % of an overlap is corrected per substep). With the
+default 10 ms substeps and two robots meeting head-on at 0.5 m/s each, the
+overlap stays near 1 mm; with one 50 ms substep it can reach a centimetre.
+
+A new ``pymunk.Space`` is built at every reset (Chipmunk caches
 contact impulses, so reusing one would break replay).
 """
 
@@ -34,6 +42,9 @@ from formation_env.robot import RobotParams
 
 #: Chipmunk's defaults assume pixels; in metres the allowed overlap must be tiny.
 COLLISION_SLOP = 2e-4  # m
+#: share of a contact's overlap corrected per substep (Chipmunk's default, 10 % per 1/60 s, lets
+#: robots closing at 1 m/s sink in by half a centimetre)
+CONTACT_CORRECTION = 0.4
 SOLVER_ITERATIONS = 10
 
 
@@ -72,6 +83,7 @@ class PymunkWorld:
         robot = self.robot
         space = pymunk.Space()
         space.collision_slop = COLLISION_SLOP
+        space.collision_bias = (1.0 - CONTACT_CORRECTION) ** (1.0 / self.h)
         space.iterations = SOLVER_ITERATIONS
         moment = pymunk.moment_for_circle(robot.mass, 0.0, robot.body_radius)
         self.bodies, self.controls = [], []

@@ -1,0 +1,185 @@
+"""The pymunk world behaves like a differential-drive robot, and robots really collide."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from formation_env import RobotParams, leader_follower_v0
+from formation_env.geometry import unicycle_arc
+from formation_env.robot import DriveModel
+from formation_env.worlds import KinematicWorld, PymunkWorld
+
+ROBOT = RobotParams()
+
+
+def drive_alone(v, omega, seconds, dt=0.05, substeps=5, robot=ROBOT):
+    """One robot driven free with a constant command; poses after every control step."""
+    world = PymunkWorld(robot, 1, dt, substeps)
+    world.reset([(0.0, 0.0, 0.0)])
+    drive = DriveModel(robot, 1, dt)
+    poses = [(0.0, 0.0, 0.0)]
+    for _ in range(int(round(seconds / dt))):
+        vb, wb = drive.apply(0, v, omega)
+        world.step([vb], [wb])
+        poses.append((world.x[0], world.y[0], world.theta[0]))
+    return np.array(poses), drive
+
+
+def fit_circle(points):
+    a = np.c_[2 * points, np.ones(len(points))]
+    b = (points**2).sum(axis=1)
+    cx, cy, k = np.linalg.lstsq(a, b, rcond=None)[0]
+    return (cx, cy), math.sqrt(k + cx * cx + cy * cy)
+
+
+envelope = st.tuples(
+    st.floats(-ROBOT.v_max, ROBOT.v_max), st.floats(-ROBOT.omega_max, ROBOT.omega_max)
+)
+
+
+@settings(max_examples=25, deadline=None)
+@given(envelope)
+def test_free_driving_does_not_slip_sideways(command):
+    """Sideways slip (velocity across the heading it is integrated with) < 1 % of forward speed."""
+    v, omega = command
+    robot = ROBOT
+    world = PymunkWorld(robot, 1, 0.01, 1)
+    world.reset([(0.0, 0.0, 0.3)])
+    drive = DriveModel(robot, 1, 0.01)
+    body = world.bodies[0]
+    for step in range(150):
+        vb, wb = drive.apply(0, v, omega)
+        world.step([vb], [wb])
+        if step < 2:
+            continue
+        # Chipmunk moves the body next substep with this velocity while the heading turns by ω h
+        vx, vy = body.velocity
+        mid = body.angle + 0.5 * body.angular_velocity * world.h
+        forward = vx * math.cos(mid) + vy * math.sin(mid)
+        sideways = -vx * math.sin(mid) + vy * math.cos(mid)
+        assert abs(sideways) <= 0.01 * abs(forward) + 1e-12
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.floats(0.05, 0.5), st.floats(0.4, 6.0), st.sampled_from([1, 5]))
+def test_constant_command_traces_a_circle_of_radius_v_over_omega(v, omega, substeps):
+    right, left = v + omega * ROBOT.wheel_base / 2, v - omega * ROBOT.wheel_base / 2
+    scale = min(1.0, ROBOT.wheel_speed_max / max(abs(right), abs(left)))
+    if min(abs(right), abs(left)) * scale < 2 * ROBOT.dead_band:
+        return  # a wheel inside the dead band stops: not a constant-curvature command
+    laps = 1.5
+    seconds = max(1.0, laps * 2 * math.pi / (omega * scale)) + 1.0
+    poses, _ = drive_alone(v, omega, seconds, substeps=substeps)
+    settled = poses[int(1.0 / 0.05):, :2]  # motor lag τ = 0.05 s has settled after 1 s
+    _, radius = fit_circle(settled)
+    assert radius == pytest.approx(v / omega, rel=0.01)
+
+
+def test_heading_and_speed_match_the_drive_model():
+    poses, drive = drive_alone(0.2, 1.0, 3.0)
+    speeds = np.hypot(*np.diff(poses[-20:, :2], axis=0).T) / 0.05
+    assert speeds == pytest.approx(np.full(len(speeds), 0.2), rel=2e-3)
+    turn = np.diff(poses[-20:, 2]) / 0.05
+    assert turn == pytest.approx(np.full(len(turn), 1.0), rel=1e-6)
+
+
+@pytest.mark.parametrize("substeps", [5, 10])  # the default is 5: substeps of 10 ms
+@pytest.mark.parametrize("angle", [0.0, 0.4, 0.8, 1.2])
+def test_robots_driven_into_each_other_do_not_interpenetrate(angle, substeps):
+    robot = ROBOT
+    world = PymunkWorld(robot, 2, 0.05, substeps)
+    # head-on (angle 0) and oblique approaches at full speed
+    world.reset([(-0.3, 0.0, angle), (0.3, 0.0, math.pi - angle)])
+    drive = DriveModel(robot, 2, 0.05)
+    closest = math.inf
+    for _ in range(80):
+        cmds = [drive.apply(i, robot.v_max, 0.0) for i in range(2)]
+        world.step([c[0] for c in cmds], [c[1] for c in cmds])
+        closest = min(closest, math.hypot(world.x[1] - world.x[0], world.y[1] - world.y[0]))
+    assert closest < 2 * robot.body_radius + 1e-3  # they did meet
+    assert closest > 2 * robot.body_radius - 0.003  # ... and overlap by less than 3 mm
+
+
+def test_a_pushed_robot_moves_with_bounded_force():
+    """A robot driving into a stopped one pushes it, but slower than it drives free."""
+    robot = ROBOT
+    world = PymunkWorld(robot, 2, 0.05, 5)
+    world.reset([(0.0, 0.0, 0.0), (2 * robot.body_radius + 0.01, 0.0, math.pi / 2)])
+    drive = DriveModel(robot, 2, 0.05)
+    for _ in range(60):
+        a = drive.apply(0, 0.3, 0.0)
+        b = drive.apply(1, 0.0, 0.0)
+        world.step([a[0], b[0]], [a[1], b[1]])
+    pushed = world.x[1] - (2 * robot.body_radius + 0.01)
+    assert pushed > 0.05  # the stopped robot was shoved along x ...
+    assert world.x[0] < 0.3 * 3.0 * 0.95  # ... and the pusher was slowed by it
+    assert abs(world.theta[0]) < 0.2
+    for vx, vy, w in world.speeds():
+        assert math.hypot(vx, vy) < robot.v_max + 1e-6
+
+
+def test_walls_keep_robots_inside_the_arena():
+    env = leader_follower_v0.parallel_env(
+        arena=1.0, walls=True, leader="straight", terminate_on_collision=False, max_cycles=400
+    )
+    env.reset(seed=0)
+    while env.agents:
+        env.step({a: np.array([0.5, 0.0], np.float32) for a in env.agents})
+    for x, y, _ in env.unwrapped.poses():
+        assert max(abs(x), abs(y)) < 1.0 - env.unwrapped.spec.robot.body_radius + 0.01
+
+
+def test_kinematic_world_is_the_exact_arc():
+    world = KinematicWorld(1, 0.05)
+    world.reset([(0.0, 0.0, 0.0)])
+    v, omega, steps = 0.3, 1.7, 173
+    for _ in range(steps):
+        world.step([v], [omega])
+    t = steps * 0.05
+    radius = v / omega
+    assert world.x[0] == pytest.approx(radius * math.sin(omega * t), abs=1e-12)
+    assert world.y[0] == pytest.approx(radius * (1 - math.cos(omega * t)), abs=1e-12)
+    assert world.theta[0] == pytest.approx(omega * t, abs=1e-12)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-1, 1), st.floats(-8, 8), st.floats(-math.pi, math.pi), st.floats(0.001, 0.2))
+def test_unicycle_arc_matches_fine_integration(v, omega, theta, dt):
+    x, y, th = 0.0, 0.0, theta
+    n = 2000
+    for _ in range(n):  # midpoint rule on a fine grid
+        h = dt / n
+        x += v * h * math.cos(th + 0.5 * omega * h)
+        y += v * h * math.sin(th + 0.5 * omega * h)
+        th += omega * h
+    ex, ey, eth = unicycle_arc(0.0, 0.0, theta, v, omega, dt)
+    # the fine midpoint rule itself is off by about v dt (ω dt / n)² / 24 ≈ 1e-9 m
+    assert ex == pytest.approx(x, abs=1e-7) and ey == pytest.approx(y, abs=1e-7)
+    assert eth == pytest.approx(th, abs=1e-9)
+
+
+def test_every_reset_builds_a_new_space():
+    env = leader_follower_v0.parallel_env()
+    env.reset(seed=0)
+    first = env.unwrapped._world.space
+    env.reset(seed=0)
+    assert env.unwrapped._world.space is not first
+
+
+def test_kinematic_robots_pass_through_each_other_but_contact_is_detected():
+    env = leader_follower_v0.parallel_env(
+        dynamics="kinematic", formation="column", leader="stop", terminate_on_collision=False, max_cycles=60
+    )
+    env.reset(seed=0)
+    hits = []
+    while env.agents:
+        _, rewards, _, _, infos = env.step(
+            {"follower_1": np.array([0.3, 0.0], np.float32), "follower_2": np.zeros(2, np.float32)}
+        )
+        hits.append(infos["follower_1"]["collision"])
+    assert any(hits)
+    x1 = env.unwrapped.poses()[1][0]
+    assert x1 > 0.2  # drove straight through the leader at the origin
