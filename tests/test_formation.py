@@ -1,0 +1,115 @@
+"""Formation graphs and geometry: presets are served, bad graphs are refused with reasons."""
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from formation_env import PRESETS, FollowerSpec, FormationSpec, RobotParams, preset
+from formation_env.barriers import one_parent_geometry, two_parent_geometry
+from formation_env.formation import LEADER
+
+PAPER_ROBOT = RobotParams(body_radius=0.05, d=0.04)
+
+
+@pytest.mark.parametrize("name, robots", [("triangle", 3), ("line", 3), ("column", 3), ("wedge", 5), ("diamond", 4)])
+def test_presets_are_valid_and_served(name, robots):
+    spec = preset(name)
+    assert spec.n_robots == robots
+    assert spec.agents == tuple(f"follower_{k}" for k in range(1, robots))
+    spec.check_robot(RobotParams())
+    spec.check_robot(PAPER_ROBOT)
+    assert len(spec.chart_geometry(RobotParams())) == robots - 1
+    assert set(PRESETS) == {"triangle", "line", "column", "wedge", "diamond"}
+
+
+def test_triangle_is_the_papers():
+    spec = preset("triangle")
+    assert spec.followers[0].desired == pytest.approx((-0.4330127, 0.25))
+    assert spec.followers[1].desired == pytest.approx((-0.4330127, -0.25))
+    assert spec.parents(1) == (LEADER,) and spec.parents(2) == (LEADER, 1)
+    for a, b in [((0, 0), spec.followers[0].desired), ((0, 0), spec.followers[1].desired),
+                 (spec.followers[0].desired, spec.followers[1].desired)]:
+        assert math.dist(a, b) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize(
+    "followers, message",
+    [
+        ([], "at least one"),
+        ([FollowerSpec((), (-0.5, 0))], "second root"),
+        ([FollowerSpec((0, 1, 2), (-0.5, 0))], "one or two"),
+        ([FollowerSpec((0, 0), (-0.5, 0))], "same parent"),
+        ([FollowerSpec((1,), (-0.5, 0))], "itself"),
+        ([FollowerSpec((5,), (-0.5, 0))], "does not exist"),
+        ([FollowerSpec((2,), (-0.5, 0)), FollowerSpec((1,), (-1.0, 0))], "cycle"),
+        ([FollowerSpec((0,), (-0.5, 0)), FollowerSpec((3,), (-1.0, 0)), FollowerSpec((2,), (-1.5, 0))], "cycle"),
+        ([FollowerSpec((2,), (-0.5, 0)), FollowerSpec((0,), (-1.0, 0))], "lower rank"),
+        ([FollowerSpec((0,), (-0.5, 0)), FollowerSpec((0,), (-0.5, 0))], "coincides"),
+        ([FollowerSpec((0,), (0.0, 0.0))], "coincides with the leader"),
+        ([FollowerSpec((0,), (math.inf, 0.0))], "finite"),
+    ],
+)
+def test_bad_graphs_are_refused_with_the_reason(followers, message):
+    with pytest.raises(ValueError, match=message):
+        FormationSpec(followers)
+
+
+def test_geometry_the_baseline_cannot_serve_is_refused():
+    robot = RobotParams()
+    with pytest.raises(ValueError, match=r"inside function infeasible.*short by"):
+        preset("triangle", side=0.2).check_robot(robot)  # needs h < 0.2 L
+    with pytest.raises(ValueError, match=r"a1 = .* must be below"):
+        FormationSpec([FollowerSpec((0,), (-0.12, 0.0))]).check_robot(robot)
+    # follower 2 almost on the segment between its parents: outside function impossible
+    squashed = FormationSpec([FollowerSpec((0,), (-1.0, 0.0)), FollowerSpec((0, 1), (-0.5, 0.11))])
+    with pytest.raises(ValueError, match="outside function infeasible"):
+        squashed.check_robot(robot)
+
+
+def test_paper_constants_of_the_triangle():
+    """spec §3 with h = 0.05, L = 0.5: a_in < l_indes < b, a_out = l10des + 2h."""
+    spec = preset("triangle")
+    g = two_parent_geometry(*spec.desired_offsets(2), h=0.05, d=0.04)
+    assert g.l10des == pytest.approx(0.5) and g.l21des == pytest.approx(0.5)
+    assert g.psi21des == pytest.approx(2 * math.pi / 3)
+    assert g.a_out == pytest.approx(0.6) and g.l_outdes == pytest.approx(1.0)
+    assert g.rc == pytest.approx(0.25) and g.l_indes == pytest.approx(0.75)
+    assert g.a_in == pytest.approx(0.05 + math.hypot(-0.125 + 0.05, 0.25 * math.sin(2 * math.pi / 3)))
+    assert g.a_in < g.l_indes < g.b
+    one = one_parent_geometry(spec.desired_offsets(1)[0], h=0.05, d=0.04)
+    assert one.a == pytest.approx(0.14)  # spec §10: a1 = 2h + d
+
+
+def l_in_world(p, c0, p1, rc, psi21des):
+    """l_in of spec §3 evaluated from world points (independent of the barrier code)."""
+    beta10 = math.atan2(p1[1] - c0[1], p1[0] - c0[0])
+    c = (p1[0] + rc * math.cos(beta10 + psi21des), p1[1] + rc * math.sin(beta10 + psi21des))
+    return math.dist(p, c) + math.dist(p, p1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.floats(0.4, 1.2), st.floats(-math.pi, math.pi),  # follower 1: distance, bearing
+    st.floats(0.4, 1.2), st.floats(0.6, 2.6),  # follower 2 from follower 1: distance, turn
+    st.floats(0.02, 0.06), st.sampled_from(["paper", "safe"]),
+)
+def test_inside_barriers_are_l_in_at_the_clearance_points(l1, b1, l2, turn, h, clearance):
+    d = 0.04
+    p1 = (l1 * math.cos(b1), l1 * math.sin(b1))
+    p2 = (p1[0] + l2 * math.cos(b1 + turn), p1[1] + l2 * math.sin(b1 + turn))
+    try:
+        g = two_parent_geometry((p2[0], p2[1]), (p2[0] - p1[0], p2[1] - p1[1]), h, d, True, clearance)
+    except ValueError:
+        return
+    c0 = (0.0, 0.0)
+    assert l_in_world(p2, c0, p1, g.rc, g.psi21des) == pytest.approx(g.l_indes)
+    e = (-p1[0] / l1, -p1[1] / l1)  # unit vector from p1 toward the leader
+    delta_b = h if clearance == "paper" else 2 * h + 2 * d
+    delta_a = h if clearance == "paper" else 2 * h + d
+    near_p1 = (p1[0] + delta_b * e[0], p1[1] + delta_b * e[1])
+    near_c0 = (-delta_a * e[0], -delta_a * e[1])
+    assert l_in_world(near_p1, c0, p1, g.rc, g.psi21des) == pytest.approx(g.a_in)
+    assert l_in_world(near_c0, c0, p1, g.rc, g.psi21des) == pytest.approx(g.b)
+    assert g.a_in < g.l_indes < g.b

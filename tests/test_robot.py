@@ -1,0 +1,64 @@
+"""The drive model: wheel mapping, one common saturation factor, dead band, motor lag."""
+
+import math
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from formation_env.robot import DriveModel, RobotParams, body_velocity, saturate_common, wheel_speeds
+
+
+@given(st.floats(-2, 2), st.floats(-30, 30), st.floats(0.05, 0.2))
+def test_wheel_speeds_and_body_velocity_are_inverse(v, w, base):
+    r, l = wheel_speeds(v, w, base)
+    assert body_velocity(r, l, base) == pytest.approx((v, w), abs=1e-9)
+
+
+@given(st.floats(-5, 5), st.floats(-5, 5), st.floats(0.1, 1))
+def test_saturation_keeps_the_ratio_and_the_limit(a, b, limit):
+    a2, b2, factor = saturate_common(a, b, limit)
+    assert max(abs(a2), abs(b2)) <= limit + 1e-12
+    assert a2 == pytest.approx(a * factor) and b2 == pytest.approx(b * factor)
+    assert factor == 1.0 or max(abs(a2), abs(b2)) == pytest.approx(limit)
+
+
+@given(st.floats(-3, 3), st.floats(-60, 60))
+def test_saturated_command_keeps_the_curvature(v, w):
+    robot = RobotParams.ideal()
+    drive = DriveModel(robot, 1, 0.05)
+    vb, wb = drive.apply(0, v, w)
+    r, l = wheel_speeds(vb, wb, robot.wheel_base)
+    assert max(abs(r), abs(l)) <= robot.wheel_speed_max + 1e-12
+    assert vb * w == pytest.approx(wb * v, abs=1e-9)  # same v : ω ratio
+    assert drive.saturated[0] == (max(map(abs, wheel_speeds(v, w, robot.wheel_base))) > robot.wheel_speed_max)
+
+
+def test_dead_band_stops_a_slow_wheel():
+    robot = RobotParams(motor_lag=0.0, dead_band=0.02)
+    drive = DriveModel(robot, 1, 0.05)
+    assert drive.apply(0, 0.015, 0.0) == (0.0, 0.0)
+    # only the slow (left) wheel stops: v_L = 0.05 - 0.5*0.08*1 = 0.01 < 0.02
+    v, w = drive.apply(0, 0.05, 1.0)
+    assert (drive.right[0], drive.left[0]) == pytest.approx((0.09, 0.0))
+    assert (v, w) == pytest.approx((0.045, 0.09 / 0.08))
+
+
+def test_motor_lag_is_a_first_order_step_response():
+    robot = RobotParams(motor_lag=0.1, dead_band=0.0)
+    drive = DriveModel(robot, 1, 0.05)
+    for n in range(1, 11):
+        v, _ = drive.apply(0, 0.3, 0.0)
+        assert v == pytest.approx(0.3 * (1 - math.exp(-n * 0.05 / 0.1)), rel=1e-12)
+
+
+def test_ideal_robot_responds_at_once():
+    drive = DriveModel(RobotParams.ideal(), 1, 0.05)
+    assert drive.apply(0, 0.2, 1.0) == pytest.approx((0.2, 1.0))
+    assert drive.apply(0, 0.0, 0.0) == (0.0, 0.0)
+
+
+def test_replace_validates_again():
+    assert RobotParams().replace(mass=0.2).mass == 0.2
+    with pytest.raises(ValueError, match="mass"):
+        RobotParams().replace(mass=-1)
