@@ -412,7 +412,7 @@ class LeaderFollowerEnv(ParallelEnv):
             arena=self.spec.arena,
             walls=self.spec.walls,
             time=self._cycle * self.spec.dt,
-            caption=f"t = {self._cycle * self.spec.dt:5.1f} s   max error {max(err.local):.3f} m",
+            caption=f"t = {self._cycle * self.spec.dt:.1f} s   max error {max(err.local):.3f} m",
         )
         return self._renderer.render(scene)
 
