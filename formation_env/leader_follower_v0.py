@@ -353,11 +353,7 @@ class LeaderFollowerEnv(ParallelEnv):
         t = self._cycle * self.spec.dt
         u0 = self._leader_input(t)
 
-        drive = self._drive
-        v_body, w_body = [0.0] * self._n, [0.0] * self._n
-        v_body[0], w_body[0] = drive.apply(0, u0[0], u0[1])
-        for k in range(1, self._n):
-            v_body[k], w_body[k] = drive.apply(k, v_cmd[k - 1], w_cmd[k - 1])
+        v_body, w_body = self._drive.step([u0[0], *v_cmd], [u0[1], *w_cmd])
         self._world.step(v_body, w_body)
         self._cycle += 1
         self._last_v, self._last_w = v_cmd, w_cmd
@@ -460,7 +456,7 @@ class LeaderFollowerEnv(ParallelEnv):
         self._v_body, self._w_body = [0.0] * self._n, [0.0] * self._n
         self._u0 = (0.0, 0.0)
         self._u0_sup = {"v": 0.0, "omega": 0.0, "norm": 0.0}
-        self._drive.reset(self._n)
+        self._drive.reset()
         if self._renderer is not None:
             self._renderer.reset()
 

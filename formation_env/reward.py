@@ -76,13 +76,16 @@ class FormationErrors:
 
     def __init__(self, formation: FormationSpec, robot: RobotParams) -> None:
         self.n = formation.n_robots
-        self.parents = [formation.parents(k) for k in range(1, self.n)]
-        self.offsets = [formation.desired_offsets(k) for k in range(1, self.n)]
-        self.goals = [f.desired for f in formation.followers]
-        # chart targets: (l_des, ψ_des) about one parent's heading, or (l21des, ψ21des) for two
-        self.chart_des = [
-            (g.l_des, g.psi_des) if isinstance(g, OneParentGeometry) else (g.l21des, g.psi21des)
-            for g in formation.chart_geometry(robot)
+        # one entry per follower: (k, parents, offsets, goal, chart target (l_des, ψ_des))
+        self._plan = [
+            (
+                k,
+                formation.parents(k),
+                formation.desired_offsets(k),
+                formation.followers[k - 1].desired,
+                (g.l_des, g.psi_des) if isinstance(g, OneParentGeometry) else (g.l21des, g.psi21des),
+            )
+            for k, g in enumerate(formation.chart_geometry(robot), start=1)
         ]
 
     def compute(
@@ -96,11 +99,9 @@ class FormationErrors:
         """Errors from reference points ``r`` (m), headings and their cosines/sines."""
         local, global_, chart, desired = [], [], [], []
         c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
-        for k in range(1, self.n):
+        hypot = math.hypot
+        for k, parents, offsets, (gx, gy), (l_des, psi_des) in self._plan:
             px, py = rx[k], ry[k]
-            parents = self.parents[k - 1]
-            offsets = self.offsets[k - 1]
-            l_des, psi_des = self.chart_des[k - 1]
             if len(parents) == 1:
                 j = parents[0]
                 ox, oy = offsets[0]
@@ -111,11 +112,11 @@ class FormationErrors:
                 (oax, oay), (obx, oby) = offsets
                 dx, dy = desired_two_parents(rx[a], ry[a], rx[b], ry[b], oax, oay, obx, oby)
                 l, psi = chart_two_parents(px, py, rx[a], ry[a], rx[b], ry[b])
-            local.append(math.hypot(px - dx, py - dy))
-            gx, gy = rotate(self.goals[k - 1][0], self.goals[k - 1][1], c0, s0)
+            local.append(hypot(px - dx, py - dy))
+            gx, gy = rotate(gx, gy, c0, s0)
             gx += x0
             gy += y0
-            global_.append(math.hypot(px - gx, py - gy))
+            global_.append(hypot(px - gx, py - gy))
             desired.append((gx, gy))
             chart.append((l - l_des, wrap_angle(psi - psi_des)))
         return Errors(local, global_, chart, desired)

@@ -18,6 +18,7 @@ the robot really has, once per control step:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 
 
@@ -116,42 +117,64 @@ def saturate_common(a: float, b: float, limit: float) -> tuple[float, float, flo
 class DriveModel:
     """The wheels of ``n`` robots: saturation, dead band and lag (see the module docstring).
 
-    State: the wheels' actual rim speeds. ``apply`` advances them by one control
-    period and returns the body velocity the world should integrate.
+    State: the wheels' actual rim speeds. :meth:`step` advances them by one
+    control period and returns the body velocities the world should integrate.
+    It is the env's hot path, so it fuses :func:`wheel_speeds`,
+    :func:`saturate_common` and :func:`body_velocity` into one loop; a property
+    test holds it equal to them.
     """
 
-    __slots__ = ("robot", "dt", "alpha", "right", "left", "saturated")
+    __slots__ = ("robot", "dt", "alpha", "n", "right", "left", "saturated")
 
     def __init__(self, robot: RobotParams, n: int, dt: float) -> None:
         self.robot = robot
         self.dt = dt
+        self.n = n
         self.alpha = 1.0 if robot.motor_lag == 0.0 else -math.expm1(-dt / robot.motor_lag)
-        self.right = [0.0] * n
-        self.left = [0.0] * n
-        self.saturated = [False] * n
+        self.reset()
 
-    def reset(self, n: int | None = None) -> None:
-        n = len(self.right) if n is None else n
-        self.right = [0.0] * n
-        self.left = [0.0] * n
-        self.saturated = [False] * n
+    def reset(self) -> None:
+        """Wheels at rest."""
+        self.right = [0.0] * self.n
+        self.left = [0.0] * self.n
+        self.saturated = [False] * self.n
 
-    def apply(self, i: int, v: float, omega: float) -> tuple[float, float]:
-        """Advance robot ``i``'s wheels under command ``(v, ω)``; return its body ``(v, ω)``."""
+    def step(self, v: Sequence[float], omega: Sequence[float]) -> tuple[list[float], list[float]]:
+        """Advance every robot's wheels under commands ``(v_i, ω_i)`` (m/s, rad/s); return the
+        body velocities ``([v_i], [ω_i])`` they produce."""
         robot = self.robot
-        right, left = wheel_speeds(v, omega, robot.wheel_base)
-        right, left, factor = saturate_common(right, left, robot.wheel_speed_max)
-        self.saturated[i] = factor < 1.0
+        base = robot.wheel_base
+        half_base = 0.5 * base
+        limit = robot.wheel_speed_max
         band = robot.dead_band
-        if abs(right) < band:
-            right = 0.0
-        if abs(left) < band:
-            left = 0.0
         alpha = self.alpha
-        r = self.right[i]
-        l = self.left[i]
-        r += alpha * (right - r)
-        l += alpha * (left - l)
-        self.right[i] = r
-        self.left[i] = l
-        return body_velocity(r, l, robot.wheel_base)
+        right_now, left_now, saturated = self.right, self.left, self.saturated
+        v_out = [0.0] * self.n
+        w_out = [0.0] * self.n
+        for i in range(self.n):
+            turn = omega[i] * half_base
+            right = v[i] + turn  # wheel_speeds
+            left = v[i] - turn
+            peak = right if right > -right else -right  # saturate_common
+            if left > peak or -left > peak:
+                peak = left if left > -left else -left
+            if peak > limit:
+                factor = limit / peak
+                right *= factor
+                left *= factor
+                saturated[i] = True
+            else:
+                saturated[i] = False
+            if -band < right < band:  # dead band
+                right = 0.0
+            if -band < left < band:
+                left = 0.0
+            r = right_now[i]  # first-order lag
+            r += alpha * (right - r)
+            l = left_now[i]
+            l += alpha * (left - l)
+            right_now[i] = r
+            left_now[i] = l
+            v_out[i] = 0.5 * (r + l)  # body_velocity
+            w_out[i] = (r - l) / base
+        return v_out, w_out

@@ -22,8 +22,7 @@ def drive_alone(v, omega, seconds, dt=0.05, substeps=5, robot=ROBOT):
     drive = DriveModel(robot, 1, dt)
     poses = [(0.0, 0.0, 0.0)]
     for _ in range(int(round(seconds / dt))):
-        vb, wb = drive.apply(0, v, omega)
-        world.step([vb], [wb])
+        world.step(*drive.step([v], [omega]))
         poses.append((world.x[0], world.y[0], world.theta[0]))
     return np.array(poses), drive
 
@@ -51,8 +50,7 @@ def test_free_driving_does_not_slip_sideways(command):
     drive = DriveModel(robot, 1, 0.01)
     body = world.bodies[0]
     for step in range(150):
-        vb, wb = drive.apply(0, v, omega)
-        world.step([vb], [wb])
+        world.step(*drive.step([v], [omega]))
         if step < 2:
             continue
         # Chipmunk moves the body next substep with this velocity while the heading turns by ω h
@@ -96,8 +94,7 @@ def test_robots_driven_into_each_other_do_not_interpenetrate(angle, substeps):
     drive = DriveModel(robot, 2, 0.05)
     closest = math.inf
     for _ in range(80):
-        cmds = [drive.apply(i, robot.v_max, 0.0) for i in range(2)]
-        world.step([c[0] for c in cmds], [c[1] for c in cmds])
+        world.step(*drive.step([robot.v_max] * 2, [0.0, 0.0]))
         closest = min(closest, math.hypot(world.x[1] - world.x[0], world.y[1] - world.y[0]))
     assert closest < 2 * robot.body_radius + 1e-3  # they did meet
     assert closest > 2 * robot.body_radius - 0.003  # ... and overlap by less than 3 mm
@@ -110,9 +107,7 @@ def test_a_pushed_robot_moves_with_bounded_force():
     world.reset([(0.0, 0.0, 0.0), (2 * robot.body_radius + 0.01, 0.0, math.pi / 2)])
     drive = DriveModel(robot, 2, 0.05)
     for _ in range(60):
-        a = drive.apply(0, 0.3, 0.0)
-        b = drive.apply(1, 0.0, 0.0)
-        world.step([a[0], b[0]], [a[1], b[1]])
+        world.step(*drive.step([0.3, 0.0], [0.0, 0.0]))
     pushed = world.x[1] - (2 * robot.body_radius + 0.01)
     assert pushed > 0.05  # the stopped robot was shoved along x ...
     assert world.x[0] < 0.3 * 3.0 * 0.95  # ... and the pusher was slowed by it

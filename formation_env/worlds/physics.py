@@ -75,6 +75,8 @@ class PymunkWorld:
         self.x = [0.0] * n
         self.y = [0.0] * n
         self.theta = [0.0] * n
+        self._spin = [0.0] * n  # angular velocities, read with the poses
+        self._pairs: list[tuple[pymunk.Body, pymunk.Body]] = []
         self.space: pymunk.Space | None = None
         self.bodies: list[pymunk.Body] = []
         self.controls: list[pymunk.Body] = []
@@ -113,31 +115,38 @@ class PymunkWorld:
                 wall.friction = 0.3
                 space.add(wall)
         self.space = space
+        self._pairs = list(zip(self.bodies, self.controls))
         self._read()
 
     def step(self, v: Sequence[float], omega: Sequence[float]) -> None:
         h = self.h
         half_h = 0.5 * h
-        bodies, controls, space = self.bodies, self.controls, self.space
-        for _ in range(self.substeps):
-            for i in range(self.n):
-                body = bodies[i]
+        space, pairs = self.space, self._pairs
+        sin, cos = math.sin, math.cos
+        # the first substep reuses the angles and turn rates read after the last step
+        theta, spin = self.theta, self._spin
+        for sub in range(self.substeps):
+            for i, (body, control) in enumerate(pairs):
+                if sub:
+                    angle, turn = body.angle, body.angular_velocity
+                else:
+                    angle, turn = theta[i], spin[i]
                 w = omega[i]
-                # heading mid-way through the next substep's position update (see module docstring)
-                mid = body.angle + body.angular_velocity * h + w * half_h
                 half = w * half_h
-                chord = v[i] * (math.sin(half) / half if abs(half) > 1e-9 else 1.0)
-                control = controls[i]
-                control.velocity = (chord * math.cos(mid), chord * math.sin(mid))
+                # heading mid-way through the next substep's position update (see module docstring)
+                mid = angle + turn * h + half
+                chord = v[i] * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)
+                control.velocity = (chord * cos(mid), chord * sin(mid))
                 control.angular_velocity = w
             space.step(h)
         self._read()
 
     def _read(self) -> None:
-        x, y, theta = self.x, self.y, self.theta
+        x, y, theta, spin = self.x, self.y, self.theta, self._spin
         for i, body in enumerate(self.bodies):
             x[i], y[i] = body.position
             theta[i] = body.angle
+            spin[i] = body.angular_velocity
 
     def speeds(self) -> list[tuple[float, float, float]]:
         """Each body's ``(vx, vy, ω)`` in the world frame (m/s, rad/s)."""
@@ -145,4 +154,4 @@ class PymunkWorld:
 
     def close(self) -> None:
         self.space = None
-        self.bodies, self.controls = [], []
+        self.bodies, self.controls, self._pairs = [], [], []
