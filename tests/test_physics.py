@@ -178,3 +178,33 @@ def test_kinematic_robots_pass_through_each_other_but_contact_is_detected():
     assert any(hits)
     x1 = env.unwrapped.poses()[1][0]
     assert x1 > 0.2  # drove straight through the leader at the origin
+
+
+def attribute_reference_step(world, v, omega):
+    """The world's substep written with plain body attributes only (no batched calls)."""
+    h = world.h
+    for _ in range(world.substeps):
+        for i, (body, control) in enumerate(zip(world.bodies, world.controls)):
+            half = omega[i] * 0.5 * h
+            mid = body.angle + body.angular_velocity * h + half
+            chord = v[i] * (math.sin(half) / half if abs(half) > 1e-9 else 1.0)
+            control.velocity = (chord * math.cos(mid), chord * math.sin(mid))
+            control.angular_velocity = omega[i]
+        world.space.step(h)
+
+
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_batched_world_step_equals_the_attribute_version_bit_for_bit(substeps):
+    poses = [(0.0, 0.0, 0.0), (-0.3, 0.05, 0.2), (0.3, -0.04, 3.0)]  # they will collide
+    fast = PymunkWorld(ROBOT, 3, 0.05, substeps, arena=0.6, walls=True)
+    slow = PymunkWorld(ROBOT, 3, 0.05, substeps, arena=0.6, walls=True)
+    fast.reset(poses)
+    slow.reset(poses)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        v = rng.uniform(-0.5, 0.5, 3).tolist()
+        w = rng.uniform(-6, 6, 3).tolist()
+        fast.step(v, w)
+        attribute_reference_step(slow, v, w)
+        for i, body in enumerate(slow.bodies):
+            assert (fast.x[i], fast.y[i], fast.theta[i]) == (body.position.x, body.position.y, body.angle)
