@@ -275,6 +275,7 @@ class LeaderFollowerEnv(ParallelEnv):
         self.possible_agents = list(formation.agents)
         self.agents: list[str] = []
         self._agent_set = frozenset(self.possible_agents)
+        self._live: frozenset[str] = frozenset()
         self._n = formation.n_robots
 
         # --- the layers of the data path ---------------------------------------------
@@ -338,6 +339,7 @@ class LeaderFollowerEnv(ParallelEnv):
         self._world.reset(poses)
         self._reset_state()
         self.agents = self.possible_agents[:]
+        self._live = frozenset(self.agents)
         self._update()
         self._history = deque([self._measure()] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
         observations = self._observe()
@@ -375,6 +377,7 @@ class LeaderFollowerEnv(ParallelEnv):
         infos = self._infos()
         if terminated or truncated:
             self.agents = []
+            self._live = frozenset()
         if self.render_mode == "human":
             self.render()
         return observations, rewards, terms, truncs, infos
@@ -461,11 +464,11 @@ class LeaderFollowerEnv(ParallelEnv):
             self._renderer.reset()
 
     def _parse_actions(self, actions: dict[str, Any]) -> tuple[list[float], list[float]]:
-        if not isinstance(actions, dict):
+        if type(actions) is not dict and not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict agent -> (v, ω), got {type(actions).__name__}")
-        if actions.keys() != set(self.agents):
+        if actions.keys() != self._live:
             missing = [a for a in self.agents if a not in actions]
-            unknown = [a for a in actions if a not in self.agents]
+            unknown = [a for a in actions if a not in self._live]
             parts = []
             if missing:
                 parts.append(f"missing actions for {missing}")
@@ -473,14 +476,15 @@ class LeaderFollowerEnv(ParallelEnv):
                 parts.append(f"actions for unknown or finished agents {unknown}")
             raise ValueError("; ".join(parts) + f" (live agents: {self.agents})")
         v_lim, w_lim = self._v_lim, self._w_lim
+        isfinite = math.isfinite
         vs, ws = [], []
         for agent in self.agents:
             a = actions[agent]
-            if type(a) is np.ndarray and a.shape == (2,) and a.dtype.kind == "f":
+            if type(a) is np.ndarray and a.dtype.kind == "f" and a.shape == (2,):
                 v, w = a.tolist()
             else:
                 v, w = _coerce_action(agent, a)
-            if not (math.isfinite(v) and math.isfinite(w)):
+            if not (isfinite(v) and isfinite(w)):
                 raise ValueError(f"action of {agent} is not finite: ({v}, {w})")
             vs.append(v_lim if v > v_lim else (-v_lim if v < -v_lim else v))
             ws.append(w_lim if w > w_lim else (-w_lim if w < -w_lim else w))
@@ -534,26 +538,25 @@ class LeaderFollowerEnv(ParallelEnv):
     def _observe(self) -> dict[str, np.ndarray]:
         rx, ry, c, s = self._history[0]
         obs = self._observer.build(rx, ry, c, s, self._last_v, self._last_w)
-        return {agent: obs[k] for k, agent in enumerate(self.possible_agents) if agent in self.agents}
+        return dict(zip(self.possible_agents, obs))  # agents live and end together
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         err = self._err
         t = self._cycle * self.spec.dt
         u0 = self._u0
-        saturated = self._drive.saturated
+        nearest, collided, saturated = self._nearest, self._collided, self._drive.saturated
         return {
             agent: {
                 "local_error": err.local[k],
                 "global_error": err.global_[k],
                 "chart_error": err.chart[k],
-                "min_center_distance": self._nearest[k + 1],
-                "collision": self._collided[k + 1],
+                "min_center_distance": nearest[k + 1],
+                "collision": collided[k + 1],
                 "saturated": saturated[k + 1],
                 "leader_input": u0,
                 "time": t,
             }
             for k, agent in enumerate(self.possible_agents)
-            if agent in self.agents
         }
 
     def _out_of_arena(self) -> bool:

@@ -65,9 +65,8 @@ class ObservationModel:
         self.d = robot.d
         self.n = formation.n_robots
         self.bound = float(position_bound)
-        # per follower: (parent indices, flat template with masks and goals filled in)
-        self._slots: list[tuple[int, ...]] = []
-        self._templates: list[list[float]] = []
+        # per follower: (k, flat template with masks and goals filled in, (slot start, parent))
+        self._plan: list[tuple[int, list[float], tuple[tuple[int, int], ...]]] = []
         for k in range(1, self.n):
             parents = formation.parents(k)
             template = [0.0] * OBS_SIZE
@@ -81,8 +80,8 @@ class ObservationModel:
                         f"follower_{k}'s desired offset ({ox:.3f}, {oy:.3f}) m exceeds the "
                         f"observation bound {self.bound:.3f} m: the formation does not fit the arena"
                     )
-            self._slots.append(parents)
-            self._templates.append(template)
+            slots = tuple((slot * SLOT_SIZE, j) for slot, j in enumerate(parents))
+            self._plan.append((k, template, slots))
         low = np.full(OBS_SIZE, -1.0, dtype=np.float32)
         high = np.full(OBS_SIZE, 1.0, dtype=np.float32)
         for base in (0, SLOT_SIZE):
@@ -110,19 +109,19 @@ class ObservationModel:
         """
         bound = self.bound
         flat: list[float] = []
-        for k in range(1, self.n):
-            ck, sk = c[k], s[k]
-            px, py = rx[k], ry[k]
-            row = self._templates[k - 1][:]
-            for base, j in zip((0, SLOT_SIZE), self._slots[k - 1]):
+        for k, template, slots in self._plan:
+            ck, sk, px, py = c[k], s[k], rx[k], ry[k]
+            row = template[:]
+            for i, j in slots:
                 dx, dy = rx[j] - px, ry[j] - py
                 fx, fy = ck * dx + sk * dy, ck * dy - sk * dx
-                if fx > bound or fx < -bound or fy > bound or fy < -bound:
+                if not (-bound <= fx <= bound and -bound <= fy <= bound):
                     fx, fy = min(bound, max(-bound, fx)), min(bound, max(-bound, fy))
-                row[base + REF] = fx
-                row[base + REF + 1] = fy
-                row[base + HEADING] = c[j] * ck + s[j] * sk
-                row[base + HEADING + 1] = s[j] * ck - c[j] * sk
+                cj, sj = c[j], s[j]
+                row[i + REF] = fx
+                row[i + REF + 1] = fy
+                row[i + HEADING] = cj * ck + sj * sk
+                row[i + HEADING + 1] = sj * ck - cj * sk
             row[LAST_ACTION] = last_v[k - 1]
             row[LAST_ACTION + 1] = last_omega[k - 1]
             flat += row

@@ -33,12 +33,11 @@ contact impulses, so reusing one would break replay).
 
 from __future__ import annotations
 
-import array
 import math
 from collections.abc import Sequence
 
 import pymunk
-import pymunk.batch
+from pymunk._chipmunk_cffi import lib as _chipmunk
 
 from formation_env.robot import RobotParams
 
@@ -48,14 +47,6 @@ COLLISION_SLOP = 2e-4  # m
 #: robots closing at 1 m/s sink in by half a centimetre)
 CONTACT_CORRECTION = 0.4
 SOLVER_ITERATIONS = 10
-
-_FIELDS = pymunk.batch.BodyFields
-#: batched reads give [angle, x, y, vx, vy, ω] per body, writes take [vx, vy, ω]
-_READ = _FIELDS.ANGLE | _FIELDS.POSITION | _FIELDS.VELOCITY | _FIELDS.ANGULAR_VELOCITY
-_WRITE = _FIELDS.VELOCITY | _FIELDS.ANGULAR_VELOCITY
-assert pymunk.batch.get_body_layout(_READ).float_stride == 6
-assert pymunk.batch.get_body_layout(_READ)[_FIELDS.ANGLE] == (0, 1)
-assert pymunk.batch.get_body_layout(_WRITE).float_stride == 3
 
 
 class PymunkWorld:
@@ -85,8 +76,8 @@ class PymunkWorld:
         self.x = [0.0] * n
         self.y = [0.0] * n
         self.theta = [0.0] * n
-        self._pairs: list[tuple[pymunk.Body, pymunk.Body]] = []
-        self._vals: list[float] = []
+        self._spin = [0.0] * n  # angular velocities, read with the poses
+        self._pointers: list = []
         self.space: pymunk.Space | None = None
         self.bodies: list[pymunk.Body] = []
         self.controls: list[pymunk.Body] = []
@@ -125,17 +116,9 @@ class PymunkWorld:
                 wall.friction = 0.3
                 space.add(wall)
         self.space = space
-        self._pairs = list(zip(self.bodies, self.controls))
-        # records of the batched body data come in the space's own order: find ours
-        ids = pymunk.batch.Buffer()
-        pymunk.batch.get_space_bodies(space, pymunk.batch.BodyFields.BODY_ID, ids)
-        order = {body_id: k for k, body_id in enumerate(memoryview(ids.int_buf()).cast("P"))}
-        self._body_records = [order[b.id] for b in self.bodies]
-        self._control_records = [order[c.id] for c in self.controls]
-        self._out = array.array("d", bytes(8 * 3 * len(order)))
-        self._out_buffer = pymunk.batch.Buffer()
-        self._out_buffer.set_float_buf(self._out)
-        self._in_buffer = pymunk.batch.Buffer()
+        # Chipmunk's own body handles: the hot path calls the C functions that pymunk's
+        # Body properties wrap, without the Python property and Vec2d layers
+        self._pointers = [(b._body, c._body) for b, c in zip(self.bodies, self.controls)]
         self._read()
 
     def step(self, v: Sequence[float], omega: Sequence[float]) -> None:
@@ -143,48 +126,35 @@ class PymunkWorld:
         half_h = 0.5 * h
         space = self.space
         sin, cos = math.sin, math.cos
-        vals, out = self._vals, self._out
-        # First substep: one batched write. Dynamic bodies get their own velocities back
-        # (a no-op), control bodies the command, aimed with the angles read after the last step.
-        for k in self._body_records:
-            out[3 * k] = vals[6 * k + 3]
-            out[3 * k + 1] = vals[6 * k + 4]
-            out[3 * k + 2] = vals[6 * k + 5]
-        for i, (k, j) in enumerate(zip(self._control_records, self._body_records)):
-            w = omega[i]
-            half = w * half_h
-            # heading mid-way through the next substep's position update (see module docstring)
-            mid = vals[6 * j] + vals[6 * j + 5] * h + half
-            chord = v[i] * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)
-            out[3 * k] = chord * cos(mid)
-            out[3 * k + 1] = chord * sin(mid)
-            out[3 * k + 2] = w
-        pymunk.batch.set_space_bodies(space, _WRITE, self._out_buffer)
-        space.step(h)
-        # further substeps: the same aim through the bodies' attributes
-        for _ in range(1, self.substeps):
-            for i, (body, control) in enumerate(self._pairs):
+        set_velocity, set_spin = _chipmunk.cpBodySetVelocity, _chipmunk.cpBodySetAngularVelocity
+        get_angle, get_spin = _chipmunk.cpBodyGetAngle, _chipmunk.cpBodyGetAngularVelocity
+        theta, spin = self.theta, self._spin
+        for sub in range(self.substeps):
+            for i, (body, control) in enumerate(self._pointers):
                 w = omega[i]
                 half = w * half_h
-                mid = body.angle + body.angular_velocity * h + half
+                # heading mid-way through the next substep's position update (see module docstring);
+                # the first substep reuses the angles read after the last step
+                if sub:
+                    mid = get_angle(body) + get_spin(body) * h + half
+                else:
+                    mid = theta[i] + spin[i] * h + half
                 chord = v[i] * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)
-                control.velocity = (chord * cos(mid), chord * sin(mid))
-                control.angular_velocity = w
+                set_velocity(control, (chord * cos(mid), chord * sin(mid)))
+                set_spin(control, w)
             space.step(h)
         self._read()
 
     def _read(self) -> None:
-        """Read every body's state in one batched call; fill the pose lists."""
-        buffer = self._in_buffer
-        buffer.clear()
-        pymunk.batch.get_space_bodies(self.space, _READ, buffer)
-        self._vals = vals = memoryview(buffer.float_buf()).cast("d").tolist()
-        x, y, theta = self.x, self.y, self.theta
-        for i, k in enumerate(self._body_records):
-            base = 6 * k
-            theta[i] = vals[base]
-            x[i] = vals[base + 1]
-            y[i] = vals[base + 2]
+        get_position, get_angle = _chipmunk.cpBodyGetPosition, _chipmunk.cpBodyGetAngle
+        get_spin = _chipmunk.cpBodyGetAngularVelocity
+        x, y, theta, spin = self.x, self.y, self.theta, self._spin
+        for i, (body, _) in enumerate(self._pointers):
+            p = get_position(body)
+            x[i] = p.x
+            y[i] = p.y
+            theta[i] = get_angle(body)
+            spin[i] = get_spin(body)
 
     def speeds(self) -> list[tuple[float, float, float]]:
         """Each body's ``(vx, vy, ω)`` in the world frame (m/s, rad/s)."""
@@ -192,5 +162,4 @@ class PymunkWorld:
 
     def close(self) -> None:
         self.space = None
-        self.bodies, self.controls, self._pairs = [], [], []
-        self._vals = []
+        self.bodies, self.controls, self._pointers = [], [], []
