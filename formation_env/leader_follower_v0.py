@@ -301,6 +301,13 @@ class LeaderFollowerEnv(ParallelEnv):
         high = np.tile(np.array([pos, pos, 1.0, 1.0, robot.wheel_speed_max, w_body], dtype=np.float32), self._n)
         self.state_space = spaces.Box(low=-high, high=high, dtype=np.float32)
 
+        # constants of the hot path
+        self._dt, self._d, self._two_h = dt, robot.d, 2.0 * robot.body_radius
+        self._max_cycles, self._stop_on_contact = max_cycles, terminate_on_collision
+        self._reward_args = (weights, robot, dt)
+        #: observations come from noisy or delayed measurements rather than the true poses
+        self._measured = pose_noise > 0 or heading_noise > 0 or latency > 0
+
         self._rng = np.random.default_rng()
         self._noise_rng = np.random.default_rng()
         self._renderer = None
@@ -341,7 +348,8 @@ class LeaderFollowerEnv(ParallelEnv):
         self.agents = self.possible_agents[:]
         self._live = frozenset(self.agents)
         self._update()
-        self._history = deque([self._measure()] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
+        if self._measured:
+            self._history = deque([self._measure()] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
         observations = self._observe()
         infos = self._infos()
         if self.render_mode == "human":
@@ -352,8 +360,7 @@ class LeaderFollowerEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
         v_cmd, w_cmd = self._parse_actions(actions)
-        t = self._cycle * self.spec.dt
-        u0 = self._leader_input(t)
+        u0 = self._leader_input(self._cycle * self._dt)
 
         v_body, w_body = self._drive.step([u0[0], *v_cmd], [u0[1], *w_cmd])
         self._world.step(v_body, w_body)
@@ -363,14 +370,14 @@ class LeaderFollowerEnv(ParallelEnv):
         self._u0 = u0
 
         self._update()
-        self._history.append(self._measure())
+        if self._measured:
+            self._history.append(self._measure())
         observations = self._observe()
-        rewards_list = step_rewards(
-            self._err.local, v_cmd, w_cmd, self._collided[1:], self.spec.reward, self.spec.robot, self.spec.dt
-        )
+        collided = self._collided
+        rewards_list = step_rewards(self._err.local, v_cmd, w_cmd, collided[1:], *self._reward_args)
         agents = self.agents
-        terminated = (self.spec.terminate_on_collision and any(self._collided)) or self._out_of_arena()
-        truncated = self._cycle >= self.spec.max_cycles
+        terminated = (self._stop_on_contact and True in collided) or self._out_of_arena()
+        truncated = self._cycle >= self._max_cycles
         rewards = dict(zip(agents, rewards_list))
         terms = dict.fromkeys(agents, terminated)
         truncs = dict.fromkeys(agents, truncated and not terminated)
@@ -440,7 +447,7 @@ class LeaderFollowerEnv(ParallelEnv):
     def leader_input_sup(self) -> dict[str, float]:
         """Suprema over the episode of the leader input: ``|v0|`` (m/s), ``|ω0|`` (rad/s) and
         ``‖u0‖ = sqrt(v0² + ω0²)`` (SI values, as in the LFS inequality)."""
-        return dict(self._u0_sup)
+        return dict(zip(("v", "omega", "norm"), self._u0_sup))
 
     @property
     def cycle(self) -> int:
@@ -458,7 +465,7 @@ class LeaderFollowerEnv(ParallelEnv):
         self._last_v, self._last_w = [0.0] * n_f, [0.0] * n_f
         self._v_body, self._w_body = [0.0] * self._n, [0.0] * self._n
         self._u0 = (0.0, 0.0)
-        self._u0_sup = {"v": 0.0, "omega": 0.0, "norm": 0.0}
+        self._u0_sup = [0.0, 0.0, 0.0]  # |v0|, |ω0|, ‖u0‖
         self._drive.reset()
         if self._renderer is not None:
             self._renderer.reset()
@@ -501,13 +508,9 @@ class LeaderFollowerEnv(ParallelEnv):
                 f"leader program {program!r} returned ({v0}, {w0}) at t = {t} s, outside its declared bounds"
             )
         sup = self._u0_sup
-        if abs(v0) > sup["v"]:
-            sup["v"] = abs(v0)
-        if abs(w0) > sup["omega"]:
-            sup["omega"] = abs(w0)
-        norm = math.hypot(v0, w0)
-        if norm > sup["norm"]:
-            sup["norm"] = norm
+        sup[0] = max(sup[0], abs(v0))
+        sup[1] = max(sup[1], abs(w0))
+        sup[2] = max(sup[2], math.hypot(v0, w0))
         return v0, w0
 
     def _update(self) -> None:
@@ -516,9 +519,9 @@ class LeaderFollowerEnv(ParallelEnv):
         cos, sin = math.cos, math.sin
         self._c = c = [cos(t) for t in w.theta]
         self._s = s = [sin(t) for t in w.theta]
-        self._rx, self._ry = reference_points(w.x, w.y, c, s, self.spec.robot.d)
-        self._err = self._errors.compute(self._rx, self._ry, w.theta, c, s)
-        self._nearest, self._collided = separations(w.x, w.y, 2.0 * self.spec.robot.body_radius)
+        self._rx, self._ry = rx, ry = reference_points(w.x, w.y, c, s, self._d)
+        self._err = self._errors.compute(rx, ry, w.theta, c, s)
+        self._nearest, self._collided = separations(w.x, w.y, self._two_h)
 
     def _measure(self) -> tuple:
         """The poses as the observation sees them: true, or with camera-like noise."""
@@ -536,7 +539,7 @@ class LeaderFollowerEnv(ParallelEnv):
         return rx, ry, c, s
 
     def _observe(self) -> dict[str, np.ndarray]:
-        rx, ry, c, s = self._history[0]
+        rx, ry, c, s = self._history[0] if self._measured else (self._rx, self._ry, self._c, self._s)
         obs = self._observer.build(rx, ry, c, s, self._last_v, self._last_w)
         return dict(zip(self.possible_agents, obs))  # agents live and end together
 

@@ -30,17 +30,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from formation_env.barriers import OneParentGeometry
 from formation_env.formation import FormationSpec
-from formation_env.geometry import (
-    chart_one_parent,
-    chart_two_parents,
-    desired_one_parent,
-    desired_two_parents,
-    rotate,
-    wrap_angle,
-)
 from formation_env.robot import RobotParams
 
 
@@ -61,8 +54,7 @@ class RewardWeights:
                 raise ValueError(f"{name} must be {'> 0' if name == 'error_scale' else '≥ 0'}, got {value!r}")
 
 
-@dataclass
-class Errors:
+class Errors(NamedTuple):
     """Errors of every follower at one instant (lists indexed by follower ``k − 1``)."""
 
     local: list[float]
@@ -96,29 +88,45 @@ class FormationErrors:
         c: Sequence[float],
         s: Sequence[float],
     ) -> Errors:
-        """Errors from reference points ``r`` (m), headings and their cosines/sines."""
+        """Errors from reference points ``r`` (m), headings and their cosines/sines.
+
+        This runs every env step, so the geometry is written out inline: the
+        local goal is :func:`~formation_env.geometry.desired_one_parent` or
+        :func:`~formation_env.geometry.desired_two_parents`, the chart
+        :func:`~formation_env.geometry.chart_one_parent` or
+        :func:`~formation_env.geometry.chart_two_parents`, the global goal
+        :func:`~formation_env.geometry.rotate`; ``tests/test_reward.py`` holds
+        this method equal to those functions.
+        """
+        hypot, atan2, remainder = math.hypot, math.atan2, math.remainder
+        pi, two_pi = math.pi, 2.0 * math.pi
         local, global_, chart, desired = [], [], [], []
         c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
-        hypot = math.hypot
         for k, parents, offsets, (gx, gy), (l_des, psi_des) in self._plan:
             px, py = rx[k], ry[k]
             if len(parents) == 1:
                 j = parents[0]
-                ox, oy = offsets[0]
-                dx, dy = desired_one_parent(rx[j], ry[j], c[j], s[j], ox, oy)
-                l, psi = chart_one_parent(px, py, rx[j], ry[j], theta[j])
+                (ox, oy), = offsets
+                cj, sj, bx, by = c[j], s[j], rx[j], ry[j]
+                goal_x, goal_y = bx + cj * ox - sj * oy, by + sj * ox + cj * oy
+                base_angle = theta[j]
             else:
                 a, b = parents
                 (oax, oay), (obx, oby) = offsets
-                dx, dy = desired_two_parents(rx[a], ry[a], rx[b], ry[b], oax, oay, obx, oby)
-                l, psi = chart_two_parents(px, py, rx[a], ry[a], rx[b], ry[b])
-            local.append(hypot(px - dx, py - dy))
-            gx, gy = rotate(gx, gy, c0, s0)
-            gx += x0
-            gy += y0
-            global_.append(hypot(px - gx, py - gy))
-            desired.append((gx, gy))
-            chart.append((l - l_des, wrap_angle(psi - psi_des)))
+                bx, by = rx[b], ry[b]
+                ux, uy = bx - rx[a], by - ry[a]  # actual base r_b − r_a
+                wx, wy = oax - obx, oay - oby  # desired base
+                norm = hypot(ux, uy) * hypot(wx, wy)
+                cr, sr = ((ux * wx + uy * wy) / norm, (wx * uy - wy * ux) / norm) if norm else (1.0, 0.0)
+                goal_x, goal_y = bx + cr * obx - sr * oby, by + sr * obx + cr * oby
+                base_angle = atan2(uy, ux)
+            ex, ey = px - bx, py - by
+            local.append(hypot(px - goal_x, py - goal_y))
+            psi_err = remainder(atan2(ey, ex) - base_angle - psi_des, two_pi)
+            chart.append((hypot(ex, ey) - l_des, pi if psi_err == -pi else psi_err))
+            goal_x, goal_y = x0 + c0 * gx - s0 * gy, y0 + s0 * gx + c0 * gy
+            global_.append(hypot(px - goal_x, py - goal_y))
+            desired.append((goal_x, goal_y))
         return Errors(local, global_, chart, desired)
 
 
