@@ -130,8 +130,9 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.leaders import External, LeaderProgram, make_leader
-from formation_env.observation import ObservationModel, reference_points
-from formation_env.reward import FormationErrors, RewardWeights, separations, step_rewards
+from formation_env.frame import Frame, FrameKernel, true_refs
+from formation_env.observation import ObservationModel
+from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
 from formation_env.starts import InitFn, check_init_name, make_start
 from formation_env.worlds import KinematicWorld, PymunkWorld
@@ -281,7 +282,7 @@ class LeaderFollowerEnv(ParallelEnv):
         # --- the layers of the data path ---------------------------------------------
         bound = math.inf if arena is None else 2.0 * math.sqrt(2.0) * arena + 1.0
         self._observer = ObservationModel(formation, robot, bound)
-        self._errors = FormationErrors(formation, robot)
+        self._kernel = FrameKernel(formation, robot, weights, dt, self._observer)
         self._drive = DriveModel(robot, self._n, dt)
         if dynamics == "pymunk":
             self._world: PymunkWorld | KinematicWorld = PymunkWorld(
@@ -347,11 +348,11 @@ class LeaderFollowerEnv(ParallelEnv):
         self._reset_state()
         self.agents = self.possible_agents[:]
         self._live = frozenset(self.agents)
-        self._update()
         if self._measured:
-            self._history = deque([self._measure()] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
-        observations = self._observe()
-        infos = self._infos()
+            first = self._measure(true_refs(self._world.x, self._world.y, self._world.theta, self._d))
+            self._history = deque([first] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
+        self._frame = frame = self._compute_frame()
+        observations, infos = frame.observations, frame.infos
         if self.render_mode == "human":
             self.render()
         return observations, infos
@@ -369,19 +370,13 @@ class LeaderFollowerEnv(ParallelEnv):
         self._v_body, self._w_body = v_body, w_body
         self._u0 = u0
 
-        self._update()
-        if self._measured:
-            self._history.append(self._measure())
-        observations = self._observe()
-        collided = self._collided
-        rewards_list = step_rewards(self._err.local, v_cmd, w_cmd, collided[1:], *self._reward_args)
+        self._frame = frame = self._compute_frame()
         agents = self.agents
-        terminated = (self._stop_on_contact and True in collided) or self._out_of_arena()
+        terminated = (self._stop_on_contact and frame.contact) or self._out_of_arena()
         truncated = self._cycle >= self._max_cycles
-        rewards = dict(zip(agents, rewards_list))
         terms = dict.fromkeys(agents, terminated)
         truncs = dict.fromkeys(agents, truncated and not terminated)
-        infos = self._infos()
+        observations, rewards, infos = frame.observations, frame.rewards, frame.infos
         if terminated or truncated:
             self.agents = []
             self._live = frozenset()
@@ -393,9 +388,10 @@ class LeaderFollowerEnv(ParallelEnv):
         """Global state for central critics: per robot (leader first) ``x, y, cos θ, sin θ, v, ω``
         (m, m/s, rad/s; ``v, ω`` the actual body velocity after the drive model)."""
         w = self._world
+        _, _, c, s = self._frame.refs
         flat = []
         for i in range(self._n):
-            flat += (w.x[i], w.y[i], self._c[i], self._s[i], self._v_body[i], self._w_body[i])
+            flat += (w.x[i], w.y[i], c[i], s[i], self._v_body[i], self._w_body[i])
         return np.array(flat, dtype=np.float32)
 
     def render(self):
@@ -406,7 +402,7 @@ class LeaderFollowerEnv(ParallelEnv):
         if self._renderer is None:
             self._renderer = Renderer(self.render_mode, fps=self.metadata["render_fps"])
         w = self._world
-        err = self._err
+        frame = self._frame
         scene = Scene(
             x=list(w.x),
             y=list(w.y),
@@ -414,11 +410,11 @@ class LeaderFollowerEnv(ParallelEnv):
             body_radius=self.spec.robot.body_radius,
             d=self.spec.robot.d,
             parents=[self.spec.formation.parents(k) for k in range(1, self._n)],
-            desired=list(err.desired),
+            desired=list(frame.desired),
             arena=self.spec.arena,
             walls=self.spec.walls,
             time=self._cycle * self.spec.dt,
-            caption=f"t = {self._cycle * self.spec.dt:.1f} s   max error {max(err.local):.3f} m",
+            caption=f"t = {self._cycle * self.spec.dt:.1f} s   max error {max(frame.local_errors):.3f} m",
         )
         return self._renderer.render(scene)
 
@@ -441,7 +437,7 @@ class LeaderFollowerEnv(ParallelEnv):
 
     def desired_points(self) -> list[tuple[float, float]]:
         """Leader-anchored desired output point of every follower, world frame (m)."""
-        return list(self._err.desired)
+        return list(self._frame.desired)
 
     @property
     def leader_input_sup(self) -> dict[str, float]:
@@ -513,54 +509,30 @@ class LeaderFollowerEnv(ParallelEnv):
         sup[2] = max(sup[2], math.hypot(v0, w0))
         return v0, w0
 
-    def _update(self) -> None:
-        """Recompute everything derived from the true poses."""
+    def _compute_frame(self) -> Frame:
+        """Observations, rewards and infos of the current poses (:class:`FrameKernel`)."""
         w = self._world
-        cos, sin = math.cos, math.sin
-        self._c = c = [cos(t) for t in w.theta]
-        self._s = s = [sin(t) for t in w.theta]
-        self._rx, self._ry = rx, ry = reference_points(w.x, w.y, c, s, self._d)
-        self._err = self._errors.compute(rx, ry, w.theta, c, s)
-        self._nearest, self._collided = separations(w.x, w.y, self._two_h)
+        observed = None
+        if self._measured:
+            self._history.append(self._measure(None))
+            observed = self._history[0]
+        return self._kernel(
+            w.x, w.y, w.theta, self._last_v, self._last_w, self._drive.saturated, self._u0,
+            self._cycle * self._dt, observed,
+        )
 
-    def _measure(self) -> tuple:
-        """The poses as the observation sees them: true, or with camera-like noise."""
+    def _measure(self, truth):
+        """Reference points as the camera sees them: the truth plus noise (reusing ``truth``
+        when there is no noise, only latency)."""
         spec = self.spec
-        if spec.pose_noise == 0.0 and spec.heading_noise == 0.0:
-            return self._rx, self._ry, self._c, self._s
         w = self._world
+        if spec.pose_noise == 0.0 and spec.heading_noise == 0.0:
+            return truth if truth is not None else true_refs(w.x, w.y, w.theta, self._d)
         noise = self._noise_rng.standard_normal((3, self._n))
         x = (np.asarray(w.x) + spec.pose_noise * noise[0]).tolist()
         y = (np.asarray(w.y) + spec.pose_noise * noise[1]).tolist()
         th = (np.asarray(w.theta) + spec.heading_noise * noise[2]).tolist()
-        c = [math.cos(t) for t in th]
-        s = [math.sin(t) for t in th]
-        rx, ry = reference_points(x, y, c, s, spec.robot.d)
-        return rx, ry, c, s
-
-    def _observe(self) -> dict[str, np.ndarray]:
-        rx, ry, c, s = self._history[0] if self._measured else (self._rx, self._ry, self._c, self._s)
-        obs = self._observer.build(rx, ry, c, s, self._last_v, self._last_w)
-        return dict(zip(self.possible_agents, obs))  # agents live and end together
-
-    def _infos(self) -> dict[str, dict[str, Any]]:
-        err = self._err
-        t = self._cycle * self.spec.dt
-        u0 = self._u0
-        nearest, collided, saturated = self._nearest, self._collided, self._drive.saturated
-        return {
-            agent: {
-                "local_error": err.local[k],
-                "global_error": err.global_[k],
-                "chart_error": err.chart[k],
-                "min_center_distance": nearest[k + 1],
-                "collision": collided[k + 1],
-                "saturated": saturated[k + 1],
-                "leader_input": u0,
-                "time": t,
-            }
-            for k, agent in enumerate(self.possible_agents)
-        }
+        return true_refs(x, y, th, self._d)
 
     def _out_of_arena(self) -> bool:
         a = self.spec.arena

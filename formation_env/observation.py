@@ -53,7 +53,9 @@ def reference_points(
 
 
 class ObservationModel:
-    """Builds every follower's observation from the poses of all robots.
+    """The observation space and, per follower, the fixed part of its observation.
+
+    :class:`formation_env.frame.FrameKernel` fills in the rest every step.
 
     ``position_bound`` (m) bounds the relative positions and offsets in the
     space; positions past it (only possible with pose noise at the arena's
@@ -66,7 +68,7 @@ class ObservationModel:
         self.n = formation.n_robots
         self.bound = float(position_bound)
         # per follower: (k, flat template with masks and goals filled in, (slot start, parent))
-        self._plan: list[tuple[int, list[float], tuple[tuple[int, int], ...]]] = []
+        self.plan: list[tuple[int, list[float], tuple[tuple[int, int], ...]]] = []
         for k in range(1, self.n):
             parents = formation.parents(k)
             template = [0.0] * OBS_SIZE
@@ -81,7 +83,7 @@ class ObservationModel:
                         f"observation bound {self.bound:.3f} m: the formation does not fit the arena"
                     )
             slots = tuple((slot * SLOT_SIZE, j) for slot, j in enumerate(parents))
-            self._plan.append((k, template, slots))
+            self.plan.append((k, template, slots))
         low = np.full(OBS_SIZE, -1.0, dtype=np.float32)
         high = np.full(OBS_SIZE, 1.0, dtype=np.float32)
         for base in (0, SLOT_SIZE):
@@ -92,37 +94,3 @@ class ObservationModel:
         low[LAST_ACTION + 1], high[LAST_ACTION + 1] = -robot.omega_max, robot.omega_max
         self.space = spaces.Box(low=low, high=high, dtype=np.float32)
 
-    def build(
-        self,
-        rx: Sequence[float],
-        ry: Sequence[float],
-        c: Sequence[float],
-        s: Sequence[float],
-        last_v: Sequence[float],
-        last_omega: Sequence[float],
-    ) -> np.ndarray:
-        """Observations of all followers, shape ``(n_followers, OBS_SIZE)``, ``float32``.
-
-        ``rx, ry`` are every robot's reference point (:func:`reference_points`,
-        leader first), ``c, s`` the cosines and sines of their headings;
-        ``last_v`` and ``last_omega`` the followers' previous commands.
-        """
-        bound = self.bound
-        flat: list[float] = []
-        for k, template, slots in self._plan:
-            ck, sk, px, py = c[k], s[k], rx[k], ry[k]
-            row = template[:]
-            for i, j in slots:
-                dx, dy = rx[j] - px, ry[j] - py
-                fx, fy = ck * dx + sk * dy, ck * dy - sk * dx
-                if not (-bound <= fx <= bound and -bound <= fy <= bound):
-                    fx, fy = min(bound, max(-bound, fx)), min(bound, max(-bound, fy))
-                cj, sj = c[j], s[j]
-                row[i + REF] = fx
-                row[i + REF + 1] = fy
-                row[i + HEADING] = cj * ck + sj * sk
-                row[i + HEADING + 1] = sj * ck - cj * sk
-            row[LAST_ACTION] = last_v[k - 1]
-            row[LAST_ACTION + 1] = last_omega[k - 1]
-            flat += row
-        return np.array(flat, dtype=np.float32).reshape(self.n - 1, OBS_SIZE)

@@ -1,5 +1,7 @@
 """Formation errors and the LFS-style reward (from true poses, never from noisy ones).
 
+They are computed every step by :class:`formation_env.frame.FrameKernel`.
+
 Errors of follower ``k`` (metres):
 
 * **local** — distance of its output point from the point its parents' *actual*
@@ -30,11 +32,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
-
-from formation_env.barriers import OneParentGeometry
-from formation_env.formation import FormationSpec
-from formation_env.robot import RobotParams
 
 
 @dataclass(frozen=True)
@@ -54,87 +51,9 @@ class RewardWeights:
                 raise ValueError(f"{name} must be {'> 0' if name == 'error_scale' else '≥ 0'}, got {value!r}")
 
 
-class Errors(NamedTuple):
-    """Errors of every follower at one instant (lists indexed by follower ``k − 1``)."""
-
-    local: list[float]
-    global_: list[float]
-    chart: list[tuple[float, float]]
-    desired: list[tuple[float, float]]  #: leader-anchored desired output points (world, m)
-
-
-class FormationErrors:
-    """Computes :class:`Errors` from reference points and headings of all robots."""
-
-    def __init__(self, formation: FormationSpec, robot: RobotParams) -> None:
-        self.n = formation.n_robots
-        # one entry per follower: (k, parents, offsets, goal, chart target (l_des, ψ_des))
-        self._plan = [
-            (
-                k,
-                formation.parents(k),
-                formation.desired_offsets(k),
-                formation.followers[k - 1].desired,
-                (g.l_des, g.psi_des) if isinstance(g, OneParentGeometry) else (g.l21des, g.psi21des),
-            )
-            for k, g in enumerate(formation.chart_geometry(robot), start=1)
-        ]
-
-    def compute(
-        self,
-        rx: Sequence[float],
-        ry: Sequence[float],
-        theta: Sequence[float],
-        c: Sequence[float],
-        s: Sequence[float],
-    ) -> Errors:
-        """Errors from reference points ``r`` (m), headings and their cosines/sines.
-
-        This runs every env step, so the geometry is written out inline: the
-        local goal is :func:`~formation_env.geometry.desired_one_parent` or
-        :func:`~formation_env.geometry.desired_two_parents`, the chart
-        :func:`~formation_env.geometry.chart_one_parent` or
-        :func:`~formation_env.geometry.chart_two_parents`, the global goal
-        :func:`~formation_env.geometry.rotate`; ``tests/test_reward.py`` holds
-        this method equal to those functions.
-        """
-        hypot, atan2, remainder = math.hypot, math.atan2, math.remainder
-        pi, two_pi = math.pi, 2.0 * math.pi
-        local, global_, chart, desired = [], [], [], []
-        c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
-        for k, parents, offsets, (gx, gy), (l_des, psi_des) in self._plan:
-            px, py = rx[k], ry[k]
-            if len(parents) == 1:
-                j = parents[0]
-                (ox, oy), = offsets
-                cj, sj, bx, by = c[j], s[j], rx[j], ry[j]
-                goal_x, goal_y = bx + cj * ox - sj * oy, by + sj * ox + cj * oy
-                base_angle = theta[j]
-            else:
-                a, b = parents
-                (oax, oay), (obx, oby) = offsets
-                bx, by = rx[b], ry[b]
-                ux, uy = bx - rx[a], by - ry[a]  # actual base r_b − r_a
-                wx, wy = oax - obx, oay - oby  # desired base
-                norm = hypot(ux, uy) * hypot(wx, wy)
-                cr, sr = ((ux * wx + uy * wy) / norm, (wx * uy - wy * ux) / norm) if norm else (1.0, 0.0)
-                goal_x, goal_y = bx + cr * obx - sr * oby, by + sr * obx + cr * oby
-                base_angle = atan2(uy, ux)
-            ex, ey = px - bx, py - by
-            local.append(hypot(px - goal_x, py - goal_y))
-            psi_err = remainder(atan2(ey, ex) - base_angle - psi_des, two_pi)
-            chart.append((hypot(ex, ey) - l_des, pi if psi_err == -pi else psi_err))
-            goal_x, goal_y = x0 + c0 * gx - s0 * gy, y0 + s0 * gx + c0 * gy
-            global_.append(hypot(px - goal_x, py - goal_y))
-            desired.append((goal_x, goal_y))
-        return Errors(local, global_, chart, desired)
-
-
-def separations(
-    x: Sequence[float], y: Sequence[float], two_h: float
-) -> tuple[list[float], list[bool]]:
-    """For every robot: the smallest centre distance to another robot (m), and whether it is
-    in contact (centre distance below ``2h``)."""
+def separations(x: Sequence[float], y: Sequence[float], two_h: float) -> tuple[list[float], bool]:
+    """For every robot the smallest centre distance to another robot (m), and whether any
+    two robots are in contact (centre distance below ``2h``)."""
     n = len(x)
     nearest = [math.inf] * n
     for i in range(n):
@@ -145,26 +64,4 @@ def separations(
                 nearest[i] = dist
             if dist < nearest[j]:
                 nearest[j] = dist
-    return nearest, [dist < two_h for dist in nearest]
-
-
-def step_rewards(
-    errors: Sequence[float],
-    v: Sequence[float],
-    omega: Sequence[float],
-    collided: Sequence[bool],
-    weights: RewardWeights,
-    robot: RobotParams,
-    dt: float,
-) -> list[float]:
-    """Rewards of every follower for one control step (see the module docstring)."""
-    inv_scale2 = 1.0 / (weights.error_scale * weights.error_scale)
-    inv_v2 = 1.0 / (robot.v_max * robot.v_max)
-    inv_w2 = 1.0 / (robot.omega_max * robot.omega_max)
-    effort = weights.effort_weight
-    penalty = weights.collision_penalty
-    out = []
-    for e, vk, wk, hit in zip(errors, v, omega, collided):
-        r = -(e * e * inv_scale2 + effort * (vk * vk * inv_v2 + wk * wk * inv_w2)) * dt
-        out.append(r - penalty if hit else r)
-    return out
+    return nearest, min(nearest) < two_h

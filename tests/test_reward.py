@@ -1,4 +1,4 @@
-"""Errors and rewards: the env's inlined error kernel equals the geometry it stands for."""
+"""Errors and rewards: the step kernel equals the geometry and the reward formula it stands for."""
 
 import math
 
@@ -8,8 +8,9 @@ from hypothesis import strategies as st
 
 from formation_env import PRESETS, RobotParams, preset
 from formation_env import geometry as G
-from formation_env.observation import reference_points
-from formation_env.reward import FormationErrors, RewardWeights, separations, step_rewards
+from formation_env.frame import FrameKernel
+from formation_env.observation import ObservationModel, reference_points
+from formation_env.reward import RewardWeights, separations
 
 ROBOT = RobotParams()
 
@@ -45,24 +46,60 @@ def reference_errors(formation, x, y, theta):
     return out, (rx, ry, c, s)
 
 
+def kernel_for(formation, weights=RewardWeights()):
+    return FrameKernel(formation, ROBOT, weights, 0.05, ObservationModel(formation, ROBOT, 100.0))
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.sampled_from(PRESETS), st.data())
-def test_error_kernel_equals_the_geometry_functions(name, data):
+def test_kernel_errors_rewards_and_observations_equal_the_geometry_functions(name, data):
     formation = preset(name)
     n = formation.n_robots
     coords = st.floats(-3, 3, allow_nan=False)
     x = data.draw(st.lists(coords, min_size=n, max_size=n))
     y = data.draw(st.lists(coords, min_size=n, max_size=n))
     theta = data.draw(st.lists(st.floats(-10, 10, allow_nan=False), min_size=n, max_size=n))
+    v = data.draw(st.lists(st.floats(-0.5, 0.5), min_size=n - 1, max_size=n - 1))
+    w = data.draw(st.lists(st.floats(-6, 6), min_size=n - 1, max_size=n - 1))
+    weights = RewardWeights(error_scale=0.2, effort_weight=0.3, collision_penalty=5.0)
     expected, (rx, ry, c, s) = reference_errors(formation, x, y, theta)
-    got = FormationErrors(formation, ROBOT).compute(rx, ry, theta, c, s)
+    frame = kernel_for(formation, weights)(x, y, theta, v, w, [False] * n, (0.1, 0.2), 1.5)
+    assert frame.local_errors == pytest.approx([e[0] for e in expected], abs=1e-12)
+    nearest, _ = separations(x, y, 2 * ROBOT.body_radius)
     for k, (local, global_, (l_t, psi_t)) in enumerate(expected):
-        assert got.local[k] == pytest.approx(local, abs=1e-12)
-        assert got.global_[k] == pytest.approx(global_, abs=1e-12)
-        assert got.chart[k][0] == pytest.approx(l_t, abs=1e-12)
+        info = frame.infos[f"follower_{k + 1}"]
+        assert info["local_error"] == pytest.approx(local, abs=1e-12)
+        assert info["global_error"] == pytest.approx(global_, abs=1e-12)
+        assert info["chart_error"][0] == pytest.approx(l_t, abs=1e-12)
         # ±π are the same angle; away from the ridge the wrapped errors agree
-        assert math.cos(got.chart[k][1] - psi_t) == pytest.approx(1.0, abs=1e-12)
-        assert -math.pi < got.chart[k][1] <= math.pi
+        assert math.cos(info["chart_error"][1] - psi_t) == pytest.approx(1.0, abs=1e-12)
+        assert -math.pi < info["chart_error"][1] <= math.pi
+        hit = nearest[k + 1] < 2 * ROBOT.body_radius
+        assert info["collision"] == hit and info["min_center_distance"] == nearest[k + 1]
+        effort = (v[k] / ROBOT.v_max) ** 2 + (w[k] / ROBOT.omega_max) ** 2
+        reward = -((local / 0.2) ** 2 + 0.3 * effort) * 0.05 - (5.0 if hit else 0.0)
+        assert frame.rewards[f"follower_{k + 1}"] == pytest.approx(reward, abs=1e-9)
+        assert info["leader_input"] == (0.1, 0.2) and info["time"] == 1.5
+        # observation: each parent's reference point in the follower's frame about its output point
+        obs = frame.observations[f"follower_{k + 1}"]
+        for slot, j in enumerate(formation.parents(k + 1)):
+            expected_ref = G.to_frame(rx[j], ry[j], rx[k + 1], ry[k + 1], theta[k + 1])
+            assert obs[slot * 7 + 1: slot * 7 + 3] == pytest.approx(expected_ref, abs=1e-5)
+        assert obs[14:].tolist() == pytest.approx([v[k], w[k]], abs=1e-6)
+
+
+def test_observed_poses_feed_only_the_observations():
+    formation = preset("triangle")
+    kernel = kernel_for(formation)
+    x, y, theta = [0.0, -0.47, -0.47], [0.0, 0.25, -0.25], [0.0, 0.1, -0.1]
+    truth = kernel(x, y, theta, [0.0, 0.0], [0.0, 0.0], [False] * 3, (0.0, 0.0), 0.0)
+    moved = [0.0, -0.40, -0.47]
+    c = [math.cos(t) for t in theta]
+    s = [math.sin(t) for t in theta]
+    observed = (*reference_points(moved, y, c, s, ROBOT.d), c, s)
+    seen = kernel(x, y, theta, [0.0, 0.0], [0.0, 0.0], [False] * 3, (0.0, 0.0), 0.0, observed)
+    assert seen.rewards == truth.rewards and seen.local_errors == truth.local_errors
+    assert seen.observations["follower_1"][1] != truth.observations["follower_1"][1]
 
 
 @given(st.lists(st.tuples(st.floats(-2, 2), st.floats(-2, 2)), min_size=2, max_size=6), st.floats(0.01, 0.5))
@@ -72,23 +109,14 @@ def test_separations_are_the_nearest_neighbour_distances(points, two_h):
     for i, p in enumerate(points):
         expected = min(math.dist(p, q) for j, q in enumerate(points) if j != i)
         assert nearest[i] == pytest.approx(expected, abs=1e-12)
-        assert contact[i] == (expected < two_h)
+    assert contact == any(math.dist(p, q) < two_h for i, p in enumerate(points) for q in points[i + 1:])
 
 
-def test_rewards_are_zero_in_formation_at_rest_and_fall_with_error_effort_and_contact():
-    w = RewardWeights()
-    robot = RobotParams()
-    assert step_rewards([0.0], [0.0], [0.0], [False], w, robot, 0.05) == [0.0]
-    base, err, effort, hit = (step_rewards(*args, w, robot, 0.05)[0] for args in [
-        ([0.0], [0.0], [0.0], [False]),
-        ([0.1], [0.0], [0.0], [False]),
-        ([0.0], [0.5], [6.0], [False]),
-        ([0.0], [0.0], [0.0], [True]),
-    ])
-    assert err == pytest.approx(-0.05)  # (0.1 m / 0.1 m)² per second × 0.05 s
-    assert effort == pytest.approx(-0.01 * 2 * 0.05)
-    assert hit == -10.0
-    assert base > err and base > effort and base > hit
+def test_reward_is_zero_in_formation_at_rest():
+    frame = kernel_for(preset("column"))([0.0, -0.54, -1.04], [0.0, 0.0, 0.0], [0.0] * 3, [0.0] * 2, [0.0] * 2,
+                                         [False] * 3, (0.0, 0.0), 0.0)
+    assert frame.rewards == {"follower_1": 0.0, "follower_2": 0.0}
+    assert not frame.contact
 
 
 def test_reward_weights_are_validated():

@@ -1,0 +1,187 @@
+"""One pass per step from poses to what a PettingZoo step returns.
+
+:class:`FrameKernel` turns the poses of every robot into the followers'
+observations (:mod:`formation_env.observation`), their formation errors,
+rewards and infos (:mod:`formation_env.reward`), and the contacts between
+robots. The simulated env and the real-robot env call it alike.
+
+It is the env's hot path, so it walks the followers once and writes the
+geometry out inline; ``tests/test_frame.py`` holds it equal to the readable
+functions of :mod:`formation_env.geometry` (``desired_one_parent``,
+``desired_two_parents``, ``chart_one_parent``, ``chart_two_parents``,
+``rotate``, ``wrap_angle``) and to the reward formula of
+:mod:`formation_env.reward`. Units: metres, seconds, radians.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from formation_env.barriers import OneParentGeometry
+from formation_env.formation import FormationSpec
+from formation_env.observation import HEADING, LAST_ACTION, OBS_SIZE, REF, ObservationModel, reference_points
+from formation_env.reward import RewardWeights, separations
+from formation_env.robot import RobotParams
+
+#: reference points and heading cosines/sines of every robot: ``(rx, ry, c, s)``
+Refs = tuple[list[float], list[float], list[float], list[float]]
+
+
+class Frame(NamedTuple):
+    """What one set of poses yields (lists indexed by follower ``k − 1`` unless noted)."""
+
+    observations: dict[str, np.ndarray]
+    rewards: dict[str, float]
+    infos: dict[str, dict[str, Any]]
+    contact: bool  #: two robots touch (centre distance below ``2h``)
+    local_errors: list[float]  #: m
+    desired: list[tuple[float, float]]  #: leader-anchored desired output points, world frame (m)
+    refs: Refs  #: every robot's reference point and heading cosine/sine (true poses)
+
+
+def true_refs(x: Sequence[float], y: Sequence[float], theta: Sequence[float], d: float) -> Refs:
+    """``(rx, ry, c, s)`` of robots at poses ``(x, y, θ)``: leader centre, followers' output points."""
+    cos, sin = math.cos, math.sin
+    c = [cos(t) for t in theta]
+    s = [sin(t) for t in theta]
+    rx, ry = reference_points(x, y, c, s, d)
+    return rx, ry, c, s
+
+
+class FrameKernel:
+    """Observations, errors, rewards and infos of every follower from the robots' poses."""
+
+    def __init__(
+        self,
+        formation: FormationSpec,
+        robot: RobotParams,
+        weights: RewardWeights,
+        dt: float,
+        observation: ObservationModel,
+    ) -> None:
+        self.n = formation.n_robots
+        self.d = robot.d
+        self.two_h = 2.0 * robot.body_radius
+        self.agents = list(formation.agents)
+        # reward: −[(e/σ)² + w_e((v/v_max)² + (ω/ω_max)²)]·dt − penalty·contact
+        self._k_error = dt / (weights.error_scale * weights.error_scale)
+        self._k_v = dt * weights.effort_weight / (robot.v_max * robot.v_max)
+        self._k_w = dt * weights.effort_weight / (robot.omega_max * robot.omega_max)
+        self._penalty = weights.collision_penalty
+        self._bound = observation.bound
+        geometry = formation.chart_geometry(robot)
+        self._plan = []
+        for (k, template, slots), g, agent in zip(observation.plan, geometry, self.agents):
+            chart_goal = (g.l_des, g.psi_des) if isinstance(g, OneParentGeometry) else (g.l21des, g.psi21des)
+            self._plan.append(
+                (
+                    k,
+                    agent,
+                    template,
+                    slots,
+                    formation.parents(k),
+                    formation.desired_offsets(k),
+                    formation.followers[k - 1].desired,
+                    chart_goal,
+                )
+            )
+
+    def __call__(
+        self,
+        x: Sequence[float],
+        y: Sequence[float],
+        theta: Sequence[float],
+        v_cmd: Sequence[float],
+        w_cmd: Sequence[float],
+        saturated: Sequence[bool],
+        u0: tuple[float, float],
+        t: float,
+        observed: Refs | None = None,
+    ) -> Frame:
+        """The frame of robots at true poses ``(x, y, θ)`` (leader first).
+
+        ``v_cmd, w_cmd`` are the followers' commands of the step just taken (they
+        enter the reward and the observation's last-action entries),
+        ``saturated`` the drive model's flags for every robot, ``u0`` the
+        leader's input and ``t`` the time (s). Observations are built from
+        ``observed`` reference points (noisy or delayed measurements) when
+        given, else from the true ones; errors and rewards always use the truth.
+        """
+        hypot, atan2, remainder = math.hypot, math.atan2, math.remainder
+        pi, two_pi = math.pi, 2.0 * math.pi
+        refs = true_refs(x, y, theta, self.d)
+        rx, ry, c, s = refs
+        orx, ory, oc, os_ = refs if observed is None else observed
+        nearest, contact = separations(x, y, self.two_h)
+        bound = self._bound
+        k_error, k_v, k_w, penalty = self._k_error, self._k_v, self._k_w, self._penalty
+        c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
+        flat: list[float] = []
+        rewards: dict[str, float] = {}
+        infos: dict[str, dict[str, Any]] = {}
+        local: list[float] = []
+        desired: list[tuple[float, float]] = []
+        for k, agent, template, slots, parents, offsets, (gx, gy), (l_des, psi_des) in self._plan:
+            # observation (formation_env.observation), in the follower's frame about its output point
+            ck, sk, px, py = oc[k], os_[k], orx[k], ory[k]
+            row = template[:]
+            for i, j in slots:
+                dx, dy = orx[j] - px, ory[j] - py
+                fx, fy = ck * dx + sk * dy, ck * dy - sk * dx
+                if not (-bound <= fx <= bound and -bound <= fy <= bound):
+                    fx, fy = min(bound, max(-bound, fx)), min(bound, max(-bound, fy))
+                cj, sj = oc[j], os_[j]
+                row[i + REF] = fx
+                row[i + REF + 1] = fy
+                row[i + HEADING] = cj * ck + sj * sk
+                row[i + HEADING + 1] = sj * ck - cj * sk
+            vk, wk = v_cmd[k - 1], w_cmd[k - 1]
+            row[LAST_ACTION] = vk
+            row[LAST_ACTION + 1] = wk
+            flat += row
+
+            # local goal from the parents' actual poses, and the chart (l, ψ) (true poses)
+            px, py = rx[k], ry[k]
+            if len(parents) == 1:  # desired_one_parent, chart_one_parent
+                j = parents[0]
+                ((ox, oy),) = offsets
+                cj, sj, bx, by = c[j], s[j], rx[j], ry[j]
+                goal_x, goal_y = bx + cj * ox - sj * oy, by + sj * ox + cj * oy
+                base_angle = theta[j]
+            else:  # desired_two_parents, chart_two_parents
+                a, b = parents
+                (oax, oay), (obx, oby) = offsets
+                bx, by = rx[b], ry[b]
+                ux, uy = bx - rx[a], by - ry[a]  # actual base r_b − r_a
+                wx, wy = oax - obx, oay - oby  # desired base
+                norm = hypot(ux, uy) * hypot(wx, wy)
+                cr, sr = ((ux * wx + uy * wy) / norm, (wx * uy - wy * ux) / norm) if norm else (1.0, 0.0)
+                goal_x, goal_y = bx + cr * obx - sr * oby, by + sr * obx + cr * oby
+                base_angle = atan2(uy, ux)
+            ex, ey = px - bx, py - by
+            error = hypot(px - goal_x, py - goal_y)
+            psi_error = remainder(atan2(ey, ex) - base_angle - psi_des, two_pi)
+            # the leader-anchored goal c0 + R(θ0) p_des
+            goal_x, goal_y = x0 + c0 * gx - s0 * gy, y0 + s0 * gx + c0 * gy
+            local.append(error)
+            desired.append((goal_x, goal_y))
+
+            hit = nearest[k] < self.two_h
+            reward = -(error * error * k_error + vk * vk * k_v + wk * wk * k_w)
+            rewards[agent] = reward - penalty if hit else reward
+            infos[agent] = {
+                "local_error": error,
+                "global_error": hypot(px - goal_x, py - goal_y),
+                "chart_error": (hypot(ex, ey) - l_des, pi if psi_error == -pi else psi_error),
+                "min_center_distance": nearest[k],
+                "collision": hit,
+                "saturated": saturated[k],
+                "leader_input": u0,
+                "time": t,
+            }
+        observations = dict(zip(self.agents, np.array(flat, dtype=np.float32).reshape(self.n - 1, OBS_SIZE)))
+        return Frame(observations, rewards, infos, contact, local, desired, refs)
