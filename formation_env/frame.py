@@ -9,8 +9,8 @@ It is the env's hot path, so it walks the followers once and writes the
 geometry out inline; ``tests/test_frame.py`` holds it equal to the readable
 functions of :mod:`formation_env.geometry` (``desired_one_parent``,
 ``desired_two_parents``, ``chart_one_parent``, ``chart_two_parents``,
-``rotate``, ``wrap_angle``) and to the reward formula of
-:mod:`formation_env.reward`. Units: metres, seconds, radians.
+``rotate``, ``wrap_angle``), to :func:`formation_env.reward.separations` and
+to the reward formula of :mod:`formation_env.reward`. Units: metres, seconds, radians.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 from formation_env.barriers import OneParentGeometry
 from formation_env.formation import FormationSpec
 from formation_env.observation import HEADING, LAST_ACTION, OBS_SIZE, REF, ObservationModel, reference_points
-from formation_env.reward import RewardWeights, separations
+from formation_env.reward import RewardWeights
 from formation_env.robot import RobotParams
 
 #: reference points and heading cosines/sines of every robot: ``(rx, ry, c, s)``
@@ -38,6 +38,7 @@ class Frame(NamedTuple):
     rewards: dict[str, float]
     infos: dict[str, dict[str, Any]]
     contact: bool  #: two robots touch (centre distance below ``2h``)
+    outside: bool  #: a robot's centre is outside the arena
     local_errors: list[float]  #: m
     desired: list[tuple[float, float]]  #: leader-anchored desired output points, world frame (m)
     refs: Refs  #: every robot's reference point and heading cosine/sine (true poses)
@@ -62,11 +63,14 @@ class FrameKernel:
         weights: RewardWeights,
         dt: float,
         observation: ObservationModel,
+        arena: float | None = None,
     ) -> None:
         self.n = formation.n_robots
+        self.arena = math.inf if arena is None else float(arena)
         self.d = robot.d
         self.two_h = 2.0 * robot.body_radius
         self.agents = list(formation.agents)
+        self._pairs = [(i, j) for i in range(self.n) for j in range(i + 1, self.n)]
         # reward: −[(e/σ)² + w_e((v/v_max)² + (ω/ω_max)²)]·dt − penalty·contact
         self._k_error = dt / (weights.error_scale * weights.error_scale)
         self._k_v = dt * weights.effort_weight / (robot.v_max * robot.v_max)
@@ -104,19 +108,32 @@ class FrameKernel:
     ) -> Frame:
         """The frame of robots at true poses ``(x, y, θ)`` (leader first).
 
-        ``v_cmd, w_cmd`` are the followers' commands of the step just taken (they
-        enter the reward and the observation's last-action entries),
+        ``v_cmd, w_cmd`` are the commands of the step just taken, leader first
+        (the followers' enter the reward and the observation's last-action entries),
         ``saturated`` the drive model's flags for every robot, ``u0`` the
         leader's input and ``t`` the time (s). Observations are built from
         ``observed`` reference points (noisy or delayed measurements) when
         given, else from the true ones; errors and rewards always use the truth.
         """
-        hypot, atan2, remainder = math.hypot, math.atan2, math.remainder
-        pi, two_pi = math.pi, 2.0 * math.pi
-        refs = true_refs(x, y, theta, self.d)
-        rx, ry, c, s = refs
+        hypot, atan2, remainder, cos, sin = math.hypot, math.atan2, math.remainder, math.cos, math.sin
+        pi, two_pi, d = math.pi, 2.0 * math.pi, self.d
+        c = [cos(t) for t in theta]
+        s = [sin(t) for t in theta]
+        rx = [xi + d * ci for xi, ci in zip(x, c)]  # reference points (observation.reference_points)
+        ry = [yi + d * si for yi, si in zip(y, s)]
+        rx[0], ry[0] = x[0], y[0]  # the leader is referenced by its centre
+        refs = (rx, ry, c, s)
         orx, ory, oc, os_ = refs if observed is None else observed
-        nearest, contact = separations(x, y, self.two_h)
+        nearest = [math.inf] * self.n  # reward.separations
+        for i, j in self._pairs:
+            dist = hypot(x[j] - x[i], y[j] - y[i])
+            if dist < nearest[i]:
+                nearest[i] = dist
+            if dist < nearest[j]:
+                nearest[j] = dist
+        contact = min(nearest) < self.two_h
+        arena = self.arena
+        outside = not (-arena <= min(x) and max(x) <= arena and -arena <= min(y) and max(y) <= arena)
         bound = self._bound
         k_error, k_v, k_w, penalty = self._k_error, self._k_v, self._k_w, self._penalty
         c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
@@ -139,7 +156,7 @@ class FrameKernel:
                 row[i + REF + 1] = fy
                 row[i + HEADING] = cj * ck + sj * sk
                 row[i + HEADING + 1] = sj * ck - cj * sk
-            vk, wk = v_cmd[k - 1], w_cmd[k - 1]
+            vk, wk = v_cmd[k], w_cmd[k]
             row[LAST_ACTION] = vk
             row[LAST_ACTION + 1] = wk
             flat += row
@@ -184,4 +201,4 @@ class FrameKernel:
                 "time": t,
             }
         observations = dict(zip(self.agents, np.array(flat, dtype=np.float32).reshape(self.n - 1, OBS_SIZE)))
-        return Frame(observations, rewards, infos, contact, local, desired, refs)
+        return Frame(observations, rewards, infos, contact, outside, local, desired, refs)

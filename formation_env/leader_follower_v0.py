@@ -282,7 +282,7 @@ class LeaderFollowerEnv(ParallelEnv):
         # --- the layers of the data path ---------------------------------------------
         bound = math.inf if arena is None else 2.0 * math.sqrt(2.0) * arena + 1.0
         self._observer = ObservationModel(formation, robot, bound)
-        self._kernel = FrameKernel(formation, robot, weights, dt, self._observer)
+        self._kernel = FrameKernel(formation, robot, weights, dt, self._observer, arena)
         self._drive = DriveModel(robot, self._n, dt)
         if dynamics == "pymunk":
             self._world: PymunkWorld | KinematicWorld = PymunkWorld(
@@ -360,19 +360,25 @@ class LeaderFollowerEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        v_cmd, w_cmd = self._parse_actions(actions)
+        v_cmd, w_cmd = self._parse_actions(actions)  # leader first: its slot is filled here
         u0 = self._leader_input(self._cycle * self._dt)
-
-        v_body, w_body = self._drive.step([u0[0], *v_cmd], [u0[1], *w_cmd])
+        v_cmd[0], w_cmd[0] = u0
+        v_body, w_body = self._drive.step(v_cmd, w_cmd)
         self._world.step(v_body, w_body)
         self._cycle += 1
         self._last_v, self._last_w = v_cmd, w_cmd
         self._v_body, self._w_body = v_body, w_body
         self._u0 = u0
 
-        self._frame = frame = self._compute_frame()
+        if self._measured:
+            self._frame = frame = self._compute_frame()
+        else:
+            w = self._world
+            self._frame = frame = self._kernel(
+                w.x, w.y, w.theta, v_cmd, w_cmd, self._drive.saturated, u0, self._cycle * self._dt
+            )
         agents = self.agents
-        terminated = (self._stop_on_contact and frame.contact) or self._out_of_arena()
+        terminated = (self._stop_on_contact and frame.contact) or frame.outside
         truncated = self._cycle >= self._max_cycles
         terms = dict.fromkeys(agents, terminated)
         truncs = dict.fromkeys(agents, truncated and not terminated)
@@ -456,9 +462,8 @@ class LeaderFollowerEnv(ParallelEnv):
             raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
 
     def _reset_state(self) -> None:
-        n_f = self._n - 1
         self._cycle = 0
-        self._last_v, self._last_w = [0.0] * n_f, [0.0] * n_f
+        self._last_v, self._last_w = [0.0] * self._n, [0.0] * self._n
         self._v_body, self._w_body = [0.0] * self._n, [0.0] * self._n
         self._u0 = (0.0, 0.0)
         self._u0_sup = [0.0, 0.0, 0.0]  # |v0|, |ω0|, ‖u0‖
@@ -467,6 +472,7 @@ class LeaderFollowerEnv(ParallelEnv):
             self._renderer.reset()
 
     def _parse_actions(self, actions: dict[str, Any]) -> tuple[list[float], list[float]]:
+        """Validated, clipped ``(v, ω)`` of every follower, in lists with a free slot 0 for the leader."""
         if type(actions) is not dict and not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict agent -> (v, ω), got {type(actions).__name__}")
         if actions.keys() != self._live:
@@ -479,15 +485,18 @@ class LeaderFollowerEnv(ParallelEnv):
                 parts.append(f"actions for unknown or finished agents {unknown}")
             raise ValueError("; ".join(parts) + f" (live agents: {self.agents})")
         v_lim, w_lim = self._v_lim, self._w_lim
-        isfinite = math.isfinite
-        vs, ws = [], []
+        vs, ws = [0.0], [0.0]
         for agent in self.agents:
             a = actions[agent]
-            if type(a) is np.ndarray and a.dtype.kind == "f" and a.shape == (2,):
-                v, w = a.tolist()
-            else:
+            v = w = None
+            if type(a) is np.ndarray and a.ndim == 1:
+                try:
+                    v, w = a.tolist()
+                except ValueError:  # not two entries
+                    pass
+            if type(v) is not float or type(w) is not float:  # not a float vector of 2: check it
                 v, w = _coerce_action(agent, a)
-            if not (isfinite(v) and isfinite(w)):
+            if v - v != 0.0 or w - w != 0.0:  # NaN or ±inf
                 raise ValueError(f"action of {agent} is not finite: ({v}, {w})")
             vs.append(v_lim if v > v_lim else (-v_lim if v < -v_lim else v))
             ws.append(w_lim if w > w_lim else (-w_lim if w < -w_lim else w))
@@ -504,9 +513,12 @@ class LeaderFollowerEnv(ParallelEnv):
                 f"leader program {program!r} returned ({v0}, {w0}) at t = {t} s, outside its declared bounds"
             )
         sup = self._u0_sup
-        sup[0] = max(sup[0], abs(v0))
-        sup[1] = max(sup[1], abs(w0))
-        sup[2] = max(sup[2], math.hypot(v0, w0))
+        if abs(v0) > sup[0]:
+            sup[0] = abs(v0)
+        if abs(w0) > sup[1]:
+            sup[1] = abs(w0)
+        if v0 * v0 + w0 * w0 > sup[2] * sup[2]:
+            sup[2] = math.hypot(v0, w0)
         return v0, w0
 
     def _compute_frame(self) -> Frame:
@@ -533,13 +545,6 @@ class LeaderFollowerEnv(ParallelEnv):
         y = (np.asarray(w.y) + spec.pose_noise * noise[1]).tolist()
         th = (np.asarray(w.theta) + spec.heading_noise * noise[2]).tolist()
         return true_refs(x, y, th, self._d)
-
-    def _out_of_arena(self) -> bool:
-        a = self.spec.arena
-        if a is None:
-            return False
-        w = self._world
-        return any(abs(x) > a or abs(y) > a for x, y in zip(w.x, w.y))
 
 
 def _coerce_action(agent: str, a: Any) -> tuple[float, float]:

@@ -27,6 +27,13 @@ pushes them apart (40 % of an overlap is corrected per substep). With the
 default 10 ms substeps and two robots meeting head-on at 0.5 m/s each, the
 overlap stays near 1 mm; with one 50 ms substep it can reach a centimetre.
 
+The hot path calls the Chipmunk functions that pymunk's ``Body`` properties and
+``Space.step`` wrap, through pymunk's own CFFI handles, skipping the Python
+layers (``Vec2d`` objects, property dispatch, the bookkeeping of deferred
+additions and post-step callbacks, of which this world registers none).
+``tests/test_physics.py`` holds the result bit-identical to stepping through
+pymunk's public attributes and ``Space.step``.
+
 A new ``pymunk.Space`` is built at every reset (Chipmunk caches
 contact impulses, so reusing one would break replay).
 """
@@ -78,6 +85,7 @@ class PymunkWorld:
         self.theta = [0.0] * n
         self._spin = [0.0] * n  # angular velocities, read with the poses
         self._pointers: list = []
+        self._space_handle = None
         self.space: pymunk.Space | None = None
         self.bodies: list[pymunk.Body] = []
         self.controls: list[pymunk.Body] = []
@@ -116,15 +124,16 @@ class PymunkWorld:
                 wall.friction = 0.3
                 space.add(wall)
         self.space = space
-        # Chipmunk's own body handles: the hot path calls the C functions that pymunk's
-        # Body properties wrap, without the Python property and Vec2d layers
+        # Chipmunk's own handles: the hot path calls the C functions that pymunk's Body
+        # properties and Space.step wrap (see the module docstring)
         self._pointers = [(b._body, c._body) for b, c in zip(self.bodies, self.controls)]
+        self._space_handle = space._space
         self._read()
 
     def step(self, v: Sequence[float], omega: Sequence[float]) -> None:
         h = self.h
         half_h = 0.5 * h
-        space = self.space
+        space, space_step = self._space_handle, _chipmunk.cpSpaceStep
         sin, cos = math.sin, math.cos
         set_velocity, set_spin = _chipmunk.cpBodySetVelocity, _chipmunk.cpBodySetAngularVelocity
         get_angle, get_spin = _chipmunk.cpBodyGetAngle, _chipmunk.cpBodyGetAngularVelocity
@@ -142,7 +151,7 @@ class PymunkWorld:
                 chord = v[i] * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)
                 set_velocity(control, (chord * cos(mid), chord * sin(mid)))
                 set_spin(control, w)
-            space.step(h)
+            space_step(space, h)
         self._read()
 
     def _read(self) -> None:
@@ -163,3 +172,4 @@ class PymunkWorld:
     def close(self) -> None:
         self.space = None
         self.bodies, self.controls, self._pointers = [], [], []
+        self._space_handle = None
