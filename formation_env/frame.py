@@ -23,7 +23,7 @@ import numpy as np
 
 from formation_env.barriers import OneParentGeometry
 from formation_env.formation import FormationSpec
-from formation_env.observation import HEADING, LAST_ACTION, OBS_SIZE, REF, ObservationModel, reference_points
+from formation_env.observation import HEADING, LAST_ACTION, REF, ObservationModel, reference_points
 from formation_env.reward import RewardWeights
 from formation_env.robot import RobotParams
 
@@ -137,7 +137,8 @@ class FrameKernel:
         bound = self._bound
         k_error, k_v, k_w, penalty = self._k_error, self._k_v, self._k_w, self._penalty
         c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
-        flat: list[float] = []
+        array, float32 = np.array, np.float32
+        observations: dict[str, np.ndarray] = {}
         rewards: dict[str, float] = {}
         infos: dict[str, dict[str, Any]] = {}
         local: list[float] = []
@@ -159,7 +160,7 @@ class FrameKernel:
             vk, wk = v_cmd[k], w_cmd[k]
             row[LAST_ACTION] = vk
             row[LAST_ACTION + 1] = wk
-            flat += row
+            observations[agent] = array(row, dtype=float32)
 
             # local goal from the parents' actual poses, and the chart (l, ψ) (true poses)
             px, py = rx[k], ry[k]
@@ -200,5 +201,4 @@ class FrameKernel:
                 "leader_input": u0,
                 "time": t,
             }
-        observations = dict(zip(self.agents, np.array(flat, dtype=np.float32).reshape(self.n - 1, OBS_SIZE)))
         return Frame(observations, rewards, infos, contact, outside, local, desired, refs)
