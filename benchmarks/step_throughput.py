@@ -358,6 +358,11 @@ def build_report(args, systems, keys, mpe_note, elapsed, command) -> tuple[str, 
         "update every substep, poses read back); MPE2 `simple_spread_v3.parallel_env(N=3, "
         "continuous_actions=False)` with constant no-op actions.",
         "",
+        "The bare loop uses pymunk's public API (`Body` properties, `Space.step`). The env's "
+        "world calls the same Chipmunk functions through pymunk's CFFI handles, skipping those "
+        "Python layers, so its physics costs less than the bare loop's: at 5 substeps, where "
+        "physics dominates, the whole env is about as fast as the bare loop.",
+        "",
         f"Method: {method}",
         "",
         "| system | steps/s | µs/step | IQR µs/step |",
@@ -390,7 +395,9 @@ def write_section(section: str, path: Path = RESULTS) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--rounds", type=int, default=None, help="timed rounds per system (default 20; quick: 3)")
     p.add_argument("--steps", type=int, default=None, help="steps per timed block (default 2000; quick: 200)")
     p.add_argument("--warmup", type=int, default=None, help="warm-up steps per system (default 2000; quick: 100)")

@@ -69,7 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--dynamics", default="pymunk", choices=("pymunk", "kinematic"))
     demo.add_argument("--max-cycles", type=int, default=600, help="steps of 0.05 s (default 600 = 30 s)")
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--out", default="demo.gif", help="animation file (.gif, or .png for the last frame); '' for none")
+    demo.add_argument(
+        "--out", default="demo.gif", help="animation file (.gif, or .png for the last frame); '' for none"
+    )
     demo.add_argument("--plot", default=None, help="trajectory/error plot (default: beside --out, .png)")
     demo.add_argument("--show", action="store_true", help="open a window instead of writing an animation")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -26,8 +26,8 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from formation_env.geometry import overlapping_pair
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
+from formation_env.geometry import overlapping_pair
 
 if TYPE_CHECKING:
     from formation_env.robot import RobotParams

@@ -115,11 +115,10 @@ Arguments
 
 from __future__ import annotations
 
-import functools
 import math
 import warnings
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -129,8 +128,8 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation_env.formation import PRESETS, FormationSpec, preset
-from formation_env.leaders import External, LeaderProgram, make_leader
 from formation_env.frame import Frame, FrameKernel, true_refs
+from formation_env.leaders import External, LeaderProgram, make_leader
 from formation_env.observation import ObservationModel
 from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
@@ -252,7 +251,9 @@ class LeaderFollowerEnv(ParallelEnv):
         if arena is not None:
             extent = max(math.hypot(cx, cy) for cx, cy in formation.desired_centres(robot.d)) + robot.body_radius
             if extent >= arena:
-                raise ValueError(f"the formation ({extent:.3f} m from the leader) does not fit the arena (half-width {arena} m)")
+                raise ValueError(
+                    f"the formation ({extent:.3f} m from the leader) does not fit the arena (half-width {arena} m)"
+                )
 
         self.spec = LeaderFollowerSpec(
             formation=formation,
@@ -303,9 +304,8 @@ class LeaderFollowerEnv(ParallelEnv):
         self.state_space = spaces.Box(low=-high, high=high, dtype=np.float32)
 
         # constants of the hot path
-        self._dt, self._d, self._two_h = dt, robot.d, 2.0 * robot.body_radius
+        self._dt, self._d = dt, robot.d
         self._max_cycles, self._stop_on_contact = max_cycles, terminate_on_collision
-        self._reward_args = (weights, robot, dt)
         #: observations come from noisy or delayed measurements rather than the true poses
         self._measured = pose_noise > 0 or heading_noise > 0 or latency > 0
 
@@ -315,13 +315,13 @@ class LeaderFollowerEnv(ParallelEnv):
         self._reset_state()
 
     # --- PettingZoo API --------------------------------------------------------------
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Box:
+        """The same ``Box`` object for every follower and every call."""
         self._check_agent(agent)
         return self._observer.space
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Box:
+        """The same ``Box`` object for every follower and every call."""
         self._check_agent(agent)
         return self._action_space
 
@@ -349,8 +349,7 @@ class LeaderFollowerEnv(ParallelEnv):
         self.agents = self.possible_agents[:]
         self._live = frozenset(self.agents)
         if self._measured:
-            first = self._measure(true_refs(self._world.x, self._world.y, self._world.theta, self._d))
-            self._history = deque([first] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
+            self._history = deque([self._measure()] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
         self._frame = frame = self._compute_frame()
         observations, infos = frame.observations, frame.infos
         if self.render_mode == "human":
@@ -372,7 +371,7 @@ class LeaderFollowerEnv(ParallelEnv):
 
         if self._measured:
             self._frame = frame = self._compute_frame()
-        else:
+        else:  # the hot path: observations from the true poses
             w = self._world
             self._frame = frame = self._kernel(
                 w.x, w.y, w.theta, v_cmd, w_cmd, self._drive.saturated, u0, self._cycle * self._dt
@@ -526,20 +525,19 @@ class LeaderFollowerEnv(ParallelEnv):
         w = self._world
         observed = None
         if self._measured:
-            self._history.append(self._measure(None))
+            self._history.append(self._measure())
             observed = self._history[0]
         return self._kernel(
             w.x, w.y, w.theta, self._last_v, self._last_w, self._drive.saturated, self._u0,
             self._cycle * self._dt, observed,
         )
 
-    def _measure(self, truth):
-        """Reference points as the camera sees them: the truth plus noise (reusing ``truth``
-        when there is no noise, only latency)."""
+    def _measure(self) -> tuple:
+        """Reference points as a camera sees them: the true poses plus noise (if any)."""
         spec = self.spec
         w = self._world
         if spec.pose_noise == 0.0 and spec.heading_noise == 0.0:
-            return truth if truth is not None else true_refs(w.x, w.y, w.theta, self._d)
+            return true_refs(w.x, w.y, w.theta, self._d)
         noise = self._noise_rng.standard_normal((3, self._n))
         x = (np.asarray(w.x) + spec.pose_noise * noise[0]).tolist()
         y = (np.asarray(w.y) + spec.pose_noise * noise[1]).tolist()

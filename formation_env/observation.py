@@ -27,7 +27,6 @@ relative heading for one parent, and the desired offsets.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -72,7 +71,7 @@ class ObservationModel:
         for k in range(1, self.n):
             parents = formation.parents(k)
             template = [0.0] * OBS_SIZE
-            for slot, (j, (ox, oy)) in enumerate(zip(parents, formation.desired_offsets(k))):
+            for slot, (ox, oy) in enumerate(formation.desired_offsets(k)):
                 base = slot * SLOT_SIZE
                 template[base + MASK] = 1.0
                 template[base + GOAL] = ox

@@ -73,6 +73,9 @@ def test_observations_and_state_stay_in_their_spaces(dynamics, formation):
 
 
 def test_importing_formation_env_does_not_import_torch_or_pygame():
-    code = "import sys, formation_env, baselines; print('torch' in sys.modules, 'pygame' in sys.modules, 'matplotlib' in sys.modules)"
+    code = (
+        "import sys, formation_env, baselines; "
+        "print('torch' in sys.modules, 'pygame' in sys.modules, 'matplotlib' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False", "False"]

@@ -20,7 +20,8 @@ def test_demo_writes_an_animation_and_a_plot(tmp_path, capsys):
 
 def test_demo_without_animation_still_plots(tmp_path):
     plot = tmp_path / "p.png"
-    assert main(["demo", "--max-cycles", "10", "--out", "", "--plot", str(plot), "--quiet", "--dynamics", "kinematic"]) == 0
+    args = ["demo", "--max-cycles", "10", "--out", "", "--plot", str(plot), "--quiet", "--dynamics", "kinematic"]
+    assert main(args) == 0
     assert plot.exists() and not (tmp_path / "demo.gif").exists()
 
 

@@ -112,7 +112,7 @@ def test_a_pushed_robot_moves_with_bounded_force():
     assert pushed > 0.05  # the stopped robot was shoved along x ...
     assert world.x[0] < 0.3 * 3.0 * 0.95  # ... and the pusher was slowed by it
     assert abs(world.theta[0]) < 0.2
-    for vx, vy, w in world.speeds():
+    for vx, vy, _ in world.speeds():
         assert math.hypot(vx, vy) < robot.v_max + 1e-6
 
 

@@ -46,7 +46,8 @@ def reference_errors(formation, x, y, theta):
     return out, (rx, ry, c, s)
 
 
-def kernel_for(formation, weights=RewardWeights()):
+def kernel_for(formation, weights=None):
+    weights = RewardWeights() if weights is None else weights
     return FrameKernel(formation, ROBOT, weights, 0.05, ObservationModel(formation, ROBOT, 100.0))
 
 
