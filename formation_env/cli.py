@@ -44,9 +44,11 @@ def _demo(args: argparse.Namespace) -> int:
         + (", collision" if result.collided else "")
     )
     outputs = []
-    if args.out:
+    if args.out and not args.show:
         outputs.append(save_animation(result.frames, args.out, fps=env.metadata["render_fps"]))
     plot_path = Path(args.plot) if args.plot else (Path(args.out).with_suffix(".png") if args.out else None)
+    if args.show and not args.plot:
+        plot_path = None  # a window was asked for, not files
     if plot_path is not None:
         if args.out and plot_path == Path(args.out):
             plot_path = plot_path.with_name(plot_path.stem + "_plot.png")

@@ -29,3 +29,9 @@ def test_demo_rejects_unknown_choices(capsys):
     with pytest.raises(SystemExit):
         main(["demo", "--formation", "hexagon"])
     assert main(["demo", "--policy", "telepathy", "--quiet"]) == 2
+
+
+def test_demo_can_open_a_window_headless(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", "--show", "--max-cycles", "5", "--quiet"]) == 0
+    assert list(tmp_path.iterdir()) == []  # a window, no files
