@@ -8,10 +8,11 @@ from __future__ import annotations
 
 from typing import Any
 
+from baselines.nf_policy import NavigationFunctionPolicy
 from baselines.simple import RandomPolicy, ZeroPolicy
 
 #: policies by the name the command line uses
-POLICIES: dict[str, type] = {"zero": ZeroPolicy, "random": RandomPolicy}
+POLICIES: dict[str, type] = {"nf": NavigationFunctionPolicy, "zero": ZeroPolicy, "random": RandomPolicy}
 
 
 def make_policy(name: str, env: Any, seed: int | None = None) -> Any:
@@ -22,4 +23,4 @@ def make_policy(name: str, env: Any, seed: int | None = None) -> Any:
     return cls.for_env(env, seed=seed) if cls is RandomPolicy else cls.for_env(env)
 
 
-__all__ = ["POLICIES", "RandomPolicy", "ZeroPolicy", "make_policy"]
+__all__ = ["POLICIES", "NavigationFunctionPolicy", "RandomPolicy", "ZeroPolicy", "make_policy"]

@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation-env", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="run one episode, write an animation and a plot")
-    demo.add_argument("--policy", default="zero", help="policy for every follower (zero, random)")
+    demo.add_argument("--policy", default="nf", help="policy for every follower: nf (navigation functions), zero, random")
     demo.add_argument("--formation", default="triangle", choices=PRESETS)
     demo.add_argument("--leader", default="circle", choices=sorted(PROGRAMS))
     demo.add_argument("--init", default="random", choices=INITS, help="starting state (default: random)")

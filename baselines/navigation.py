@@ -1,0 +1,280 @@
+"""The navigation-function formation controller, as pure math.
+
+Everything here follows ``navigation-function.md`` (the settled form of the
+paper's equations); section numbers (§) and equation numbers refer to it and to
+the paper. No env, no pymunk: the inputs are the parents' reference points
+*relative to the follower's output point, in the follower's frame* (metres),
+which is what the observation holds and what a camera gives on real robots.
+In that frame the follower's output point is the origin and its heading is 0,
+so ``J(θ) = diag(1, d)``.
+
+The generic law (§1): for a chart ``z = (l, ψ)`` of the output point and
+``V = k1 f(l) + ½ k2 ψ̃²``,
+
+    u = F⁻¹ [−k1 ρ(l) ; −k2 ψ̃],      F = [∂l/∂p ; ∂ψ/∂p] · J(θ),
+
+implemented once in :func:`chart_command`; each chart only supplies ``l``,
+``ψ̃`` and their gradients, each navigation function its barrier ``f`` and rate
+``ρ``. Units: metres, seconds, radians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from formation_env.barriers import OneParentGeometry, TwoParentGeometry
+from formation_env.geometry import wrap_angle
+
+InsideRate = Literal["product", "gradient"]
+Saturation = Literal["scale", "clip", "none"]
+
+#: below this, a distance is treated as zero: the chart is undefined there
+TINY = 1e-9
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains of the law (the paper's values, §10): ``k1`` on the distance, ``k2`` on the
+    angle, ``ka`` and ``kb`` on the inner and outer barriers."""
+
+    k1: float = 3.0
+    k2: float = 3.0
+    ka: float = 0.05
+    kb: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("k1", "k2", "ka", "kb"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"gain {name} must be a finite number, got {value!r}")
+            if value <= 0 if name in ("k1", "k2") else value < 0:
+                raise ValueError(f"gain {name} must be {'> 0' if name in ('k1', 'k2') else '≥ 0'}, got {value!r}")
+
+
+# --- barrier functions f(l) and their rates ρ(l) ------------------------------------------
+
+
+def lower_barrier(l: float, a: float, l_des: float, ka: float) -> float:
+    """``f(l) = ½ l̃² + ka[(a − l_des) ln((l − a)/(l_des − a)) + l̃]`` (eq. (5)); ``+∞`` for ``l ≤ a``."""
+    if not l > a:
+        return math.inf
+    lt = l - l_des
+    return 0.5 * lt * lt + ka * ((a - l_des) * math.log((l - a) / (l_des - a)) + lt)
+
+
+def lower_barrier_rate(l: float, a: float, l_des: float, ka: float) -> float:
+    """``ρ = f'(l) = l̃ (1 + ka/(l − a))`` (eq. (5))."""
+    return (l - l_des) * (1.0 + ka / (l - a))
+
+
+def ring_barrier(l: float, a: float, b: float, l_des: float, ka: float, kb: float) -> float:
+    """The inside function's ``f_in`` (eq. (11)), barriers at ``a`` and ``b``; ``+∞`` outside ``(a, b)``."""
+    if not a < l < b:
+        return math.inf
+    lt = l - l_des
+    inner = lt + (a - l_des) * math.log((l - a) / (l_des - a))
+    outer = lt + (b - l_des) * math.log((b - l) / (b - l_des))
+    return 0.5 * lt * lt + ka * inner - kb * outer
+
+
+def ring_barrier_rate(l: float, a: float, b: float, l_des: float, ka: float, kb: float, form: InsideRate) -> float:
+    """``ρ_in``: the paper's product ``l̃ (1 + ka/(l − a))(1 + kb/(b − l))`` (eq. (11)) or the exact
+    gradient ``f_in' = l̃ (1 + ka/(l − a) + kb/(b − l))``. Both give ``V̇ ≤ 0`` with parents at rest."""
+    lt = l - l_des
+    if form == "product":
+        return lt * (1.0 + ka / (l - a)) * (1.0 + kb / (b - l))
+    return lt * (1.0 + ka / (l - a) + kb / (b - l))
+
+
+# --- charts: l, ψ and their gradients with respect to the output point -------------------
+
+
+@dataclass(frozen=True)
+class Chart:
+    """A chart evaluated at the follower's output point (follower frame, SI units)."""
+
+    l: float
+    grad_l: tuple[float, float]
+    psi: float  #: ψ, unwrapped
+    grad_psi: tuple[float, float]
+
+
+def _unit(x: float, y: float) -> tuple[float, float, float]:
+    n = math.hypot(x, y)
+    return (x / n, y / n, n) if n > TINY else (0.0, 0.0, n)
+
+
+def one_parent_chart(rx: float, ry: float, parent_cos: float, parent_sin: float) -> Chart:
+    """Chart (3) of a follower with one parent whose reference point is ``(rx, ry)`` relative to
+    the output point and whose heading relative to the follower's is given by its cosine/sine:
+    ``l = |p − r|``, ``ψ = arg(p − r) − θ_parent``, ``∂l/∂p = e_prᵀ``, ``∂ψ/∂p = t_prᵀ / l``."""
+    ex, ey, l = _unit(-rx, -ry)
+    psi = math.atan2(-ry, -rx) - math.atan2(parent_sin, parent_cos)
+    return Chart(l, (ex, ey), psi, (-ey / l, ex / l) if l > TINY else (0.0, 0.0))
+
+
+def shared_angle(ax: float, ay: float, bx: float, by: float) -> tuple[float, tuple[float, float]]:
+    """``ψ21 = β21 − β10 = arg(p − r_b) − arg(r_b − r_a)`` and ``∂ψ21/∂p = t_pbᵀ / |p − r_b|`` (§3);
+    ``r_a, r_b`` relative to the output point."""
+    ex, ey, l21 = _unit(-bx, -by)
+    psi = math.atan2(-by, -bx) - math.atan2(by - ay, bx - ax)
+    return psi, ((-ey / l21, ex / l21) if l21 > TINY else (0.0, 0.0))
+
+
+def outside_distance(ax: float, ay: float, bx: float, by: float) -> tuple[float, tuple[float, float]]:
+    """``l_out = |p − r_a| + |p − r_b|`` and ``∂l_out/∂p = (e_pa + e_pb)ᵀ`` (§3)."""
+    eax, eay, la = _unit(-ax, -ay)
+    ebx, eby, lb = _unit(-bx, -by)
+    return la + lb, (eax + ebx, eay + eby)
+
+
+def inside_centre(ax: float, ay: float, bx: float, by: float, rc: float, psi21des: float) -> tuple[float, float]:
+    """The inside ellipse's second focus ``c = r_b + rc (cos(β10 + ψ21des), sin(β10 + ψ21des))`` (§3)."""
+    angle = math.atan2(by - ay, bx - ax) + psi21des
+    return bx + rc * math.cos(angle), by + rc * math.sin(angle)
+
+
+def inside_distance(
+    ax: float, ay: float, bx: float, by: float, rc: float, psi21des: float
+) -> tuple[float, tuple[float, float]]:
+    """``l_in = |p − c| + |p − r_b|`` and ``∂l_in/∂p = (e_pc + e_pb)ᵀ`` (``c`` depends only on the parents)."""
+    cx, cy = inside_centre(ax, ay, bx, by, rc, psi21des)
+    ecx, ecy, lc = _unit(-cx, -cy)
+    ebx, eby, lb = _unit(-bx, -by)
+    return lc + lb, (ecx + ebx, ecy + eby)
+
+
+# --- the generic law ------------------------------------------------------------------------
+
+
+def chart_command(
+    grad_l: tuple[float, float],
+    grad_psi: tuple[float, float],
+    rate: float,
+    psi_error: float,
+    gains: Gains,
+    d: float,
+) -> tuple[float, float] | None:
+    """``u = F⁻¹ [−k1 ρ ; −k2 ψ̃]`` with ``F = [∂l/∂p ; ∂ψ/∂p] diag(1, d)`` (§1), or ``None``
+    where ``F`` is singular (only off the functions' domains)."""
+    f11, f12 = grad_l[0], d * grad_l[1]
+    f21, f22 = grad_psi[0], d * grad_psi[1]
+    det = f11 * f22 - f12 * f21
+    if abs(det) < 1e-12:
+        return None
+    b1 = -gains.k1 * rate
+    b2 = -gains.k2 * psi_error
+    return (f22 * b1 - f12 * b2) / det, (f11 * b2 - f21 * b1) / det
+
+
+def saturate(v: float, omega: float, v_max: float, omega_max: float, mode: Saturation) -> tuple[float, float, float]:
+    """Limit ``(v, ω)`` (§6). ``scale``: one common factor (keeps the direction of ``ṗ`` and so
+    ``V̇ ≤ 0``); ``clip``: each component alone; ``none``. Returns ``(v, ω, factor)``."""
+    if mode == "none":
+        return v, omega, 1.0
+    if mode == "clip":
+        vc = min(v_max, max(-v_max, v))
+        wc = min(omega_max, max(-omega_max, omega))
+        return vc, wc, 1.0 if (vc == v and wc == omega) else 0.0
+    factor = min(1.0, v_max / abs(v) if v else math.inf, omega_max / abs(omega) if omega else math.inf)
+    return v * factor, omega * factor, factor
+
+
+def branch(psi_error_wrapped: float, previous: float | None, delta: float) -> float:
+    """The ridge tie-break (§5): keep the branch of the previous ``ψ̃`` until it is more than
+    ``π + δ`` away from zero; the wrapped value (``+π`` on the ridge) otherwise."""
+    if previous is None or delta <= 0.0:
+        return psi_error_wrapped
+    shifted = psi_error_wrapped + 2.0 * math.pi * round((previous - psi_error_wrapped) / (2.0 * math.pi))
+    return shifted if abs(shifted) <= math.pi + delta else psi_error_wrapped
+
+
+# --- the navigation functions of one follower ----------------------------------------------
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One navigation function at the follower's output point."""
+
+    name: str  #: "one", "outside" or "inside"
+    V: float  #: ``+∞`` outside its domain
+    l: float  #: chart distance (scaled where scaling applies)
+    psi_error: float  #: ψ̃, wrapped into (−π, π]
+    grad_l: tuple[float, float]
+    grad_psi: tuple[float, float]
+    rate: float  #: ρ(l); NaN outside the domain
+    margin: float  #: distance to the nearest barrier as a share of its barrier gap (< 0 outside)
+
+
+def evaluate_one_parent(
+    rx: float, ry: float, parent_cos: float, parent_sin: float, geometry: OneParentGeometry, gains: Gains
+) -> Evaluation:
+    """``V1 = k1 f1(l10) + ½ k2 ψ̃10²`` (eqs. (3)–(5))."""
+    chart = one_parent_chart(rx, ry, parent_cos, parent_sin)
+    psi_error = wrap_angle(chart.psi - geometry.psi_des)
+    l, a, l_des = chart.l, geometry.a, geometry.l_des
+    f = lower_barrier(l, a, l_des, gains.ka)
+    V = gains.k1 * f + 0.5 * gains.k2 * psi_error * psi_error
+    rate = lower_barrier_rate(l, a, l_des, gains.ka) if l > a else math.nan
+    return Evaluation("one", V, l, psi_error, chart.grad_l, chart.grad_psi, rate, (l - a) / (l_des - a))
+
+
+def evaluate_two_parents(
+    ax: float,
+    ay: float,
+    bx: float,
+    by: float,
+    geometry: TwoParentGeometry,
+    gains: Gains,
+    scaling: bool = True,
+    inside_rate: InsideRate = "product",
+) -> tuple[Evaluation, Evaluation]:
+    """The outside and inside functions (eqs. (6)–(12)) of a follower with parents ``a``
+    (the leader's role) and ``b`` (follower 1's), with the scaling (12) ``s = l10des / l10``."""
+    g = geometry
+    psi, grad_psi = shared_angle(ax, ay, bx, by)
+    psi_error = wrap_angle(psi - g.psi21des)
+    l10 = math.hypot(bx - ax, by - ay)
+    s = g.l10des / l10 if scaling and l10 > TINY else 1.0
+    k1, k2 = gains.k1, gains.k2
+    angle_term = 0.5 * k2 * psi_error * psi_error
+
+    l_out, grad_out = outside_distance(ax, ay, bx, by)
+    l_out *= s
+    grad_out = (s * grad_out[0], s * grad_out[1])  # F' = diag(s, 1) F
+    f_out = lower_barrier(l_out, g.a_out, g.l_outdes, gains.ka)
+    rate_out = lower_barrier_rate(l_out, g.a_out, g.l_outdes, gains.ka) if l_out > g.a_out else math.nan
+    outside = Evaluation(
+        "outside", k1 * f_out + angle_term, l_out, psi_error, grad_out, grad_psi, rate_out,
+        (l_out - g.a_out) / (g.l_outdes - g.a_out),
+    )
+
+    l_in, grad_in = inside_distance(ax, ay, bx, by, g.rc / s, g.psi21des)
+    l_in *= s
+    grad_in = (s * grad_in[0], s * grad_in[1])
+    f_in = ring_barrier(l_in, g.a_in, g.b, g.l_indes, gains.ka, gains.kb)
+    in_domain = g.a_in < l_in < g.b
+    rate_in = ring_barrier_rate(l_in, g.a_in, g.b, g.l_indes, gains.ka, gains.kb, inside_rate) if in_domain else math.nan
+    margin_in = min((l_in - g.a_in) / (g.l_indes - g.a_in), (g.b - l_in) / (g.b - g.l_indes))
+    inside = Evaluation("inside", k1 * f_in + angle_term, l_in, psi_error, grad_in, grad_psi, rate_in, margin_in)
+    return outside, inside
+
+
+def recovery_direction(parents: list[tuple[float, float]]) -> tuple[float, float]:
+    """Unit direction that moves the output point away from its parents (§4): along
+    ``e_pa + e_pb`` (one parent: ``e_pa``); deterministic where that sum vanishes."""
+    sx = sy = 0.0
+    first = None
+    for rx, ry in parents:
+        ex, ey, n = _unit(-rx, -ry)
+        if n <= TINY:
+            ex, ey = -1.0, 0.0  # on top of the parent: back away
+        sx += ex
+        sy += ey
+        first = first or (ex, ey)
+    n = math.hypot(sx, sy)
+    if n > 1e-6:
+        return sx / n, sy / n
+    return -first[1], first[0]  # between two parents: step sideways, to the left of e_pa

@@ -1,0 +1,284 @@
+"""The navigation-function controller as a policy on ``leader_follower_v0`` observations.
+
+``NavigationFunctionPolicy.for_env(env)`` reads the formation and robot
+parameters from ``env.unwrapped.spec`` once; at every step it acts from the
+observations alone (the parents' reference points and headings relative to
+each follower), through the pure math of :mod:`baselines.navigation`. It keeps,
+per follower, the active navigation function, the branch of ``ψ̃`` and whether
+it is recovering; ``reset()`` clears them.
+
+Options (all validated):
+
+==================== ========================== ==================================================
+option               values (default first)     meaning
+==================== ========================== ==================================================
+``clearance``        ``"paper"``, ``"safe"``    barriers of the two-parent functions (§7)
+``inside_rate``      ``"product"``, ``"gradient"``  ρ of the inside function (§3)
+``a_in``             ``"paper"``, ``"uniform"`` the inside function's inner barrier (§3)
+``scaling``          ``True``, ``False``        the scaling (12) by ``s = l10des / l10``
+``saturation``       ``"scale"``, ``"clip"``, ``"none"``  how commands meet the robot's limits (§6)
+``k1, k2, ka, kb``   3, 3, 0.05, 0.02           gains (§10)
+``a1``               ``2h + d`` (``2h + 2d``)   barrier of one-parent followers (leader parent)
+``ridge_delta``      0 (0.05 with pose noise)   hysteresis at the ``ψ̃ = ±π`` ridge (§5), rad
+``recovery_speed``   0.1                        speed of the output point outside every domain, m/s
+==================== ========================== ==================================================
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from baselines.navigation import (
+    Evaluation,
+    Gains,
+    branch,
+    chart_command,
+    evaluate_one_parent,
+    evaluate_two_parents,
+    recovery_direction,
+    saturate,
+)
+from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
+from formation_env.formation import LEADER, FormationSpec
+from formation_env.observation import HEADING, MASK, REF, SLOT_SIZE
+from formation_env.robot import RobotParams
+
+#: keep the active function unless the other is smaller by more than this (§3, switching)
+SWITCH_HYSTERESIS = 1e-5
+#: only enter a function whose l is this share of its barrier gap away from its barriers (§3, §4)
+SWITCH_MARGIN = 0.1
+
+#: a parent as the follower sees it: reference point (m) and heading cosine/sine, follower frame
+Parent = tuple[float, float, float, float]
+
+_CHOICES = {
+    "clearance": ("paper", "safe"),
+    "inside_rate": ("product", "gradient"),
+    "a_in": ("paper", "uniform"),
+    "saturation": ("scale", "clip", "none"),
+}
+
+
+@dataclass(frozen=True)
+class NFOptions:
+    """Options of the controller (see the module docstring); validated on construction."""
+
+    clearance: str = "paper"
+    inside_rate: str = "product"
+    a_in: str = "paper"
+    scaling: bool = True
+    saturation: str = "scale"
+    gains: Gains = field(default_factory=Gains)
+    a1: float | None = None
+    ridge_delta: float = 0.0
+    recovery_speed: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, allowed in _CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
+        if not isinstance(self.scaling, bool):
+            raise ValueError(f"scaling must be True or False, got {self.scaling!r}")
+        for name in ("ridge_delta", "recovery_speed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+        if self.a1 is not None and (not isinstance(self.a1, (int, float)) or not math.isfinite(self.a1)):
+            raise ValueError(f"a1 must be a finite length in metres or None, got {self.a1!r}")
+
+
+@dataclass
+class Diagnostics:
+    """What one follower's controller did at its last call."""
+
+    mode: str = "nf"  #: "nf" (a navigation function acts) or "recovery" (§4)
+    active: str | None = None  #: "one", "outside" or "inside"
+    V: dict[str, float] = field(default_factory=dict)  #: every function's value (inf off its domain)
+    psi_error: float = math.nan  #: ψ̃ on the branch used (rad)
+    commanded: tuple[float, float] = (0.0, 0.0)  #: (v, ω) before saturation
+    saturation: float = 1.0  #: common factor applied (scale), 0 if clipped, 1 if none
+    switches: int = 0  #: function switches since reset
+
+
+class FollowerController:
+    """The law of one follower with one or two parents; stateful (§3 switching, §4, §5)."""
+
+    def __init__(
+        self,
+        geometry: OneParentGeometry | TwoParentGeometry,
+        robot: RobotParams,
+        options: NFOptions,
+    ) -> None:
+        self.geometry = geometry
+        self.two = isinstance(geometry, TwoParentGeometry)
+        self.d = robot.d
+        self.v_max, self.omega_max = robot.v_max, robot.omega_max
+        self.options = options
+        self.reset()
+
+    def reset(self) -> None:
+        self.active: str | None = None
+        self.recovering = False
+        self.previous_psi: float | None = None
+        self.switches = 0
+
+    def evaluate(self, parents: Sequence[Parent]) -> dict[str, Evaluation]:
+        """Every navigation function of this follower at the current relative poses."""
+        o = self.options
+        if self.two:
+            (ax, ay, _, _), (bx, by, _, _) = parents
+            outside, inside = evaluate_two_parents(ax, ay, bx, by, self.geometry, o.gains, o.scaling, o.inside_rate)
+            return {"outside": outside, "inside": inside}
+        rx, ry, c, s = parents[0]
+        return {"one": evaluate_one_parent(rx, ry, c, s, self.geometry, o.gains)}
+
+    def _choose(self, evals: dict[str, Evaluation]) -> str | None:
+        """The function to act with, or ``None`` to recover (§3 switching, §4)."""
+        usable = {name: e for name, e in evals.items() if math.isfinite(e.V)}
+        if self.active is None or self.active not in usable:
+            # entering: from a fresh start any domain will do; after recovery or leaving a
+            # domain, only one we are well inside (the log barrier's gradient is steep near it)
+            need = SWITCH_MARGIN if (self.recovering or self.active is not None) else 0.0
+            eligible = {name: e for name, e in usable.items() if e.margin >= need}
+            if not eligible:
+                return None
+            return min(eligible, key=lambda name: eligible[name].V)
+        current = usable[self.active]
+        best = self.active
+        for name, e in usable.items():
+            if name != self.active and e.margin >= SWITCH_MARGIN and e.V < current.V - SWITCH_HYSTERESIS:
+                best = name
+        return best
+
+    def command(self, parents: Sequence[Parent]) -> tuple[float, float, Diagnostics]:
+        """``(v, ω)`` (m/s, rad/s) for parents seen at ``parents`` (follower frame), and diagnostics."""
+        o = self.options
+        evals = self.evaluate(parents)
+        choice = self._choose(evals)
+        diag = Diagnostics(V={name: e.V for name, e in evals.items()})
+        u = None
+        if choice is not None:
+            e = evals[choice]
+            psi = branch(e.psi_error, self.previous_psi if choice == self.active else None, o.ridge_delta)
+            u = chart_command(e.grad_l, e.grad_psi, e.rate, psi, o.gains, self.d)
+            if u is not None:
+                if self.active is not None and choice != self.active:
+                    self.switches += 1
+                self.active, self.recovering, self.previous_psi = choice, False, psi
+                diag.mode, diag.active, diag.psi_error = "nf", choice, psi
+        if u is None:  # outside every domain: move away from the parents through J⁻¹ (§4)
+            dx, dy = recovery_direction([(p[0], p[1]) for p in parents])
+            speed = o.recovery_speed
+            u = (speed * dx, speed * dy / self.d)
+            self.recovering, self.previous_psi = True, None
+            diag.mode, diag.active = "recovery", None
+            if self.active is not None:
+                self.active = None
+        v, w, factor = saturate(u[0], u[1], self.v_max, self.omega_max, o.saturation)
+        diag.commanded, diag.saturation, diag.switches = u, factor, self.switches
+        return v, w, diag
+
+
+def follower_geometry(
+    formation: FormationSpec, k: int, robot: RobotParams, options: NFOptions
+) -> OneParentGeometry | TwoParentGeometry:
+    """Chart constants of follower ``k`` for ``options``; ``ValueError`` naming the follower if infeasible."""
+    parents = formation.parents(k)
+    offsets = formation.desired_offsets(k)
+    try:
+        if len(parents) == 1:
+            return one_parent_geometry(offsets[0], robot.body_radius, robot.d, parents[0] == LEADER, options.a1)
+        return two_parent_geometry(
+            offsets[0], offsets[1], robot.body_radius, robot.d, parents[0] == LEADER, options.clearance, options.a_in
+        )
+    except ValueError as err:
+        raise ValueError(f"navigation functions for follower_{k}: {err}") from None
+
+
+def parents_from_observation(obs: np.ndarray) -> list[Parent]:
+    """The parents a follower sees, read from its observation vector."""
+    values = obs.tolist()
+    out = []
+    for base in (0, SLOT_SIZE):
+        if values[base + MASK] > 0.5:
+            out.append(
+                (values[base + REF], values[base + REF + 1], values[base + HEADING], values[base + HEADING + 1])
+            )
+    return out
+
+
+def parents_from_poses(
+    poses: Sequence[tuple[float, float, float]], formation: FormationSpec, d: float, k: int
+) -> list[Parent]:
+    """The parents follower ``k`` sees, computed directly from every robot's true pose
+    ``(x, y, θ)`` (leader first; m, rad): the check on :func:`parents_from_observation`."""
+
+    def reference(j: int) -> tuple[float, float]:
+        x, y, th = poses[j]
+        return (x, y) if j == LEADER else (x + d * math.cos(th), y + d * math.sin(th))
+
+    px, py = reference(k)
+    th = poses[k][2]
+    c, s = math.cos(th), math.sin(th)
+    out = []
+    for j in formation.parents(k):
+        rx, ry = reference(j)
+        dx, dy = rx - px, ry - py
+        rel = poses[j][2] - th
+        out.append((c * dx + s * dy, -s * dx + c * dy, math.cos(rel), math.sin(rel)))
+    return out
+
+
+class NavigationFunctionPolicy:
+    """The paper's controller for every follower: ``policy(obs) -> actions`` (see module docstring)."""
+
+    def __init__(self, formation: FormationSpec, robot: RobotParams, **options: Any) -> None:
+        gains = {name: options.pop(name) for name in ("k1", "k2", "ka", "kb") if name in options}
+        try:
+            self.options = NFOptions(gains=Gains(**gains), **options)
+        except TypeError as err:
+            raise TypeError(f"NavigationFunctionPolicy: {err}") from None
+        self.formation = formation
+        self.robot = robot
+        self.agents = list(formation.agents)
+        self.controllers = {
+            agent: FollowerController(follower_geometry(formation, k, robot, self.options), robot, self.options)
+            for k, agent in enumerate(self.agents, start=1)
+        }
+        self.diagnostics: dict[str, Diagnostics] = {}
+
+    @classmethod
+    def for_env(cls, env: Any, **options: Any) -> NavigationFunctionPolicy:
+        """The policy for ``env`` (a ``leader_follower_v0`` env, any wrapper); with pose noise
+        in the env, the ridge hysteresis defaults to 0.05 rad (§5)."""
+        spec = env.unwrapped.spec
+        if spec.pose_noise > 0 or spec.heading_noise > 0:
+            options.setdefault("ridge_delta", 0.05)
+        return cls(spec.formation, spec.robot, **options)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget every follower's state (call with the env's reset)."""
+        for controller in self.controllers.values():
+            controller.reset()
+        self.diagnostics = {}
+
+    def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        actions = {}
+        for agent, obs in observations.items():
+            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents_from_observation(obs))
+            actions[agent] = np.array((v, w), dtype=np.float32)
+        return actions
+
+    def act_from_poses(self, poses: Sequence[tuple[float, float, float]]) -> dict[str, np.ndarray]:
+        """The same law fed from true poses instead of observations (for checks and the real robots)."""
+        actions = {}
+        for k, agent in enumerate(self.agents, start=1):
+            parents = parents_from_poses(poses, self.formation, self.robot.d, k)
+            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents)
+            actions[agent] = np.array((v, w), dtype=np.float32)
+        return actions
