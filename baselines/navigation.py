@@ -255,8 +255,9 @@ def evaluate_two_parents(
     l_in *= s
     grad_in = (s * grad_in[0], s * grad_in[1])
     f_in = ring_barrier(l_in, g.a_in, g.b, g.l_indes, gains.ka, gains.kb)
-    in_domain = g.a_in < l_in < g.b
-    rate_in = ring_barrier_rate(l_in, g.a_in, g.b, g.l_indes, gains.ka, gains.kb, inside_rate) if in_domain else math.nan
+    rate_in = math.nan
+    if g.a_in < l_in < g.b:
+        rate_in = ring_barrier_rate(l_in, g.a_in, g.b, g.l_indes, gains.ka, gains.kb, inside_rate)
     margin_in = min((l_in - g.a_in) / (g.l_indes - g.a_in), (g.b - l_in) / (g.b - g.l_indes))
     inside = Evaluation("inside", k1 * f_in + angle_term, l_in, psi_error, grad_in, grad_psi, rate_in, margin_in)
     return outside, inside

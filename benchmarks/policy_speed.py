@@ -1,0 +1,369 @@
+"""Cost of one call of the navigation-function policy against one ``env.step``.
+
+Times ``baselines.NavigationFunctionPolicy`` (``policy(obs) -> actions``) for
+the default two followers of ``leader_follower_v0.parallel_env(formation=
+"triangle", leader="circle")`` against one ``env.step`` of the same env
+(pymunk, default ``physics_substeps=5``, and also ``physics_substeps=1``), plus
+the same pair for the 5-robot ``wedge`` formation as an extra row.
+
+Inputs are realistic and prebuilt: for every env, one episode is first driven
+by the policy from ``reset(seed=0)`` and its first ``--samples`` observation
+dicts and the actions the policy gave are recorded. The policy is then timed on
+the recorded observations, in order (its per-follower state evolves as in the
+episode; it is reset, untimed, when the recording wraps), and ``env.step`` is
+timed replaying the recorded actions from ``reset(seed=0)`` (reset, untimed,
+when the recording wraps or the episode ends). The machine may be noisy, so
+everything is timed in one run, interleaved: after a warm-up, each round times
+one short block of ``--calls`` calls of every system (the order rotates every
+round); the reported time per call is the median over rounds.
+
+Target (default env): one policy call < 0.5 × one env step.
+
+Run from the repository root::
+
+    python benchmarks/policy_speed.py            # full run, writes benchmarks/RESULTS.md
+    python benchmarks/policy_speed.py --quick    # smoke run, prints only
+
+The results go into this script's section of ``benchmarks/RESULTS.md``
+(between the ``policy_speed`` markers); other sections are kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import gc
+import importlib.metadata
+import os
+import platform
+import shlex
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from baselines import NavigationFunctionPolicy
+from formation_env import leader_follower_v0
+
+RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+START_MARK = "<!-- policy_speed:start -->"
+END_MARK = "<!-- policy_speed:end -->"
+
+TARGET_RATIO = 0.5  # policy call < 0.5 × env step (default env: triangle, substeps=5)
+SEED = 0
+
+
+# --- recording --------------------------------------------------------------------------
+
+
+def make_env(formation: str, substeps: int):
+    return leader_follower_v0.parallel_env(formation=formation, leader="circle", physics_substeps=substeps)
+
+
+def record(env, policy, samples: int) -> tuple[list[dict], list[dict]]:
+    """The first ``samples`` observation dicts of an episode driven by ``policy`` and the
+    actions it gave (copies; restarts the episode if it ends early)."""
+    observations, actions = [], []
+    obs, _ = env.reset(seed=SEED)
+    policy.reset(seed=SEED)
+    while len(observations) < samples:
+        act = policy(obs)
+        observations.append({a: np.array(o, copy=True) for a, o in obs.items()})
+        actions.append({a: np.array(u, copy=True) for a, u in act.items()})
+        obs, *_ = env.step(act)
+        if not env.agents:
+            break
+    return observations, actions
+
+
+# --- the systems ------------------------------------------------------------------------
+
+
+class System:
+    """A thing to time: ``run(n)`` makes up to ``n`` calls and returns how many it made
+    (fewer if its recording wrapped or the episode ended); ``reset()`` (untimed) is called
+    whenever ``run`` stopped short."""
+
+    def __init__(self, name: str, run: Callable[[int], int], reset: Callable[[], object]) -> None:
+        self.name = name
+        self.run = run
+        self.reset = reset
+        self.samples: list[float] = []  # seconds per call, one per timed block
+
+    def block(self, n: int) -> float:
+        done, elapsed = 0, 0.0
+        run, clock = self.run, time.perf_counter
+        while done < n:
+            t0 = clock()
+            k = run(n - done)
+            elapsed += clock() - t0
+            done += k
+            if done < n:
+                self.reset()
+        return elapsed / n
+
+
+def policy_system(name: str, policy, observations: list[dict]) -> System:
+    state = {"i": 0}
+
+    def run(n: int) -> int:
+        i = state["i"]
+        k = min(n, len(observations) - i)
+        call = policy
+        for obs in observations[i:i + k]:
+            call(obs)
+        state["i"] = i + k
+        return k
+
+    def reset() -> None:
+        if state["i"] >= len(observations):
+            policy.reset(seed=SEED)
+            state["i"] = 0
+
+    policy.reset(seed=SEED)
+    return System(name, run, reset)
+
+
+def step_system(name: str, env, actions: list[dict]) -> System:
+    state = {"i": 0}
+
+    def run(n: int) -> int:
+        i = state["i"]
+        k = min(n, len(actions) - i)
+        step = env.step
+        for j, act in enumerate(actions[i:i + k]):
+            step(act)
+            if not env.agents:
+                state["i"] = len(actions)
+                return j + 1
+        state["i"] = i + k
+        return k
+
+    def reset() -> None:
+        if state["i"] >= len(actions):
+            env.reset(seed=SEED)
+            state["i"] = 0
+
+    env.reset(seed=SEED)
+    return System(name, run, reset)
+
+
+# --- measurement ------------------------------------------------------------------------
+
+
+def measure(systems: list[System], rounds: int, calls: int, warmup: int) -> None:
+    for s in systems:
+        s.block(warmup)
+    for r in range(rounds):
+        shift = r % len(systems)
+        for s in systems[shift:] + systems[:shift]:
+            gc.collect()
+            s.samples.append(s.block(calls))
+
+
+def med_us(s: System) -> float:
+    return statistics.median(s.samples) * 1e6
+
+
+def iqr_us(s: System) -> tuple[float, float]:
+    if len(s.samples) < 2:
+        return s.samples[0] * 1e6, s.samples[0] * 1e6
+    q = statistics.quantiles(s.samples, n=4)
+    return q[0] * 1e6, q[2] * 1e6
+
+
+def version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def check_replay(policy, observations: list[dict], actions: list[dict]) -> bool:
+    """The policy, reset and fed the recorded observations, gives the recorded actions."""
+    policy.reset(seed=SEED)
+    ok = all(
+        all(np.array_equal(policy(obs)[a], act[a]) for a in act) for obs, act in zip(observations, actions)
+    )
+    policy.reset(seed=SEED)
+    return ok
+
+
+# --- report -----------------------------------------------------------------------------
+
+
+def build_report(args, rows, ratios, notes, elapsed, command) -> tuple[str, str]:
+    """Returns (text for the terminal, markdown section)."""
+    method = (
+        f"{args.rounds} rounds × {args.calls} calls per system, round-robin (order rotated each "
+        f"round), {args.warmup} warm-up calls each, gc.collect() before every block; median over "
+        f"rounds of the time per call (time.perf_counter). Policy inputs: the first {args.samples} "
+        "observation dicts of a policy-driven episode from reset(seed=0), fed in order; env "
+        "inputs: the actions the policy gave in that episode, replayed from reset(seed=0). "
+        "Resets are not timed."
+    )
+
+    name_w = max(len(r[0]) for r in rows)
+    out = [f"{'system':<{name_w}}  {'µs/call':>9}  {'IQR µs/call':>17}"]
+    for name, us, lo, hi in rows:
+        out.append(f"{name:<{name_w}}  {us:>9.2f}  {lo:>7.2f} – {hi:<7.2f}")
+    out.append("")
+    desc_w = max(len(r[0]) for r in ratios)
+    for desc, value, target, ok in ratios:
+        out.append(f"{desc:<{desc_w}}  {value:>7}  target {target:<8}  {ok}")
+    out += ["", *notes, *([""] if notes else []), method, f"wall time {elapsed:.1f} s"]
+    text = "\n".join(out)
+
+    machine = [
+        ("platform", platform.platform()),
+        ("cpu", f"{cpu_model()}, {os.cpu_count()} logical CPUs"),
+        ("python", f"{platform.python_implementation()} {platform.python_version()}"),
+        ("numpy", np.__version__),
+        ("pymunk", version("pymunk")),
+    ]
+    md = [
+        START_MARK,
+        "## Policy speed (`benchmarks/policy_speed.py`)",
+        "",
+        f"Date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
+        "",
+        "Machine:",
+        "",
+    ]
+    md += [f"- {k}: {v}" for k, v in machine]
+    md += [
+        "",
+        "Systems: one call of `baselines.NavigationFunctionPolicy.for_env(env)` (`policy(obs) -> "
+        "actions`, every follower) against one `env.step(actions)` of `leader_follower_v0.parallel_env("
+        "formation=…, leader=\"circle\", physics_substeps=…)` (pymunk dynamics, other arguments "
+        "default). Target, on the default env (triangle, 2 followers, 5 substeps): one policy call "
+        f"< {TARGET_RATIO:g} × one env step.",
+        "",
+        f"Method: {method}",
+        "",
+        "| system | µs/call | IQR µs/call |",
+        "|---|---:|---:|",
+    ]
+    md += [f"| {name} | {us:.2f} | {lo:.2f} – {hi:.2f} |" for name, us, lo, hi in rows]
+    md += ["", "| ratio | value | target | result |", "|---|---:|---:|---|"]
+    md += [f"| {d} | {v} | {t} | {ok} |" for d, v, t, ok in ratios]
+    if notes:
+        md += ["", *notes]
+    md += ["", "Reproduce (from the repository root):", "", "```", command, "```", END_MARK]
+    return text, "\n".join(md) + "\n"
+
+
+def write_section(section: str, path: Path = RESULTS) -> None:
+    if path.exists():
+        old = path.read_text(encoding="utf-8")
+        start, end = old.find(START_MARK), old.find(END_MARK)
+        if start != -1 and end > start:
+            new = old[:start] + section.rstrip("\n") + old[end + len(END_MARK):]
+        else:
+            new = old.rstrip("\n") + "\n\n" + section
+    else:
+        new = "# Benchmark results\n\n" + section
+    path.write_text(new, encoding="utf-8")
+
+
+# --- main -------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--rounds", type=int, default=None, help="timed rounds per system (default 20; quick: 3)")
+    p.add_argument("--calls", type=int, default=None, help="calls per timed block (default 500; quick: 100)")
+    p.add_argument("--warmup", type=int, default=None, help="warm-up calls per system (default 500; quick: 50)")
+    p.add_argument("--samples", type=int, default=None,
+                   help="recorded observations / actions per env (default 400; quick: 100)")
+    p.add_argument("--quick", action="store_true", help="smoke run: few short rounds, does not write RESULTS.md")
+    p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
+    args = p.parse_args(argv)
+    if args.rounds is None:
+        args.rounds = 3 if args.quick else 20
+    if args.calls is None:
+        args.calls = 100 if args.quick else 500
+    if args.warmup is None:
+        args.warmup = 50 if args.quick else 500
+    if args.samples is None:
+        args.samples = 100 if args.quick else 400
+    if args.rounds < 1 or args.calls < 1 or args.warmup < 0 or args.samples < 1:
+        p.error("--rounds, --calls and --samples must be ≥ 1, --warmup ≥ 0")
+
+    t0 = time.perf_counter()
+    configs = {  # key: (formation, substeps)
+        "tri5": ("triangle", 5),
+        "tri1": ("triangle", 1),
+        "wedge5": ("wedge", 5),
+    }
+    envs, policies, recordings, notes = {}, {}, {}, []
+    for key, (formation, substeps) in configs.items():
+        env = make_env(formation, substeps)
+        policy = NavigationFunctionPolicy.for_env(env)
+        obs, act = record(env, policy, args.samples)
+        if len(obs) < args.samples:
+            notes.append(f"note: the {formation} episode (substeps={substeps}) ended after {len(obs)} steps")
+        if not check_replay(policy, obs, act):
+            notes.append(f"note: the policy did not reproduce its {formation} actions on replay")
+        envs[key], policies[key], recordings[key] = env, policy, (obs, act)
+    n_tri = len(envs["tri5"].possible_agents)
+    n_wedge = len(envs["wedge5"].possible_agents)
+
+    keys = {
+        "pol_tri": policy_system(f"policy call, triangle ({n_tri} followers)", policies["tri5"],
+                                 recordings["tri5"][0]),
+        "step_tri5": step_system("env.step, triangle, substeps=5 (default)", envs["tri5"], recordings["tri5"][1]),
+        "step_tri1": step_system("env.step, triangle, substeps=1", envs["tri1"], recordings["tri1"][1]),
+        "pol_wedge": policy_system(f"policy call, wedge ({n_wedge} followers)", policies["wedge5"],
+                                   recordings["wedge5"][0]),
+        "step_wedge5": step_system("env.step, wedge, substeps=5", envs["wedge5"], recordings["wedge5"][1]),
+    }
+    systems = list(keys.values())
+    measure(systems, args.rounds, args.calls, args.warmup)
+    elapsed = time.perf_counter() - t0
+
+    rows = []
+    for s in systems:
+        lo, hi = iqr_us(s)
+        rows.append((s.name, med_us(s), lo, hi))
+    pol_tri, pol_wedge = med_us(keys["pol_tri"]), med_us(keys["pol_wedge"])
+    r5 = pol_tri / med_us(keys["step_tri5"])
+    r1 = pol_tri / med_us(keys["step_tri1"])
+    rw = pol_wedge / med_us(keys["step_wedge5"])
+    ratios = [
+        ("policy / env.step, triangle, substeps=5 (default)", f"{r5:.2f}×", f"< {TARGET_RATIO:g}×",
+         "PASS" if r5 < TARGET_RATIO else "FAIL"),
+        ("policy / env.step, triangle, substeps=1", f"{r1:.2f}×", "—", "—"),
+        ("policy / env.step, wedge, substeps=5", f"{rw:.2f}×", "—", "—"),
+        ("policy µs per follower, triangle", f"{pol_tri / n_tri:.1f}", "—", "—"),
+        ("policy µs per follower, wedge", f"{pol_wedge / n_wedge:.1f}", "—", "—"),
+    ]
+
+    command = " ".join(["python benchmarks/policy_speed.py", *map(shlex.quote, argv)])
+    text, section = build_report(args, rows, ratios, notes, elapsed, command)
+    print(text)
+    if not (args.quick or args.no_write):
+        write_section(section)
+        print(f"wrote {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
