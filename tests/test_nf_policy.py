@@ -74,7 +74,8 @@ def test_follower_1_V_never_increases_with_the_leader_at_rest():
     policy = NavigationFunctionPolicy.for_env(env)
     for seed in range(8):
         values = []
-        run(env, policy, seed=seed, on_step=lambda e, p, i: values.append(p.diagnostics["follower_1"].V["one"]))
+        run(env, policy, seed=seed,
+            on_step=lambda e, p, i, values=values: values.append(p.diagnostics["follower_1"].V["one"]))
         assert all(b <= a + 1e-12 for a, b in zip(values, values[1:]))
         assert values[-1] < 1e-10
 
@@ -255,7 +256,8 @@ def test_saturation_options():
     v, w, d = command({}, far, robot=robot, k=1)
     raw_v, raw_w = d.commanded
     assert max(abs(raw_v) / robot.v_max, abs(raw_w) / robot.omega_max) > 1
-    assert v / w == pytest.approx(raw_v / raw_w) and max(abs(v) / robot.v_max, abs(w) / robot.omega_max) == pytest.approx(1)
+    assert v / w == pytest.approx(raw_v / raw_w)  # scaled by one factor ...
+    assert max(abs(v) / robot.v_max, abs(w) / robot.omega_max) == pytest.approx(1)  # ... onto the limit
     v, w, _ = command({"saturation": "clip"}, far, robot=robot, k=1)
     assert abs(v) <= robot.v_max and abs(w) <= robot.omega_max and v / w != pytest.approx(raw_v / raw_w)
     v, w, _ = command({"saturation": "none"}, far, robot=robot, k=1)
