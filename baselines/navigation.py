@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry
 from formation_env.geometry import wrap_angle
@@ -91,8 +91,7 @@ def ring_barrier_rate(l: float, a: float, b: float, l_des: float, ka: float, kb:
 # --- charts: l, ψ and their gradients with respect to the output point -------------------
 
 
-@dataclass(frozen=True)
-class Chart:
+class Chart(NamedTuple):
     """A chart evaluated at the follower's output point (follower frame, SI units)."""
 
     l: float
@@ -194,8 +193,7 @@ def branch(psi_error_wrapped: float, previous: float | None, delta: float) -> fl
 # --- the navigation functions of one follower ----------------------------------------------
 
 
-@dataclass(frozen=True)
-class Evaluation:
+class Evaluation(NamedTuple):
     """One navigation function at the follower's output point."""
 
     name: str  #: "one", "outside" or "inside"
