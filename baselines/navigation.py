@@ -148,6 +148,25 @@ def inside_distance(
 # --- the generic law ------------------------------------------------------------------------
 
 
+def solve_output(
+    row_1: tuple[float, float],
+    row_2: tuple[float, float],
+    target_1: float,
+    target_2: float,
+    d: float,
+    min_det: float = 1e-12,
+) -> tuple[float, float] | None:
+    """The input ``u = (v, ω)`` with ``[row_1 ; row_2] · J(0) · u = (target_1, target_2)``, where
+    the rows are gradients (w.r.t. the output point, follower frame) of two chart coordinates and
+    ``J(0) = diag(1, d)``: input–output linearisation. ``None`` where ``|det| < min_det``."""
+    f11, f12 = row_1[0], d * row_1[1]
+    f21, f22 = row_2[0], d * row_2[1]
+    det = f11 * f22 - f12 * f21
+    if not abs(det) >= min_det or det == 0.0:
+        return None
+    return (f22 * target_1 - f12 * target_2) / det, (f11 * target_2 - f21 * target_1) / det
+
+
 def chart_command(
     grad_l: tuple[float, float],
     grad_psi: tuple[float, float],
@@ -158,14 +177,7 @@ def chart_command(
 ) -> tuple[float, float] | None:
     """``u = F⁻¹ [−k1 ρ ; −k2 ψ̃]`` with ``F = [∂l/∂p ; ∂ψ/∂p] diag(1, d)`` (§1), or ``None``
     where ``F`` is singular (only off the functions' domains)."""
-    f11, f12 = grad_l[0], d * grad_l[1]
-    f21, f22 = grad_psi[0], d * grad_psi[1]
-    det = f11 * f22 - f12 * f21
-    if abs(det) < 1e-12:
-        return None
-    b1 = -gains.k1 * rate
-    b2 = -gains.k2 * psi_error
-    return (f22 * b1 - f12 * b2) / det, (f11 * b2 - f21 * b1) / det
+    return solve_output(grad_l, grad_psi, -gains.k1 * rate, -gains.k2 * psi_error, d)
 
 
 def saturate(v: float, omega: float, v_max: float, omega_max: float, mode: Saturation) -> tuple[float, float, float]:

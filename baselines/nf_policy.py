@@ -267,7 +267,8 @@ class NavigationFunctionPolicy:
             controller.reset()
         self.diagnostics = {}
 
-    def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
+        """Actions of every observed follower; ``infos`` is not used (the law needs no privileged data)."""
         actions = {}
         for agent, obs in observations.items():
             v, w, self.diagnostics[agent] = self.controllers[agent].command(parents_from_observation(obs))

@@ -18,7 +18,7 @@ class ZeroPolicy:
     def reset(self, seed: int | None = None) -> None:
         pass
 
-    def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
         return {agent: np.zeros(2, dtype=np.float32) for agent in observations}
 
 
@@ -40,7 +40,7 @@ class RandomPolicy:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
 
-    def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
         return {
             agent: self.rng.uniform(self.low, self.high).astype(np.float32) for agent in observations
         }

@@ -60,11 +60,38 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce_paper(args: argparse.Namespace) -> int:
+    from formation_env.paper import run_from_args
+
+    return run_from_args(args)
+
+
+def _compare_laws(args: argparse.Namespace) -> int:
+    from formation_env.laws import DEFAULT_POLICIES, markdown_table, run_laws
+    from formation_env.scenarios import SINGULAR_SCENARIOS
+
+    dynamics = ("kinematic", "pymunk") if args.dynamics == "both" else (args.dynamics,)
+    report = run_laws(
+        args.out,
+        scenarios=args.scenario or SINGULAR_SCENARIOS,
+        policies=args.policy or DEFAULT_POLICIES,
+        dynamics=dynamics,
+        steps=args.steps,
+        progress=not args.quiet,
+    )
+    print(markdown_table(report.rows))
+    for path in [report.table, *report.figures]:
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="formation-env", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="run one episode, write an animation and a plot")
-    demo.add_argument("--policy", default="nf", help="policy for every follower: nf (navigation functions), zero, random")
+    demo.add_argument(
+        "--policy", default="nf", help="policy for every follower: nf (navigation functions), ll, lpsi, zero, random"
+    )
     demo.add_argument("--formation", default="triangle", choices=PRESETS)
     demo.add_argument("--leader", default="circle", choices=sorted(PROGRAMS))
     demo.add_argument("--init", default="random", choices=INITS, help="starting state (default: random)")
@@ -78,7 +105,35 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--show", action="store_true", help="open a window instead of writing an animation")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
+    from formation_env.paper import add_arguments as add_paper_arguments
+
+    paper = sub.add_parser(
+        "reproduce-paper",
+        help="run the paper's scenarios (Figs. 12-14) with the navigation-function controller, check them",
+    )
+    add_paper_arguments(paper)
+    paper.set_defaults(func=_reproduce_paper)
+    _add_compare_laws(sub)
     return parser
+
+
+def _add_compare_laws(sub) -> None:
+    from baselines import POLICIES
+    from formation_env.scenarios import SCENARIOS
+
+    laws = sub.add_parser(
+        "compare-laws",
+        help="navigation function against the conventional l-l law where they differ: table and figures",
+    )
+    laws.add_argument("--out", default="laws_results", help="output folder (default: laws_results)")
+    laws.add_argument("--scenario", action="append", choices=sorted(SCENARIOS),
+                      help="scenario to run (repeatable; default: mirror, near_line, column_on_line)")
+    laws.add_argument("--policy", action="append", choices=sorted(POLICIES),
+                      help="policy to compare (repeatable; default: nf, ll, ll+ff)")
+    laws.add_argument("--dynamics", default="both", choices=("kinematic", "pymunk", "both"))
+    laws.add_argument("--steps", type=int, default=None, help="steps per run (default: the scenario's length)")
+    laws.add_argument("--quiet", action="store_true", help="no progress bar")
+    laws.set_defaults(func=_compare_laws)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -102,6 +102,8 @@ class FrameKernel:
         v_cmd: Sequence[float],
         w_cmd: Sequence[float],
         saturated: Sequence[bool],
+        v_body: Sequence[float],
+        w_body: Sequence[float],
         u0: tuple[float, float],
         t: float,
         observed: Refs | None = None,
@@ -110,8 +112,9 @@ class FrameKernel:
 
         ``v_cmd, w_cmd`` are the commands of the step just taken, leader first
         (the followers' enter the reward and the observation's last-action entries),
-        ``saturated`` the drive model's flags for every robot, ``u0`` the
-        leader's input and ``t`` the time (s). Observations are built from
+        ``saturated`` the drive model's flags for every robot, ``v_body, w_body``
+        every robot's actual body velocity over that step, ``u0`` the leader's
+        input and ``t`` the time (s). Observations are built from
         ``observed`` reference points (noisy or delayed measurements) when
         given, else from the true ones; errors and rewards always use the truth.
         """
@@ -170,6 +173,7 @@ class FrameKernel:
                 cj, sj, bx, by = c[j], s[j], rx[j], ry[j]
                 goal_x, goal_y = bx + cj * ox - sj * oy, by + sj * ox + cj * oy
                 base_angle = theta[j]
+                parent_velocities = ((v_body[j], w_body[j]),)
             else:  # desired_two_parents, chart_two_parents
                 a, b = parents
                 (oax, oay), (obx, oby) = offsets
@@ -180,6 +184,7 @@ class FrameKernel:
                 cr, sr = ((ux * wx + uy * wy) / norm, (wx * uy - wy * ux) / norm) if norm else (1.0, 0.0)
                 goal_x, goal_y = bx + cr * obx - sr * oby, by + sr * obx + cr * oby
                 base_angle = atan2(uy, ux)
+                parent_velocities = ((v_body[a], w_body[a]), (v_body[b], w_body[b]))
             ex, ey = px - bx, py - by
             error = hypot(px - goal_x, py - goal_y)
             psi_error = remainder(atan2(ey, ex) - base_angle - psi_des, two_pi)
@@ -199,6 +204,7 @@ class FrameKernel:
                 "collision": hit,
                 "saturated": saturated[k],
                 "leader_input": u0,
+                "parent_velocities": parent_velocities,
                 "time": t,
             }
         return Frame(observations, rewards, infos, contact, outside, local, desired, refs)

@@ -88,7 +88,9 @@ infos
 Per follower: ``local_error`` (m), ``global_error`` (m), ``chart_error``
 ``(l̃ m, ψ̃ rad)``, ``min_center_distance`` (m, to any other robot),
 ``collision`` (bool), ``saturated`` (bool: the wheels hit their limit),
-``leader_input`` ``(v0, ω0)``, ``time`` (s).
+``leader_input`` ``(v0, ω0)``, ``parent_velocities`` (each parent's actual
+``(v, ω)`` over the step: *privileged* information a follower cannot observe,
+for feed-forward baselines), ``time`` (s).
 
 Arguments
 ---------
@@ -374,7 +376,7 @@ class LeaderFollowerEnv(ParallelEnv):
         else:  # the hot path: observations from the true poses
             w = self._world
             self._frame = frame = self._kernel(
-                w.x, w.y, w.theta, v_cmd, w_cmd, self._drive.saturated, u0, self._cycle * self._dt
+                w.x, w.y, w.theta, v_cmd, w_cmd, self._drive.saturated, v_body, w_body, u0, self._cycle * self._dt
             )
         agents = self.agents
         terminated = (self._stop_on_contact and frame.contact) or frame.outside
@@ -528,8 +530,8 @@ class LeaderFollowerEnv(ParallelEnv):
             self._history.append(self._measure())
             observed = self._history[0]
         return self._kernel(
-            w.x, w.y, w.theta, self._last_v, self._last_w, self._drive.saturated, self._u0,
-            self._cycle * self._dt, observed,
+            w.x, w.y, w.theta, self._last_v, self._last_w, self._drive.saturated, self._v_body, self._w_body,
+            self._u0, self._cycle * self._dt, observed,
         )
 
     def _measure(self) -> tuple:

@@ -236,7 +236,7 @@ class EpisodeRecorder:
 
 
 # --- figures -------------------------------------------------------------------------------
-def _new_figure(figsize: tuple[float, float]) -> Figure:
+def new_figure(figsize: tuple[float, float]) -> Figure:
     """A standalone figure on the Agg canvas (no display, no pyplot)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -272,7 +272,7 @@ def plot_trajectories(record: EpisodeRecord, ax: Axes | None = None, snapshots: 
     """
     record = _check_record(record)
     if ax is None:
-        ax = _new_figure((6.0, 6.0)).add_subplot()
+        ax = new_figure((6.0, 6.0)).add_subplot()
     refs = record.reference_points()
     for i in range(record.n_robots):
         ax.plot(refs[:, i, 0], refs[:, i, 1], color=_colour(i), lw=1.6, label=_robot_name(i), zorder=2)
@@ -333,7 +333,7 @@ def plot_errors(
     if kind not in _ERROR_KINDS:
         raise ValueError(f"kind must be one of {_ERROR_KINDS}, got {kind!r}")
     if ax is None:
-        ax = _new_figure((6.0, 4.0)).add_subplot()
+        ax = new_figure((6.0, 4.0)).add_subplot()
     errors = record.local_error if kind == "local" else record.global_error
     for k in range(1, record.n_robots):
         ax.plot(record.t, errors[:, k - 1], color=_colour(k), lw=1.4, label=_robot_name(k))
@@ -354,7 +354,7 @@ def plot_episode(record: EpisodeRecord, path: str | Path | None = None, title: s
     Saves a PNG to ``path`` when given (parent directories are created). Returns the figure.
     """
     record = _check_record(record)
-    figure = _new_figure((12.0, 5.5))
+    figure = new_figure((12.0, 5.5))
     grid = figure.add_gridspec(2, 2, width_ratios=(1.1, 1.0))
     plot_trajectories(record, figure.add_subplot(grid[:, 0]))
     top = figure.add_subplot(grid[0, 1])

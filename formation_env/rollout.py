@@ -12,7 +12,8 @@ import numpy as np
 
 from formation_env.plotting import EpisodeRecord, EpisodeRecorder
 
-Policy = Callable[[dict[str, np.ndarray]], dict[str, Any]]
+#: ``policy(observations, infos) -> actions``; only privileged baselines read the infos
+Policy = Callable[[dict[str, np.ndarray], dict[str, Any]], dict[str, Any]]
 
 
 @dataclass
@@ -98,7 +99,7 @@ def run_episode(
     collided = terminated = False
     steps = 0
     while env.agents:
-        obs, rewards, terms, truncs, infos = env.step(policy(obs))
+        obs, rewards, terms, truncs, infos = env.step(policy(obs, infos))
         steps += 1
         for agent, r in rewards.items():
             returns[agent] += r

@@ -9,6 +9,7 @@ from baselines import NavigationFunctionPolicy
 from baselines.nf_policy import FollowerController, NFOptions, follower_geometry, parents_from_poses
 from formation_env import FollowerSpec, FormationSpec, RobotParams, leader_follower_v0, preset
 from formation_env.geometry import centre_from_output_point, output_point
+from formation_env.paper import equilibrium_residuals, paper_equilibrium
 
 PAPER = RobotParams.ideal(body_radius=0.05)
 
@@ -80,34 +81,12 @@ def test_follower_1_V_never_increases_with_the_leader_at_rest():
         assert values[-1] < 1e-10
 
 
-def equilibrium_error(k1=3.0, k2=3.0, ka=0.05, a1=0.14, v0=0.1, omega0=0.1, l_des=0.5, psi_des=None):
-    """Follower 1's steady chart (l10, ψ10) on the circle (spec §10), by Newton's method, and its
-    distance from the desired point."""
-    psi_des = math.atan2(0.25, -0.4330127018922193) if psi_des is None else psi_des
-    l, psi = l_des, psi_des
-
-    def residual(l, psi):
-        return (
-            k1 * (l - l_des) * (1 + ka / (l - a1)) + v0 * math.cos(psi),
-            k2 * math.remainder(psi - psi_des, 2 * math.pi) - v0 * math.sin(psi) / l + omega0,
-        )
-
-    for _ in range(50):
-        r = residual(l, psi)
-        h = 1e-8
-        j11 = (residual(l + h, psi)[0] - r[0]) / h
-        j12 = (residual(l, psi + h)[0] - r[0]) / h
-        j21 = (residual(l + h, psi)[1] - r[1]) / h
-        j22 = (residual(l, psi + h)[1] - r[1]) / h
-        det = j11 * j22 - j12 * j21
-        l -= (j22 * r[0] - j12 * r[1]) / det
-        psi -= (j11 * r[1] - j21 * r[0]) / det
-    assert max(map(abs, residual(l, psi))) < 1e-12
-    return math.sqrt(l * l + l_des * l_des - 2 * l * l_des * math.cos(psi - psi_des))
-
-
 def test_leader_on_the_circle_follower_1_settles_at_the_analytic_equilibrium():
-    expected = equilibrium_error()
+    eq = paper_equilibrium()  # k1 l̃ (1 + ka/(l − a1)) = −v0 cos ψ10,  k2 ψ̃ = v0 sin ψ10 / l10 − ω0
+    g = follower_geometry(preset("triangle"), 1, PAPER, NFOptions())
+    residuals = equilibrium_residuals(eq.l, eq.psi, g.l_des, g.psi_des, g.a, 0.1, 0.1)
+    assert max(map(abs, residuals)) < 1e-12
+    expected = eq.error
     assert expected == pytest.approx(0.026, abs=0.001)  # the spec's "about 0.026 m"
     env = leader_follower_v0.parallel_env(
         dynamics="kinematic", leader="circle", robot=PAPER, max_cycles=3000, dt=0.01

@@ -64,7 +64,8 @@ def test_kernel_errors_rewards_and_observations_equal_the_geometry_functions(nam
     w = data.draw(st.lists(st.floats(-6, 6), min_size=n - 1, max_size=n - 1))
     weights = RewardWeights(error_scale=0.2, effort_weight=0.3, collision_penalty=5.0)
     expected, (rx, ry, c, s) = reference_errors(formation, x, y, theta)
-    frame = kernel_for(formation, weights)(x, y, theta, [0.1, *v], [0.2, *w], [False] * n, (0.1, 0.2), 1.5)
+    frame = kernel_for(formation, weights)(x, y, theta, [0.1, *v], [0.2, *w], [False] * n,
+                                                    [0.0] * n, [0.0] * n, (0.1, 0.2), 1.5)
     assert frame.local_errors == pytest.approx([e[0] for e in expected], abs=1e-12)
     nearest, _ = separations(x, y, 2 * ROBOT.body_radius)
     for k, (local, global_, (l_t, psi_t)) in enumerate(expected):
@@ -93,12 +94,13 @@ def test_observed_poses_feed_only_the_observations():
     formation = preset("triangle")
     kernel = kernel_for(formation)
     x, y, theta = [0.0, -0.47, -0.47], [0.0, 0.25, -0.25], [0.0, 0.1, -0.1]
-    truth = kernel(x, y, theta, [0.0] * 3, [0.0] * 3, [False] * 3, (0.0, 0.0), 0.0)
+    still = ([0.0] * 3, [0.0] * 3, [False] * 3, [0.0] * 3, [0.0] * 3, (0.0, 0.0), 0.0)
+    truth = kernel(x, y, theta, *still)
     moved = [0.0, -0.40, -0.47]
     c = [math.cos(t) for t in theta]
     s = [math.sin(t) for t in theta]
     observed = (*reference_points(moved, y, c, s, ROBOT.d), c, s)
-    seen = kernel(x, y, theta, [0.0] * 3, [0.0] * 3, [False] * 3, (0.0, 0.0), 0.0, observed)
+    seen = kernel(x, y, theta, *still, observed)
     assert seen.rewards == truth.rewards and seen.local_errors == truth.local_errors
     assert seen.observations["follower_1"][1] != truth.observations["follower_1"][1]
 
@@ -114,8 +116,9 @@ def test_separations_are_the_nearest_neighbour_distances(points, two_h):
 
 
 def test_reward_is_zero_in_formation_at_rest():
-    frame = kernel_for(preset("column"))([0.0, -0.54, -1.04], [0.0, 0.0, 0.0], [0.0] * 3, [0.0] * 3, [0.0] * 3,
-                                         [False] * 3, (0.0, 0.0), 0.0)
+    zero = [0.0] * 3
+    frame = kernel_for(preset("column"))([0.0, -0.54, -1.04], zero, zero, zero, zero, [False] * 3, zero, zero,
+                                         (0.0, 0.0), 0.0)
     assert frame.rewards == {"follower_1": 0.0, "follower_2": 0.0}
     assert not frame.contact
 
