@@ -35,3 +35,13 @@ def test_demo_can_open_a_window_headless(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(["demo", "--show", "--max-cycles", "5", "--quiet"]) == 0
     assert list(tmp_path.iterdir()) == []  # a window, no files
+
+
+@pytest.mark.parametrize("policy", ["nf", "ll+ff"])
+def test_demo_runs_the_baselines(tmp_path, capsys, policy):
+    plot = tmp_path / "p.png"
+    args = ["demo", "--policy", policy, "--max-cycles", "200", "--out", "", "--plot", str(plot), "--quiet"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    final = float(text.split("final local error ")[1].split(" m")[0])
+    assert final < 0.1 and "collision" not in text  # the baselines form the triangle
