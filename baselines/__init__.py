@@ -7,6 +7,7 @@ privileged feed-forward read ``infos`` (and say so in their ``label``).
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from baselines.desai import SeparationBearingPolicy, SeparationSeparationPolicy
@@ -25,10 +26,22 @@ POLICIES: dict[str, type] = {
 }
 
 
+#: the learned policy the project ships (numpy weights; see baselines/trained/README.md)
+SHIPPED_POLICY = Path(__file__).resolve().parent / "trained" / "ppo_triangle.npz"
+
+
 def make_policy(name: str, env: Any, seed: int | None = None) -> Any:
-    """A policy by name for ``env``; raises ``ValueError`` for an unknown name."""
+    """A policy for ``env`` by name (see :data:`POLICIES`), ``"learned"`` for the shipped learned
+    policy, or the path of an exported ``.npz`` policy; ``ValueError`` for anything else."""
+    if name == "learned" or str(name).endswith(".npz"):
+        from baselines.learned import NumpyMLPPolicy
+
+        path = SHIPPED_POLICY if name == "learned" else Path(name)
+        if not path.exists():
+            raise ValueError(f"no learned policy at {path}")
+        return NumpyMLPPolicy.load(path).for_env(env)
     if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}")
+        raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}, 'learned' or a .npz path")
     cls = POLICIES[name]
     if cls is RandomPolicy:
         return cls.for_env(env, seed=seed)

@@ -114,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_paper_arguments(paper)
     paper.set_defaults(func=_reproduce_paper)
     _add_compare_laws(sub)
+    _add_lazy(sub, "compare", "formation_env.compare",
+              "evaluate the baselines and the learned policy on the benchmark suite: tables, metrics, plots")
+    _add_lazy(sub, "train", "baselines.rl.train", "train a follower policy with stable-baselines3 (extra 'rl')")
     return parser
 
 
@@ -134,6 +137,18 @@ def _add_compare_laws(sub) -> None:
     laws.add_argument("--steps", type=int, default=None, help="steps per run (default: the scenario's length)")
     laws.add_argument("--quiet", action="store_true", help="no progress bar")
     laws.set_defaults(func=_compare_laws)
+
+
+def _add_lazy(sub, name: str, module: str, help_text: str) -> None:
+    """A subcommand whose arguments and handler live in ``module`` (``add_arguments(parser)`` and
+    ``run_from_args(args) -> int``); the module is imported when the parser is built, so it must
+    keep heavy imports (torch) inside ``run_from_args``."""
+    import importlib
+
+    target = importlib.import_module(module)
+    parser = sub.add_parser(name, help=help_text)
+    target.add_arguments(parser)
+    parser.set_defaults(func=target.run_from_args)
 
 
 def main(argv: list[str] | None = None) -> int:

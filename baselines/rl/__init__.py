@@ -1,0 +1,1 @@
+"""Reinforcement learning of follower policies with stable-baselines3 (extra ``rl``)."""
