@@ -34,9 +34,9 @@ The checks (each PASS, FAIL, or SKIP when the run it needs was not made):
 
 (a) leader stopped, kinematic: final error below 1e-6 m for both followers; the
     active function's ``V`` of each follower never rises by more than 1e-9 between
-    steps, except at a function switch; and neither does the sum over the followers.
-    (Follower 2's ``V`` is guaranteed not to rise only while its parents are at rest:
-    with the Fig. 12 start follower 1 is still moving in the first second.)
+    steps in which its parents are at rest, except at a function switch (the
+    guarantee of §3: with the Fig. 12 start follower 1 is still moving in the first
+    second, and follower 2's ``V`` may rise meanwhile).
 (b) leader on the circle: follower 1's steady-state error equals the analytic
     equilibrium of ``k1 l̃ (1 + ka/(l − a1)) = −v0 cos ψ10``,
     ``k2 ψ̃ = v0 sin ψ10 / l10 − ω0`` (:func:`lfs_equilibrium`) within 1e-3 m;
@@ -93,7 +93,7 @@ FUNCTION_NAMES = {"one": "V1", "outside": "V2out", "inside": "V2in", "recovery":
 
 # --- scenarios -----------------------------------------------------------------------------
 @dataclass(frozen=True)
-class Scenario:
+class PaperScenario:
     """One of the paper's runs: a start (``init``) and a leader (``"circle"`` or ``"stop"``)."""
 
     name: str
@@ -102,11 +102,11 @@ class Scenario:
     title: str
 
 
-SCENARIOS: tuple[Scenario, ...] = (
-    Scenario("outside", "paper_outside", "circle", "Fig. 12 start (follower 2 outside first), leader on the circle"),
-    Scenario("inside", "paper_inside", "circle", "Fig. 13 start (follower 2 through the gap), leader on the circle"),
-    Scenario("outside_stop", "paper_outside", "stop", "Fig. 12 start, leader stopped"),
-    Scenario("inside_stop", "paper_inside", "stop", "Fig. 13 start, leader stopped"),
+SCENARIOS: tuple[PaperScenario, ...] = (
+    PaperScenario("outside", "paper_outside", "circle", "Fig. 12 start (follower 2 outside first), leader on the circle"),
+    PaperScenario("inside", "paper_inside", "circle", "Fig. 13 start (follower 2 through the gap), leader on the circle"),
+    PaperScenario("outside_stop", "paper_outside", "stop", "Fig. 12 start, leader stopped"),
+    PaperScenario("inside_stop", "paper_inside", "stop", "Fig. 13 start, leader stopped"),
 )
 SCENARIO_BY_NAME = {s.name: s for s in SCENARIOS}
 
@@ -127,7 +127,7 @@ def paper_leader(kind: str) -> Any:
     raise ValueError(f"leader must be 'circle' or 'stop', got {kind!r}")
 
 
-def make_paper_env(scenario: Scenario, dynamics: str, steps: int) -> Any:
+def make_paper_env(scenario: PaperScenario, dynamics: str, steps: int) -> Any:
     """The ``leader_follower_v0`` parallel env of ``scenario`` in ``dynamics``, ``steps`` long."""
     from formation_env import leader_follower_v0
 
@@ -159,7 +159,7 @@ class PaperRun:
     (the last one is evaluated at the final state and not acted on).
     """
 
-    scenario: Scenario
+    scenario: PaperScenario
     dynamics: str
     record: EpisodeRecord
     min_distance: np.ndarray
@@ -231,7 +231,7 @@ class PaperRun:
 
 
 def run_scenario(
-    scenario: Scenario,
+    scenario: PaperScenario,
     dynamics: str,
     steps: int = DEFAULT_STEPS,
     on_step: Callable[[], None] | None = None,
@@ -846,7 +846,7 @@ def run_paper(
     dynamics: Sequence[str] = DYNAMICS,
     steps: int = DEFAULT_STEPS,
     progress: bool = True,
-    scenarios: Sequence[Scenario] = SCENARIOS,
+    scenarios: Sequence[PaperScenario] = SCENARIOS,
 ) -> PaperReport:
     """Run every scenario in every ``dynamics`` for ``steps`` steps of 0.05 s, write the figures
     and ``paper_table.md`` / ``paper_table.csv`` to ``out_dir`` (created), and return the report."""
