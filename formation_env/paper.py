@@ -103,8 +103,12 @@ class PaperScenario:
 
 
 SCENARIOS: tuple[PaperScenario, ...] = (
-    PaperScenario("outside", "paper_outside", "circle", "Fig. 12 start (follower 2 outside first), leader on the circle"),
-    PaperScenario("inside", "paper_inside", "circle", "Fig. 13 start (follower 2 through the gap), leader on the circle"),
+    PaperScenario(
+        "outside", "paper_outside", "circle", "Fig. 12 start (follower 2 outside first), leader on the circle"
+    ),
+    PaperScenario(
+        "inside", "paper_inside", "circle", "Fig. 13 start (follower 2 through the gap), leader on the circle"
+    ),
     PaperScenario("outside_stop", "paper_outside", "stop", "Fig. 12 start, leader stopped"),
     PaperScenario("inside_stop", "paper_inside", "stop", "Fig. 13 start, leader stopped"),
 )
