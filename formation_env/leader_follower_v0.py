@@ -194,6 +194,9 @@ def _flag(name: str, value: Any) -> bool:
 class LeaderFollowerEnv(ParallelEnv):
     """The parallel env; see the module docstring for spaces, rewards and arguments."""
 
+    #: the values ``dynamics=`` accepts (a subclass with another world extends it)
+    dynamics_choices: tuple[str, ...] = DYNAMICS
+
     metadata = {
         "render_modes": list(RENDER_MODES),
         "name": "leader_follower_v0",
@@ -231,8 +234,8 @@ class LeaderFollowerEnv(ParallelEnv):
         if not isinstance(robot, RobotParams):
             raise ValueError(f"robot must be a RobotParams, got {robot!r}")
         formation.check_robot(robot)
-        if dynamics not in DYNAMICS:
-            raise ValueError(f"dynamics must be one of {list(DYNAMICS)}, got {dynamics!r}")
+        if dynamics not in self.dynamics_choices:
+            raise ValueError(f"dynamics must be one of {list(self.dynamics_choices)}, got {dynamics!r}")
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {list(RENDER_MODES)}, got {render_mode!r}")
         max_cycles = _integer("max_cycles", max_cycles, 1)
@@ -287,12 +290,7 @@ class LeaderFollowerEnv(ParallelEnv):
         self._observer = ObservationModel(formation, robot, bound)
         self._kernel = FrameKernel(formation, robot, weights, dt, self._observer, arena)
         self._drive = DriveModel(robot, self._n, dt)
-        if dynamics == "pymunk":
-            self._world: PymunkWorld | KinematicWorld = PymunkWorld(
-                robot, self._n, dt, physics_substeps, arena, walls
-            )
-        else:
-            self._world = KinematicWorld(self._n, dt)
+        self._world = self._make_world()
         self._action_space = spaces.Box(
             low=np.array([-robot.v_max, -robot.omega_max], dtype=np.float32),
             high=np.array([robot.v_max, robot.omega_max], dtype=np.float32),
@@ -426,9 +424,11 @@ class LeaderFollowerEnv(ParallelEnv):
         return self._renderer.render(scene)
 
     def close(self) -> None:
+        """Close the window (if any) and the world; a later ``reset`` builds the world again."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        self._world.close()
 
     # --- extra public API ------------------------------------------------------------
     def set_leader_input(self, v: float, omega: float) -> None:
@@ -458,6 +458,15 @@ class LeaderFollowerEnv(ParallelEnv):
         return self._cycle
 
     # --- internals ---------------------------------------------------------------------
+    def _make_world(self) -> Any:
+        """The world robots move in: anything with ``reset(poses)``, ``step(v, ω)`` (body
+        velocities of every robot, leader first, held for one control period), the pose lists
+        ``x, y, theta`` and ``close()``. The real-robot env overrides this."""
+        spec = self.spec
+        if spec.dynamics == "pymunk":
+            return PymunkWorld(spec.robot, self._n, spec.dt, spec.physics_substeps, spec.arena, spec.walls)
+        return KinematicWorld(self._n, spec.dt)
+
     def _check_agent(self, agent: str) -> None:
         if agent not in self._agent_set:
             raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
