@@ -117,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_lazy(sub, "compare", "formation_env.compare",
               "evaluate the baselines and the learned policy on the benchmark suite: tables, metrics, plots")
     _add_lazy(sub, "train", "baselines.rl.train", "train a follower policy with stable-baselines3 (extra 'rl')")
+    _add_lazy(
+        sub, "robots", "formation_env.hardware.cli", "real 3pi robots (extra 'hardware'): calibrate | check | run"
+    )
     return parser
 
 

@@ -1,13 +1,708 @@
-"""``formation-env compare`` (being written): the benchmark suite of baselines and learned policies."""
+"""``formation-env compare``: the baselines and the learned policy on one benchmark suite.
+
+Every policy drives the followers of the default env (``triangle`` formation,
+3pi robots, ``dynamics="pymunk"``, ``dt = 0.05`` s) for every leader program ×
+start × seed of a suite; the metrics of :mod:`formation_env.metrics` are taken
+per episode and aggregated per policy and per policy × leader program. Contacts
+do not end an episode (``terminate_on_collision=False``): every episode lasts
+its full length and the steps in contact are counted. Units: metres, seconds,
+radians.
+
+Leader programs (:data:`LEADERS`):
+
+================= ============================================================
+``stop``          standing still (γ̂ is undefined: ``sup ‖u0‖ = 0``)
+``straight``      0.1 m/s straight ahead
+``circle_0.05``   circle of radius 1 m at 0.05 m/s (the paper's circle, slower)
+``circle_0.1``    circle of radius 1 m at 0.1 m/s (the paper's)
+``circle_0.2``    circle of radius 1 m at 0.2 m/s
+``figure8``       figure eight of two 0.45 m circles at 0.1 m/s (one eight: 56.5 s)
+``random``        smooth random input (0.04 … 0.16 m/s, ±0.4 rad/s), seeded
+``stop_and_go``   the 0.1 m/s circle for 8 s, stopped for 4 s, repeated
+================= ============================================================
+
+Starts: ``formation`` (followers at their goals), ``paper_outside`` and
+``paper_inside`` (the paper's Fig. 12 and Fig. 13 starts), ``random`` (within
+0.5 m of the goals, seeded). Suites (:data:`SUITES`): ``default`` is all of them
+× 2 seeds × 60 s; ``quick`` (for tests) is ``stop`` and ``circle_0.1`` ×
+``formation`` and ``paper_outside`` × 1 seed × 12 s.
+
+Policies (default :data:`DEFAULT_POLICIES`): ``nf`` (navigation functions),
+``ll``, ``ll+ff`` (l–l with *privileged* feed-forward of the parents' velocities,
+which followers cannot observe), ``learned`` (``baselines.SHIPPED_POLICY``;
+skipped with a warning if it does not exist), ``zero`` and ``random``; any
+``baselines.make_policy`` name or ``.npz`` path can be given instead.
+
+Aggregation per policy (the printed table): mean over episodes of the mean,
+peak and steady-state error, effort and time saturated; settling time: mean over
+the episodes that settle, with their count; γ̂ and decay rate: median over the
+episodes where they are defined; collisions: episodes with any contact;
+minimum separation: the smallest over all episodes. The CSV files also hold
+mean, median, min and max of every metric.
+
+Outputs in ``out_dir`` (default ``compare_results/``): ``compare_table.md``,
+``compare_episodes.csv`` (one row per episode), ``compare_policies.csv`` and
+``compare_policy_leader.csv`` (aggregates), ``compare_results.json`` (all of
+it), ``gamma_hat.png`` (γ̂ per policy and leader program), ``errors_<start>.png``
+(``‖x̃‖`` against time, one panel per leader program) and
+``trajectories_<leader>_<start>.png`` (paths of a few representative episodes).
+
+Episodes run in a pool of ``workers`` processes; each builds its own env and
+policy from the job's names and seeds, so results do not depend on the number
+of workers and are the same for the same seeds.
+"""
 
 from __future__ import annotations
 
 import argparse
+import csv
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formation_env.leaders import Circle, FigureEight, LeaderProgram, RandomSmooth, Stop, StopAndGo, Straight
+from formation_env.metrics import METRICS, episode_metrics, error_norm
+from formation_env.robot import RobotParams
+from formation_env.rollout import ProgressBar, run_episode
+
+#: leader programs by name: a factory (a fresh program per episode) and a description
+LEADERS: dict[str, tuple[Callable[[], LeaderProgram], str]] = {
+    "stop": (Stop, "stopped"),
+    "straight": (lambda: Straight(v=0.1), "straight, 0.1 m/s"),
+    "circle_0.05": (lambda: Circle(v=0.05, radius=1.0), "circle r = 1 m, 0.05 m/s"),
+    "circle_0.1": (lambda: Circle(v=0.1, radius=1.0), "circle r = 1 m, 0.1 m/s"),
+    "circle_0.2": (lambda: Circle(v=0.2, radius=1.0), "circle r = 1 m, 0.2 m/s"),
+    "figure8": (lambda: FigureEight(v=0.1, radius=0.45), "figure eight, 0.1 m/s"),
+    "random": (RandomSmooth, "smooth random input"),
+    "stop_and_go": (lambda: StopAndGo(v=0.1, radius=1.0, go=8.0, stop=4.0), "stop and go, 0.1 m/s"),
+}
+STARTS: tuple[str, ...] = ("formation", "paper_outside", "paper_inside", "random")
+DEFAULT_POLICIES: tuple[str, ...] = ("nf", "ll", "ll+ff", "learned", "zero", "random")
+DEFAULT_OUT = "compare_results"
+DEFAULT_WORKERS = 2
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+@dataclass(frozen=True)
+class Suite:
+    """Leader programs × starts × seeds, episodes of ``max_cycles`` steps."""
+
+    name: str
+    leaders: tuple[str, ...]
+    starts: tuple[str, ...]
+    seeds: int
+    max_cycles: int
+    #: (leader, start) pairs whose paths are plotted
+    representative: tuple[tuple[str, str], ...]
+
+
+SUITES: dict[str, Suite] = {
+    "default": Suite("default", tuple(LEADERS), STARTS, 2, 1200,
+                     (("circle_0.1", "paper_outside"), ("figure8", "random"))),
+    "quick": Suite("quick", ("stop", "circle_0.1"), ("formation", "paper_outside"), 1, 240,
+                   (("circle_0.1", "paper_outside"),)),
+}
+
+#: the metrics of the tables: (key, column header, aggregation, number format)
+TABLE_COLUMNS: tuple[tuple[str, str, str, str], ...] = (
+    ("mean_error", "mean error (m)", "mean", ".4f"),
+    ("peak_error", "peak error (m)", "mean", ".4f"),
+    ("steady_error", "steady error (m)", "mean", ".4f"),
+    ("settling_time", "settling time (s) [settled]", "settled", ".2f"),
+    ("gamma_hat", "γ̂ (median)", "median", ".3g"),
+    ("decay_rate", "decay rate (1/s) [fitted]", "fitted", ".2f"),
+    ("collided", "collisions (episodes)", "count", ""),
+    ("min_separation", "min separation (m)", "min", ".4f"),
+    ("effort", "effort", "mean", ".3f"),
+    ("time_saturated", "time saturated", "percent", ".1f"),
+)
+_NUMERIC = tuple(key for key, _, _ in METRICS if key != "collided") + ("duration", "steady_start")
+_UNITS = {key: unit for key, unit, _ in METRICS} | {"duration": "s", "steady_start": "s"}
+
+
+# --- jobs ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Job:
+    """One episode to run: everything a worker process needs, by name."""
+
+    policy: str  #: label in the tables
+    spec: str  #: name or path for ``baselines.make_policy``
+    privileged: bool
+    leader: str
+    start: str
+    seed: int
+    max_cycles: int
+    dynamics: str
+    keep_record: bool
+
+
+@dataclass
+class Episode:
+    """One episode's metrics (see :mod:`formation_env.metrics`), its ``‖x̃‖`` series and maybe its record."""
+
+    policy: str
+    privileged: bool
+    leader: str
+    start: str
+    seed: int
+    dynamics: str
+    steps: int
+    terminated: bool
+    metrics: dict[str, Any]
+    t: np.ndarray
+    error: np.ndarray
+    record: Any = None
+
+    def row(self) -> dict[str, Any]:
+        """The CSV/JSON row: identification, then every metric."""
+        out = {
+            "policy": self.policy, "privileged": self.privileged, "leader": self.leader, "start": self.start,
+            "seed": self.seed, "dynamics": self.dynamics, "steps": self.steps, "terminated": self.terminated,
+        }
+        out.update(self.metrics)
+        return out
+
+
+def make_env(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk"):
+    """The comparison's env: the default ``leader_follower_v0`` with this leader program and start,
+    contacts not ending the episode."""
+    from formation_env import leader_follower_v0
+
+    if leader not in LEADERS:
+        raise ValueError(f"unknown leader program {leader!r}; known: {list(LEADERS)}")
+    return leader_follower_v0.parallel_env(
+        leader=LEADERS[leader][0](), init=start, max_cycles=max_cycles, dynamics=dynamics,
+        terminate_on_collision=False,
+    )
+
+
+def run_job(job: Job) -> Episode:
+    """Run one episode in a fresh env with a fresh policy; return its metrics."""
+    from baselines import make_policy
+
+    env = make_env(job.leader, job.start, job.max_cycles, job.dynamics)
+    policy = make_policy(job.spec, env, seed=job.seed)
+    result = run_episode(env, policy, seed=job.seed)
+    env.close()
+    trace = result.trace
+    return Episode(
+        job.policy, job.privileged, job.leader, job.start, job.seed, job.dynamics, result.steps, result.terminated,
+        episode_metrics(trace), trace.t, error_norm(trace.local_error), result.record if job.keep_record else None,
+    )
+
+
+def _run_all(jobs: Sequence[Job], workers: int, progress: bool) -> list[Episode]:
+    bar = ProgressBar(len(jobs), "compare", enabled=progress)
+    episodes: list[Episode] = []
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            episodes.append(run_job(job))
+            bar.update(len(episodes))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        methods = multiprocessing.get_all_start_methods()
+        context = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+        chunk = max(1, min(8, len(jobs) // (4 * workers)))
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+            for episode in pool.map(run_job, jobs, chunksize=chunk):
+                episodes.append(episode)
+                bar.update(len(episodes))
+    bar.close(len(episodes))
+    return episodes
+
+
+# --- policies --------------------------------------------------------------------------------------
+def resolve_policies(
+    names: Sequence[str], suite: Suite, dynamics: str
+) -> tuple[list[tuple[str, str, bool]], dict[str, str]]:
+    """``(label, make_policy spec, privileged)`` of every policy that can run, and a warning line for
+    each policy skipped (by name). ``ValueError`` for an unknown policy or a policy file that cannot
+    be loaded."""
+    import baselines
+
+    resolved: list[tuple[str, str, bool]] = []
+    skipped: dict[str, str] = {}
+    env = make_env(suite.leaders[0], suite.starts[0], 1, dynamics)
+    for name in names:
+        spec = str(name)
+        if spec == "learned":
+            path = Path(baselines.SHIPPED_POLICY)
+            if not path.exists():
+                skipped[spec] = (f"warning: skipping policy 'learned': no shipped learned policy at {path} "
+                                 "(baselines.SHIPPED_POLICY)")
+                continue
+            spec = str(path)
+        try:
+            policy = baselines.make_policy(spec, env, seed=0)
+        except ImportError as err:
+            raise ValueError(f"policy {name!r} cannot be loaded: {err}") from None
+        label = Path(spec).stem if spec.endswith(".npz") and name != "learned" else str(name)
+        if any(label == other for other, _, _ in resolved):
+            raise ValueError(f"policy {name!r} is given twice")
+        resolved.append((label, spec, bool(getattr(policy, "privileged", False))))
+    env.close()
+    if not resolved:
+        raise ValueError("no policy left to compare" + (f" ({'; '.join(skipped.values())})" if skipped else ""))
+    return resolved, skipped
+
+
+# --- aggregation -----------------------------------------------------------------------------------
+def _finite(values: Sequence[Any]) -> np.ndarray:
+    x = np.array([v for v in values if v is not None], dtype=np.float64)
+    return x[np.isfinite(x)]
+
+
+def aggregate(episodes: Sequence[Episode], by: Sequence[str] = ("policy",)) -> list[dict[str, Any]]:
+    """One row per group of ``by`` (episode attributes), in first-seen order: ``n_episodes``,
+    ``n_collided``, and for every numeric metric its ``_mean``, ``_median``, ``_min``, ``_max``
+    over the episodes where it is defined and their number ``_n`` (``nan`` if none)."""
+    groups: dict[tuple, list[Episode]] = {}
+    for ep in episodes:
+        groups.setdefault(tuple(getattr(ep, key) for key in by), []).append(ep)
+    rows = []
+    for key, members in groups.items():
+        row: dict[str, Any] = dict(zip(by, key))
+        row["privileged"] = members[0].privileged
+        row["n_episodes"] = len(members)
+        row["n_collided"] = sum(bool(ep.metrics["collided"]) for ep in members)
+        for metric in _NUMERIC:
+            x = _finite([ep.metrics[metric] for ep in members])
+            row[f"{metric}_n"] = int(x.size)
+            for stat, fn in (("mean", np.mean), ("median", np.median), ("min", np.min), ("max", np.max)):
+                row[f"{metric}_{stat}"] = float(fn(x)) if x.size else math.nan
+        rows.append(row)
+    return rows
+
+
+def _label(row: dict[str, Any]) -> str:
+    return f"{row['policy']} (privileged)" if row["privileged"] else str(row["policy"])
+
+
+def _num(value: Any, fmt: str = ".3g") -> str:
+    if value is None or not math.isfinite(value):
+        return "n/a"
+    return format(value, fmt)
+
+
+def _cell(row: dict[str, Any], key: str, how: str, fmt: str) -> str:
+    n = row["n_episodes"]
+    if how in ("mean", "median", "min"):
+        return _num(row[f"{key}_{how}"], fmt)
+    if how == "percent":
+        value = row[f"{key}_mean"]
+        return "n/a" if not math.isfinite(value) else f"{100 * value:{fmt}} %"
+    if how in ("settled", "fitted"):
+        stat = "mean" if how == "settled" else "median"
+        return f"{_num(row[f'{key}_{stat}'], fmt)} [{row[f'{key}_n']}/{n}]"
+    if how == "count":
+        return f"{row['n_collided']}/{n}"
+    raise ValueError(f"unknown aggregation {how!r}")
+
+
+def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The per-policy table (rows of :func:`aggregate` by policy)."""
+    header = ["policy", "episodes", *[title for _, title, _, _ in TABLE_COLUMNS]]
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    for row in rows:
+        cells = [_label(row), str(row["n_episodes"])]
+        cells += [_cell(row, key, how, fmt) for key, _, how, fmt in TABLE_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def gamma_table(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders: Sequence[str]) -> str:
+    """Median γ̂ per policy (rows) and leader program (columns), from :func:`aggregate` by policy × leader."""
+    cells = {(r["policy"], r["leader"]): r for r in rows}
+    lines = ["| policy | " + " | ".join(leaders) + " |", "|---|" + "---:|" * len(leaders)]
+    for policy in policies:
+        values = [_num(cells[(policy, leader)]["gamma_hat_median"]) if (policy, leader) in cells else "–"
+                  for leader in leaders]
+        lines.append(f"| {policy} | " + " | ".join(values) + " |")
+    return "\n".join(lines)
+
+
+TABLE_NOTES = (
+    "Errors are ‖x̃‖, the Euclidean norm over the followers of their local errors (m). Mean, peak, steady "
+    "error, effort and time saturated: mean over episodes. Settling time: mean over the episodes that "
+    "settle [settled/episodes]. γ̂ = sup_{t ≥ T_s} ‖x̃‖ / sup ‖u0‖ (T_s = max(settling time, 10 s)): median "
+    "over the episodes with a moving leader. Decay rate: median over the episodes where it could be "
+    "fitted [fitted/episodes]. Collisions: episodes with any contact. Min separation: smallest centre "
+    f"distance over all episodes (contact below 2h = {2 * RobotParams().body_radius:g} m). "
+    "Effort: mean (v/v_max)² + (ω/ω_max)². "
+    "*Privileged* policies read the parents' velocities, which the followers cannot observe."
+)
+
+
+# --- files -----------------------------------------------------------------------------------------
+def _csv_value(value: Any) -> Any:
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return int(value)
+    if isinstance(value, float):
+        return repr(value)
+    return value
+
+
+def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
+    with open(path, "w", newline="") as fh:
+        if rows:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            for row in rows:
+                writer.writerow({k: _csv_value(v) for k, v in row.items()})
+    return path
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.bool_, bool)):
+        return bool(value)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
+# --- plots -----------------------------------------------------------------------------------------
+_POLICY_COLOURS = ("#1f77b4", "#d62728", "#ff7f0e", "#2ca02c", "#7f7f7f", "#9467bd", "#8c564b", "#e377c2")
+
+
+def _colours(policies: Sequence[str]) -> dict[str, str]:
+    return {p: _POLICY_COLOURS[i % len(_POLICY_COLOURS)] for i, p in enumerate(policies)}
+
+
+def _names(policies: Sequence[str], privileged: Sequence[str] = ()) -> dict[str, str]:
+    """Legend names: privileged policies say so."""
+    return {p: f"{p} (privileged)" if p in privileged else p for p in policies}
+
+
+def plot_gamma(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders: Sequence[str], path: Path,
+               privileged: Sequence[str] = ()) -> Path:
+    """Grouped bars: median γ̂ per leader program (groups) and policy (bars), min–max whiskers, log
+    axis; each bar is labelled with its value (values below the axis floor show as ``<`` it)."""
+    from formation_env.plotting import new_figure
+
+    floor = 1e-4
+    cells = {(r["policy"], r["leader"]): r for r in rows}
+    shown = [lead for lead in leaders if any(cells.get((p, lead), {}).get("gamma_hat_n", 0) for p in policies)]
+    fig = new_figure((max(6.5, 1.45 * len(shown) + 2.5), 5.2))
+    ax = fig.add_subplot()
+    colours = _colours(policies)
+    width = 0.84 / len(policies)
+    top_all: list[float] = []
+    for i, policy in enumerate(policies):
+        x, med, lo, hi = [], [], [], []
+        for j, lead in enumerate(shown):
+            row = cells.get((policy, lead))
+            if row is None or not row["gamma_hat_n"]:
+                continue
+            x.append(j - 0.42 + (i + 0.5) * width)
+            med.append(row["gamma_hat_median"])
+            lo.append(row["gamma_hat_min"])
+            hi.append(row["gamma_hat_max"])
+        heights = np.maximum(med, floor)
+        ax.bar(x, heights - floor, width * 0.9, bottom=floor, color=colours[policy],
+               label=_names(policies, privileged)[policy])
+        ax.errorbar(x, heights, yerr=[heights - np.maximum(lo, floor), np.maximum(hi, floor) - heights],
+                    fmt="none", ecolor="0.25", elinewidth=0.7, capsize=1.5)
+        for xi, m, top in zip(x, heights, hi):
+            text = f"<{floor:g}" if m <= floor else f"{m:.2g}"
+            ax.annotate(text, (xi, m), xytext=(0, 2), textcoords="offset points", ha="center", va="bottom",
+                        rotation=90, fontsize=6.5, color="0.1",
+                        bbox={"boxstyle": "square,pad=0.1", "facecolor": "white", "edgecolor": "none", "alpha": 0.8})
+            top_all.append(top)
+    ax.set_yscale("log")
+    ax.set_ylim(floor, max([floor * 10, *[v for v in top_all if math.isfinite(v)]]) * 6.0)
+    ax.set_xticks(range(len(shown)))
+    ax.set_xticklabels([LEADERS[lead][1] if lead in LEADERS else lead for lead in shown], rotation=20, ha="right",
+                       fontsize=8)
+    ax.set_ylabel(r"$\hat\gamma = \sup_{t \geq T_s}\|\tilde x\| \,/\, \sup\|u_0\|$")
+    ax.grid(True, axis="y", which="major", color="0.88", lw=0.6)
+    ax.set_axisbelow(True)
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(policies), fontsize=9)
+    skipped = [lead for lead in leaders if lead not in shown]
+    note = f"\n{', '.join(skipped)}: not shown, γ̂ is undefined when the leader never moves" if skipped else ""
+    ax.set_title(f"estimated asymptotic LFS gain: median (bar, value) and range (whiskers) over starts and seeds"
+                 f"{note}", fontsize=9)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: Sequence[str], start: str,
+                seed: int, path: Path, privileged: Sequence[str] = ()) -> Path:
+    """``‖x̃‖`` against time for every policy, one panel per leader program (one start and seed)."""
+    from formation_env.plotting import new_figure
+
+    chosen = {(ep.policy, ep.leader): ep for ep in episodes if ep.start == start and ep.seed == seed}
+    cols = min(4, len(leaders))
+    rows = math.ceil(len(leaders) / cols)
+    fig = new_figure((3.6 * cols + 0.6, 2.9 * rows + 0.8))
+    colours = _colours(policies)
+    axes = []
+    for n, lead in enumerate(leaders):
+        ax = fig.add_subplot(rows, cols, n + 1, sharey=axes[0] if axes else None)
+        axes.append(ax)
+        for policy in policies:
+            ep = chosen.get((policy, lead))
+            if ep is not None:
+                ax.plot(ep.t, np.maximum(ep.error, 1e-5), color=colours[policy], lw=1.2,
+                        label=_names(policies, privileged)[policy])
+        ax.set_yscale("log")
+        ax.set_title(LEADERS[lead][1] if lead in LEADERS else lead, fontsize=9)
+        ax.grid(True, which="major", color="0.9", lw=0.6)
+        if n % cols == 0:
+            ax.set_ylabel("‖x̃‖ (m)")
+        if n >= len(leaders) - cols:
+            ax.set_xlabel("time (s)")
+    axes[0].set_ylim(1e-4, None)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(policies), fontsize=9)
+    fig.suptitle(f"formation error against time, start {start}, seed {seed} (log scale, floor 1e-4 m)", fontsize=10)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_paths(episodes: Sequence[Episode], policies: Sequence[str], leader: str, start: str, path: Path,
+               privileged: Sequence[str] = ()) -> Path:
+    """Trajectories of one (leader program, start, first seed) episode per policy, side by side."""
+    from formation_env.plotting import new_figure, plot_trajectories
+
+    chosen = [ep for p in policies for ep in episodes
+              if ep.policy == p and ep.leader == leader and ep.start == start and ep.record is not None][:8]
+    cols = min(3, len(chosen))
+    rows = math.ceil(len(chosen) / cols)
+    fig = new_figure((4.4 * cols, 4.4 * rows + 0.4))
+    for n, ep in enumerate(chosen):
+        ax = fig.add_subplot(rows, cols, n + 1)
+        plot_trajectories(ep.record, ax=ax, snapshots=3)
+        steady = _num(ep.metrics["steady_error"], ".4f")
+        ax.set_title(f"{_names(policies, privileged)[ep.policy]}: steady error {steady} m", fontsize=9)
+        ax.tick_params(labelsize=8)
+        legend = ax.get_legend()
+        if legend is not None and n:
+            legend.remove()
+        elif legend is not None:
+            legend.set_visible(True)
+            for text in legend.get_texts():
+                text.set_fontsize(7)
+    title = LEADERS[leader][1] if leader in LEADERS else leader
+    fig.suptitle(f"paths, leader {title}, start {start}, seed {chosen[0].seed if chosen else 0}", fontsize=10)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+# --- the comparison ---------------------------------------------------------------------------------
+@dataclass
+class CompareReport:
+    """What :func:`run_compare` did: per-episode metrics, aggregates, tables, files, warnings."""
+
+    suite: Suite
+    policies: list[str]
+    episodes: list[Episode] = field(default_factory=list)
+    by_policy: list[dict[str, Any]] = field(default_factory=list)
+    by_policy_leader: list[dict[str, Any]] = field(default_factory=list)
+    skipped: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    table: str = ""
+    gamma: str = ""
+    files: list[Path] = field(default_factory=list)
+    elapsed: float = 0.0
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def _check_int(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer ≥ {minimum}, got {value!r}")
+    return int(value)
+
+
+def run_compare(
+    policies: Sequence[str] | None = None,
+    suite: str | Suite = "default",
+    seeds: int | None = None,
+    max_cycles: int | None = None,
+    dynamics: str = "pymunk",
+    out_dir: str | Path | None = DEFAULT_OUT,
+    workers: int = DEFAULT_WORKERS,
+    progress: bool = True,
+    plots: bool = True,
+) -> CompareReport:
+    """Run ``policies`` (default :data:`DEFAULT_POLICIES`) on ``suite`` and write the results to ``out_dir``.
+
+    ``seeds`` (episodes per leader program × start, seeds ``0 … seeds − 1``) and
+    ``max_cycles`` (steps of 0.05 s) override the suite's. ``out_dir=None``
+    writes nothing. ``ValueError`` for an unknown policy, suite, dynamics or a
+    bad number; a missing shipped learned policy is skipped with a warning.
+    """
+    started = time.perf_counter()
+    if isinstance(suite, str):
+        if suite not in SUITES:
+            raise ValueError(f"unknown suite {suite!r}; choose from {list(SUITES)}")
+        suite = SUITES[suite]
+    if dynamics not in ("pymunk", "kinematic"):
+        raise ValueError(f"dynamics must be 'pymunk' or 'kinematic', got {dynamics!r}")
+    n_seeds = suite.seeds if seeds is None else _check_int("seeds", seeds, 1)
+    steps = suite.max_cycles if max_cycles is None else _check_int("max_cycles", max_cycles, 1)
+    workers = _check_int("workers", workers, 1)
+    names = list(DEFAULT_POLICIES if policies is None else policies)
+    if not names:
+        raise ValueError("give at least one policy")
+    resolved, skipped = resolve_policies(names, suite, dynamics)
+    labels = [label for label, _, _ in resolved]
+    report = CompareReport(suite, labels, skipped=skipped, warnings=list(skipped.values()))
+    report.settings = {
+        "suite": suite.name, "leaders": list(suite.leaders), "starts": list(suite.starts), "seeds": n_seeds,
+        "max_cycles": steps, "dt": 0.05, "duration_s": steps * 0.05, "dynamics": dynamics, "formation": "triangle",
+        "terminate_on_collision": False, "policies": labels,
+        "privileged": [label for label, _, priv in resolved if priv],
+    }
+    keep = set(suite.representative)
+    jobs = [
+        Job(label, spec, priv, lead, start, seed, steps, dynamics, (lead, start) in keep and seed == 0)
+        for label, spec, priv in resolved
+        for lead in suite.leaders
+        for start in suite.starts
+        for seed in range(n_seeds)
+    ]
+    report.episodes = _run_all(jobs, workers, progress)
+    report.by_policy = aggregate(report.episodes, ("policy",))
+    report.by_policy_leader = aggregate(report.episodes, ("policy", "leader"))
+    report.table = markdown_table(report.by_policy)
+    report.gamma = gamma_table(report.by_policy_leader, labels, suite.leaders)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        report.files += _write_outputs(report, out)
+        if plots:
+            report.files += _write_plots(report, out)
+    report.elapsed = time.perf_counter() - started
+    return report
+
+
+def _write_outputs(report: CompareReport, out: Path) -> list[Path]:
+    s = report.settings
+    md = out / "compare_table.md"
+    text = [
+        "# Formation control: policies on the benchmark suite",
+        "",
+        f"Suite `{s['suite']}`: {len(s['leaders'])} leader programs × {len(s['starts'])} starts × {s['seeds']} "
+        f"seed(s), {s['duration_s']:g} s episodes, triangle formation, {s['dynamics']} dynamics.",
+        "",
+        *report.warnings,
+        *([""] if report.warnings else []),
+        report.table,
+        "",
+        TABLE_NOTES,
+        "",
+        "## γ̂ per leader program (median over starts and seeds)",
+        "",
+        report.gamma,
+        "",
+    ]
+    md.write_text("\n".join(text))
+    files = [md]
+    files.append(_write_csv(out / "compare_episodes.csv", [ep.row() for ep in report.episodes]))
+    files.append(_write_csv(out / "compare_policies.csv", report.by_policy))
+    files.append(_write_csv(out / "compare_policy_leader.csv", report.by_policy_leader))
+    data = {
+        "settings": s,
+        "warnings": report.warnings,
+        "skipped": report.skipped,
+        "metrics": {key: {"unit": unit, "description": desc} for key, unit, desc in METRICS},
+        "episodes": [ep.row() for ep in report.episodes],
+        "aggregate": {"policy": report.by_policy, "policy_leader": report.by_policy_leader},
+    }
+    js = out / "compare_results.json"
+    js.write_text(json.dumps(_json_safe(data), indent=1, allow_nan=False) + "\n")
+    files.append(js)
+    return files
+
+
+def _write_plots(report: CompareReport, out: Path) -> list[Path]:
+    suite, labels, privileged = report.suite, report.policies, report.settings["privileged"]
+    files = [plot_gamma(report.by_policy_leader, labels, suite.leaders, out / "gamma_hat.png", privileged)]
+    start = "paper_outside" if "paper_outside" in suite.starts else suite.starts[0]
+    files.append(plot_errors(report.episodes, labels, suite.leaders, start, 0, out / f"errors_{start}.png",
+                             privileged))
+    pairs = [p for p in suite.representative if p[0] in suite.leaders and p[1] in suite.starts]
+    for leader, start in pairs:
+        if not any(ep.record is not None and ep.leader == leader and ep.start == start for ep in report.episodes):
+            continue
+        files.append(plot_paths(report.episodes, labels, leader, start,
+                                out / f"trajectories_{leader}_{start}.png", privileged))
+    return files
+
+
+# --- command line -----------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options of ``formation-env compare``."""
+    parser.add_argument("--policy", action="append", metavar="NAME_OR_PATH",
+                        help="policy to evaluate (repeatable, replaces the default set "
+                             f"{', '.join(DEFAULT_POLICIES)}): a baselines name, 'learned' or a .npz file")
+    parser.add_argument("--suite", default="default", choices=list(SUITES),
+                        help="leader programs × starts (default: all; quick: a tiny suite for tests)")
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="seeds per leader program and start (default: 2, quick suite 1)")
+    length = parser.add_mutually_exclusive_group()
+    length.add_argument("--max-cycles", type=int, default=None,
+                        help="steps of 0.05 s per episode (default 1200 = 60 s, quick suite 240)")
+    length.add_argument("--seconds", type=float, default=None, help="episode length in seconds instead")
+    parser.add_argument("--dynamics", default="pymunk", choices=("pymunk", "kinematic"))
+    parser.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
+    parser.add_argument("--workers", type=int, default=DEFAULT_WORKERS,
+                        help=f"worker processes (default {DEFAULT_WORKERS}; results do not depend on it)")
+    parser.add_argument("--no-plots", action="store_true", help="write the tables only")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    raise SystemExit("formation-env compare is not available yet")
+    """Run the comparison for parsed ``args``; print warnings, the table and the files. Exit code 0,
+    or 2 with a message for bad options."""
+    max_cycles = args.max_cycles
+    if args.seconds is not None:
+        if not (math.isfinite(args.seconds) and args.seconds > 0):
+            print(f"error: --seconds must be > 0, got {args.seconds}", file=sys.stderr)
+            return 2
+        max_cycles = max(1, round(args.seconds / 0.05))
+    try:
+        report = run_compare(
+            policies=args.policy, suite=args.suite, seeds=args.seeds, max_cycles=max_cycles,
+            dynamics=args.dynamics, out_dir=args.out, workers=args.workers, progress=not args.quiet,
+            plots=not args.no_plots,
+        )
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for line in report.warnings:
+        print(line)
+    s = report.settings
+    print(f"suite {s['suite']}: {len(report.episodes)} episodes of {s['duration_s']:g} s "
+          f"({len(s['leaders'])} leader programs × {len(s['starts'])} starts × {s['seeds']} seed(s) × "
+          f"{len(report.policies)} policies), {s['dynamics']} dynamics")
+    print()
+    print(report.table)
+    print()
+    print(TABLE_NOTES)
+    print()
+    print("γ̂ per leader program (median):")
+    print(report.gamma)
+    print()
+    for path in report.files:
+        print(f"wrote {path}")
+    print(f"done in {report.elapsed:.1f} s")
+    return 0

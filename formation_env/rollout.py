@@ -1,4 +1,10 @@
-"""Run a policy in an env for one episode and record what happened (SI units)."""
+"""Run a policy in an env for one episode and record what happened (SI units).
+
+:func:`run_episode` returns an :class:`EpisodeResult`: the
+:class:`~formation_env.plotting.EpisodeRecord` (poses, desired points, errors)
+and an :class:`EpisodeTrace` of what :mod:`formation_env.metrics` needs (the
+commands sent, the leader's input, separations, contact and saturation flags).
+"""
 
 from __future__ import annotations
 
@@ -16,9 +22,106 @@ from formation_env.plotting import EpisodeRecord, EpisodeRecorder
 Policy = Callable[[dict[str, np.ndarray], dict[str, Any]], dict[str, Any]]
 
 
+@dataclass(eq=False)
+class EpisodeTrace:
+    """Per-sample data of one episode for :func:`formation_env.metrics.episode_metrics`.
+
+    ``T`` samples (the start, then one after every step) of ``F`` followers, SI units:
+
+    * ``t`` — ``(T,)`` sample times (s); ``local_error``, ``global_error`` — ``(T, F)`` (m);
+    * ``actions`` — ``(T − 1, F, 2)``: the ``(v m/s, ω rad/s)`` each follower's policy
+      sent at each step, before the env clipped them;
+    * ``leader_input`` — ``(T, 2)``: the leader's ``(v0 m/s, ω0 rad/s)`` over the step that
+      ended at each sample (``(0, 0)`` at the start);
+    * ``min_center_distance`` — ``(T, F)``: each follower's centre distance to its
+      nearest robot (m); ``collision``, ``saturated`` — ``(T, F)`` booleans from the infos
+      (contact; the wheels hit their speed limit over the step);
+    * ``v_max`` (m/s), ``omega_max`` (rad/s): the action box; ``dt`` (s): control period;
+      ``leader_input_sup``: ``env.unwrapped.leader_input_sup`` at the end.
+    """
+
+    t: np.ndarray
+    local_error: np.ndarray
+    global_error: np.ndarray
+    actions: np.ndarray
+    leader_input: np.ndarray
+    min_center_distance: np.ndarray
+    collision: np.ndarray
+    saturated: np.ndarray
+    v_max: float
+    omega_max: float
+    dt: float
+    leader_input_sup: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        T, F = np.shape(self.local_error)
+        expected = {
+            "t": (T,), "global_error": (T, F), "actions": (T - 1, F, 2), "leader_input": (T, 2),
+            "min_center_distance": (T, F), "collision": (T, F), "saturated": (T, F),
+        }
+        for name, shape in expected.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {np.shape(getattr(self, name))}")
+
+    @property
+    def n_steps(self) -> int:
+        """Steps taken (``T − 1``)."""
+        return int(self.actions.shape[0])
+
+
+class TraceRecorder:
+    """Collects the :class:`EpisodeTrace` data of one episode, one sample per step."""
+
+    def __init__(self, agents: list[str]) -> None:
+        self.agents = list(agents)
+        self._t: list[float] = []
+        self._local: list[list[float]] = []
+        self._global: list[list[float]] = []
+        self._actions: list[np.ndarray] = []
+        self._u0: list[tuple[float, float]] = []
+        self._distance: list[list[float]] = []
+        self._collision: list[list[bool]] = []
+        self._saturated: list[list[bool]] = []
+
+    def sample(self, t: float, infos: dict[str, dict[str, Any]]) -> None:
+        """Add the infos of one sample at time ``t`` (s)."""
+        rows = [infos[a] for a in self.agents]
+        self._t.append(float(t))
+        self._local.append([r["local_error"] for r in rows])
+        self._global.append([r["global_error"] for r in rows])
+        v0, w0 = rows[0]["leader_input"]
+        self._u0.append((float(v0), float(w0)))
+        self._distance.append([r["min_center_distance"] for r in rows])
+        self._collision.append([bool(r["collision"]) for r in rows])
+        self._saturated.append([bool(r["saturated"]) for r in rows])
+
+    def action(self, actions: dict[str, Any]) -> None:
+        """Add the commands sent at one step (copied)."""
+        self._actions.append(np.array([np.asarray(actions[a], dtype=np.float64).reshape(2) for a in self.agents]))
+
+    def to_trace(self, v_max: float, omega_max: float, dt: float, sup: dict[str, float]) -> EpisodeTrace:
+        F = len(self.agents)
+        actions = np.stack(self._actions) if self._actions else np.zeros((0, F, 2))
+        return EpisodeTrace(
+            t=np.array(self._t, dtype=np.float64),
+            local_error=np.array(self._local, dtype=np.float64).reshape(-1, F),
+            global_error=np.array(self._global, dtype=np.float64).reshape(-1, F),
+            actions=actions,
+            leader_input=np.array(self._u0, dtype=np.float64).reshape(-1, 2),
+            min_center_distance=np.array(self._distance, dtype=np.float64).reshape(-1, F),
+            collision=np.array(self._collision, dtype=bool).reshape(-1, F),
+            saturated=np.array(self._saturated, dtype=bool).reshape(-1, F),
+            v_max=float(v_max),
+            omega_max=float(omega_max),
+            dt=float(dt),
+            leader_input_sup=dict(sup),
+        )
+
+
 @dataclass
 class EpisodeResult:
-    """One episode: its record, the frames rendered (if any) and a short summary."""
+    """One episode: its record, the frames rendered (if any), a short summary and the
+    :class:`EpisodeTrace` for metrics."""
 
     record: EpisodeRecord
     frames: list[np.ndarray] = field(default_factory=list)
@@ -26,6 +129,7 @@ class EpisodeResult:
     returns: dict[str, float] = field(default_factory=dict)
     collided: bool = False
     terminated: bool = False
+    trace: EpisodeTrace | None = None
 
     @property
     def final_error(self) -> float:
@@ -68,7 +172,8 @@ def run_episode(
     progress: bool = False,
 ) -> EpisodeResult:
     """Reset ``env`` (a ``leader_follower_v0`` parallel env) with ``seed`` and run ``policy``
-    until the episode ends, recording poses, desired points and errors every step."""
+    until the episode ends, recording poses, desired points and errors every step (the
+    ``record``) and the commands, leader input, separations and flags (the ``trace``)."""
     base = env.unwrapped
     spec = base.spec
     recorder = EpisodeRecorder(
@@ -77,6 +182,7 @@ def run_episode(
     if hasattr(policy, "reset"):
         policy.reset(seed)
     obs, infos = env.reset(seed=seed)
+    tracer = TraceRecorder(env.possible_agents)
     frames: list[np.ndarray] = []
     returns = dict.fromkeys(env.possible_agents, 0.0)
 
@@ -89,6 +195,7 @@ def run_episode(
             [infos[a]["local_error"] for a in agents],
             [infos[a]["global_error"] for a in agents],
         )
+        tracer.sample(base.cycle * spec.dt, infos)
         if render:
             frame = env.render()
             if frame is not None:
@@ -99,7 +206,9 @@ def run_episode(
     collided = terminated = False
     steps = 0
     while env.agents:
-        obs, rewards, terms, truncs, infos = env.step(policy(obs, infos))
+        actions = policy(obs, infos)
+        obs, rewards, terms, truncs, infos = env.step(actions)
+        tracer.action(actions)
         steps += 1
         for agent, r in rewards.items():
             returns[agent] += r
@@ -108,4 +217,6 @@ def run_episode(
         sample(infos)
         bar.update(steps)
     bar.close(steps)
-    return EpisodeResult(recorder.to_record(), frames, steps, returns, collided, terminated)
+    space = env.action_space(env.possible_agents[0])
+    trace = tracer.to_trace(float(space.high[0]), float(space.high[1]), spec.dt, base.leader_input_sup)
+    return EpisodeResult(recorder.to_record(), frames, steps, returns, collided, terminated, trace)

@@ -1,0 +1,344 @@
+"""``formation-env robots calibrate | check | run``: the real-robot bridge from the command line.
+
+Wire it into the main CLI with ``_add_lazy(sub, "robots", "formation_env.hardware.cli", ...)``:
+this module exposes ``add_arguments(parser)`` and ``run_from_args(args) -> int`` and
+imports pyserial and OpenCV only inside the commands.
+
+* ``run --emulate``: the whole real-robot stack (links over ptys, wheel bytes, safety,
+  log) against emulated 3pi robots and a simulated camera (noise, latency), on a
+  simulated clock: one episode with the navigation-function baseline, then the
+  robots are stopped, the log is written to ``--log-dir`` (default: the current
+  folder) and a summary is printed.
+* ``run --config robots.toml --camera 0 --homography H.json``: the same on real robots.
+* ``check``: does a planned run fit the hardware (speed and wheel limits,
+  clearances, arena, battery)? Exit status 1 if not.
+* ``calibrate``: drive each robot straight and spinning at a few bytes, measure
+  with the pose source and fit ``speed_per_byte``, ``b0`` and ``wheel_base``.
+
+Units: metres, seconds, radians, millivolts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from formation_env.formation import PRESETS
+from formation_env.leaders import PROGRAMS
+from formation_env.starts import INITS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="robots_command", required=True)
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--config", help="robot config file (.toml or .json): ports, marker ids, calibration")
+        p.add_argument("--emulate", action="store_true", help="emulated robots and a simulated camera")
+        p.add_argument("--formation", default="triangle", choices=sorted(PRESETS))
+        p.add_argument("--leader", default="stop", choices=sorted(PROGRAMS))
+        p.add_argument("--max-cycles", type=int, default=600, help="steps of the episode (default 600 = 30 s)")
+        p.add_argument("--dt", type=float, default=0.05, help="control period (s)")
+        p.add_argument("--arena", type=float, default=None, help="arena half-width (m)")
+        p.add_argument("--v-max", type=float, default=0.3, help="speed limit (m/s)")
+        p.add_argument("--omega-max", type=float, default=4.0, help="turn-rate limit (rad/s)")
+        p.add_argument("--battery-min", type=float, default=None, help="battery floor (mV)")
+        p.add_argument("--seed", type=int, default=0)
+
+    run = sub.add_parser("run", help="one episode with the navigation-function baseline")
+    common(run)
+    run.add_argument("--init", default="random", choices=sorted(INITS),
+                     help="where emulated robots start (real robots start where they are)")
+    run.add_argument("--log-dir", default=".", help="folder for the run log (default: current folder)")
+    run.add_argument("--noise", type=float, default=0.002, help="simulated camera position noise (m)")
+    run.add_argument("--heading-noise", type=float, default=0.01, help="simulated camera heading noise (rad)")
+    run.add_argument("--latency", type=float, default=0.1, help="simulated camera latency (s)")
+    run.add_argument("--real-time", action="store_true", help="emulate on the wall clock, not a simulated one")
+    run.add_argument("--camera", default="0", help="camera index or URL for cv2.VideoCapture (real runs)")
+    run.add_argument("--homography", help="JSON file with the 3x3 image-to-floor homography (real runs)")
+    run.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary")
+    run.add_argument("--keyboard", action="store_true", help="drive the leader from the keyboard (leader external)")
+
+    check = sub.add_parser("check", help="does a planned run fit the hardware?")
+    common(check)
+    check.add_argument("--margin", type=float, default=0.02, help="clearance required between bodies (m)")
+
+    cal = sub.add_parser("calibrate", help="fit speed per byte, dead band and wheel base")
+    common(cal)
+    cal.add_argument("--robot", action="append", help="robot name to calibrate (default: all)")
+    cal.add_argument("--bytes", default="20,40,60", help="speed bytes to test (comma-separated)")
+    cal.add_argument("--seconds", type=float, default=1.0, help="duration of each test drive (s)")
+    cal.add_argument("--out", help="write the fitted config (JSON) here")
+    parser.set_defaults(func=run_from_args)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    handlers = {"run": _run, "check": _check, "calibrate": _calibrate}
+    try:
+        return handlers[args.robots_command](args)
+    except KeyboardInterrupt:
+        print("interrupted: robots stopped", file=sys.stderr)
+        return 130
+    except (ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+# --- helpers ------------------------------------------------------------------------------------
+def _limits(args: argparse.Namespace, config: Any = None):
+    from formation_env.hardware.safety import SafetyLimits
+
+    arena = args.arena if args.arena is not None else (config.arena if config is not None else None)
+    if arena is None and args.emulate:
+        arena = 3.0
+    battery = args.battery_min if args.battery_min is not None else (
+        config.battery_min_mv if config is not None else 4200.0)
+    return SafetyLimits(v_max=args.v_max, omega_max=args.omega_max, arena=arena, battery_min_mv=battery)
+
+
+def _config(args: argparse.Namespace):
+    from formation_env.hardware.wheels import load_config
+
+    if args.config is None:
+        if not args.emulate:
+            raise ValueError("give --config robots.toml for real robots, or --emulate")
+        return None
+    return load_config(args.config)
+
+
+def _real_env(args: argparse.Namespace, config: Any, limits: Any, log: Any):
+    import cv2
+
+    from formation_env.hardware.camera import ArucoCamera
+    from formation_env.hardware.env import KeyboardInput, RealFormationEnv
+    from formation_env.hardware.link import Link
+
+    if args.homography is None:
+        raise ValueError("a real run needs --homography H.json (3x3 image-to-floor matrix)")
+    H = json.loads(Path(args.homography).read_text())
+    source = int(args.camera) if args.camera.isdigit() else args.camera
+    capture = cv2.VideoCapture(source)
+    robots = config.robots
+    if any(r.marker_id is None for r in robots):
+        raise ValueError("every robot in the config needs a marker_id")
+    camera = ArucoCamera([r.marker_id for r in robots], H, capture=capture, dictionary=args.dictionary,
+                         heading_offsets=[r.calibration.marker_heading_offset for r in robots])
+    links = [None if r.port is None else Link(r.port, r.name) for r in robots]
+    leader = "external" if args.keyboard else args.leader
+    return RealFormationEnv(links, camera, calibrations=[r.calibration for r in robots],
+                            names=[r.name for r in robots], limits=limits, log=log,
+                            leader_input=KeyboardInput() if args.keyboard else None,
+                            formation=args.formation, leader=leader, max_cycles=args.max_cycles, dt=args.dt)
+
+
+# --- run ----------------------------------------------------------------------------------------
+def _run(args: argparse.Namespace) -> int:
+    from baselines import NavigationFunctionPolicy
+    from formation_env.hardware.clock import RealClock
+    from formation_env.hardware.harness import emulated_run
+    from formation_env.hardware.log import RunLog
+    from formation_env.hardware.safety import SafetyStop
+
+    config = _config(args)
+    limits = _limits(args, config)
+    log = RunLog.in_folder(args.log_dir)
+    run = None
+    if args.emulate:
+        cal = config.robots[1].calibration if config is not None and len(config.robots) > 1 else None
+        log.close()
+        run = emulated_run(formation=args.formation, leader=args.leader, init=args.init, seed=args.seed,
+                           max_cycles=args.max_cycles, dt=args.dt, noise=args.noise,
+                           heading_noise=args.heading_noise, latency=args.latency, limits=limits,
+                           clock=RealClock() if args.real_time else None, log_path=log.path, calibration=cal)
+        env = run.env
+    else:
+        env = _real_env(args, config, limits, log)
+    status = 0
+    try:
+        policy = NavigationFunctionPolicy.for_env(env)
+        obs, infos = env.reset(seed=args.seed)
+        policy.reset()
+        while env.agents:
+            obs, rewards, terms, truncs, infos = env.step(policy(obs))
+    except SafetyStop as err:
+        print(f"safety stop: {err.reason}", file=sys.stderr)
+        status = 1
+    finally:
+        if run is not None:
+            run.close()
+        else:
+            env.close()
+        summary = env.summary()
+    errors = summary["final_local_error"]
+    print(f"robots run ({'emulated' if args.emulate else 'real'}): {args.formation}, leader {args.leader}, "
+          f"{summary['steps']} steps ({summary['time']:.1f} s)")
+    print("final formation error: " + ", ".join(f"follower_{k} {e:.4f} m" for k, e in enumerate(errors, 1))
+          + (f" (max {max(errors):.4f} m)" if errors else ""))
+    print(f"stops sent: {summary['stops_sent']} to {len(env.links)} robots "
+          f"(stop-all events: {summary['safety_stops']}"
+          + (f", tripped: {summary['tripped']}" if summary["tripped"] else "") + ")")
+    print(f"log: {summary['log']}")
+    return status
+
+
+# --- check --------------------------------------------------------------------------------------
+def _check(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from formation_env.formation import preset
+    from formation_env.geometry import unicycle_arc
+    from formation_env.hardware.wheels import WheelCalibration, ideal_robot
+    from formation_env.leaders import make_leader
+    from formation_env.robot import wheel_speeds
+
+    config = _config(args)
+    limits = _limits(args, config)
+    cals = [r.calibration for r in config.robots] if config is not None else [WheelCalibration()] * 3
+    names = [r.name for r in config.robots] if config is not None else None
+    formation = preset(args.formation)
+    robot = ideal_robot(cals[min(1, len(cals) - 1)])
+    results: list[tuple[bool, str]] = []
+    if names is not None and len(names) != formation.n_robots:
+        results.append((False, f"the config has {len(names)} robots, the formation needs {formation.n_robots}"))
+    # speed and wheel limits
+    for i, cal in enumerate(cals[: formation.n_robots]):
+        name = names[i] if names else ("leader" if i == 0 else f"follower_{i}")
+        need = max(abs(w) for w in wheel_speeds(limits.v_max, 0.0, cal.wheel_base)
+                   + wheel_speeds(0.0, limits.omega_max, cal.wheel_base))
+        ok = need <= cal.wheel_limit + 1e-9
+        results.append((ok, f"{name}: wheel speed needed {need:.3f} m/s, limit {cal.wheel_limit:.3f} m/s "
+                            f"(byte 127 gives {cal.speed_per_byte * (127 - cal.b0):.3f} m/s)"
+                            + ("" if ok else ": commands will be scaled down")))
+    program = make_leader(args.leader, limits.v_max, limits.omega_max)
+    results.append((program.v_bound <= limits.v_max and program.omega_bound <= limits.omega_max,
+                    f"leader program {args.leader}: |v0| ≤ {program.v_bound:.3f} m/s, |ω0| ≤ "
+                    f"{program.omega_bound:.3f} rad/s within limits {limits.v_max} m/s, {limits.omega_max} rad/s"))
+    # clearances
+    centres = formation.desired_centres(robot.d)
+    gap = min(math.dist(a, b) for i, a in enumerate(centres) for b in centres[i + 1:]) - 2 * robot.body_radius
+    results.append((gap >= args.margin, f"clearance between bodies in formation: {gap:.3f} m "
+                                         f"(need ≥ {args.margin:.3f} m)"))
+    # arena: the leader's path over the episode from the origin, plus the formation's extent
+    if limits.arena is not None:
+        program.reset(np.random.default_rng(args.seed))
+        x = y = th = 0.0
+        reach = 0.0
+        extent = max(math.hypot(cx, cy) for cx, cy in centres) + robot.body_radius
+        for k in range(args.max_cycles):
+            v0, w0 = program(k * args.dt, (x, y, th))
+            x, y, th = unicycle_arc(x, y, th, v0, w0, args.dt)
+            reach = max(reach, abs(x) + extent, abs(y) + extent)
+        edge = limits.arena - limits.arena_margin
+        results.append((reach <= edge, f"arena: the formation reaches {reach:.3f} m from the centre "
+                                       f"(edge {edge:.3f} m) with the leader starting at the centre"))
+    else:
+        results.append((True, "arena: none given (no arena check)"))
+    # battery
+    if config is not None and not args.emulate:
+        from formation_env.hardware.link import Link, LinkError
+
+        for r in config.robots:
+            if r.port is None:
+                continue
+            try:
+                with Link(r.port, r.name) as link:
+                    sig = link.handshake()
+                    mv = link.battery_mv()
+                    rt = link.round_trip()
+                results.append((mv >= limits.battery_min_mv,
+                                f"{r.name}: {sig}, battery {mv} mV (min {limits.battery_min_mv:.0f}), "
+                                f"round trip {rt * 1000:.1f} ms"))
+            except LinkError as err:
+                results.append((False, f"{r.name}: {err}"))
+    else:
+        results.append((True, "battery: not checked (no robots connected)"))
+    for ok, text in results:
+        print(("ok    " if ok else "FAIL  ") + text)
+    bad = sum(not ok for ok, _ in results)
+    print("the run fits the hardware" if not bad else f"{bad} check(s) failed")
+    return 0 if not bad else 1
+
+
+# --- calibrate ----------------------------------------------------------------------------------
+def _calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from formation_env.geometry import wrap_angle
+    from formation_env.hardware.camera import SimulatedCamera
+    from formation_env.hardware.clock import SimulatedClock
+    from formation_env.hardware.emulator import Emulated3pi, EmulatedFleet
+    from formation_env.hardware.link import Link
+    from formation_env.hardware.wheels import FleetConfig, RobotConfig, WheelCalibration, save_config
+
+    _config(args)  # validates --config / --emulate
+    test_bytes = [int(b) for b in args.bytes.split(",")]
+    if len(test_bytes) < 2:
+        raise ValueError("--bytes needs at least two speed bytes to fit a line")
+    if not args.emulate:
+        print("calibrating real robots is not implemented yet; use --emulate to try the procedure",
+              file=sys.stderr)
+        return 2
+    # emulated robots whose true motors differ from the defaults
+    clock = SimulatedClock()
+    truth = WheelCalibration(speed_per_byte=0.0072, b0=9.0, wheel_base=0.083)
+    robots = [Emulated3pi(robot=None, calibration=truth, clock=clock, name="robot")]
+    robots[0].robot = robots[0].robot.replace(wheel_base=truth.wheel_base)
+    fleet = EmulatedFleet(robots)
+    links = [Link(r.start_pty(), r.name) for r in robots]
+    fleet.links = links
+    camera = SimulatedCamera(fleet.poses, clock, noise=0.001, heading_noise=0.005, seed=args.seed)
+    fitted = []
+    try:
+        for link in links:
+            link.open()
+            link.handshake()
+
+            def drive(left: int, right: int, link: Link = link) -> tuple[float, float]:
+                link.motors(left, right)
+                clock.sleep(0.3)  # let the lag settle
+                a = camera.read().poses[0]
+                turned, last = 0.0, a[2]
+                steps = max(1, int(args.seconds / 0.05))
+                for _ in range(steps):
+                    clock.sleep(0.05)
+                    p = camera.read().poses[0]
+                    turned += wrap_angle(p[2] - last)
+                    last = p[2]
+                link.stop()
+                clock.sleep(0.3)
+                return math.dist(a[:2], p[:2]) / (steps * 0.05), turned / (steps * 0.05)
+
+            speeds = [drive(b, b)[0] for b in test_bytes]
+            k, intercept = np.polyfit(test_bytes, speeds, 1)
+            b0 = -intercept / k
+            rates = [abs(drive(-b, b)[1]) for b in test_bytes]
+            rims = [k * (b - b0) for b in test_bytes]
+            wheel_base = float(np.mean([2 * r / w for r, w in zip(rims, rates) if w > 0]))
+            fitted.append(WheelCalibration(speed_per_byte=float(k), b0=float(b0), wheel_base=wheel_base))
+            print(f"{link.name}: speed per byte {k * 1000:.2f} mm/s, dead band b0 {b0:.2f}, wheel base "
+                  f"{wheel_base * 1000:.1f} mm (true: {truth.speed_per_byte * 1000:.2f} mm/s, {truth.b0:.2f}, "
+                  f"{truth.wheel_base * 1000:.1f} mm)")
+    finally:
+        for link in links:
+            link.close()
+        fleet.close()
+    if args.out:
+        path = save_config(FleetConfig(tuple(RobotConfig(f"robot_{i}", calibration=c) for i, c in enumerate(fitted))),
+                           args.out)
+        print(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m formation_env.hardware.cli run --emulate`` without the main CLI."""
+    parser = argparse.ArgumentParser(prog="formation-env robots")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

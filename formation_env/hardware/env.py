@@ -1,0 +1,423 @@
+"""``RealFormationEnv``: the ``leader_follower_v0`` env on real (or emulated) 3pi robots.
+
+It is :class:`formation_env.leader_follower_v0.LeaderFollowerEnv` with one
+method overridden: :meth:`~RealFormationEnv._make_world` returns a
+:class:`RobotWorld`. Spaces, observations, rewards, infos and metrics are built by
+the simulator's code; the two envs differ only in where poses come from (a pose
+source: camera, simulated camera, replay) and where wheel commands go (serial
+links). Units: metres, seconds, radians.
+
+Data path of one ``step``::
+
+    policy (v, ω) ─► env drive stage (ideal: saturation only) ─► RobotWorld.step
+        ─► safety clip ─► WheelMapper (bytes) ─► Link (serial) ─► pace to dt
+        ─► pose source ─► x, y, θ ─► the env's observations, rewards, infos
+
+* ``dynamics="real"`` (added to ``dynamics_choices``); the env's own drive model is
+  ideal (no lag, no dead band: the real motors have both).
+* The leader: a leader program whose input ``u0`` is sent to the leader robot
+  (when it has a link), or ``leader="external"`` with a :class:`LeaderInput`
+  (keyboard, gamepad) polled once per step. A leader without a link (``links[0]
+  = None``) is moved by someone else and only observed.
+* ``reset(poses)`` **cannot teleport real robots**: it opens and checks the links
+  (signature, battery), stops every robot, and reads the poses they are at. The
+  poses the env asked for are logged next to the actual ones.
+* Safety (:mod:`formation_env.hardware.safety`): every robot is stopped at the end
+  of an episode, on ``close()``, on any exception or Ctrl-C in ``step``/``reset``,
+  on stale poses, lost markers, link errors, leaving the arena, low battery, and by
+  the watchdog thread if ``step`` is not called in time. A safety stop raises
+  :class:`~formation_env.hardware.safety.SafetyStop`; the env stays stopped until reset.
+* Everything goes to a :class:`~formation_env.hardware.log.RunLog` as it happens.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from formation_env.hardware.camera import PoseFrame
+from formation_env.hardware.clock import RealClock
+from formation_env.hardware.link import LinkError
+from formation_env.hardware.safety import Safety, SafetyLimits, SafetyStop, Watchdog
+from formation_env.hardware.wheels import WheelCalibration, WheelMapper, ideal_robot
+from formation_env.leader_follower_v0 import DYNAMICS, LeaderFollowerEnv
+
+
+class LeaderInput:
+    """An operator's leader command source: ``poll() -> (v0, ω0)`` (m/s, rad/s), once per step."""
+
+    def start(self) -> None:
+        """Acquire the device (called at reset)."""
+
+    def poll(self) -> tuple[float, float]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the device."""
+
+
+class ScriptedInput(LeaderInput):
+    """``f(t) -> (v0, ω0)`` on the run's clock (s), starting at 0 on every ``start()``."""
+
+    def __init__(self, f: Callable[[float], tuple[float, float]], clock: Any = None) -> None:
+        self.f, self.clock = f, clock or RealClock()
+        self._t0 = self.clock.now()
+
+    def start(self) -> None:
+        self._t0 = self.clock.now()
+
+    def poll(self) -> tuple[float, float]:
+        return self.f(self.clock.now() - self._t0)
+
+
+class KeyboardInput(LeaderInput):
+    """Terminal keys: ``w``/``s`` speed up/down by ``dv`` (m/s), ``a``/``d`` turn left/right by
+    ``dw`` (rad/s), space stops. Reads stdin without blocking (POSIX terminals)."""
+
+    def __init__(self, dv: float = 0.02, dw: float = 0.2, v_bound: float = 0.3, omega_bound: float = 1.5) -> None:
+        self.dv, self.dw, self.v_bound, self.omega_bound = dv, dw, v_bound, omega_bound
+        self.v = self.w = 0.0
+        self._saved = None
+
+    def start(self) -> None:
+        import sys
+        import termios
+        import tty
+
+        self.v = self.w = 0.0
+        if sys.stdin.isatty():
+            self._saved = termios.tcgetattr(sys.stdin)
+            tty.setcbreak(sys.stdin.fileno())
+
+    def poll(self) -> tuple[float, float]:
+        import os
+        import select
+        import sys
+
+        while sys.stdin.isatty() and select.select([sys.stdin], [], [], 0)[0]:
+            key = os.read(sys.stdin.fileno(), 1).decode(errors="ignore").lower()
+            if key == "w":
+                self.v += self.dv
+            elif key == "s":
+                self.v -= self.dv
+            elif key == "a":
+                self.w += self.dw
+            elif key == "d":
+                self.w -= self.dw
+            elif key == " ":
+                self.v = self.w = 0.0
+        self.v = max(-self.v_bound, min(self.v_bound, self.v))
+        self.w = max(-self.omega_bound, min(self.omega_bound, self.w))
+        return self.v, self.w
+
+    def close(self) -> None:
+        if self._saved is not None:
+            import sys
+            import termios
+
+            termios.tcsetattr(sys.stdin, termios.TCSADRAIN, self._saved)
+            self._saved = None
+
+
+class RobotWorld:
+    """The env's world on real robots: ``reset(poses)``, ``step(v, ω)``, ``x, y, theta``, ``close()``.
+
+    Args:
+        names: robot names, leader first.
+        links: a :class:`~formation_env.hardware.link.Link` per robot, ``None`` for one not driven.
+        mappers: a :class:`~formation_env.hardware.wheels.WheelMapper` per robot.
+        source: pose source (``read() -> PoseFrame``).
+        safety: the run's :class:`~formation_env.hardware.safety.Safety`.
+        clock: the run's clock (s); pacing and timestamps.
+        dt: control period (s).
+        log: the run's :class:`~formation_env.hardware.log.RunLog` (or None).
+        reset_timeout: how long ``reset`` waits for every robot to be seen (s of the clock).
+    """
+
+    def __init__(self, names: Sequence[str], links: Sequence[Any], mappers: Sequence[WheelMapper], source: Any,
+                 safety: Safety, clock: Any, dt: float, log: Any = None, reset_timeout: float = 2.0) -> None:
+        self.names, self.links, self.mappers = list(names), list(links), list(mappers)
+        self.n = len(self.names)
+        self.source, self.safety, self.clock, self.dt, self.log = source, safety, clock, dt, log
+        self.limits: SafetyLimits = safety.limits
+        self.watchdog = Watchdog(safety, self.limits.watchdog_timeout, clock)
+        self.reset_timeout = reset_timeout
+        self.x = [0.0] * self.n
+        self.y = [0.0] * self.n
+        self.theta = [0.0] * self.n
+        self.missed = [0] * self.n
+        self.steps = 0
+        self.overruns = 0
+        self.battery: dict[str, int] = {}
+        self.frame: PoseFrame | None = None
+        self._next = 0.0
+        self._started = False
+        self.closed = False
+
+    # --- world API ------------------------------------------------------------------------
+    def reset(self, poses: Sequence[tuple[float, float, float]]) -> None:
+        """Real robots cannot be teleported: check the links, stop every robot and read where
+        they are; ``poses`` (what the env asked for) are only logged."""
+        safety = self.safety
+        self.watchdog.disarm()
+        try:
+            for name, link in zip(self.names, self.links):
+                if link is not None:
+                    link.open()
+                    try:
+                        link.handshake()  # 0x81 also stops the motors
+                    except LinkError as err:
+                        raise safety.trip(f"link error on {name}: {err}") from err
+            safety.stop_all("reset")
+            safety.tripped = None
+            if self.links and any(link is not None for link in self.links):
+                self.battery = safety.check_battery()
+            if not self._started:
+                self.source.start()
+                self._started = True
+            deadline = self.clock.now() + self.reset_timeout
+            while True:
+                frame = self.source.read()
+                if all(p is not None for p in frame.poses[: self.n]):
+                    break
+                if self.clock.now() >= deadline:
+                    missing = [n for n, p in zip(self.names, frame.poses) if p is None]
+                    raise safety.trip(f"reset: no pose of {missing} within {self.reset_timeout} s")
+                self.clock.sleep(self.dt)
+            self._take(frame, count_missed=False)
+            self.missed = [0] * self.n
+            self.steps = 0
+            safety.check_frame(self.clock.now(), frame.t, frame.poses, self.missed)
+        except SafetyStop:
+            raise
+        except BaseException as err:
+            safety.trip(f"{type(err).__name__} during reset: {err}")
+            raise
+        if self.log is not None:
+            self.log.write("reset", self.clock.now(), poses=self.poses(), requested=[list(p) for p in poses],
+                           battery=self.battery)
+        self._next = self.clock.now()
+        self.watchdog.start()
+        self.watchdog.kick()
+
+    def step(self, v: Sequence[float], omega: Sequence[float]) -> None:
+        """Send every driven robot its body velocity ``(v_i, ω_i)`` as motor bytes, wait for the
+        end of the control period, and read the poses."""
+        safety = self.safety
+        if safety.tripped:
+            raise SafetyStop(f"robots are stopped ({safety.tripped}); reset first")
+        self.watchdog.kick()
+        now = self.clock.now()
+        sent = []
+        for i, (name, link) in enumerate(zip(self.names, self.links)):
+            if link is None:
+                sent.append(None)
+                continue
+            vi, wi = self.limits.clip(float(v[i]), float(omega[i]))
+            cmd = self.mappers[i].command(vi, wi)
+            try:
+                link.motors(cmd.left, cmd.right)
+            except LinkError as err:
+                raise safety.trip(f"link error on {name}: {err}") from err
+            sent.append({"v": vi, "omega": wi, "bytes": [cmd.left, cmd.right]})
+        self.steps += 1
+        if self.log is not None:
+            self.log.write("command", now, step=self.steps, robots=sent)
+        # pace: one control period from the previous deadline
+        self._next += self.dt
+        if self.clock.now() > self._next + self.dt:  # more than a period late: start again from now
+            self.overruns += 1
+            if self.log is not None:
+                self.log.write("event", self.clock.now(), what="overrun", late=self.clock.now() - self._next)
+            self._next = self.clock.now()
+        self.clock.sleep_until(self._next)
+        frame = self.source.read()
+        self._take(frame)
+        if self.log is not None:
+            self.log.write("poses", self.clock.now(), step=self.steps, t_capture=frame.t,
+                           poses=[None if p is None else list(p) for p in frame.poses], used=self.poses())
+        safety.check_frame(self.clock.now(), frame.t, frame.poses, self.missed)
+        every = self.limits.battery_every
+        if every and self.steps % every == 0 and any(link is not None for link in self.links):
+            self.battery = safety.check_battery()
+
+    def close(self) -> None:
+        """Stop every robot, stop the watchdog, close the links and the pose source."""
+        if self.closed:
+            return
+        self.closed = True
+        self.watchdog.close()
+        self.safety.stop_all("close")
+        for link in self.links:
+            if link is not None:
+                link.close()
+        try:
+            self.source.close()
+        finally:
+            self._started = False
+
+    # --- helpers --------------------------------------------------------------------------
+    def _take(self, frame: PoseFrame, count_missed: bool = True) -> None:
+        """Adopt a frame's poses; a robot not seen keeps its last pose and counts a miss."""
+        self.frame = frame
+        for i in range(self.n):
+            p = frame.poses[i] if i < len(frame.poses) else None
+            if p is None:
+                if count_missed:
+                    self.missed[i] += 1
+                continue
+            self.missed[i] = 0
+            self.x[i], self.y[i], self.theta[i] = float(p[0]), float(p[1]), float(p[2])
+
+    def poses(self) -> list[list[float]]:
+        return [[x, y, t] for x, y, t in zip(self.x, self.y, self.theta)]
+
+
+class RealFormationEnv(LeaderFollowerEnv):
+    """``leader_follower_v0`` on real robots (see the module docstring).
+
+    Args:
+        links: one :class:`~formation_env.hardware.link.Link` per robot, leader first
+            (``None`` for a leader moved by someone else).
+        pose_source: a camera, :class:`~formation_env.hardware.camera.SimulatedCamera` or
+            :class:`~formation_env.hardware.camera.ReplaySource`.
+        calibrations: per robot :class:`~formation_env.hardware.wheels.WheelCalibration`
+            (default: the 3pi defaults).
+        names: robot names (default ``leader``, ``follower_1``, …).
+        limits: :class:`~formation_env.hardware.safety.SafetyLimits`; the action space is
+            bounded by them too.
+        clock: pacing and timestamps (s); :class:`~formation_env.hardware.clock.SimulatedClock`
+            for faster-than-real-time runs against emulated robots.
+        log: a :class:`~formation_env.hardware.log.RunLog` (recommended).
+        leader_input: polled each step when ``leader="external"``.
+        **env_kwargs: the keywords of ``leader_follower_v0`` (``formation``, ``leader``,
+            ``max_cycles``, ``dt``, ``arena``, …); ``dynamics`` defaults to ``"real"``,
+            ``robot`` to an ideal robot with the followers' calibrated wheel base.
+    """
+
+    dynamics_choices = (*DYNAMICS, "real")
+
+    def __init__(self, links: Sequence[Any], pose_source: Any, *,
+                 calibrations: Sequence[WheelCalibration] | None = None, names: Sequence[str] | None = None,
+                 limits: SafetyLimits | None = None, clock: Any = None, log: Any = None,
+                 leader_input: LeaderInput | None = None, **env_kwargs: Any) -> None:
+        links = list(links)
+        n = len(links)
+        calibrations = list(calibrations) if calibrations is not None else [WheelCalibration()] * n
+        if len(calibrations) != n:
+            raise ValueError(f"{n} links but {len(calibrations)} calibrations")
+        self.limits = limits or SafetyLimits()
+        self.clock = clock or RealClock()
+        self.run_log = log
+        self.links = links
+        self.pose_source = pose_source
+        self.calibrations = calibrations
+        self.leader_input = leader_input
+        self.robot_names = list(names) if names is not None else ["leader"] + [f"follower_{k}" for k in range(1, n)]
+        env_kwargs.setdefault("dynamics", "real")
+        if "robot" not in env_kwargs:
+            cal = calibrations[1] if n > 1 else calibrations[0]
+            base = ideal_robot(cal)
+            env_kwargs["robot"] = base.replace(v_max=min(base.v_max, self.limits.v_max),
+                                               omega_max=min(base.omega_max, self.limits.omega_max))
+        if self.limits.arena is not None:
+            env_kwargs.setdefault("arena", self.limits.arena)
+        self.safety = Safety(links, self.robot_names, self.limits, self.clock, log)
+        super().__init__(**env_kwargs)
+        if self._n != n:
+            raise ValueError(f"the formation has {self._n} robots but {n} links were given")
+        if log is not None:
+            log.write("header", self.clock.now(), meta=self._meta())
+
+    # --- the one override of the data path ----------------------------------------------------
+    def _make_world(self) -> Any:
+        if self.spec.dynamics != "real":
+            return super()._make_world()
+        mappers = [WheelMapper(c) for c in self.calibrations]
+        return RobotWorld(self.robot_names, self.links, mappers, self.pose_source, self.safety, self.clock,
+                          self.spec.dt, self.run_log)
+
+    # --- safety around the API ------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """As the simulator's reset, but the robots stay where they are (see the module docstring)."""
+        try:
+            if self.leader_input is not None:
+                self.leader_input.start()
+            return super().reset(seed=seed, options=options)
+        except SafetyStop:
+            raise
+        except BaseException as err:
+            self.safety.trip(f"{type(err).__name__} during reset: {err}")
+            raise
+
+    def step(self, actions: dict[str, Any]):
+        """As the simulator's step; every robot is stopped on any exception (``SafetyStop`` for a
+        safety reason, the original error otherwise) and at the end of the episode."""
+        try:
+            if self.leader_input is not None:
+                self.set_leader_input(*self.leader_input.poll())
+            result = super().step(actions)
+        except SafetyStop:
+            raise
+        except BaseException as err:  # KeyboardInterrupt included
+            if not self.safety.tripped:
+                self.safety.trip(f"{type(err).__name__}: {err}")
+            raise
+        if not self.agents:
+            self.safety.stop_all("episode end")
+            if isinstance(self._world, RobotWorld):
+                self._world.watchdog.disarm()
+        return result
+
+    def close(self) -> None:
+        """Stop every robot and end the run: links, camera and log are closed."""
+        try:
+            super().close()
+        finally:
+            if self.leader_input is not None:
+                self.leader_input.close()
+            if self.run_log is not None:
+                self.run_log.write("end", self.clock.now(), summary=self.summary())
+                self.run_log.close()
+
+    def __enter__(self) -> RealFormationEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- reporting ------------------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        """Steps, final formation errors (m), stops sent, safety stops, overruns, log path."""
+        world = self._world
+        errors = list(getattr(self, "_frame", None).local_errors) if getattr(self, "_frame", None) else []
+        return {
+            "steps": self._cycle,
+            "time": self._cycle * self.spec.dt,
+            "final_local_error": errors,
+            "final_max_error": max(errors) if errors else math.nan,
+            "stops_sent": sum(link.stops_sent for link in self.links if link is not None),
+            "safety_stops": self.safety.stops,
+            "tripped": self.safety.tripped,
+            "overruns": getattr(world, "overruns", 0),
+            "watchdog_fired": getattr(getattr(world, "watchdog", None), "fired", 0),
+            "log": None if self.run_log is None else str(self.run_log.path),
+        }
+
+    def _meta(self) -> dict[str, Any]:
+        spec = self.spec
+        return {
+            "formation": spec.formation.name,
+            "leader": repr(spec.leader),
+            "dt": spec.dt,
+            "max_cycles": spec.max_cycles,
+            "arena": spec.arena,
+            "robot": spec.robot.as_dict(),
+            "robots": [
+                {"name": name, "url": None if link is None else link.url, "calibration": vars(cal)}
+                for name, link, cal in zip(self.robot_names, self.links, self.calibrations)
+            ],
+            "limits": vars(self.limits),
+            "clock": "simulated" if getattr(self.clock, "simulated", False) else "real",
+        }

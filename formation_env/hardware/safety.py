@@ -1,0 +1,200 @@
+"""Stopping real robots: the firmware has no watchdog, so the bridge does it.
+
+:class:`Safety` owns the list of links and stops **every** robot (each link
+tried on its own, so one dead link does not keep the others moving):
+
+* on ``close()``, on any exception or ``KeyboardInterrupt`` (Ctrl-C) inside a step
+  (:class:`~formation_env.hardware.env.RealFormationEnv` calls :meth:`Safety.stop_all`);
+* on stale poses (older than ``pose_timeout``), a marker lost for more than
+  ``max_missed_frames`` frames, a link error, a robot leaving the arena (its centre
+  closer than ``arena_margin`` to the edge), low battery — :meth:`check_frame`
+  and :meth:`check_battery` raise :class:`SafetyStop` after stopping;
+* from the :class:`Watchdog` thread if ``step`` is not called within
+  ``watchdog_timeout`` (s); the env then refuses to move until reset.
+
+:meth:`SafetyLimits.clip` bounds every command (speed limits always apply).
+Units: m, s, rad, mV.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from formation_env.hardware.link import LinkError
+
+
+class SafetyStop(RuntimeError):
+    """The robots were stopped for a safety reason (``reason``)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits of a real run (SI units, battery in mV).
+
+    Attributes:
+        v_max, omega_max: bounds on every commanded body velocity (m/s, rad/s).
+        pose_timeout: poses older than this (s) stop the robots.
+        max_missed_frames: consecutive frames a marker may be missing (its last pose held).
+        arena: half-width of the square arena (m), None for none.
+        arena_margin: stop when a robot's centre is closer than this to the edge (m).
+        battery_min_mv: stop below this voltage (mV); 4 AAA NiMH cells: ≈ 4.2 V empty.
+        battery_every: steps between battery checks (0: only at reset).
+        watchdog_timeout: stop if ``step`` is not called for this long (s).
+    """
+
+    v_max: float = 0.3
+    omega_max: float = 4.0
+    pose_timeout: float = 0.3
+    max_missed_frames: int = 3
+    arena: float | None = None
+    arena_margin: float = 0.05
+    battery_min_mv: float = 4200.0
+    battery_every: int = 100
+    watchdog_timeout: float = 0.5
+
+    def clip(self, v: float, omega: float) -> tuple[float, float]:
+        v = max(-self.v_max, min(self.v_max, v))
+        omega = max(-self.omega_max, min(self.omega_max, omega))
+        return v, omega
+
+
+class Safety:
+    """Stops every robot of a run (see the module docstring).
+
+    Args:
+        links: one :class:`~formation_env.hardware.link.Link` per robot (``None``: not ours to drive).
+        names: robot names for messages.
+        limits: :class:`SafetyLimits`.
+        clock: the run's clock (s).
+        log: a :class:`~formation_env.hardware.log.RunLog` for the stops (optional).
+    """
+
+    def __init__(self, links: Sequence[Any], names: Sequence[str], limits: SafetyLimits, clock: Any,
+                 log: Any = None) -> None:
+        self.links = list(links)
+        self.names = list(names)
+        self.limits = limits
+        self.clock = clock
+        self.log = log
+        self.tripped: str | None = None  #: reason of the last safety stop, until reset
+        self.stops = 0  #: stop_all calls
+        self._lock = threading.Lock()
+
+    def stop_all(self, reason: str) -> list[str]:
+        """Send a stop to every robot with a link; returns the names that failed."""
+        failed = []
+        with self._lock:
+            self.stops += 1
+            for name, link in zip(self.names, self.links):
+                if link is None:
+                    continue
+                try:
+                    link.stop()
+                except LinkError:
+                    failed.append(name)
+                except Exception:  # noqa: BLE001 - keep stopping the others whatever happens
+                    failed.append(name)
+        if self.log is not None:
+            self.log.write("stop", self.clock.now(), reason=reason,
+                           robots=[n for n, l in zip(self.names, self.links) if l is not None], failed=failed)
+        return failed
+
+    def trip(self, reason: str) -> SafetyStop:
+        """Stop everything, remember why, and return the exception to raise."""
+        self.tripped = reason
+        self.stop_all(reason)
+        return SafetyStop(reason)
+
+    def check_frame(self, now: float, frame_t: float, poses: Sequence[Any], missed: Sequence[int]) -> None:
+        """Raise :class:`SafetyStop` (after stopping) on stale poses, a lost marker or leaving the arena."""
+        lim = self.limits
+        age = now - frame_t
+        if not math.isfinite(age) or age > lim.pose_timeout:
+            raise self.trip(f"stale poses: {age:.3f} s old (limit {lim.pose_timeout} s)")
+        for name, m in zip(self.names, missed):
+            if m > lim.max_missed_frames:
+                raise self.trip(f"marker of {name} lost for {m} frames")
+        if lim.arena is not None:
+            edge = lim.arena - lim.arena_margin
+            for name, p in zip(self.names, poses):
+                if p is not None and (abs(p[0]) > edge or abs(p[1]) > edge):
+                    raise self.trip(f"{name} left the arena at ({p[0]:.3f}, {p[1]:.3f}) m (edge ±{edge:.3f} m)")
+
+    def check_battery(self) -> dict[str, int]:
+        """Read every link's battery (mV); stop all and raise below ``battery_min_mv``."""
+        readings = {}
+        for name, link in zip(self.names, self.links):
+            if link is None:
+                continue
+            try:
+                mv = link.battery_mv()
+            except LinkError as err:
+                raise self.trip(f"link error on {name}: {err}") from err
+            readings[name] = mv
+            if mv < self.limits.battery_min_mv:
+                raise self.trip(f"low battery on {name}: {mv} mV (minimum {self.limits.battery_min_mv:.0f} mV)")
+        if self.log is not None:
+            self.log.write("event", self.clock.now(), what="battery", mv=readings)
+        return readings
+
+
+class Watchdog:
+    """Stops every robot if :meth:`kick` is not called within ``timeout`` seconds of the clock.
+
+    A thread polls every ``timeout / 5`` s of wall time; after firing it stays
+    quiet until kicked again (and :attr:`fired` holds the count).
+    """
+
+    def __init__(self, safety: Safety, timeout: float, clock: Any) -> None:
+        self.safety = safety
+        self.timeout = float(timeout)
+        self.clock = clock
+        self._last = clock.now()
+        self._armed = False
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.fired = 0
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> Watchdog:
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="robot-watchdog", daemon=True)
+            self._thread.start()
+        return self
+
+    def kick(self) -> None:
+        """The loop is alive: restart the timeout and arm the dog."""
+        with self._lock:
+            self._last = self.clock.now()
+            self._armed = True
+
+    def disarm(self) -> None:
+        with self._lock:
+            self._armed = False
+
+    def _run(self) -> None:
+        poll = max(self.timeout / 5.0, 0.005)
+        while not self._stop.wait(poll):
+            with self._lock:
+                late = self._armed and self.clock.now() - self._last > self.timeout
+                if late:
+                    self._armed = False
+            if late:
+                self.fired += 1
+                self.safety.tripped = f"watchdog: no step for more than {self.timeout} s"
+                self.safety.stop_all(self.safety.tripped)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+            self._thread = None

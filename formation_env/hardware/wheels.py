@@ -1,0 +1,268 @@
+"""From body velocity ``(v, ω)`` to the 3pi's motor bytes, with per-robot calibration.
+
+1. wheel rim speeds ``v_R, v_L`` from :func:`formation_env.robot.wheel_speeds`;
+2. both scaled by one factor (:func:`formation_env.robot.saturate_common`) so that
+   neither exceeds the wheel limit (the lesser of the configured limit and what
+   byte 127 gives), which keeps the path's curvature;
+3. per wheel, the open-loop byte map fitted from camera measurements::
+
+       byte = 0                              if |v_wheel| < v_stop
+       byte = clip(b0 + |v_wheel| / k, 0, 127) otherwise
+
+   with ``k`` the speed per byte step (m/s) and ``b0`` the dead-band offset (bytes);
+4. the sign of the byte is the direction, times the wheel's ``direction`` (−1 for a
+   motor wired the other way).
+
+A calibration file (JSON or TOML) lists the robots::
+
+    # robots.toml
+    [defaults]                 # optional, applies to every robot
+    speed_per_byte = 0.0075    # k, m/s per byte step
+    b0 = 8.0                   # dead-band offset, bytes
+    v_stop = 0.004             # stop zone, m/s
+
+    [[robots]]
+    name = "leader"
+    port = "/dev/ttyUSB0"      # or "socket://127.0.0.1:7001", a pty path, ...
+    marker_id = 0
+    wheel_base = 0.083         # m
+    wheel_radius = 0.017       # m
+    left_direction = 1
+    right_direction = -1
+    marker_heading_offset = 0.0  # rad, added to the marker's heading
+
+    [[robots]]
+    name = "follower_1"
+    ...
+
+The same keys in JSON: ``{"defaults": {...}, "robots": [{...}, ...]}``; optional
+top-level ``arena`` (half-width, m), ``battery_min_mv`` and ``camera`` sections are
+read by :func:`load_config` too. Units: metres, seconds, radians.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from formation_env.robot import RobotParams, saturate_common, wheel_speeds
+
+MAX_BYTE = 127
+
+
+@dataclass(frozen=True)
+class WheelCalibration:
+    """One robot's drive calibration (SI units; bytes are motor speed bytes 0–127).
+
+    Attributes:
+        wheel_base: distance between the wheels' contact points (m).
+        wheel_radius: wheel radius (m); informative (the byte map works in rim speed).
+        speed_per_byte: ``k``, rim speed per byte step above ``b0`` (m/s). 3pi: ≈ 0.0075 (*estimate*).
+        b0: dead-band offset (bytes): the byte at which the wheel starts to turn.
+        v_stop: rim speeds below this (m/s) are sent as byte 0.
+        wheel_speed_max: configured rim-speed limit (m/s); the effective limit is also
+            bounded by what byte 127 gives, ``k (127 − b0)``.
+        left_direction, right_direction: +1, or −1 for a motor wired backwards.
+        marker_heading_offset: added to the heading measured from the marker (rad).
+    """
+
+    wheel_base: float = 0.08
+    wheel_radius: float = 0.017
+    speed_per_byte: float = 0.0075
+    b0: float = 8.0
+    v_stop: float = 0.004
+    wheel_speed_max: float = 0.5
+    left_direction: int = 1
+    right_direction: int = 1
+    marker_heading_offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("wheel_base", "wheel_radius", "speed_per_byte", "wheel_speed_max"):
+            value = getattr(self, name)
+            if not _finite(value) or value <= 0:
+                raise ValueError(f"WheelCalibration.{name} must be > 0, got {value!r}")
+        for name in ("b0", "v_stop"):
+            value = getattr(self, name)
+            if not _finite(value) or value < 0:
+                raise ValueError(f"WheelCalibration.{name} must be ≥ 0, got {value!r}")
+        if self.b0 >= MAX_BYTE:
+            raise ValueError(f"WheelCalibration.b0 must be below {MAX_BYTE}, got {self.b0!r}")
+        for name in ("left_direction", "right_direction"):
+            if getattr(self, name) not in (1, -1):
+                raise ValueError(f"WheelCalibration.{name} must be 1 or -1, got {getattr(self, name)!r}")
+        if not _finite(self.marker_heading_offset):
+            raise ValueError(f"marker_heading_offset must be finite, got {self.marker_heading_offset!r}")
+
+    @property
+    def wheel_limit(self) -> float:
+        """Effective rim-speed limit (m/s): the configured one or byte 127's, whichever is lower."""
+        return min(self.wheel_speed_max, self.speed_per_byte * (MAX_BYTE - self.b0))
+
+    def byte_for(self, v_wheel: float) -> int:
+        """Unsigned speed byte for rim speed magnitude ``|v_wheel|`` (m/s)."""
+        s = abs(v_wheel)
+        if s < self.v_stop:
+            return 0
+        return int(min(MAX_BYTE, max(0, round(self.b0 + s / self.speed_per_byte))))
+
+    def speed_for(self, byte: int) -> float:
+        """Rim speed magnitude (m/s) the byte map predicts for an unsigned byte (inverse of :meth:`byte_for`)."""
+        return self.speed_per_byte * max(0.0, abs(byte) - self.b0)
+
+    def replace(self, **changes: Any) -> WheelCalibration:
+        return replace(self, **changes)
+
+
+def _finite(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+
+
+@dataclass(frozen=True)
+class WheelCommand:
+    """Bytes for one robot and what they mean: signed bytes (sign = direction on the wire),
+    the rim speeds after saturation (m/s) and the common saturation factor."""
+
+    left: int
+    right: int
+    v_left: float
+    v_right: float
+    factor: float
+
+    @property
+    def saturated(self) -> bool:
+        return self.factor < 1.0
+
+
+class WheelMapper:
+    """``(v, ω)`` (m/s, rad/s) → :class:`WheelCommand` for one calibrated robot."""
+
+    def __init__(self, calibration: WheelCalibration | None = None) -> None:
+        self.calibration = calibration or WheelCalibration()
+
+    def command(self, v: float, omega: float) -> WheelCommand:
+        cal = self.calibration
+        if not (math.isfinite(v) and math.isfinite(omega)):
+            raise ValueError(f"body velocity must be finite, got ({v}, {omega})")
+        v_right, v_left = wheel_speeds(v, omega, cal.wheel_base)
+        v_right, v_left, factor = saturate_common(v_right, v_left, cal.wheel_limit)
+        left = _signed(cal.byte_for(v_left), v_left) * cal.left_direction
+        right = _signed(cal.byte_for(v_right), v_right) * cal.right_direction
+        return WheelCommand(left, right, v_left, v_right, factor)
+
+    def bytes_for(self, v: float, omega: float) -> tuple[int, int]:
+        """Signed ``(left, right)`` motor bytes."""
+        c = self.command(v, omega)
+        return c.left, c.right
+
+    def wheel_speed(self, signed_byte: int, side: str) -> float:
+        """Rim speed (m/s, signed) predicted for a signed byte on wheel ``side`` (``"left"``/``"right"``)."""
+        direction = self.calibration.left_direction if side == "left" else self.calibration.right_direction
+        sign = 1.0 if signed_byte * direction >= 0 else -1.0
+        return sign * self.calibration.speed_for(signed_byte)
+
+
+def _signed(byte: int, speed: float) -> int:
+    return -byte if speed < 0 else byte
+
+
+# --- configuration files --------------------------------------------------------------------
+@dataclass(frozen=True)
+class RobotConfig:
+    """One robot of the fleet: its name, serial URL, marker id and calibration."""
+
+    name: str
+    port: str | None = None
+    marker_id: int | None = None
+    calibration: WheelCalibration = field(default_factory=WheelCalibration)
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """The robots (leader first) and the site: arena half-width (m), battery floor (mV),
+    camera settings (free-form, read by the CLI)."""
+
+    robots: tuple[RobotConfig, ...]
+    arena: float | None = None
+    battery_min_mv: float = 4200.0
+    camera: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {
+            "arena": self.arena,
+            "battery_min_mv": self.battery_min_mv,
+            "camera": dict(self.camera),
+            "robots": [
+                {"name": r.name, "port": r.port, "marker_id": r.marker_id, **asdict(r.calibration)}
+                for r in self.robots
+            ],
+        }
+
+
+_CAL_KEYS = {f.name for f in fields(WheelCalibration)}
+
+
+def parse_config(data: dict) -> FleetConfig:
+    """A :class:`FleetConfig` from the parsed contents of a JSON or TOML file (see the module docstring)."""
+    if not isinstance(data, dict) or not isinstance(data.get("robots"), list) or not data["robots"]:
+        raise ValueError("a robot config needs a non-empty list 'robots'")
+    defaults = dict(data.get("defaults", {}))
+    unknown = set(defaults) - _CAL_KEYS
+    if unknown:
+        raise ValueError(f"unknown calibration keys in 'defaults': {sorted(unknown)}; known: {sorted(_CAL_KEYS)}")
+    robots = []
+    for i, entry in enumerate(data["robots"]):
+        entry = dict(entry)
+        name = str(entry.pop("name", "leader" if i == 0 else f"follower_{i}"))
+        port = entry.pop("port", None)
+        marker = entry.pop("marker_id", None)
+        unknown = set(entry) - _CAL_KEYS
+        if unknown:
+            raise ValueError(f"robot {name!r}: unknown keys {sorted(unknown)}; known: {sorted(_CAL_KEYS)}")
+        robots.append(RobotConfig(name, port, None if marker is None else int(marker),
+                                  WheelCalibration(**{**defaults, **entry})))
+    ids = [r.marker_id for r in robots if r.marker_id is not None]
+    if len(ids) != len(set(ids)):
+        raise ValueError(f"marker ids must be distinct, got {ids}")
+    arena = data.get("arena")
+    return FleetConfig(
+        tuple(robots),
+        None if arena is None else float(arena),
+        float(data.get("battery_min_mv", 4200.0)),
+        dict(data.get("camera", {})),
+    )
+
+
+def load_config(path: str | Path) -> FleetConfig:
+    """Read a fleet config from a ``.json`` or ``.toml`` file."""
+    path = Path(path)
+    text = path.read_text(encoding="utf-8")
+    if path.suffix.lower() == ".toml":
+        import tomllib
+
+        data = tomllib.loads(text)
+    else:
+        data = json.loads(text)
+    return parse_config(data)
+
+
+def save_config(config: FleetConfig, path: str | Path) -> Path:
+    """Write a fleet config as JSON (TOML is read-only in the standard library)."""
+    path = Path(path)
+    path.write_text(json.dumps(config.as_dict(), indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+def ideal_robot(calibration: WheelCalibration, base: RobotParams | None = None) -> RobotParams:
+    """The env's drive-stage robot for real hardware: no lag, no dead band (the motors
+    supply both), wheel base and wheel limit from the calibration."""
+    base = base or RobotParams()
+    return base.replace(
+        motor_lag=0.0,
+        dead_band=0.0,
+        wheel_base=calibration.wheel_base,
+        wheel_radius=calibration.wheel_radius,
+        wheel_speed_max=min(base.wheel_speed_max, calibration.wheel_limit),
+    )

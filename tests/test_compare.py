@@ -1,0 +1,135 @@
+"""``formation-env compare`` on the quick suite: tables, files, workers, errors, the CLI."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import baselines
+from formation_env import compare
+from formation_env.cli import main
+from formation_env.metrics import METRICS
+
+POLICIES = ["nf", "ll+ff", "zero", "random"]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    return compare.run_compare(POLICIES, suite="quick", out_dir=out, workers=1, progress=False), out
+
+
+def _rows(table):
+    return [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| policy")]
+
+
+def test_the_table_has_a_row_per_policy_and_a_column_per_metric(report):
+    report, _ = report
+    rows = _rows(report.table)
+    assert [r.split("|")[1].strip() for r in rows] == ["nf", "ll+ff (privileged)", "zero", "random"]
+    header = report.table.splitlines()[0]
+    for title in ("mean error", "peak error", "steady error", "settling time", "γ̂", "decay rate", "collisions",
+                  "min separation", "effort", "time saturated"):
+        assert title in header
+    assert all(r.count("|") == header.count("|") for r in rows)
+    quick = compare.SUITES["quick"]
+    assert len(report.episodes) == len(POLICIES) * len(quick.leaders) * len(quick.starts) * quick.seeds
+
+
+def test_metrics_make_sense_on_the_quick_suite(report):
+    report, _ = report
+    rows = {r["policy"]: r for r in report.by_policy}
+    assert rows["nf"]["steady_error_mean"] < 0.05 < rows["zero"]["steady_error_mean"]
+    assert rows["nf"]["gamma_hat_median"] < rows["zero"]["gamma_hat_median"]
+    assert rows["ll+ff"]["privileged"] and not rows["nf"]["privileged"]
+    assert rows["zero"]["effort_mean"] == 0.0 and rows["random"]["effort_mean"] > 0.1
+    stopped = [ep for ep in report.episodes if ep.leader == "stop"]
+    assert stopped and all(math.isnan(ep.metrics["gamma_hat"]) for ep in stopped)
+    cells = {(r["policy"], r["leader"]) for r in report.by_policy_leader}
+    assert cells == {(p, lead) for p in POLICIES for lead in compare.SUITES["quick"].leaders}
+
+
+def test_csv_json_and_png_files_are_written(report):
+    report, out = report
+    names = {p.name for p in report.files}
+    assert {"compare_table.md", "compare_episodes.csv", "compare_policies.csv", "compare_policy_leader.csv",
+            "compare_results.json", "gamma_hat.png", "errors_paper_outside.png",
+            "trajectories_circle_0.1_paper_outside.png"} <= names
+    assert all(p.exists() and p.parent == out for p in report.files)
+    episodes = list(csv.DictReader(open(out / "compare_episodes.csv")))
+    assert len(episodes) == len(report.episodes)
+    assert {key for key, _, _ in METRICS} <= set(episodes[0])
+    per_policy = list(csv.DictReader(open(out / "compare_policies.csv")))
+    assert [r["policy"] for r in per_policy] == POLICIES
+
+    def no_nan(token):
+        raise AssertionError(f"non-standard JSON constant {token}")
+
+    data = json.loads((out / "compare_results.json").read_text(), parse_constant=no_nan)
+    assert data["settings"]["policies"] == POLICIES and data["settings"]["privileged"] == ["ll+ff"]
+    assert len(data["episodes"]) == len(report.episodes) and len(data["aggregate"]["policy"]) == len(POLICIES)
+    for name in names:
+        if name.endswith(".png"):
+            image = np.asarray(Image.open(out / name).convert("RGB"))
+            assert image.shape[0] > 300 and len(np.unique(image.reshape(-1, 3), axis=0)) > 50
+
+
+def _same(a, b):
+    return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+
+def test_two_workers_give_the_same_results_as_one(tmp_path):
+    kwargs = dict(suite="quick", max_cycles=220, progress=False, plots=False)
+    one = compare.run_compare(POLICIES, out_dir=tmp_path / "one", workers=1, **kwargs)
+    two = compare.run_compare(POLICIES, out_dir=tmp_path / "two", workers=2, **kwargs)
+    assert len(one.episodes) == len(two.episodes)
+    for a, b in zip(one.episodes, two.episodes):
+        assert (a.policy, a.leader, a.start, a.seed) == (b.policy, b.leader, b.start, b.seed)
+        assert a.metrics.keys() == b.metrics.keys()
+        assert all(_same(a.metrics[k], b.metrics[k]) for k in a.metrics)
+        np.testing.assert_array_equal(a.error, b.error)
+    for name in ("compare_episodes.csv", "compare_policies.csv", "compare_results.json"):
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+    assert one.table == two.table
+
+
+def test_an_unknown_policy_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(ValueError, match="unknown policy 'telepathy'"):
+        compare.run_compare(["nf", "telepathy"], suite="quick", out_dir=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="no learned policy at"):
+        compare.run_compare([str(tmp_path / "missing.npz")], suite="quick", out_dir=tmp_path, progress=False)
+    assert main(["compare", "--suite", "quick", "--policy", "telepathy", "--out", str(tmp_path), "--quiet"]) == 2
+    assert "unknown policy 'telepathy'" in capsys.readouterr().err
+    for bad in (dict(seeds=0), dict(workers=0), dict(max_cycles=-1), dict(suite="huge"), dict(dynamics="magic")):
+        with pytest.raises(ValueError):
+            compare.run_compare(["zero"], out_dir=None, progress=False, **{"suite": "quick", **bad})
+
+
+def test_a_missing_learned_policy_is_skipped_with_a_warning(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(baselines, "SHIPPED_POLICY", tmp_path / "nowhere" / "ppo_triangle.npz")
+    report = compare.run_compare(["learned", "zero"], suite="quick", max_cycles=20, out_dir=tmp_path,
+                                 progress=False, plots=False)
+    assert report.policies == ["zero"] and "learned" in report.skipped
+    assert any("skipping policy 'learned'" in w and "nowhere" in w for w in report.warnings)
+    assert "skipping policy 'learned'" in (tmp_path / "compare_table.md").read_text()
+    assert json.loads((tmp_path / "compare_results.json").read_text())["skipped"]["learned"]
+    with pytest.raises(ValueError, match="no policy left"):
+        compare.run_compare(["learned"], suite="quick", out_dir=None, progress=False)
+    args = ["compare", "--suite", "quick", "--policy", "learned", "--policy", "zero", "--max-cycles", "20",
+            "--out", str(tmp_path / "cli"), "--quiet", "--no-plots", "--workers", "1"]
+    assert main(args) == 0
+    assert "warning: skipping policy 'learned'" in capsys.readouterr().out
+
+
+def test_the_cli_runs_the_quick_suite(tmp_path, capsys):
+    args = ["compare", "--suite", "quick", "--policy", "nf", "--policy", "ll+ff", "--seconds", "11",
+            "--out", str(tmp_path), "--quiet", "--workers", "1"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "| nf |" in text and "| ll+ff (privileged) |" in text and "γ̂" in text
+    assert "episodes of 11 s" in text and f"wrote {tmp_path / 'gamma_hat.png'}" in text
+    episodes = list(csv.DictReader(open(tmp_path / "compare_episodes.csv")))
+    assert {int(r["steps"]) for r in episodes} == {220}
