@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import gc
-import importlib.metadata
 import os
 import platform
 import shlex
@@ -41,16 +40,14 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
+from _common import RESULTS, cpu_model, markers, version, write_section
 
 from baselines import NavigationFunctionPolicy
 from formation_env import leader_follower_v0
 
-RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
-START_MARK = "<!-- policy_speed:start -->"
-END_MARK = "<!-- policy_speed:end -->"
+START_MARK, END_MARK = markers("policy_speed")
 
 TARGET_RATIO = 0.5  # policy call < 0.5 × env step (default env: triangle, substeps=5)
 SEED = 0
@@ -175,22 +172,8 @@ def iqr_us(s: System) -> tuple[float, float]:
     return q[0] * 1e6, q[2] * 1e6
 
 
-def version(dist: str) -> str:
-    try:
-        return importlib.metadata.version(dist)
-    except importlib.metadata.PackageNotFoundError:
-        return "not installed"
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def check_replay(policy, observations: list[dict], actions: list[dict]) -> bool:
@@ -267,17 +250,6 @@ def build_report(args, rows, ratios, notes, elapsed, command) -> tuple[str, str]
     return text, "\n".join(md) + "\n"
 
 
-def write_section(section: str, path: Path = RESULTS) -> None:
-    if path.exists():
-        old = path.read_text(encoding="utf-8")
-        start, end = old.find(START_MARK), old.find(END_MARK)
-        if start != -1 and end > start:
-            new = old[:start] + section.rstrip("\n") + old[end + len(END_MARK):]
-        else:
-            new = old.rstrip("\n") + "\n\n" + section
-    else:
-        new = "# Benchmark results\n\n" + section
-    path.write_text(new, encoding="utf-8")
 
 
 # --- main -------------------------------------------------------------------------------
@@ -360,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     text, section = build_report(args, rows, ratios, notes, elapsed, command)
     print(text)
     if not (args.quick or args.no_write):
-        write_section(section)
+        write_section("policy_speed", section)
         print(f"wrote {RESULTS}")
     return 0
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import gc
-import importlib.metadata
 import math
 import os
 import platform
@@ -40,16 +39,14 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pymunk
+from _common import RESULTS, cpu_model, markers, version, write_section
 
 from formation_env import leader_follower_v0
 
-RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
-START_MARK = "<!-- step_throughput:start -->"
-END_MARK = "<!-- step_throughput:end -->"
+START_MARK, END_MARK = markers("step_throughput")
 
 DT = 0.05  # control period of the env (s)
 FOLLOWER_ACTION = (0.05, 0.1)  # (v m/s, ω rad/s): slow, never collides or leaves the arena
@@ -243,22 +240,8 @@ def spread(s: System) -> tuple[float, float]:
     return q[0], q[2]
 
 
-def version(dist: str) -> str:
-    try:
-        return importlib.metadata.version(dist)
-    except importlib.metadata.PackageNotFoundError:
-        return "not installed"
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def verdict(ok: bool) -> str:
@@ -377,17 +360,6 @@ def build_report(args, systems, keys, mpe_note, elapsed, command) -> tuple[str, 
     return text, "\n".join(md) + "\n"
 
 
-def write_section(section: str, path: Path = RESULTS) -> None:
-    if path.exists():
-        old = path.read_text(encoding="utf-8")
-        start, end = old.find(START_MARK), old.find(END_MARK)
-        if start != -1 and end > start:
-            new = old[:start] + section.rstrip("\n") + old[end + len(END_MARK):]
-        else:
-            new = old.rstrip("\n") + "\n\n" + section
-    else:
-        new = "# Benchmark results\n\n" + section
-    path.write_text(new, encoding="utf-8")
 
 
 # --- main -------------------------------------------------------------------------------
@@ -437,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     text, section = build_report(args, systems, keys, mpe_note, elapsed, command)
     print(text)
     if not (args.quick or args.no_write):
-        write_section(section)
+        write_section("step_throughput", section)
         print(f"wrote {RESULTS}")
     return 0
 

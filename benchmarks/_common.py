@@ -1,0 +1,49 @@
+"""What every benchmark script shares: machine facts and writing its section of RESULTS.md."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import platform
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+
+
+def version(dist: str) -> str:
+    """The installed version of a distribution, or ``"not installed"``."""
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def markers(name: str) -> tuple[str, str]:
+    """The start and end markers of benchmark ``name``'s section."""
+    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+
+
+def write_section(name: str, section: str, path: Path = RESULTS) -> None:
+    """Replace benchmark ``name``'s section of ``path`` (between its markers) with ``section``,
+    or append it; every other section is kept."""
+    start_mark, end_mark = markers(name)
+    if path.exists():
+        old = path.read_text(encoding="utf-8")
+        start, end = old.find(start_mark), old.find(end_mark)
+        if start != -1 and end > start:
+            new = old[:start] + section.rstrip("\n") + old[end + len(end_mark):]
+        else:
+            new = old.rstrip("\n") + "\n\n" + section
+    else:
+        new = "# Benchmark results\n\n" + section
+    path.write_text(new, encoding="utf-8")
