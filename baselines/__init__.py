@@ -34,11 +34,11 @@ def make_policy(name: str, env: Any, seed: int | None = None) -> Any:
     """A policy for ``env`` by name (see :data:`POLICIES`), ``"learned"`` for the shipped learned
     policy, or the path of an exported ``.npz`` policy; ``ValueError`` for anything else."""
     if name == "learned" or str(name).endswith(".npz"):
-        from baselines.learned import NumpyMLPPolicy
-
         path = SHIPPED_POLICY if name == "learned" else Path(name)
         if not path.exists():
             raise ValueError(f"no learned policy at {path}")
+        from baselines.learned import NumpyMLPPolicy
+
         return NumpyMLPPolicy.load(path).for_env(env)
     if name not in POLICIES:
         raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}, 'learned' or a .npz path")
