@@ -540,6 +540,7 @@ def run_compare(
     workers: int = DEFAULT_WORKERS,
     progress: bool = True,
     plots: bool = True,
+    ray: bool | str = False,
 ) -> CompareReport:
     """Run ``policies`` (default :data:`DEFAULT_POLICIES`) on ``suite`` and write the results to ``out_dir``.
 
@@ -578,7 +579,13 @@ def run_compare(
         for start in suite.starts
         for seed in range(n_seeds)
     ]
-    report.episodes = _run_all(jobs, workers, progress)
+    if ray is False:
+        report.episodes = _run_all(jobs, workers, progress)
+    else:  # extra 'ray': the same jobs as Ray tasks (formation_env/compare_ray.py)
+        from formation_env.compare_ray import run_jobs
+
+        address = None if ray is True else str(ray)
+        report.episodes, report.settings["executor"] = run_jobs(jobs, address, progress=progress)
     report.by_policy = aggregate(report.episodes, ("policy",))
     report.by_policy_leader = aggregate(report.episodes, ("policy", "leader"))
     report.table = markdown_table(report.by_policy)
@@ -665,6 +672,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
     parser.add_argument("--workers", type=int, default=DEFAULT_WORKERS,
                         help=f"worker processes (default {DEFAULT_WORKERS}; results do not depend on it)")
+    parser.add_argument("--ray", nargs="?", const=True, default=False, metavar="ADDRESS",
+                        help="run the episodes as Ray tasks (extra 'ray'): on ADDRESS (auto, host:port, "
+                             "ray://host:10001, local), or with no ADDRESS Ray's default (RAY_ADDRESS, else a "
+                             "new local instance); results are the same as a local run")
     parser.add_argument("--no-plots", action="store_true", help="write the tables only")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -683,9 +694,9 @@ def run_from_args(args: argparse.Namespace) -> int:
         report = run_compare(
             policies=args.policy, suite=args.suite, seeds=args.seeds, max_cycles=max_cycles,
             dynamics=args.dynamics, out_dir=args.out, workers=args.workers, progress=not args.quiet,
-            plots=not args.no_plots,
+            plots=not args.no_plots, ray=args.ray,
         )
-    except ValueError as err:
+    except (ValueError, ImportError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     for line in report.warnings:
@@ -704,5 +715,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     print()
     for path in report.files:
         print(f"wrote {path}")
+    from formation_env.compare_ray import describe
+
+    print(describe(s.get("executor", {"backend": "local", "workers": min(args.workers, len(report.episodes))})))
     print(f"done in {report.elapsed:.1f} s")
     return 0
