@@ -1,13 +1,396 @@
-"""``formation-env train`` (being written)."""
+"""``formation-env train``: learn a follower policy with stable-baselines3 (extra ``rl``).
+
+One policy drives every follower (parameter sharing) through
+:class:`baselines.rl.vec_env.FollowerVecEnv` over a task of
+:mod:`baselines.rl.tasks` (default :data:`~baselines.rl.tasks.DEFAULT_TASK`:
+triangle, mixed leader programs and starts, pymunk, 30 s episodes). The
+output directory ``--out`` (default ``runs/<algo>_<formation>_<seed>``) gets
+
+================================ ===========================================================
+``config.json``                  every argument, the resolved hyperparameters, the task, the
+                                 versions, the command line; the results once done
+``model.zip``                    the SB3 model (``PPO.load`` / ``SAC.load``)
+``vecnormalize.pkl``             normalisation statistics (``--norm-obs``, ``--norm-reward``)
+``policy.npz``                   the deterministic actor for :class:`baselines.learned.NumpyMLPPolicy`
+``progress.csv``, ``events.*``   SB3's logs (CSV, TensorBoard)
+``checkpoints/``                 ``model_<steps>_steps.zip`` every ``--checkpoint-every`` steps
+``evaluation.json``              mean local error (m) and collisions of the learned policy and of
+                                 the navigation-function baseline on ``--eval-episodes`` episodes
+================================ ===========================================================
+
+The default task changes one reward weight of the env: a collision costs 300,
+not 10 (:data:`baselines.rl.tasks.DEFAULT_COLLISION_PENALTY`); ``config.json``
+lists the weights that differ from the env's defaults. Rewards reach PPO
+unscaled unless ``--norm-reward``. Defaults (PPO): MLP 128×128 (tanh) for
+actor and critic, initial log std −1, 8 env copies (16 sub-environments),
+512 steps per sub-environment per rollout, minibatch 256, 10 epochs,
+learning rate 3e-4 falling linearly to 0, γ = 0.98 (a 2.5 s horizon at
+0.05 s per step), GAE λ = 0.95, clip 0.2.
+
+Timesteps count follower-steps: one env step of a triangle copy is two. Runs
+with the same ``--seed`` give the same weights (one torch thread, seeded
+envs). This module imports torch and SB3 only inside its functions: the
+command line builds its parser from :func:`add_arguments`.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import json
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from formation_env.formation import PRESETS
+from formation_env.leaders import PROGRAMS
+from formation_env.starts import INITS
+
+ALGOS = ("ppo", "sac")
+
+#: PPO hyperparameters of the default task (per sub-environment: n_steps)
+PPO_DEFAULTS: dict[str, Any] = {
+    "learning_rate": 3e-4,
+    "n_steps": 512,
+    "batch_size": 256,
+    "n_epochs": 10,
+    "gamma": 0.98,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.0,
+    "vf_coef": 0.5,
+    "max_grad_norm": 0.5,
+}
+#: SAC hyperparameters of the default task
+SAC_DEFAULTS: dict[str, Any] = {
+    "learning_rate": 3e-4,
+    "buffer_size": 300_000,
+    "learning_starts": 5_000,
+    "batch_size": 256,
+    "tau": 0.005,
+    "gamma": 0.99,
+    "train_freq": 1,
+    "gradient_steps": 2,
+}
+#: VecNormalize's clip of the normalised reward (SB3's default is 10)
+REWARD_CLIP = 100.0
+
+#: arguments that override a hyperparameter of the algorithm (argparse dest -> SB3 keyword)
+HYPER_ARGS = {
+    "lr": "learning_rate",
+    "n_steps": "n_steps",
+    "batch_size": "batch_size",
+    "n_epochs": "n_epochs",
+    "gamma": "gamma",
+    "gae_lambda": "gae_lambda",
+    "ent_coef": "ent_coef",
+    "clip_range": "clip_range",
+    "target_kl": "target_kl",
+}
+PPO_ONLY = {"n_steps", "n_epochs", "gae_lambda", "clip_range", "target_kl"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    pass
+    """The options of ``formation-env train``."""
+    parser.description = "Train one shared follower policy with stable-baselines3 (PPO or SAC)."
+    g = parser.add_argument_group("task")
+    g.add_argument("--formation", default="triangle", choices=PRESETS)
+    g.add_argument("--leader", default="mixed", choices=["mixed", *sorted(p for p in PROGRAMS if p != "external")],
+                   help="leader program, or 'mixed' (a program drawn at every reset; default)")
+    g.add_argument("--init", default="mixed", choices=["mixed", *INITS],
+                   help="start, or 'mixed' (a start drawn at every reset; default)")
+    g.add_argument("--dynamics", default="pymunk", choices=("pymunk", "kinematic"))
+    g.add_argument("--max-cycles", type=int, default=600, help="steps of 0.05 s per episode (default 600 = 30 s)")
+    g.add_argument("--error-scale", type=float, default=None, help="reward: error scale in m (default 0.1)")
+    g.add_argument("--effort-weight", type=float, default=None, help="reward: effort weight (default 0.01)")
+    g.add_argument("--collision-penalty", type=float, default=None,
+                   help="reward: collision penalty (default 300; the env's own default is 10)")
+    g = parser.add_argument_group("training")
+    g.add_argument("--algo", default="ppo", choices=ALGOS)
+    g.add_argument("--timesteps", type=int, default=1_000_000, help="follower-steps to train (default 1M)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--n-envs", type=int, default=8,
+                   help="copies of the env; each gives one sub-environment per follower (default 8)")
+    g.add_argument("--history", type=int, default=1, help="observations stacked per follower (default 1: none)")
+    g.add_argument("--net", default="128,128", help="hidden layer sizes of actor and critic (default 128,128)")
+    g.add_argument("--log-std-init", type=float, default=-1.0,
+                   help="PPO: initial log std of the normalised actions (default -1)")
+    g.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4)")
+    g.add_argument("--lr-schedule", default="linear", choices=("constant", "linear"),
+                   help="learning rate falling linearly to 0 at the end (default), or constant")
+    g.add_argument("--n-steps", type=int, default=None, help="PPO: steps per sub-environment per rollout (512)")
+    g.add_argument("--batch-size", type=int, default=None, help="minibatch size (256)")
+    g.add_argument("--n-epochs", type=int, default=None, help="PPO: epochs per rollout (10)")
+    g.add_argument("--gamma", type=float, default=None, help="discount per 0.05 s step (PPO 0.98, SAC 0.99)")
+    g.add_argument("--gae-lambda", type=float, default=None, help="PPO: GAE lambda (0.95)")
+    g.add_argument("--clip-range", type=float, default=None, help="PPO: clip range (0.2)")
+    g.add_argument("--target-kl", type=float, default=None, help="PPO: stop a rollout's epochs past this KL (none)")
+    g.add_argument("--ent-coef", type=float, default=None, help="entropy coefficient (PPO 0; SAC: auto)")
+    g.add_argument("--norm-obs", action="store_true",
+                   help="normalise observations (running statistics, exported to policy.npz)")
+    g.add_argument("--norm-reward", action="store_true",
+                   help="scale rewards by the running std of the discounted return (default: raw rewards)")
+    g.add_argument("--checkpoint-every", type=int, default=100_000, help="timesteps between checkpoints (100k)")
+    g = parser.add_argument_group("output")
+    g.add_argument("--out", default=None, help="output directory (default runs/<algo>_<formation>_<seed>)")
+    g.add_argument("--eval-episodes", type=int, default=5,
+                   help="episodes to evaluate the learned policy and the NF baseline on at the end (default 5)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar, no log table on stdout")
+
+
+def task_from_args(args: argparse.Namespace):
+    """The :class:`~baselines.rl.tasks.Task` the arguments describe (unset reward weights: those of
+    :data:`~baselines.rl.tasks.DEFAULT_TASK`)."""
+    from baselines.rl.tasks import DEFAULT_TASK
+
+    reward = {
+        name: getattr(args, name)
+        for name in ("error_scale", "effort_weight", "collision_penalty")
+        if getattr(args, name, None) is not None
+    }
+    return DEFAULT_TASK.replace(
+        formation=args.formation,
+        leader=args.leader,
+        init=args.init,
+        dynamics=args.dynamics,
+        max_cycles=args.max_cycles,
+        **reward,
+    )
+
+
+def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
+    """SB3 keyword arguments of the algorithm (defaults, then the options given)."""
+    params = dict(PPO_DEFAULTS if args.algo == "ppo" else SAC_DEFAULTS)
+    for dest, key in HYPER_ARGS.items():
+        value = getattr(args, dest, None)
+        if value is None:
+            continue
+        if args.algo != "ppo" and dest in PPO_ONLY:
+            raise ValueError(f"--{dest.replace('_', '-')} is a PPO option")
+        params[key] = value
+    net = [int(x) for x in str(args.net).split(",") if x.strip()]
+    if not net or min(net) < 1:
+        raise ValueError(f"--net must list positive layer sizes, got {args.net!r}")
+    if args.algo == "ppo":
+        params["policy_kwargs"] = {"net_arch": {"pi": net, "vf": net}, "log_std_init": args.log_std_init}
+    else:
+        params["policy_kwargs"] = {"net_arch": net}
+    return params
+
+
+def reward_changes(task) -> dict[str, dict[str, float]]:
+    """The reward weights of ``task`` that differ from the env's defaults (``{name: {task, env}}``)."""
+    import inspect
+
+    from formation_env.leader_follower_v0 import LeaderFollowerEnv
+
+    defaults = inspect.signature(LeaderFollowerEnv.__init__).parameters
+    out = {}
+    for name in ("error_scale", "effort_weight", "collision_penalty"):
+        env_default = defaults[name].default
+        if getattr(task, name) != env_default:
+            out[name] = {"task": getattr(task, name), "env_default": env_default}
+    return out
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for dist in ("formation-env", "torch", "stable-baselines3", "numpy", "gymnasium", "pettingzoo", "pymunk"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def command_line(args: argparse.Namespace, task=None, params: dict[str, Any] | None = None) -> str:
+    """A ``formation-env train`` command with every option spelled out, defaults resolved from
+    ``task`` (reward weights) and ``params`` (hyperparameters), so that it reproduces the run."""
+    values = {k: v for k, v in vars(args).items() if k not in ("func", "command")}
+    if task is not None:
+        for name in ("error_scale", "effort_weight", "collision_penalty"):
+            if values.get(name) is None:
+                values[name] = getattr(task, name)
+    if params is not None:
+        for dest, key in HYPER_ARGS.items():
+            if values.get(dest) is None and key in params and params[key] is not None:
+                values[dest] = params[key]
+    parts = ["formation-env", "train"]
+    for key, value in values.items():
+        if value is None or value is False:
+            continue
+        flag = "--" + key.replace("_", "-")
+        parts += [flag] if value is True else [flag, str(value)]
+    return shlex.join(parts)
+
+
+def _check(args: argparse.Namespace) -> None:
+    for name, minimum in (("timesteps", 1), ("n_envs", 1), ("history", 1), ("checkpoint_every", 1),
+                          ("max_cycles", 1), ("eval_episodes", 0)):
+        if getattr(args, name) < minimum:
+            raise ValueError(f"--{name.replace('_', '-')} must be ≥ {minimum}, got {getattr(args, name)}")
+
+
+class LinearSchedule:
+    """Learning rate ``initial · progress_remaining`` (SB3 passes 1 → 0 over the run)."""
+
+    def __init__(self, initial: float) -> None:
+        self.initial = float(initial)
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.initial * progress_remaining
+
+
+def build(args: argparse.Namespace, task=None):
+    """``(model, venv, vec_normalize, task, hyperparameters)`` for ``args``; seeds everything."""
+    import torch
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from baselines.rl.vec_env import FollowerVecEnv
+
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+    task = task_from_args(args) if task is None else task
+    params = hyperparameters(args)
+    venv = FollowerVecEnv(task, n_envs=args.n_envs, history=args.history)
+    gamma = params["gamma"]
+    # raw rewards by default. With --norm-reward they are scaled by the running std of the discounted
+    # return (which remembers the large errors of the first iterations and then shrinks the rewards of
+    # a good policy to almost nothing); the clip is wide so that a collision's penalty keeps its size
+    wrapped = VecNormalize(
+        VecMonitor(venv), norm_obs=args.norm_obs, norm_reward=args.norm_reward, gamma=gamma, clip_reward=REWARD_CLIP
+    )
+    cls = PPO if args.algo == "ppo" else SAC
+    kwargs = dict(params)
+    if getattr(args, "lr_schedule", "constant") == "linear":
+        kwargs["learning_rate"] = LinearSchedule(params["learning_rate"])
+    model = cls("MlpPolicy", wrapped, seed=args.seed, device="cpu", verbose=0, **kwargs)
+    return model, venv, wrapped, task, params
+
+
+def train(args: argparse.Namespace) -> dict[str, Any]:
+    """Train as ``args`` say, write the output directory, return the results."""
+    _check(args)
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.logger import configure
+
+    from baselines.rl.export import export_policy
+
+    out = Path(args.out or f"runs/{args.algo}_{args.formation}_{args.seed}")
+    out.mkdir(parents=True, exist_ok=True)
+    model, venv, wrapped, task, params = build(args)
+    formats = ["csv", "tensorboard"] + ([] if args.quiet else ["stdout"])
+    model.set_logger(configure(str(out), formats))
+    config: dict[str, Any] = {
+        "command": command_line(args, task, params),
+        "argv": list(sys.argv),
+        "arguments": {k: v for k, v in vars(args).items() if k != "func"},
+        "algo": args.algo,
+        "hyperparameters": {**params, "learning_rate_schedule": args.lr_schedule},
+        "normalisation": {
+            "reward": bool(args.norm_reward), "observation": bool(args.norm_obs), "gamma": params["gamma"],
+            "clip_reward": REWARD_CLIP,
+        },
+        "task": task.to_dict(),
+        "reward_weights_changed_from_env_defaults": reward_changes(task),
+        "sub_environments": venv.num_envs,
+        "env_copies": venv.n_copies,
+        "followers": venv.agents,
+        "history": args.history,
+        "action_low": venv.robot_action_space.low.tolist(),
+        "action_high": venv.robot_action_space.high.tolist(),
+        "versions": versions(),
+        "torch_threads": 1,
+    }
+    (out / "config.json").write_text(json.dumps(config, indent=2, default=str) + "\n", encoding="utf-8")
+    every = max(1, args.checkpoint_every // venv.num_envs)
+    checkpoints = CheckpointCallback(every, str(out / "checkpoints"), name_prefix="model", save_vecnormalize=True)
+    t0 = time.perf_counter()
+    model.learn(args.timesteps, callback=CallbackList([checkpoints]), progress_bar=not args.quiet)
+    learn_time = time.perf_counter() - t0
+    model.save(out / "model.zip")
+    wrapped.save(str(out / "vecnormalize.pkl"))
+    metadata = {"config": config, "timesteps": int(model.num_timesteps)}
+    npz = export_policy(
+        model,
+        out / "policy.npz",
+        action_low=venv.robot_action_space.low,
+        action_high=venv.robot_action_space.high,
+        history=args.history,
+        obs_size=venv.obs_size,
+        vec_normalize=wrapped,
+        env_settings=task.to_dict(),
+        metadata=metadata,
+    )
+    results: dict[str, Any] = {
+        "timesteps": int(model.num_timesteps),
+        "learn_seconds": learn_time,
+        "timesteps_per_second": model.num_timesteps / learn_time,
+        "env_seconds": venv.env_time,
+        "env_share": venv.env_time / learn_time,
+    }
+    if args.eval_episodes:
+        results["evaluation"] = evaluate_run(npz, task, args.eval_episodes)
+        (out / "evaluation.json").write_text(json.dumps(results["evaluation"], indent=2) + "\n", encoding="utf-8")
+    config["results"] = results
+    (out / "config.json").write_text(json.dumps(config, indent=2, default=str) + "\n", encoding="utf-8")
+    venv.close()
+    return {"out": str(out), "model": str(out / "model.zip"), "policy": str(npz), **results}
+
+
+def evaluate_run(npz: str | Path, task, episodes: int, seed: int = 10_000) -> dict[str, Any]:
+    """Mean local error (m), final error and collisions of the exported policy, the
+    navigation-function baseline and the zero policy on the same ``episodes`` episodes."""
+    from baselines import NavigationFunctionPolicy, ZeroPolicy
+    from baselines.learned import NumpyMLPPolicy
+    from baselines.rl.tasks import evaluate
+
+    env = task.make_env()
+    out = {}
+    for name, policy in (
+        ("learned", NumpyMLPPolicy.load(npz).for_env(env)),
+        ("nf", NavigationFunctionPolicy.for_env(env)),
+        ("zero", ZeroPolicy.for_env(env)),
+    ):
+        ev = evaluate(policy, task, episodes, seed=seed, env=env)
+        out[name] = {
+            "mean_local_error": ev.mean_local_error,
+            "final_local_error": ev.final_local_error,
+            "collisions": ev.collisions,
+            "mean_return": ev.mean_return,
+            "episodes": ev.per_episode,
+        }
+    env.close()
+    return out
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    raise SystemExit("formation-env train is not available yet")
+    try:
+        import stable_baselines3  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as err:
+        print(f"formation-env train needs the 'rl' extra (torch, stable-baselines3): {err}", file=sys.stderr)
+        return 2
+    try:
+        results = train(args)
+    except ValueError as err:
+        print(f"formation-env train: {err}", file=sys.stderr)
+        return 2
+    print(
+        f"trained {results['timesteps']} timesteps in {results['learn_seconds']:.1f} s "
+        f"({results['timesteps_per_second']:.0f} timesteps/s, env {100 * results['env_share']:.1f} % of it)"
+    )
+    ev = results.get("evaluation")
+    if ev:
+        for name, row in ev.items():
+            print(
+                f"  {name:8s} mean local error {row['mean_local_error']:.4f} m, "
+                f"final {row['final_local_error']:.4f} m, "
+                f"collisions {row['collisions']}/{len(row['episodes'])}"
+            )
+    print(f"wrote {results['model']}, {results['policy']}, config.json, logs in {results['out']}")
+    return 0

@@ -1,0 +1,179 @@
+"""A learned follower policy, run with numpy alone (no torch).
+
+``NumpyMLPPolicy.load(path)`` reads a ``.npz`` written by
+:func:`baselines.rl.export.export_policy` (the deterministic actor of an SB3
+PPO or SAC ``MlpPolicy``); ``for_env(env)`` checks that the env's
+observations fit it; ``policy(obs) -> {agent: (v m/s, ω rad/s)}`` evaluates
+all followers in one batch:
+
+1. stack each follower's last ``history`` observations, oldest first (the
+   first observation of an episode repeated for the missing past;
+   :mod:`baselines.rl.history`);
+2. normalise them with the exported statistics, if any:
+   ``clip((o − mean) / sqrt(var + eps), ±clip)``;
+3. the MLP: hidden layers with the exported activation, a linear output;
+4. the output map of ``predict(deterministic=True)``: PPO clips the mean to
+   ``[−1, 1]``, SAC takes its ``tanh``;
+5. ``a ∈ [−1, 1]`` to robot units: ``low + (a + 1)/2 · (high − low)``, as
+   :class:`baselines.rl.vec_env.FollowerVecEnv` does during training.
+
+``reset()`` clears the history; call it at the start of every episode.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from baselines.rl.history import ObservationHistory
+
+FORMAT = "formation_env.mlp_policy"
+
+_ACTIVATIONS = {
+    "tanh": np.tanh,
+    "relu": lambda x: np.maximum(x, 0.0),
+    "elu": lambda x: np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0))),
+    "silu": lambda x: x / (1.0 + np.exp(-x)),
+}
+
+
+class NumpyMLPPolicy:
+    """The exported deterministic actor of an SB3 MLP policy (see the module docstring)."""
+
+    label = "learned"
+
+    def __init__(self, arrays: dict[str, np.ndarray], source: str = "") -> None:
+        if str(arrays.get("format", "")) != FORMAT:
+            raise ValueError(f"{source or 'arrays'} is not an exported policy (format {FORMAT!r})")
+        n = int(arrays["n_layers"])
+        # float64 weights: the matmuls are tiny and match torch's float32 to ~1e-7
+        self.weights = [np.asarray(arrays[f"W{i}"], dtype=np.float64).T.copy() for i in range(n)]
+        self.biases = [np.asarray(arrays[f"b{i}"], dtype=np.float64) for i in range(n)]
+        self.activation = str(arrays["activation"])
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(f"unknown activation {self.activation!r} in {source}")
+        self._act = _ACTIVATIONS[self.activation]
+        self.output = str(arrays["output"])
+        if self.output not in ("clip", "tanh"):
+            raise ValueError(f"unknown output map {self.output!r} in {source}")
+        self.mean_clip = float(arrays.get("mean_clip", np.inf))
+        self.history = int(arrays["history"])
+        self.obs_size = int(arrays["obs_size"])
+        self.n_inputs = self.weights[0].shape[0]
+        if self.n_inputs != self.history * self.obs_size:
+            raise ValueError(f"{source}: {self.n_inputs} inputs ≠ history {self.history} × obs_size {self.obs_size}")
+        self.action_low = np.asarray(arrays["action_low"], dtype=np.float32)
+        self.action_high = np.asarray(arrays["action_high"], dtype=np.float32)
+        self._centre = 0.5 * (self.action_high + self.action_low)
+        self._half = 0.5 * (self.action_high - self.action_low)
+        self.obs_norm = bool(int(arrays.get("obs_norm", 0)))
+        if self.obs_norm:
+            self.obs_mean = np.asarray(arrays["obs_mean"], dtype=np.float64)
+            self.obs_scale = 1.0 / np.sqrt(np.asarray(arrays["obs_var"], dtype=np.float64) + float(arrays["obs_eps"]))
+            self.obs_clip = float(arrays["obs_clip"])
+        self.algo = str(arrays.get("algo", ""))
+        self.env_settings: dict[str, Any] = json.loads(str(arrays.get("env_json", "{}")))
+        self.metadata: dict[str, Any] = json.loads(str(arrays.get("meta_json", "{}")))
+        self.source = source
+        self.agents: list[str] = []
+        self._rows: dict[str, int] = {}
+        self._history: ObservationHistory | None = None
+        self._started = np.zeros(0, dtype=bool)  #: per follower: its stack holds this episode's observations
+
+    # --- construction -------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path) -> "NumpyMLPPolicy":
+        """Read an exported ``.npz`` (no pickle)."""
+        path = Path(path)
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        return cls(arrays, source=str(path))
+
+    def for_env(self, env: Any) -> "NumpyMLPPolicy":
+        """Bind to ``env``'s followers; ``ValueError`` if its observations or actions do not fit.
+        Returns ``self``."""
+        agents = list(env.possible_agents)
+        shape = env.observation_space(agents[0]).shape
+        size = int(np.prod(shape))
+        if size != self.obs_size:
+            raise ValueError(
+                f"the policy {self.source} takes observations of {self.obs_size} entries; this env's have {size}"
+            )
+        space = env.action_space(agents[0])
+        if space.shape != (2,):
+            raise ValueError(f"the policy acts (v, ω); this env's action space is {space}")
+        self.bind(agents)
+        return self
+
+    def bind(self, agents: list[str]) -> "NumpyMLPPolicy":
+        """Serve the followers ``agents`` (one row of the batch each); clears the history."""
+        self.agents = list(agents)
+        self._rows = {a: i for i, a in enumerate(self.agents)}
+        self._history = ObservationHistory(len(self.agents), self.obs_size, self.history, dtype=np.float64)
+        self._started = np.zeros(len(self.agents), dtype=bool)
+        return self
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode: forget the observation history."""
+        if self._history is not None:
+            self._started[:] = False
+
+    # --- inference ----------------------------------------------------------------------
+    def normalised_actions(self, inputs: np.ndarray) -> np.ndarray:
+        """The actor on a batch of (stacked) observations ``[N, history·obs_size]``: actions in
+        ``[−1, 1]``, what ``model.predict(inputs, deterministic=True)`` gives."""
+        x = np.asarray(inputs, dtype=np.float64).reshape(-1, self.n_inputs)
+        if self.obs_norm:
+            x = np.clip((x - self.obs_mean) * self.obs_scale, -self.obs_clip, self.obs_clip)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = x @ w + b
+            if i < last:
+                x = self._act(x)
+        if self.mean_clip != np.inf:
+            x = np.clip(x, -self.mean_clip, self.mean_clip)
+        x = np.tanh(x) if self.output == "tanh" else np.clip(x, -1.0, 1.0)
+        return x.astype(np.float32)
+
+    def to_robot(self, normalised: np.ndarray) -> np.ndarray:
+        """``[−1, 1]`` actions (clipped) to ``(v m/s, ω rad/s)``, float32, as the training adapter maps them."""
+        a = np.clip(np.asarray(normalised, dtype=np.float32), -1.0, 1.0)
+        return (self._centre + self._half * a).astype(np.float32)
+
+    def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
+        """``(v, ω)`` (m/s, rad/s, float32) for every follower in ``observations``."""
+        if self._history is None:
+            self.bind(list(observations))
+        agents = [a for a in self.agents if a in observations]
+        if len(agents) != len(observations):
+            unknown = sorted(set(observations) - set(self.agents))
+            raise ValueError(f"observations for agents the policy was not bound to: {unknown}")
+        hist = self._history
+        if len(agents) == len(self.agents):  # the usual case: every follower, one shift of the whole buffer
+            obs = np.stack([observations[a] for a in agents]).astype(np.float64)
+            if self._started.all():
+                hist.push(obs)
+            else:
+                fresh = ~self._started
+                hist.push(obs)
+                hist.fill(fresh, obs[fresh])
+                self._started[:] = True
+            inputs = hist.buffer
+        else:  # some followers only: the others' stacks wait
+            rows = np.array([self._rows[a] for a in agents], dtype=np.intp)
+            obs = np.stack([observations[a] for a in agents]).astype(np.float64)
+            buf, size = hist.buffer, self.obs_size
+            old = self._started[rows]
+            shifted = buf[rows]
+            if self.history > 1:
+                shifted[:, :-size] = shifted[:, size:]
+            shifted[:, -size:] = obs
+            shifted[~old] = np.tile(obs[~old], self.history)
+            buf[rows] = shifted
+            self._started[rows] = True
+            inputs = shifted
+        actions = self.to_robot(self.normalised_actions(inputs))
+        return {a: actions[i] for i, a in enumerate(agents)}

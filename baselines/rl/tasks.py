@@ -1,0 +1,296 @@
+"""Training tasks: a distribution of episodes, not one trajectory.
+
+A :class:`Task` names the formation, the leader program, the start, the
+dynamics, the robot, the episode length and the reward weights of
+``leader_follower_v0``; :meth:`Task.make_env` builds one env of it. With
+``leader="mixed"`` the leader runs a :class:`MixedLeader`, which picks one of
+several programs at every env reset; with ``init="mixed"`` the start is a
+:class:`MixedStart`, which picks one of several starts at every env reset.
+Both draw from the generators the env hands them on reset (derived from the
+env's own seeded stream), so a seeded env replays the same sequence of
+episodes.
+
+:data:`DEFAULT_TASK`: the ``triangle`` formation, :data:`DEFAULT_LEADERS`
+(stop, straight lines and circles at a few speeds and radii, both turning
+directions, figure eight, stop-and-go, smooth random input), the starts of
+:data:`DEFAULT_STARTS` (in formation, random, the paper's outside and inside
+starts), pymunk dynamics, the 3pi robot, 600 steps of 0.05 s (30 s), the env's
+reward with a collision penalty of 300 instead of 10 (see
+:data:`DEFAULT_COLLISION_PENALTY`; error scale 0.1 m and effort weight 0.01
+as in the env). Speeds
+in m/s, turn rates in rad/s, lengths in metres, times in seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from formation_env.formation import FormationSpec, preset
+from formation_env.leaders import (
+    PROGRAMS,
+    Circle,
+    FigureEight,
+    LeaderProgram,
+    RandomSmooth,
+    Stop,
+    StopAndGo,
+    Straight,
+)
+from formation_env.robot import RobotParams
+from formation_env.starts import INITS, check_init_name, make_start
+
+
+class Arc(LeaderProgram):
+    """Constant input ``(v, ω)`` (m/s, rad/s): a circle of radius ``|v/ω|``, either direction."""
+
+    name = "arc"
+
+    def __init__(self, v: float = 0.1, omega: float = -0.1) -> None:
+        for label, value in (("v", v), ("omega", omega)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{label} must be a finite number, got {value!r}")
+        self.v, self.omega = float(v), float(omega)
+        self.v_bound, self.omega_bound = abs(self.v), abs(self.omega)
+
+    def __call__(self, t, pose):
+        return self.v, self.omega
+
+
+class MixedLeader(LeaderProgram):
+    """At every ``reset(rng)`` picks one of ``programs`` (with probabilities ``weights``) and
+    resets it with ``rng``; then drives the leader with it. Its bounds are the largest of
+    its members', so every member fits them."""
+
+    name = "mixed"
+
+    def __init__(self, programs: Sequence[LeaderProgram], weights: Sequence[float] | None = None) -> None:
+        programs = list(programs)
+        if not programs or not all(isinstance(p, LeaderProgram) for p in programs):
+            raise ValueError("programs must be a non-empty sequence of LeaderProgram instances")
+        self.programs = programs
+        self.weights = _probabilities(weights, len(programs), "weights")
+        self.v_bound = max(p.v_bound for p in programs)
+        self.omega_bound = max(p.omega_bound for p in programs)
+        self.index = 0
+        self.active: LeaderProgram = programs[0]
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.index = int(rng.choice(len(self.programs), p=self.weights))
+        self.active = self.programs[self.index]
+        self.active.reset(rng)
+
+    def __call__(self, t, pose):
+        return self.active(t, pose)
+
+    def __repr__(self) -> str:
+        return f"MixedLeader({len(self.programs)} programs, v_bound={self.v_bound:g}, omega_bound={self.omega_bound:g})"
+
+
+class MixedStart:
+    """An ``init`` callable of the env: at every reset picks one of the start names ``inits``
+    (``formation_env.starts.INITS``) with probabilities ``weights`` and builds it with the
+    generator the env passes."""
+
+    def __init__(self, inits: Sequence[str], weights: Sequence[float] | None = None) -> None:
+        inits = list(inits)
+        if not inits or any(i not in INITS for i in inits):
+            raise ValueError(f"inits must be a non-empty list of names from {list(INITS)}, got {inits!r}")
+        self.inits = inits
+        self.weights = _probabilities(weights, len(inits), "weights")
+        self.last: str | None = None
+
+    def __call__(self, rng: np.random.Generator, formation: FormationSpec, robot: RobotParams):
+        self.last = self.inits[int(rng.choice(len(self.inits), p=self.weights))]
+        return make_start(self.last, rng, formation, robot)
+
+    def __repr__(self) -> str:
+        return f"MixedStart({self.inits})"
+
+
+def _probabilities(weights: Sequence[float] | None, n: int, name: str) -> np.ndarray:
+    if weights is None:
+        return np.full(n, 1.0 / n)
+    w = np.asarray(weights, dtype=float)
+    if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(f"{name} must be {n} finite numbers ≥ 0 with a positive sum, got {weights!r}")
+    return w / w.sum()
+
+
+#: the leader programs of the default task: (description, program factory, weight)
+DEFAULT_LEADERS: tuple[tuple[str, Any, float], ...] = (
+    ("stop", lambda: Stop(), 2.0),
+    ("straight 0.05 m/s", lambda: Straight(0.05), 1.0),
+    ("straight 0.1 m/s", lambda: Straight(0.1), 1.0),
+    ("straight 0.15 m/s", lambda: Straight(0.15), 1.0),
+    ("circle 0.1 m/s, r 1 m (left)", lambda: Circle(0.1, 1.0), 1.0),
+    ("circle 0.05 m/s, r 0.5 m (left)", lambda: Circle(0.05, 0.5), 1.0),
+    ("circle 0.15 m/s, r 1.5 m (left)", lambda: Circle(0.15, 1.5), 1.0),
+    ("arc 0.1 m/s, r 1 m (right)", lambda: Arc(0.1, -0.1), 1.0),
+    ("arc 0.1 m/s, r 0.6 m (right)", lambda: Arc(0.1, -1.0 / 6.0), 1.0),
+    ("figure8 0.1 m/s, r 0.75 m", lambda: FigureEight(0.1, 0.75), 1.0),
+    ("stop_and_go 0.1 m/s, r 1 m, 8 s / 4 s", lambda: StopAndGo(0.1, 1.0, 8.0, 4.0), 1.0),
+    ("random (v 0.1 ± 0.06 m/s, |ω| ≤ 0.4 rad/s)", lambda: RandomSmooth(), 2.0),
+)
+
+#: the starts of the default task: name → weight (paper starts only where the formation allows)
+DEFAULT_STARTS: dict[str, float] = {"formation": 1.0, "random": 3.0, "paper_outside": 0.5, "paper_inside": 0.5}
+
+
+def mixed_leader() -> MixedLeader:
+    """A fresh :class:`MixedLeader` of :data:`DEFAULT_LEADERS`."""
+    return MixedLeader([make() for _, make, _ in DEFAULT_LEADERS], [w for _, _, w in DEFAULT_LEADERS])
+
+
+def mixed_start(formation: FormationSpec) -> MixedStart:
+    """A :class:`MixedStart` of :data:`DEFAULT_STARTS` that ``formation`` supports."""
+    names, weights = [], []
+    for name, weight in DEFAULT_STARTS.items():
+        try:
+            check_init_name(name, formation)
+        except ValueError:
+            continue
+        names.append(name)
+        weights.append(weight)
+    return MixedStart(names, weights)
+
+
+@dataclass(frozen=True)
+class Task:
+    """A training task (SI units). ``leader`` and ``init`` are env names or ``"mixed"``;
+    ``error_scale`` (m), ``effort_weight``, ``collision_penalty`` are the env's reward weights;
+    ``robot`` holds :class:`~formation_env.RobotParams` fields that differ from the defaults."""
+
+    formation: str = "triangle"
+    leader: str = "mixed"
+    init: str = "mixed"
+    dynamics: str = "pymunk"
+    max_cycles: int = 600
+    dt: float = 0.05
+    physics_substeps: int = 5
+    error_scale: float = 0.1
+    effort_weight: float = 0.01
+    collision_penalty: float = 10.0
+    robot: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.leader != "mixed" and self.leader not in PROGRAMS:
+            raise ValueError(f"leader must be 'mixed' or one of {sorted(PROGRAMS)}, got {self.leader!r}")
+        if self.leader == "external":
+            raise ValueError("leader='external' needs someone to drive it; it cannot be trained on")
+        if self.init != "mixed" and self.init not in INITS:
+            raise ValueError(f"init must be 'mixed' or one of {list(INITS)}, got {self.init!r}")
+
+    def robot_params(self) -> RobotParams:
+        return RobotParams(**self.robot)
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of ``leader_follower_v0.parallel_env`` (fresh programs every call)."""
+        formation = preset(self.formation)
+        return {
+            "formation": formation,
+            "leader": mixed_leader() if self.leader == "mixed" else self.leader,
+            "init": mixed_start(formation) if self.init == "mixed" else self.init,
+            "robot": self.robot_params(),
+            "dynamics": self.dynamics,
+            "max_cycles": self.max_cycles,
+            "dt": self.dt,
+            "physics_substeps": self.physics_substeps,
+            "error_scale": self.error_scale,
+            "effort_weight": self.effort_weight,
+            "collision_penalty": self.collision_penalty,
+        }
+
+    def make_env(self, **overrides: Any):
+        """One ``leader_follower_v0`` parallel env of this task; ``overrides`` go to the env."""
+        from formation_env import leader_follower_v0
+
+        return leader_follower_v0.parallel_env(**{**self.env_kwargs(), **overrides})
+
+    def __call__(self):
+        """The task is its own env factory (for :class:`baselines.rl.vec_env.FollowerVecEnv`)."""
+        return self.make_env()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able description, with the members of the mixtures spelled out."""
+        d = dataclasses.asdict(self)
+        if self.leader == "mixed":
+            d["leader_programs"] = [{"program": name, "weight": w} for name, _, w in DEFAULT_LEADERS]
+        if self.init == "mixed":
+            start = mixed_start(preset(self.formation))
+            d["inits"] = [{"init": n, "weight": float(w)} for n, w in zip(start.inits, start.weights)]
+        return d
+
+    def replace(self, **changes: Any) -> "Task":
+        return dataclasses.replace(self, **changes)
+
+
+#: the collision penalty of the default task: the env's default (10) is less than what a follower far
+#: from its goal expects to pay for the error over the next seconds, so ending the episode in a crash
+#: would pay off; 300 is well above what recovering from the farthest default start costs (about 100
+#: for a decent policy, less once discounted)
+DEFAULT_COLLISION_PENALTY = 300.0
+
+#: the default training task (see the module docstring)
+DEFAULT_TASK = Task(collision_penalty=DEFAULT_COLLISION_PENALTY)
+
+
+@dataclass
+class Evaluation:
+    """Summary of a policy over episodes of a task (SI units)."""
+
+    episodes: int
+    mean_local_error: float  #: m, over every follower and step
+    final_local_error: float  #: m, mean over episodes of the largest error at the last step
+    collisions: int  #: episodes that ended in contact
+    mean_return: float  #: per follower and episode
+    per_episode: list[dict[str, Any]]
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def evaluate(policy: Any, task: Task, episodes: int = 10, seed: int = 10_000, env: Any = None) -> Evaluation:
+    """Run ``policy`` (``policy(obs, infos) -> actions`` in SI units, with ``reset(seed)``) for
+    ``episodes`` episodes of ``task``, episode ``e`` from ``env.reset(seed=seed + e)``."""
+    env = task.make_env() if env is None else env
+    base = env.unwrapped
+    rows = []
+    for e in range(episodes):
+        if hasattr(policy, "reset"):
+            policy.reset(seed + e)
+        obs, infos = env.reset(seed=seed + e)
+        leader = getattr(base.leader, "active", base.leader)
+        start = getattr(base.init, "last", base.init)
+        errors, ret, collided, steps = [], 0.0, False, 0
+        last = [infos[a]["local_error"] for a in env.possible_agents]
+        while env.agents:
+            obs, rewards, terms, truncs, infos = env.step(policy(obs, infos))
+            steps += 1
+            last = [infos[a]["local_error"] for a in env.possible_agents]
+            errors.append(last)
+            ret += sum(rewards.values()) / len(rewards)
+            collided |= any(infos[a]["collision"] for a in env.possible_agents)
+        rows.append({
+            "seed": seed + e,
+            "leader": repr(leader),
+            "init": start if isinstance(start, str) else repr(start),
+            "steps": steps,
+            "mean_local_error": float(np.mean(errors)),
+            "final_local_error": float(max(last)),
+            "collision": bool(collided),
+            "return": float(ret),
+        })
+    return Evaluation(
+        episodes=episodes,
+        mean_local_error=float(np.mean([r["mean_local_error"] for r in rows])),
+        final_local_error=float(np.mean([r["final_local_error"] for r in rows])),
+        collisions=int(sum(r["collision"] for r in rows)),
+        mean_return=float(np.mean([r["return"] for r in rows])),
+        per_episode=rows,
+    )

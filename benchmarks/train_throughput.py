@@ -1,0 +1,216 @@
+"""PPO training throughput on the default task, and the share of it spent in the env.
+
+Trains PPO exactly as ``formation-env train`` does (the default task of
+:mod:`baselines.rl.tasks`, :class:`baselines.rl.vec_env.FollowerVecEnv`,
+the default hyperparameters of :mod:`baselines.rl.train`, one torch thread)
+for ``--timesteps`` follower-steps in one ``learn`` call, and reports
+
+* timesteps per second of the whole ``learn`` call;
+* the env's share of that wall time: time inside ``FollowerVecEnv.step_wait``
+  and ``reset`` (every env step, the automatic resets and the adapter's own
+  work) divided by the ``learn`` time — target below 15 %;
+* the split of the rest between collecting rollouts outside the env (policy
+  inference, buffers, VecMonitor/VecNormalize) and the gradient updates.
+
+Run from the repository root::
+
+    python benchmarks/train_throughput.py            # full run, writes benchmarks/RESULTS.md
+    python benchmarks/train_throughput.py --quick    # smoke run, prints only
+
+The results go into this script's section of ``benchmarks/RESULTS.md``
+(between the ``train_throughput`` markers); other sections are kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import importlib.metadata
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+START_MARK = "<!-- train_throughput:start -->"
+END_MARK = "<!-- train_throughput:end -->"
+
+TARGET_ENV_SHARE = 0.15  # env time / learn time
+
+
+def version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def measure(train_argv: list[str], timesteps: int) -> dict:
+    """One ``learn`` of ``timesteps`` with the ``formation-env train`` options ``train_argv``."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from baselines.rl.train import add_arguments, build
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args([*train_argv, "--timesteps", str(timesteps), "--quiet"])
+    model, venv, wrapped, task, params = build(args)
+
+    class Phases(BaseCallback):
+        """Wall time of the rollout phases (the rest of ``learn`` is the updates)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.rollout = 0.0
+            self._t0 = 0.0
+
+        def _on_rollout_start(self) -> None:
+            self._t0 = time.perf_counter()
+
+        def _on_rollout_end(self) -> None:
+            self.rollout += time.perf_counter() - self._t0
+
+        def _on_step(self) -> bool:
+            return True
+
+    phases = Phases()
+    venv.env_time = 0.0
+    t0 = time.perf_counter()
+    model.learn(timesteps, callback=phases)
+    learn = time.perf_counter() - t0
+    venv.close()
+    return {
+        "args": args,
+        "params": params,
+        "sub_envs": venv.num_envs,
+        "copies": venv.n_copies,
+        "timesteps": int(model.num_timesteps),
+        "learn": learn,
+        "env": venv.env_time,
+        "rollout": phases.rollout,
+    }
+
+
+def build_report(m: dict, command: str) -> tuple[str, str]:
+    learn, env, rollout = m["learn"], m["env"], m["rollout"]
+    share = env / learn
+    env_steps = m["timesteps"] * m["copies"] / m["sub_envs"]
+    rows = [
+        ("timesteps (follower-steps)", f"{m['timesteps']:,}"),
+        ("learn wall time", f"{learn:.1f} s"),
+        ("timesteps/s", f"{m['timesteps'] / learn:,.0f}"),
+        ("env steps/s (each moves every follower of a copy)", f"{env_steps / learn:,.0f}"),
+        ("in the env (step_wait + reset)", f"{env:.1f} s"),
+        ("rollouts outside the env (inference, buffers, wrappers)", f"{rollout - env:.1f} s"),
+        ("gradient updates and the rest", f"{learn - rollout:.1f} s"),
+    ]
+    ratios = [
+        ("env time / learn time", f"{100 * share:.1f} %", f"< {100 * TARGET_ENV_SHARE:.0f} %",
+         "PASS" if share < TARGET_ENV_SHARE else "FAIL"),
+        ("rollout time outside the env / learn time", f"{100 * (rollout - env) / learn:.1f} %", "—", "—"),
+        ("update time / learn time", f"{100 * (learn - rollout) / learn:.1f} %", "—", "—"),
+    ]
+    p = m["params"]
+    a = m["args"]
+    normalised = " and ".join(n for n, on in (("rewards", a.norm_reward), ("observations", a.norm_obs)) if on)
+    normalised = f"VecNormalize of the {normalised}" if normalised else "raw rewards and observations"
+    setup = (
+        f"PPO MlpPolicy, net {a.net}, n_steps {p['n_steps']} per sub-env, batch {p['batch_size']}, "
+        f"{p['n_epochs']} epochs, {m['copies']} env copies × 2 followers = {m['sub_envs']} sub-envs, "
+        f"history {a.history}, learning rate {p['learning_rate']:g} ({a.lr_schedule}), gamma {p['gamma']:g}, "
+        f"{normalised}, VecMonitor, one torch thread, CPU"
+    )
+    machine = [
+        ("platform", platform.platform()),
+        ("cpu", f"{cpu_model()}, {os.cpu_count()} logical CPUs"),
+        ("python", f"{platform.python_implementation()} {platform.python_version()}"),
+        ("torch", version("torch")),
+        ("stable-baselines3", version("stable-baselines3")),
+        ("numpy", version("numpy")),
+        ("pymunk", version("pymunk")),
+    ]
+    width = max(len(r[0]) for r in rows + ratios)
+    text = [f"{name:<{width}}  {value}" for name, value in rows]
+    text.append("")
+    text += [f"{d:<{width}}  {v:>8}  target {t:<6}  {ok}" for d, v, t, ok in ratios]
+    text += ["", setup]
+    md = [
+        START_MARK,
+        "## Training throughput (`benchmarks/train_throughput.py`)",
+        "",
+        f"Date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
+        "",
+        "Machine:",
+        "",
+    ]
+    md += [f"- {k}: {v}" for k, v in machine]
+    md += [
+        "",
+        "System: `formation-env train`'s PPO on the default task (triangle, mixed leader programs and "
+        f"starts, pymunk, 30 s episodes): {setup}. One `learn` call; the env's share is the wall time "
+        "inside `FollowerVecEnv.step_wait` and `reset` (env steps, automatic resets, the adapter) over the "
+        "whole `learn` time; rollout and update phases from SB3's rollout callbacks. Timesteps count "
+        "follower-steps (two per env step of a triangle).",
+        "",
+        "| quantity | value |",
+        "|---|---:|",
+    ]
+    md += [f"| {name} | {value} |" for name, value in rows]
+    md += ["", "| ratio | value | target | result |", "|---|---:|---:|---|"]
+    md += [f"| {d} | {v} | {t} | {ok} |" for d, v, t, ok in ratios]
+    md += ["", "Reproduce (from the repository root):", "", "```", command, "```", END_MARK]
+    return "\n".join(text), "\n".join(md) + "\n"
+
+
+def write_section(section: str, path: Path = RESULTS) -> None:
+    if path.exists():
+        old = path.read_text(encoding="utf-8")
+        start, end = old.find(START_MARK), old.find(END_MARK)
+        if start != -1 and end > start:
+            new = old[:start] + section.rstrip("\n") + old[end + len(END_MARK):]
+        else:
+            new = old.rstrip("\n") + "\n\n" + section
+    else:
+        new = "# Benchmark results\n\n" + section
+    path.write_text(new, encoding="utf-8")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--timesteps", type=int, default=None, help="follower-steps to train (default 300000; quick 20000)")
+    p.add_argument("--train-args", default="", help="extra `formation-env train` options, quoted (default: none)")
+    p.add_argument("--quick", action="store_true", help="smoke run: short, does not write RESULTS.md")
+    p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
+    args = p.parse_args(argv)
+    if args.timesteps is None:
+        args.timesteps = 20_000 if args.quick else 300_000
+    if args.timesteps < 1:
+        p.error("--timesteps must be ≥ 1")
+    m = measure(shlex.split(args.train_args), args.timesteps)
+    command = " ".join(["python benchmarks/train_throughput.py", *map(shlex.quote, argv)])
+    text, section = build_report(m, command)
+    print(text)
+    if not (args.quick or args.no_write):
+        write_section(section)
+        print(f"wrote {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
