@@ -1,0 +1,60 @@
+"""The learned policy the project ships: present, small, torch-free, and genuinely trained."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from baselines import SHIPPED_POLICY, make_policy
+from formation_env import compare, leader_follower_v0
+
+
+def test_the_shipped_policy_is_small_and_documented():
+    assert SHIPPED_POLICY.exists() and SHIPPED_POLICY.stat().st_size < 500_000
+    folder = SHIPPED_POLICY.parent
+    config = json.loads((folder / "ppo_triangle.config.json").read_text())
+    assert config["command"].startswith("formation-env train")
+    assert "ppo_triangle" in (folder / "README.md").read_text()
+
+
+def test_the_shipped_policy_runs_without_torch():
+    code = (
+        "import sys; from baselines import make_policy; from formation_env import leader_follower_v0; "
+        "env = leader_follower_v0.parallel_env(); p = make_policy('learned', env); obs, _ = env.reset(seed=0); "
+        "a = p(obs); print('torch' in sys.modules, sorted(a))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "False"
+
+
+def test_its_actions_are_inside_the_action_space():
+    env = leader_follower_v0.parallel_env(init="random", leader="random")
+    policy = make_policy("learned", env)
+    obs, _ = env.reset(seed=4)
+    policy.reset()
+    for _ in range(50):
+        actions = policy(obs)
+        for agent, a in actions.items():
+            assert a.dtype == np.float32 and env.action_space(agent).contains(a)
+        obs, *_ = env.step(actions)
+
+
+def test_it_is_far_better_than_zero_and_random_and_never_collides():
+    report = compare.run_compare(["learned", "zero", "random"], suite="default", seeds=1, max_cycles=400,
+                                 out_dir=None, workers=2, progress=False, plots=False)
+    by_policy = {}
+    for episode in report.episodes:
+        by_policy.setdefault(episode.policy, []).append(episode.metrics)
+    learned = by_policy["learned"]
+    mean = {name: np.mean([m["mean_error"] for m in runs]) for name, runs in by_policy.items()}
+    assert mean["learned"] < 0.2 * mean["zero"] and mean["learned"] < 0.2 * mean["random"]
+    assert not any(m["collided"] for m in learned)
+    assert len(learned) == 32  # 8 leader programs × 4 starts
+
+
+@pytest.mark.parametrize("missing", ["x.npz"])
+def test_a_missing_policy_file_is_a_clear_error(tmp_path, missing):
+    with pytest.raises(ValueError, match="no learned policy"):
+        make_policy(str(tmp_path / missing), leader_follower_v0.parallel_env())
