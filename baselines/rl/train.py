@@ -109,6 +109,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--collision-penalty", type=float, default=None,
                    help="reward: collision penalty (default 300; the env's own default is 10)")
     g = parser.add_argument_group("training")
+    g.add_argument("--backend", default="sb3", choices=("sb3", "rllib"),
+                   help="sb3: stable-baselines3 in this process (extra 'rl'); rllib: Ray RLlib PPO, sampling "
+                        "on --num-env-runners Ray actors (extra 'ray')")
     g.add_argument("--algo", default="ppo", choices=ALGOS)
     g.add_argument("--timesteps", type=int, default=1_000_000, help="follower-steps to train (default 1M)")
     g.add_argument("--seed", type=int, default=0)
@@ -139,6 +142,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--eval-episodes", type=int, default=5,
                    help="episodes to evaluate the learned policy and the NF baseline on at the end (default 5)")
     g.add_argument("--quiet", action="store_true", help="no progress bar, no log table on stdout")
+    from baselines.rl.rllib_train import add_rllib_arguments
+
+    add_rllib_arguments(parser)
 
 
 def task_from_args(args: argparse.Namespace):
@@ -369,6 +375,10 @@ def evaluate_run(npz: str | Path, task, episodes: int, seed: int = 10_000) -> di
 
 
 def run_from_args(args: argparse.Namespace) -> int:
+    if getattr(args, "backend", "sb3") == "rllib":
+        from baselines.rl.rllib_train import run_rllib_from_args
+
+        return run_rllib_from_args(args)
     try:
         import stable_baselines3  # noqa: F401
         import torch  # noqa: F401
