@@ -25,37 +25,21 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import importlib.metadata
 import os
 import platform
 import shlex
 import sys
 import time
-from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
-START_MARK = "<!-- train_throughput:start -->"
-END_MARK = "<!-- train_throughput:end -->"
+from _common import RESULTS, cpu_model, markers, version, write_section
+
+START_MARK, END_MARK = markers("train_throughput")
 
 TARGET_ENV_SHARE = 0.15  # env time / learn time
 
 
-def version(dist: str) -> str:
-    try:
-        return importlib.metadata.version(dist)
-    except importlib.metadata.PackageNotFoundError:
-        return "not installed"
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def measure(train_argv: list[str], timesteps: int) -> dict:
@@ -175,17 +159,6 @@ def build_report(m: dict, command: str) -> tuple[str, str]:
     return "\n".join(text), "\n".join(md) + "\n"
 
 
-def write_section(section: str, path: Path = RESULTS) -> None:
-    if path.exists():
-        old = path.read_text(encoding="utf-8")
-        start, end = old.find(START_MARK), old.find(END_MARK)
-        if start != -1 and end > start:
-            new = old[:start] + section.rstrip("\n") + old[end + len(END_MARK):]
-        else:
-            new = old.rstrip("\n") + "\n\n" + section
-    else:
-        new = "# Benchmark results\n\n" + section
-    path.write_text(new, encoding="utf-8")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -207,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     text, section = build_report(m, command)
     print(text)
     if not (args.quick or args.no_write):
-        write_section(section)
+        write_section("train_throughput", section)
         print(f"wrote {RESULTS}")
     return 0
 
