@@ -71,6 +71,22 @@ def measure(train_argv: list[str], timesteps: int) -> dict:
             return True
 
     phases = Phases()
+    inner = [0.0]  # time inside the copies' own step and reset (the adapter's work is the rest)
+
+    def timed(method):
+        clock = time.perf_counter
+
+        def call(*a, **k):
+            t0 = clock()
+            out = method(*a, **k)
+            inner[0] += clock() - t0
+            return out
+
+        return call
+
+    for env in venv.envs:
+        env.step = timed(env.step)
+        env.reset = timed(env.reset)
     venv.env_time = 0.0
     t0 = time.perf_counter()
     model.learn(timesteps, callback=phases)
@@ -85,6 +101,7 @@ def measure(train_argv: list[str], timesteps: int) -> dict:
         "learn": learn,
         "env": venv.env_time,
         "rollout": phases.rollout,
+        "inner": inner[0],
     }
 
 
@@ -98,12 +115,17 @@ def build_report(m: dict, command: str) -> tuple[str, str]:
         ("timesteps/s", f"{m['timesteps'] / learn:,.0f}"),
         ("env steps/s (each moves every follower of a copy)", f"{env_steps / learn:,.0f}"),
         ("in the env (step_wait + reset)", f"{env:.1f} s"),
+        ("  of which the env copies' own step and reset", f"{m['inner']:.1f} s"),
+        ("  of which the adapter (actions, stacking, infos, auto-reset)", f"{env - m['inner']:.1f} s"),
+        ("env time per env step", f"{1e6 * env / env_steps:.1f} µs"),
         ("rollouts outside the env (inference, buffers, wrappers)", f"{rollout - env:.1f} s"),
         ("gradient updates and the rest", f"{learn - rollout:.1f} s"),
     ]
     ratios = [
         ("env time / learn time", f"{100 * share:.1f} %", f"< {100 * TARGET_ENV_SHARE:.0f} %",
          "PASS" if share < TARGET_ENV_SHARE else "FAIL"),
+        ("  env.step and reset of the copies / learn time", f"{100 * m['inner'] / learn:.1f} %", "—", "—"),
+        ("  adapter / learn time", f"{100 * (env - m['inner']) / learn:.1f} %", "—", "—"),
         ("rollout time outside the env / learn time", f"{100 * (rollout - env) / learn:.1f} %", "—", "—"),
         ("update time / learn time", f"{100 * (learn - rollout) / learn:.1f} %", "—", "—"),
     ]
@@ -146,7 +168,8 @@ def build_report(m: dict, command: str) -> tuple[str, str]:
         "System: `formation-env train`'s PPO on the default task (triangle, mixed leader programs and "
         f"starts, pymunk, 30 s episodes): {setup}. One `learn` call; the env's share is the wall time "
         "inside `FollowerVecEnv.step_wait` and `reset` (env steps, automatic resets, the adapter) over the "
-        "whole `learn` time; rollout and update phases from SB3's rollout callbacks. Timesteps count "
+        "whole `learn` time, split into the copies' own `step`/`reset` (timed around each call) and the "
+        "adapter's work; rollout and update phases from SB3's rollout callbacks. Timesteps count "
         "follower-steps (two per env step of a triangle).",
         "",
         "| quantity | value |",

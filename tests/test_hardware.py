@@ -407,3 +407,24 @@ def test_importing_formation_env_does_not_import_serial_or_cv2():
             "print('serial' in sys.modules, 'cv2' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+
+
+def test_calibrating_real_robots_needs_the_camera_and_names_what_is_missing(tmp_path, capsys):
+    from formation_env.hardware.cli import main as robots_main
+
+    config = tmp_path / "robots.toml"
+    config.write_text('[[robots]]\nname = "f1"\nport = "socket://127.0.0.1:9"\nmarker_id = 4\n')
+    assert robots_main(["calibrate", "--config", str(config)]) == 2
+    assert "homography" in capsys.readouterr().err
+    assert robots_main(["calibrate", "--config", str(config), "--robot", "nobody"]) == 2
+    assert "no robot" in capsys.readouterr().err
+
+
+def test_calibration_recovers_the_emulated_motors(capsys):
+    from formation_env.hardware.cli import main as robots_main
+
+    assert robots_main(["calibrate", "--emulate"]) == 0
+    line = capsys.readouterr().out
+    k = float(line.split("speed per byte ")[1].split(" mm/s")[0])
+    base = float(line.split("wheel base ")[1].split(" mm")[0])
+    assert k == pytest.approx(7.2, rel=0.03) and base == pytest.approx(83.0, rel=0.05)

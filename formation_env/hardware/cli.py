@@ -35,6 +35,11 @@ from formation_env.starts import INITS
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="robots_command", required=True)
 
+    def camera_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--camera", default="0", help="camera index or URL for cv2.VideoCapture (real robots)")
+        p.add_argument("--homography", help="JSON file with the 3x3 image-to-floor homography (real robots)")
+        p.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary")
+
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--config", help="robot config file (.toml or .json): ports, marker ids, calibration")
         p.add_argument("--emulate", action="store_true", help="emulated robots and a simulated camera")
@@ -57,9 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("--heading-noise", type=float, default=0.01, help="simulated camera heading noise (rad)")
     run.add_argument("--latency", type=float, default=0.1, help="simulated camera latency (s)")
     run.add_argument("--real-time", action="store_true", help="emulate on the wall clock, not a simulated one")
-    run.add_argument("--camera", default="0", help="camera index or URL for cv2.VideoCapture (real runs)")
-    run.add_argument("--homography", help="JSON file with the 3x3 image-to-floor homography (real runs)")
-    run.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary")
+    camera_options(run)
     run.add_argument("--keyboard", action="store_true", help="drive the leader from the keyboard (leader external)")
 
     check = sub.add_parser("check", help="does a planned run fit the hardware?")
@@ -72,6 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     cal.add_argument("--bytes", default="20,40,60", help="speed bytes to test (comma-separated)")
     cal.add_argument("--seconds", type=float, default=1.0, help="duration of each test drive (s)")
     cal.add_argument("--out", help="write the fitted config (JSON) here")
+    camera_options(cal)
     parser.set_defaults(func=run_from_args)
 
 
@@ -109,23 +113,30 @@ def _config(args: argparse.Namespace):
     return load_config(args.config)
 
 
-def _real_env(args: argparse.Namespace, config: Any, limits: Any, log: Any):
+def _real_camera(args: argparse.Namespace, config: Any):
+    """The ceiling camera of a real fleet (ArUco markers, homography from ``--homography``)."""
     import cv2
 
     from formation_env.hardware.camera import ArucoCamera
-    from formation_env.hardware.env import KeyboardInput, RealFormationEnv
-    from formation_env.hardware.link import Link
 
     if args.homography is None:
-        raise ValueError("a real run needs --homography H.json (3x3 image-to-floor matrix)")
+        raise ValueError("real robots need --homography H.json (3x3 image-to-floor matrix)")
     H = json.loads(Path(args.homography).read_text())
     source = int(args.camera) if args.camera.isdigit() else args.camera
-    capture = cv2.VideoCapture(source)
     robots = config.robots
     if any(r.marker_id is None for r in robots):
         raise ValueError("every robot in the config needs a marker_id")
-    camera = ArucoCamera([r.marker_id for r in robots], H, capture=capture, dictionary=args.dictionary,
-                         heading_offsets=[r.calibration.marker_heading_offset for r in robots])
+    return ArucoCamera([r.marker_id for r in robots], H, capture=cv2.VideoCapture(source),
+                       dictionary=args.dictionary,
+                       heading_offsets=[r.calibration.marker_heading_offset for r in robots])
+
+
+def _real_env(args: argparse.Namespace, config: Any, limits: Any, log: Any):
+    from formation_env.hardware.env import KeyboardInput, RealFormationEnv
+    from formation_env.hardware.link import Link
+
+    camera = _real_camera(args, config)
+    robots = config.robots
     links = [None if r.port is None else Link(r.port, r.name) for r in robots]
     leader = "external" if args.keyboard else args.leader
     return RealFormationEnv(links, camera, calibrations=[r.calibration for r in robots],
@@ -263,25 +274,29 @@ def _check(args: argparse.Namespace) -> int:
 
 
 # --- calibrate ----------------------------------------------------------------------------------
-def _calibrate(args: argparse.Namespace) -> int:
-    import numpy as np
+def _calibration_rig(args: argparse.Namespace):
+    """``(links, camera, clock, names, truths, close)`` for calibration: the robots of ``--config``
+    with the ceiling camera, or (``--emulate``) one emulated robot whose true motors differ from
+    the defaults, with a simulated camera. ``truths`` are the emulated robots' true calibrations."""
+    from formation_env.hardware.link import Link
 
-    from formation_env.geometry import wrap_angle
+    config = _config(args)  # validates --config / --emulate
+    if not args.emulate:
+        from formation_env.hardware.clock import RealClock
+
+        robots = [r for r in config.robots if r.port is not None and (not args.robot or r.name in args.robot)]
+        if not robots:
+            raise ValueError("no robot with a serial port to calibrate (check --config and --robot)")
+        camera = _real_camera(args, config)
+        index = {r.name: i for i, r in enumerate(config.robots)}
+        links = [Link(r.port, r.name) for r in robots]
+        return links, camera, RealClock(), [index[r.name] for r in robots], [None] * len(robots), lambda: None
+
     from formation_env.hardware.camera import SimulatedCamera
     from formation_env.hardware.clock import SimulatedClock
     from formation_env.hardware.emulator import Emulated3pi, EmulatedFleet
-    from formation_env.hardware.link import Link
-    from formation_env.hardware.wheels import FleetConfig, RobotConfig, WheelCalibration, save_config
+    from formation_env.hardware.wheels import WheelCalibration
 
-    _config(args)  # validates --config / --emulate
-    test_bytes = [int(b) for b in args.bytes.split(",")]
-    if len(test_bytes) < 2:
-        raise ValueError("--bytes needs at least two speed bytes to fit a line")
-    if not args.emulate:
-        print("calibrating real robots is not implemented yet; use --emulate to try the procedure",
-              file=sys.stderr)
-        return 2
-    # emulated robots whose true motors differ from the defaults
     clock = SimulatedClock()
     truth = WheelCalibration(speed_per_byte=0.0072, b0=9.0, wheel_base=0.083)
     robots = [Emulated3pi(robot=None, calibration=truth, clock=clock, name="robot")]
@@ -290,21 +305,37 @@ def _calibrate(args: argparse.Namespace) -> int:
     links = [Link(r.start_pty(), r.name) for r in robots]
     fleet.links = links
     camera = SimulatedCamera(fleet.poses, clock, noise=0.001, heading_noise=0.005, seed=args.seed)
+    return links, camera, clock, [0], [truth], fleet.close
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    """Drive each robot straight and spinning at ``--bytes`` and fit, from the camera's poses, the
+    speed per byte, the dead-band offset ``b0`` and the wheel base (robots need room to move)."""
+    import numpy as np
+
+    from formation_env.geometry import wrap_angle
+    from formation_env.hardware.link import Link
+    from formation_env.hardware.wheels import FleetConfig, RobotConfig, WheelCalibration, save_config
+
+    test_bytes = [int(b) for b in args.bytes.split(",")]
+    if len(test_bytes) < 2:
+        raise ValueError("--bytes needs at least two speed bytes to fit a line")
+    links, camera, clock, indices, truths, close = _calibration_rig(args)
     fitted = []
     try:
-        for link in links:
+        for link, index, truth in zip(links, indices, truths):
             link.open()
             link.handshake()
 
-            def drive(left: int, right: int, link: Link = link) -> tuple[float, float]:
+            def drive(left: int, right: int, link: Link = link, index: int = index) -> tuple[float, float]:
                 link.motors(left, right)
                 clock.sleep(0.3)  # let the lag settle
-                a = camera.read().poses[0]
+                a = camera.read().poses[index]
                 turned, last = 0.0, a[2]
                 steps = max(1, int(args.seconds / 0.05))
                 for _ in range(steps):
                     clock.sleep(0.05)
-                    p = camera.read().poses[0]
+                    p = camera.read().poses[index]
                     turned += wrap_angle(p[2] - last)
                     last = p[2]
                 link.stop()
@@ -317,17 +348,19 @@ def _calibrate(args: argparse.Namespace) -> int:
             rates = [abs(drive(-b, b)[1]) for b in test_bytes]
             rims = [k * (b - b0) for b in test_bytes]
             wheel_base = float(np.mean([2 * r / w for r, w in zip(rims, rates) if w > 0]))
-            fitted.append(WheelCalibration(speed_per_byte=float(k), b0=float(b0), wheel_base=wheel_base))
-            print(f"{link.name}: speed per byte {k * 1000:.2f} mm/s, dead band b0 {b0:.2f}, wheel base "
-                  f"{wheel_base * 1000:.1f} mm (true: {truth.speed_per_byte * 1000:.2f} mm/s, {truth.b0:.2f}, "
-                  f"{truth.wheel_base * 1000:.1f} mm)")
+            fitted.append((link.name, WheelCalibration(speed_per_byte=float(k), b0=float(b0), wheel_base=wheel_base)))
+            line = (f"{link.name}: speed per byte {k * 1000:.2f} mm/s, dead band b0 {b0:.2f}, wheel base "
+                    f"{wheel_base * 1000:.1f} mm")
+            if truth is not None:
+                line += (f" (true: {truth.speed_per_byte * 1000:.2f} mm/s, {truth.b0:.2f}, "
+                         f"{truth.wheel_base * 1000:.1f} mm)")
+            print(line)
     finally:
         for link in links:
-            link.close()
-        fleet.close()
+            link.close()  # stops the robot
+        close()
     if args.out:
-        path = save_config(FleetConfig(tuple(RobotConfig(f"robot_{i}", calibration=c) for i, c in enumerate(fitted))),
-                           args.out)
+        path = save_config(FleetConfig(tuple(RobotConfig(name, calibration=c) for name, c in fitted)), args.out)
         print(f"wrote {path}")
     return 0
 
