@@ -125,14 +125,15 @@ class NumpyMLPPolicy:
     def normalised_actions(self, inputs: np.ndarray) -> np.ndarray:
         """The actor on a batch of (stacked) observations ``[N, history·obs_size]``: actions in
         ``[−1, 1]``, what ``model.predict(inputs, deterministic=True)`` gives."""
-        x = np.asarray(inputs, dtype=np.float64).reshape(-1, self.n_inputs)
+        x = np.asarray(inputs, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.n_inputs:
+            x = x.reshape(-1, self.n_inputs)
         if self.obs_norm:
             x = np.clip((x - self.obs_mean) * self.obs_scale, -self.obs_clip, self.obs_clip)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = x @ w + b
-            if i < last:
-                x = self._act(x)
+        act = self._act
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            x = act(x @ w + b)
+        x = x @ self.weights[-1] + self.biases[-1]
         if self.mean_clip != np.inf:
             x = np.clip(x, -self.mean_clip, self.mean_clip)
         x = np.tanh(x) if self.output == "tanh" else np.clip(x, -1.0, 1.0)
@@ -153,7 +154,7 @@ class NumpyMLPPolicy:
             raise ValueError(f"observations for agents the policy was not bound to: {unknown}")
         hist = self._history
         if len(agents) == len(self.agents):  # the usual case: every follower, one shift of the whole buffer
-            obs = np.stack([observations[a] for a in agents]).astype(np.float64)
+            obs = np.array([observations[a] for a in agents], dtype=np.float64)
             if self._started.all():
                 hist.push(obs)
             else:
@@ -175,5 +176,5 @@ class NumpyMLPPolicy:
             buf[rows] = shifted
             self._started[rows] = True
             inputs = shifted
-        actions = self.to_robot(self.normalised_actions(inputs))
-        return {a: actions[i] for i, a in enumerate(agents)}
+        actions = self._centre + self._half * self.normalised_actions(inputs)  # already within [−1, 1]
+        return dict(zip(agents, actions))

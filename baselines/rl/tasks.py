@@ -17,8 +17,9 @@ directions, figure eight, stop-and-go, smooth random input), the starts of
 starts), pymunk dynamics, the 3pi robot, 600 steps of 0.05 s (30 s), the env's
 reward with a collision penalty of 300 instead of 10 (see
 :data:`DEFAULT_COLLISION_PENALTY`; error scale 0.1 m and effort weight 0.01
-as in the env). Speeds
-in m/s, turn rates in rad/s, lengths in metres, times in seconds.
+as in the env). :func:`evaluate` runs a policy over episodes of a task and
+summarises its local error and collisions. Speeds in m/s, turn rates in
+rad/s, lengths in metres, times in seconds.
 """
 
 from __future__ import annotations
