@@ -168,6 +168,11 @@ def export_policy(
             obs_eps=np.float64(vec_normalize.epsilon),
             obs_clip=np.float64(vec_normalize.clip_obs),
         )
+    return write_policy_npz(arrays, path)
+
+
+def write_policy_npz(arrays: dict[str, Any], path: str | Path) -> Path:
+    """Write an exported policy's arrays to ``path`` (``.npz`` added if missing; no pickle)."""
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")

@@ -252,7 +252,7 @@ def export_rllib_policy(module: Any, path: str | Path, *, action_low: np.ndarray
                         metadata: dict[str, Any] | None = None) -> Path:
     """Write the shared module's deterministic actor to ``path`` (``.npz``, the format of
     :mod:`baselines.rl.export`, read by :class:`baselines.learned.NumpyMLPPolicy`)."""
-    from baselines.rl.export import FORMAT, FORMAT_VERSION
+    from baselines.rl.export import FORMAT, FORMAT_VERSION, write_policy_npz
 
     arrays = actor_arrays(module, len(np.atleast_1d(action_low)))
     if arrays["W0"].shape[1] != obs_size:
@@ -264,13 +264,7 @@ def export_rllib_policy(module: Any, path: str | Path, *, action_low: np.ndarray
         env_json=np.str_(json.dumps(env_settings or {}, sort_keys=True, default=str)),
         meta_json=np.str_(json.dumps(metadata or {}, sort_keys=True, default=str)),
     )
-    path = Path(path)
-    if path.suffix != ".npz":
-        path = path.with_name(path.name + ".npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as f:
-        np.savez(f, **arrays)
-    return path
+    return write_policy_npz(arrays, path)
 
 
 def learner_module(algo: Any) -> Any:
