@@ -33,6 +33,7 @@ from baselines.nf_policy import Parent, parents_from_observation
 from formation_env.formation import LEADER, FormationSpec
 from formation_env.geometry import wrap_angle
 from formation_env.robot import RobotParams
+from formation_env.validation import number
 
 FEEDFORWARD = ("none", "privileged")
 
@@ -133,8 +134,7 @@ class ConventionalPolicy:
         if two_parent_law not in ("l-l", "l-psi"):
             raise ValueError(f"two_parent_law must be 'l-l' or 'l-psi', got {two_parent_law!r}")
         for name, value in (("a_l", a_l), ("a_psi", a_psi), ("a", a)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"gain {name} must be a positive finite number, got {value!r}")
+            number(f"gain {name}", value, positive=True)
         self.formation, self.robot = formation, robot
         self.feedforward, self.two_parent_law = feedforward, two_parent_law
         self.a_l, self.a_psi, self.a = float(a_l), float(a_psi), float(a)

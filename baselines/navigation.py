@@ -26,6 +26,7 @@ from typing import Literal, NamedTuple
 
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry
 from formation_env.geometry import wrap_angle
+from formation_env.validation import number
 
 InsideRate = Literal["product", "gradient"]
 Saturation = Literal["scale", "clip", "none"]
@@ -45,12 +46,10 @@ class Gains:
     kb: float = 0.02
 
     def __post_init__(self) -> None:
-        for name in ("k1", "k2", "ka", "kb"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"gain {name} must be a finite number, got {value!r}")
-            if value <= 0 if name in ("k1", "k2") else value < 0:
-                raise ValueError(f"gain {name} must be {'> 0' if name in ('k1', 'k2') else '≥ 0'}, got {value!r}")
+        for name in ("k1", "k2"):
+            number(f"gain {name}", getattr(self, name), positive=True)
+        for name in ("ka", "kb"):
+            number(f"gain {name}", getattr(self, name), minimum=0.0)
 
 
 # --- barrier functions f(l) and their rates ρ(l) ------------------------------------------

@@ -136,6 +136,7 @@ from formation_env.observation import ObservationModel
 from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
 from formation_env.starts import InitFn, check_init_name, make_start
+from formation_env.validation import number
 from formation_env.worlds import KinematicWorld, PymunkWorld
 
 DYNAMICS = ("pymunk", "kinematic")
@@ -164,19 +165,6 @@ class LeaderFollowerSpec:
     @property
     def agents(self) -> tuple[str, ...]:
         return self.formation.agents
-
-
-def _number(name: str, value: Any, *, positive: bool = False, minimum: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{name} must be ≥ {minimum}, got {value!r}")
-    return value
 
 
 def _integer(name: str, value: Any, minimum: int) -> int:
@@ -239,15 +227,15 @@ class LeaderFollowerEnv(ParallelEnv):
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {list(RENDER_MODES)}, got {render_mode!r}")
         max_cycles = _integer("max_cycles", max_cycles, 1)
-        dt = _number("dt", dt, positive=True)
+        dt = number("dt", dt, positive=True)
         physics_substeps = _integer("physics_substeps", physics_substeps, 1)
         if arena is not None:
-            arena = _number("arena", arena, positive=True)
+            arena = number("arena", arena, positive=True)
         walls = _flag("walls", walls)
         if walls and arena is None:
             raise ValueError("walls=True needs an arena half-width, got arena=None")
-        pose_noise = _number("pose_noise", pose_noise, minimum=0.0)
-        heading_noise = _number("heading_noise", heading_noise, minimum=0.0)
+        pose_noise = number("pose_noise", pose_noise, minimum=0.0)
+        heading_noise = number("heading_noise", heading_noise, minimum=0.0)
         latency = _integer("latency", latency, 0)
         weights = RewardWeights(error_scale, effort_weight, collision_penalty)
         terminate_on_collision = _flag("terminate_on_collision", terminate_on_collision)

@@ -31,6 +31,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from formation_env.validation import number
+
 
 class LeaderProgram:
     """Base class. Subclasses set ``v_bound`` and ``omega_bound`` and implement ``__call__``."""
@@ -51,15 +53,11 @@ class LeaderProgram:
 
 
 def _positive(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
+    return number(name, value, positive=True)
 
 
 def _non_negative(name: str, value: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
-    return float(value)
+    return number(name, value, minimum=0.0)
 
 
 class Stop(LeaderProgram):

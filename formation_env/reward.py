@@ -33,6 +33,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from formation_env.validation import number
+
 
 @dataclass(frozen=True)
 class RewardWeights:
@@ -43,12 +45,9 @@ class RewardWeights:
     collision_penalty: float = 10.0  #: one-off cost of a step in contact
 
     def __post_init__(self) -> None:
-        for name in ("error_scale", "effort_weight", "collision_penalty"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-            if value < 0 or (name == "error_scale" and value == 0):
-                raise ValueError(f"{name} must be {'> 0' if name == 'error_scale' else '≥ 0'}, got {value!r}")
+        number("error_scale", self.error_scale, positive=True)
+        number("effort_weight", self.effort_weight, minimum=0.0)
+        number("collision_penalty", self.collision_penalty, minimum=0.0)
 
 
 def separations(x: Sequence[float], y: Sequence[float], two_h: float) -> tuple[list[float], bool]:
