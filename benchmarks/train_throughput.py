@@ -10,7 +10,10 @@ for ``--timesteps`` follower-steps in one ``learn`` call, and reports
   and ``reset`` (every env step, the automatic resets and the adapter's own
   work) divided by the ``learn`` time — target below 15 %;
 * the split of the rest between collecting rollouts outside the env (policy
-  inference, buffers, VecMonitor/VecNormalize) and the gradient updates.
+  inference, buffers, VecMonitor/VecNormalize) and the gradient updates;
+* for reference, the same run in the pymunk world (``--dynamics pymunk``): the
+  default task trains in the kinematic world, since its episodes end at the first
+  contact and pymunk's contact physics would never act (:data:`baselines.rl.tasks.DEFAULT_DYNAMICS`).
 
 Run from the repository root::
 
@@ -105,7 +108,7 @@ def measure(train_argv: list[str], timesteps: int) -> dict:
     }
 
 
-def build_report(m: dict, command: str) -> tuple[str, str]:
+def build_report(m: dict, command: str, reference: dict | None = None) -> tuple[str, str]:
     learn, env, rollout = m["learn"], m["env"], m["rollout"]
     share = env / learn
     env_steps = m["timesteps"] * m["copies"] / m["sub_envs"]
@@ -129,6 +132,14 @@ def build_report(m: dict, command: str) -> tuple[str, str]:
         ("rollout time outside the env / learn time", f"{100 * (rollout - env) / learn:.1f} %", "—", "—"),
         ("update time / learn time", f"{100 * (learn - rollout) / learn:.1f} %", "—", "—"),
     ]
+    if reference is not None:
+        r_share = reference["env"] / reference["learn"]
+        r_steps = reference["timesteps"] * reference["copies"] / reference["sub_envs"]
+        ratios += [
+            ("reference, pymunk world: env time / learn time", f"{100 * r_share:.1f} %", "—", "—"),
+            ("reference, pymunk world: env time per env step", f"{1e6 * reference['env'] / r_steps:.1f} µs", "—", "—"),
+            ("reference, pymunk world: timesteps/s", f"{reference['timesteps'] / reference['learn']:,.0f}", "—", "—"),
+        ]
     p = m["params"]
     a = m["args"]
     normalised = " and ".join(n for n, on in (("rewards", a.norm_reward), ("observations", a.norm_obs)) if on)
@@ -166,11 +177,15 @@ def build_report(m: dict, command: str) -> tuple[str, str]:
     md += [
         "",
         "System: `formation-env train`'s PPO on the default task (triangle, mixed leader programs and "
-        f"starts, pymunk, 30 s episodes): {setup}. One `learn` call; the env's share is the wall time "
+        f"starts, {a.dynamics} world, 30 s episodes): {setup}. One `learn` call; the env's share is the wall time "
         "inside `FollowerVecEnv.step_wait` and `reset` (env steps, automatic resets, the adapter) over the "
         "whole `learn` time, split into the copies' own `step`/`reset` (timed around each call) and the "
         "adapter's work; rollout and update phases from SB3's rollout callbacks. Timesteps count "
-        "follower-steps (two per env step of a triangle).",
+        "follower-steps (two per env step of a triangle). The default task trains in the kinematic world: "
+        "its episodes end at the first contact, and until then pymunk moves the robots along the same "
+        "arcs one 10 ms substep later (`baselines.rl.tasks.DEFAULT_DYNAMICS`; the shipped policy scores "
+        "alike in both worlds, `tests/test_shipped_policy.py`). The reference rows repeat the run in "
+        "the pymunk world (`--dynamics pymunk`).",
         "",
         "| quantity | value |",
         "|---|---:|",
@@ -193,14 +208,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-args", default="", help="extra `formation-env train` options, quoted (default: none)")
     p.add_argument("--quick", action="store_true", help="smoke run: short, does not write RESULTS.md")
     p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
+    p.add_argument("--no-reference", action="store_true", help="skip the reference run in the pymunk world")
     args = p.parse_args(argv)
     if args.timesteps is None:
         args.timesteps = 20_000 if args.quick else 300_000
     if args.timesteps < 1:
         p.error("--timesteps must be ≥ 1")
     m = measure(shlex.split(args.train_args), args.timesteps)
+    reference = None
+    if not args.no_reference and m["args"].dynamics != "pymunk":
+        reference = measure([*shlex.split(args.train_args), "--dynamics", "pymunk"], args.timesteps)
     command = " ".join(["python benchmarks/train_throughput.py", *map(shlex.quote, argv)])
-    text, section = build_report(m, command)
+    text, section = build_report(m, command, reference)
     print(text)
     if not (args.quick or args.no_write):
         write_section("train_throughput", section)

@@ -318,10 +318,22 @@ def test_train_command_writes_model_config_logs_checkpoints_and_policy(tmp_path,
     assert sorted(p.name for p in (out / "checkpoints").glob("model_*_steps.zip"))
     config = json.loads((out / "config.json").read_text())
     assert config["arguments"]["timesteps"] == 2000 and config["hyperparameters"]["n_steps"] == 64
+    assert config["task"]["dynamics"] == "kinematic"  # trained in the kinematic world by default …
     assert config["command"].startswith("formation-env train") and "--timesteps 2000" in config["command"]
     assert config["versions"]["stable-baselines3"] and config["task"]["formation"] == "triangle"
     assert config["results"]["timesteps"] >= 2000
     assert "progress" not in capsys.readouterr().err
+    evaluation = json.loads((out / "evaluation.json").read_text())  # … and evaluated in pymunk
+    from baselines import NavigationFunctionPolicy
+    from baselines.rl.tasks import DEFAULT_TASK, evaluate
+
+    nf = {}
+    for dynamics in ("kinematic", "pymunk"):
+        task = DEFAULT_TASK.replace(dynamics=dynamics)
+        env = task.make_env()
+        nf[dynamics] = evaluate(NavigationFunctionPolicy.for_env(env), task, 1, env=env).mean_local_error
+    assert nf["kinematic"] != nf["pymunk"]
+    assert evaluation["nf"]["mean_local_error"] == nf["pymunk"]
     from baselines import make_policy
 
     policy = make_policy(str(out / "policy.npz"), leader_follower_v0.parallel_env())

@@ -58,3 +58,21 @@ def test_it_is_far_better_than_zero_and_random_and_never_collides():
 def test_a_missing_policy_file_is_a_clear_error(tmp_path, missing):
     with pytest.raises(ValueError, match="no learned policy"):
         make_policy(str(tmp_path / missing), leader_follower_v0.parallel_env())
+
+
+def test_it_performs_alike_in_the_kinematic_training_world_and_in_pymunk():
+    """The default task trains in the kinematic world (episodes end at the first contact, so
+    pymunk's contact physics never acts in training): a policy must do as well in pymunk."""
+    from baselines.learned import NumpyMLPPolicy
+    from baselines.rl.tasks import DEFAULT_TASK, EVALUATION_DYNAMICS, evaluate
+
+    assert DEFAULT_TASK.dynamics == "kinematic" and EVALUATION_DYNAMICS == "pymunk"
+    errors = {}
+    for dynamics in ("kinematic", "pymunk"):
+        task = DEFAULT_TASK.replace(dynamics=dynamics, max_cycles=300)
+        env = task.make_env()
+        assert env.unwrapped.spec.dynamics == dynamics
+        ev = evaluate(NumpyMLPPolicy.load(SHIPPED_POLICY).for_env(env), task, 6, seed=10_000, env=env)
+        assert ev.collisions == 0
+        errors[dynamics] = ev.mean_local_error
+    assert errors["pymunk"] == pytest.approx(errors["kinematic"], rel=0.1), errors

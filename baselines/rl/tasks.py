@@ -14,10 +14,10 @@ episodes.
 (stop, straight lines and circles at a few speeds and radii, both turning
 directions, figure eight, stop-and-go, smooth random input), the starts of
 :data:`DEFAULT_STARTS` (in formation, random, the paper's outside and inside
-starts), pymunk dynamics, the 3pi robot, 600 steps of 0.05 s (30 s), the env's
-reward with a collision penalty of 300 instead of 10 (see
-:data:`DEFAULT_COLLISION_PENALTY`; error scale 0.1 m and effort weight 0.01
-as in the env). :func:`evaluate` runs a policy over episodes of a task and
+starts), kinematic dynamics (see :data:`DEFAULT_DYNAMICS`), the 3pi robot, 600
+steps of 0.05 s (30 s), the env's reward with a collision penalty of 300
+instead of 10 (see :data:`DEFAULT_COLLISION_PENALTY`; error scale 0.1 m and
+effort weight 0.01 as in the env). :func:`evaluate` runs a policy over episodes of a task and
 summarises its local error and collisions. Speeds in m/s, turn rates in
 rad/s, lengths in metres, times in seconds.
 """
@@ -161,6 +161,18 @@ def mixed_start(formation: FormationSpec) -> MixedStart:
     return MixedStart(names, weights)
 
 
+#: The world of the default task. A training episode ends at the first contact between robots
+#: (the env's ``terminate_on_collision``), and until then pymunk moves every robot along the same
+#: unicycle arcs as the kinematic world, one 10 ms physics substep later; its contact physics would
+#: only ever act in an episode's last step. The kinematic world runs the same drive model (lag, dead
+#: band, saturation) at a fraction of the cost, which keeps the env's share of PPO's wall time low
+#: (``benchmarks/train_throughput.py``). Policies are evaluated in pymunk
+#: (:data:`EVALUATION_DYNAMICS`, ``formation-env compare``), where they will be used.
+DEFAULT_DYNAMICS = "kinematic"
+#: the world learned policies are evaluated in after training
+EVALUATION_DYNAMICS = "pymunk"
+
+
 @dataclass(frozen=True)
 class Task:
     """A training task (SI units). ``leader`` and ``init`` are env names or ``"mixed"``;
@@ -170,7 +182,7 @@ class Task:
     formation: str = "triangle"
     leader: str = "mixed"
     init: str = "mixed"
-    dynamics: str = "pymunk"
+    dynamics: str = DEFAULT_DYNAMICS
     max_cycles: int = 600
     dt: float = 0.05
     physics_substeps: int = 5

@@ -3,7 +3,8 @@
 One policy drives every follower (parameter sharing) through
 :class:`baselines.rl.vec_env.FollowerVecEnv` over a task of
 :mod:`baselines.rl.tasks` (default :data:`~baselines.rl.tasks.DEFAULT_TASK`:
-triangle, mixed leader programs and starts, pymunk, 30 s episodes). The
+triangle, mixed leader programs and starts, kinematic world, 30 s episodes;
+the policy is evaluated in pymunk at the end). The
 output directory ``--out`` (default ``runs/<algo>_<formation>_<seed>``) gets
 
 ================================ ===========================================================
@@ -45,6 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from baselines.rl.tasks import DEFAULT_DYNAMICS, EVALUATION_DYNAMICS
 from formation_env.formation import PRESETS
 from formation_env.leaders import PROGRAMS
 from formation_env.starts import INITS
@@ -102,7 +104,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="leader program, or 'mixed' (a program drawn at every reset; default)")
     g.add_argument("--init", default="mixed", choices=["mixed", *INITS],
                    help="start, or 'mixed' (a start drawn at every reset; default)")
-    g.add_argument("--dynamics", default="pymunk", choices=("pymunk", "kinematic"))
+    g.add_argument("--dynamics", default=DEFAULT_DYNAMICS, choices=("pymunk", "kinematic"),
+                   help=f"world to train in (default {DEFAULT_DYNAMICS}: episodes end at the first contact, so "
+                        f"pymunk's contact physics would not act; the end-of-run evaluation uses "
+                        f"{EVALUATION_DYNAMICS})")
     g.add_argument("--max-cycles", type=int, default=600, help="steps of 0.05 s per episode (default 600 = 30 s)")
     g.add_argument("--error-scale", type=float, default=None, help="reward: error scale in m (default 0.1)")
     g.add_argument("--effort-weight", type=float, default=None, help="reward: effort weight (default 0.01)")
@@ -350,11 +355,14 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
 def evaluate_run(npz: str | Path, task, episodes: int, seed: int = 10_000) -> dict[str, Any]:
     """Mean local error (m), final error and collisions of the exported policy, the
-    navigation-function baseline and the zero policy on the same ``episodes`` episodes."""
+    navigation-function baseline and the zero policy on the same ``episodes`` episodes of
+    ``task`` in the pymunk world (:data:`~baselines.rl.tasks.EVALUATION_DYNAMICS`), whatever
+    world it was trained in."""
     from baselines import NavigationFunctionPolicy, ZeroPolicy
     from baselines.learned import NumpyMLPPolicy
-    from baselines.rl.tasks import evaluate
+    from baselines.rl.tasks import EVALUATION_DYNAMICS, evaluate
 
+    task = task.replace(dynamics=EVALUATION_DYNAMICS)
     env = task.make_env()
     out = {}
     for name, policy in (

@@ -137,20 +137,24 @@ class PymunkWorld:
         sin, cos = math.sin, math.cos
         set_velocity, set_spin = _chipmunk.cpBodySetVelocity, _chipmunk.cpBodySetAngularVelocity
         get_angle, get_spin = _chipmunk.cpBodyGetAngle, _chipmunk.cpBodyGetAngularVelocity
-        theta, spin = self.theta, self._spin
-        for sub in range(self.substeps):
-            for i, (body, control) in enumerate(self._pointers):
-                w = omega[i]
-                half = w * half_h
-                # heading mid-way through the next substep's position update (see module docstring);
-                # the first substep reuses the angles read after the last step
-                if sub:
-                    mid = get_angle(body) + get_spin(body) * h + half
-                else:
-                    mid = theta[i] + spin[i] * h + half
-                chord = v[i] * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)
+        # per robot and constant over the control step: the turn over half a substep and the
+        # speed along the chord of a substep's arc
+        plan = []
+        for (body, control), vi, w in zip(self._pointers, v, omega):
+            half = w * half_h
+            chord = vi * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)
+            plan.append((body, control, w, half, chord))
+        # heading mid-way through the next substep's position update (see module docstring);
+        # the first substep uses the angles read after the last step
+        for (_, control, w, half, chord), theta, spin in zip(plan, self.theta, self._spin):
+            mid = theta + spin * h + half
+            set_velocity(control, (chord * cos(mid), chord * sin(mid)))
+            set_spin(control, w)
+        space_step(space, h)
+        for _ in range(self.substeps - 1):
+            for body, control, _, half, chord in plan:  # a kinematic body keeps its turn rate
+                mid = get_angle(body) + get_spin(body) * h + half
                 set_velocity(control, (chord * cos(mid), chord * sin(mid)))
-                set_spin(control, w)
             space_step(space, h)
         self._read()
 
