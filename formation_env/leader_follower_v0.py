@@ -117,6 +117,7 @@ Arguments
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from collections import deque
@@ -128,6 +129,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils.wrappers import BaseWrapper
 
 from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.frame import Frame, FrameKernel, true_refs
@@ -284,6 +286,7 @@ class LeaderFollowerEnv(ParallelEnv):
             high=np.array([robot.v_max, robot.omega_max], dtype=np.float32),
             dtype=np.float32,
         )
+        self._zero_action = np.zeros(2, dtype=np.float32)
         self._v_lim = float(self._action_space.high[0])
         self._w_lim = float(self._action_space.high[1])
         w_body = 2.0 * robot.wheel_speed_max / robot.wheel_base
@@ -315,14 +318,25 @@ class LeaderFollowerEnv(ParallelEnv):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         """Start an episode. ``options``: ``{"init": ...}`` overrides ``init`` for this
-        episode; ``{"poses": [(x, y, θ), ...]}`` (leader first, m and rad) sets the poses."""
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        options = dict(options or {})
+        episode; ``{"poses": [(x, y, θ), ...]}`` (leader first, m and rad) sets the poses.
+
+        A bad ``seed`` (not ``None`` or an integer ≥ 0), bad ``options`` (not a dict) or a bad
+        start (wrong count, not finite, overlapping, outside the arena) raise ``ValueError``
+        before anything changes: the current episode, if any, goes on, and the next reset
+        draws what it would have drawn."""
+        if seed is not None and (
+            isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0
+        ):
+            raise ValueError(f"seed must be None or an integer ≥ 0, got {seed!r}")
+        if options is not None and not isinstance(options, dict):
+            raise ValueError(f"options must be a dict (keys 'init', 'poses') or None, got {options!r}")
+        options = options or {}
         unknown = set(options) - {"init", "poses"}
         if unknown:  # other envs' options are ignored (as Gymnasium does), but not silently
             warnings.warn(f"reset ignores unknown options {sorted(unknown)}; it knows 'init' and 'poses'", stacklevel=2)
-        start_rng, leader_rng, noise_rng = (np.random.default_rng(s) for s in self._rng.integers(0, 2**63, 3))
+        # draw from a copy: the env's own stream moves on only once the start is known to be good
+        rng = np.random.default_rng(seed) if seed is not None else copy.deepcopy(self._rng)
+        start_rng, leader_rng, noise_rng = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 3))
         if "poses" in options:
             poses = options["poses"]
             init: Any = lambda rng, formation, robot: poses  # noqa: E731 - validated by make_start
@@ -330,6 +344,14 @@ class LeaderFollowerEnv(ParallelEnv):
             init = options.get("init", self.init)
             check_init_name(init, self.spec.formation)
         poses = make_start(init, start_rng, self.spec.formation, self.spec.robot)
+        arena = self.spec.arena
+        if arena is not None:
+            for i, (x, y, _) in enumerate(poses):
+                if not (-arena <= x <= arena and -arena <= y <= arena):
+                    raise ValueError(
+                        f"start: robot {i} at ({x:g}, {y:g}) m is outside the arena (half-width {arena} m)"
+                    )
+        self._rng = rng
         self.leader.reset(leader_rng)
         self._noise_rng = noise_rng
         self._world.reset(poses)
@@ -424,6 +446,17 @@ class LeaderFollowerEnv(ParallelEnv):
         if not isinstance(self.leader, External):
             raise RuntimeError(f"set_leader_input needs leader='external'; this env's leader is {self.leader!r}")
         self.leader.set_input(v, omega)
+
+    def check_action(self, agent: str, action: Any) -> tuple[float, float]:
+        """``(v, ω)`` (m/s, rad/s, clipped to the action box) that ``step`` would take from
+        ``action`` for the live follower ``agent``; ``ValueError`` where ``step`` would raise one."""
+        if agent not in self._live:
+            raise ValueError(f"{agent!r} is not a live agent (live agents: {self.agents})")
+        actions = dict.fromkeys(self.agents, self._zero_action)
+        actions[agent] = action
+        vs, ws = self._parse_actions(actions)
+        k = self.agents.index(agent) + 1
+        return vs[k], ws[k]
 
     def poses(self) -> list[tuple[float, float, float]]:
         """True pose ``(x, y, θ)`` of every robot, leader first (m, rad)."""
@@ -561,9 +594,25 @@ def parallel_env(**kwargs: Any) -> LeaderFollowerEnv:
     return LeaderFollowerEnv(**kwargs)
 
 
+class CheckedActions(BaseWrapper):
+    """Checks each agent's action on the AEC ``step`` that brings it.
+
+    ``parallel_to_aec`` stores the actions of a cycle and hands them to the parallel
+    ``step`` with the cycle's last agent, so a bad action would surface one or more
+    agents late and stay stored, blocking every later cycle. Here it raises the
+    parallel env's ``ValueError`` at once and is not stored: the agent can act again.
+    """
+
+    def step(self, action: Any) -> None:
+        agent = getattr(self, "agent_selection", None)
+        if agent is not None and not (self.terminations.get(agent) or self.truncations.get(agent)):
+            self.unwrapped.check_action(agent, action)
+        super().step(action)
+
+
 def raw_env(**kwargs: Any) -> AECEnv:
-    """The AEC form of the env (via ``parallel_to_aec``)."""
-    return parallel_to_aec(LeaderFollowerEnv(**kwargs))
+    """The AEC form of the env (``parallel_to_aec``, actions checked on arrival)."""
+    return CheckedActions(parallel_to_aec(LeaderFollowerEnv(**kwargs)))
 
 
 env = raw_env

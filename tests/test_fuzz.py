@@ -1,0 +1,365 @@
+"""Fuzzing the env the way a careless user would: random configurations and action streams.
+
+Valid input never crashes, never yields a NaN and never leaves the spaces;
+invalid input always raises the documented ``ValueError`` (``TypeError`` for an
+unknown keyword) and leaves the env exactly as it was: a twin env that never saw
+the bad input stays bit-identical to it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+from formation_env import RobotParams, leader_follower_v0
+from formation_env.formation import PRESETS, preset
+from formation_env.starts import check_init_name
+
+#: examples per fuzz test: bounded in CI; ``FUZZ_EXAMPLES=2000 pytest tests/test_fuzz.py`` digs deeper
+FUZZ = settings(
+    max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+
+LEADERS = ("stop", "straight", "circle", "figure8", "stop_and_go", "random", "waypoints", "external")
+INITS = ("formation", "random", "paper_outside", "paper_inside")
+
+
+@st.composite
+def valid_configs(draw) -> dict:
+    formation = draw(st.sampled_from(list(PRESETS)))
+    init = draw(st.sampled_from(INITS))
+    try:
+        check_init_name(init, preset(formation))
+    except ValueError:  # the paper's starts need the triangle
+        init = "formation"
+    arena = draw(st.one_of(st.none(), st.floats(3.0, 20.0)))
+    dynamics = draw(st.sampled_from(("pymunk", "kinematic")))
+    return {
+        "formation": formation,
+        "leader": draw(st.sampled_from(LEADERS)),
+        "init": init,
+        "dynamics": dynamics,
+        "max_cycles": draw(st.integers(1, 40)),
+        "dt": draw(st.floats(0.01, 0.2)),
+        "physics_substeps": draw(st.integers(1, 8)),
+        "arena": arena,
+        "walls": arena is not None and dynamics == "pymunk" and draw(st.booleans()),
+        "pose_noise": draw(st.sampled_from((0.0, 0.0, 0.003, 0.05))),
+        "heading_noise": draw(st.sampled_from((0.0, 0.0, 0.01, 0.2))),
+        "latency": draw(st.integers(0, 3)),
+        "error_scale": draw(st.floats(0.01, 10.0)),
+        "effort_weight": draw(st.floats(0.0, 10.0)),
+        "collision_penalty": draw(st.floats(0.0, 1000.0)),
+        "terminate_on_collision": draw(st.booleans()),
+        "robot": RobotParams(v_max=draw(st.floats(0.3, 0.5)), omega_max=draw(st.floats(1.5, 6.0))),
+    }
+
+
+#: every kind of number and non-number a robot command may arrive as
+finite = st.floats(-1e300, 1e300, allow_nan=False, allow_infinity=False)
+FLOAT32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
+FLOAT16 = st.floats(width=16, allow_nan=False, allow_infinity=False)
+valid_actions = st.one_of(
+    st.tuples(finite, finite).map(lambda a: np.array(a, dtype=np.float64)),
+    st.tuples(FLOAT32, FLOAT32).map(
+        lambda a: np.array(a, dtype=np.float32)
+    ),
+    st.tuples(finite, finite).map(list),
+    st.tuples(st.integers(-10**6, 10**6), st.integers(-10**6, 10**6)),
+    st.tuples(FLOAT16, FLOAT16).map(lambda a: np.array(a, dtype=np.float16)),
+)
+bad_number = st.sampled_from((math.nan, math.inf, -math.inf))
+invalid_actions = st.one_of(
+    st.tuples(bad_number, finite).map(np.array),
+    st.tuples(finite, bad_number).map(list),
+    st.lists(finite, min_size=0, max_size=5).filter(lambda a: len(a) != 2).map(np.array),
+    st.just(np.zeros((1, 2))),
+    st.just(np.zeros((2, 1))),
+    st.just(np.float64(0.3)),
+    st.just(None),
+    st.just("fast"),
+    st.just(["0.1", "0.2"]),
+    st.just(np.array([True, False])),
+    st.just(np.array([1 + 2j, 0j])),
+    st.just(np.array(["a", "b"])),
+    st.just([[0.1], [0.2, 0.3]]),
+    st.just({"v": 0.1, "omega": 0.0}),
+)
+
+
+def _assert_sane(env, obs, rewards=None, infos=None) -> None:
+    """Observations inside their space, every number finite."""
+    for agent, o in obs.items():
+        space = env.observation_space(agent)
+        assert o.dtype == np.float32 and o.shape == space.shape
+        assert np.all(np.isfinite(o)), (agent, o)
+        assert space.contains(o), (agent, o)
+    for r in (rewards or {}).values():
+        assert isinstance(r, float) and math.isfinite(r)
+    for info in (infos or {}).values():
+        for key in ("local_error", "global_error", "min_center_distance", "time"):
+            assert math.isfinite(info[key]), (key, info[key])
+        assert all(math.isfinite(x) for x in info["chart_error"])
+        assert all(math.isfinite(x) for pair in info["parent_velocities"] for x in pair)
+    state = env.state()
+    assert np.all(np.isfinite(state)) and env.state_space.contains(state)
+
+
+@FUZZ
+@given(config=valid_configs(), seed=st.integers(0, 2**32 - 1), data=st.data())
+def test_valid_configurations_and_actions_never_crash_nan_or_leave_the_spaces(config, seed, data):
+    env = leader_follower_v0.parallel_env(**config)
+    obs, infos = env.reset(seed=seed)
+    _assert_sane(env, obs, infos=infos)
+    steps = 0
+    while env.agents:
+        if config["leader"] == "external" and data.draw(st.booleans()):
+            v_max, w_max = env.unwrapped.leader.v_bound, env.unwrapped.leader.omega_bound
+            env.set_leader_input(data.draw(st.floats(-v_max, v_max)), data.draw(st.floats(-w_max, w_max)))
+        actions = {agent: data.draw(valid_actions) for agent in env.agents}
+        obs, rewards, terms, truncs, infos = env.step(actions)
+        steps += 1
+        _assert_sane(env, obs, rewards, infos)
+        assert set(terms) == set(truncs) == set(obs)
+        assert all(type(t) is bool for t in (*terms.values(), *truncs.values()))
+    assert 1 <= steps <= config["max_cycles"]
+    env.close()
+
+
+def _twins(**kwargs):
+    a, b = leader_follower_v0.parallel_env(**kwargs), leader_follower_v0.parallel_env(**kwargs)
+    a.reset(seed=7)
+    b.reset(seed=7)
+    return a, b
+
+
+def _same(a, b) -> None:
+    assert a.poses() == b.poses() and a.cycle == b.cycle and a.agents == b.agents
+    assert np.array_equal(a.state(), b.state())
+
+
+@FUZZ
+@given(stream=st.lists(st.tuples(st.booleans(), st.integers(0, 1), st.data()), min_size=1, max_size=25))
+def test_a_bad_action_is_a_value_error_and_leaves_the_env_as_it_was(stream):
+    env, twin = _twins(init="random", leader="random", max_cycles=1000)
+    zero = np.zeros(2, dtype=np.float32)
+    for bad, which, data in stream:
+        good = {agent: data.draw(valid_actions) for agent in env.agents}
+        if bad:
+            actions = dict(good)
+            actions[env.agents[which]] = data.draw(invalid_actions)
+            with pytest.raises(ValueError, match=env.agents[which]):
+                env.step(actions)
+            _same(env, twin)
+        else:
+            out = env.step(good)
+            again = twin.step(good)
+            assert out[0].keys() == again[0].keys()
+            for agent in out[0]:
+                assert np.array_equal(out[0][agent], again[0][agent])
+                assert out[1][agent] == again[1][agent]
+            _same(env, twin)
+    env.step({agent: zero for agent in env.agents})  # still usable
+
+
+@pytest.mark.parametrize(
+    "actions, message",
+    [
+        ({}, "missing actions"),
+        ({"follower_1": np.zeros(2)}, "missing actions for \\['follower_2'\\]"),
+        ({"follower_1": np.zeros(2), "follower_2": np.zeros(2), "leader": np.zeros(2)}, "unknown"),
+        ({"follower_1": np.zeros(2), "follower_2": np.zeros(2), 3: np.zeros(2)}, "unknown"),
+        ([np.zeros(2), np.zeros(2)], "dict"),
+        (np.zeros((2, 2)), "dict"),
+        (None, "dict"),
+    ],
+)
+def test_wrong_keys_or_containers_are_value_errors_and_leave_the_env_as_it_was(actions, message):
+    env, twin = _twins()
+    with pytest.raises(ValueError, match=message):
+        env.step(actions)
+    _same(env, twin)
+    good = {agent: np.array([0.1, 0.5], dtype=np.float32) for agent in env.agents}
+    env.step(good)
+    twin.step(good)
+    _same(env, twin)
+
+
+BAD_KWARGS = {
+    "formation": ["hexagon", 3, None, ""],
+    "leader": ["teleport", 5, None],
+    "init": ["nowhere", 7],
+    "robot": ["3pi", 1.0],
+    "dynamics": ["mujoco", None, 1],
+    "max_cycles": [0, -5, 2.5, math.nan, "10", True, 10**30 + 0.5],
+    "dt": [0.0, -0.1, math.nan, math.inf, "0.05", None, True],
+    "physics_substeps": [0, -1, 1.5, "5", None, False],
+    "arena": [0.0, -1.0, math.nan, math.inf, "8", 0.3],
+    "walls": ["yes", 1, None],
+    "pose_noise": [-0.1, math.nan, math.inf, "0", None],
+    "heading_noise": [-1e-9, math.inf, [0.1]],
+    "latency": [-1, 0.5, "2", None, True],
+    "error_scale": [0.0, -1.0, math.nan, None],
+    "effort_weight": [-1.0, math.inf, "x"],
+    "collision_penalty": [-1.0, math.nan, math.inf],
+    "terminate_on_collision": [1, "no", None],
+    "render_mode": ["ascii", 3],
+}
+
+
+@FUZZ
+@given(data=st.data())
+def test_a_bad_keyword_value_is_a_value_error_naming_it(data):
+    name = data.draw(st.sampled_from(sorted(BAD_KWARGS)))
+    value = data.draw(st.sampled_from(BAD_KWARGS[name]))
+    others = {k: v for k, v in data.draw(valid_configs()).items() if k != name and k not in ("walls",)}
+    if name == "arena":
+        others["walls"] = False
+    with pytest.raises(ValueError) as err:
+        leader_follower_v0.parallel_env(**others, **{name: value})
+    text = str(err.value).lower()
+    assert name.replace("_", " ") in text.replace("_", " ") or name in text or "fit" in text or "must" in text
+
+
+@FUZZ
+@given(name=st.text(min_size=1, max_size=12).filter(lambda s: s.isidentifier() and s not in {*BAD_KWARGS, "robot"}))
+def test_an_unknown_keyword_is_a_type_error_naming_it(name):
+    with pytest.raises(TypeError, match=name):
+        leader_follower_v0.parallel_env(**{name: 1})
+
+
+BAD_POSES = [
+    [(0.0, 0.0, 0.0)],
+    [(0.0, 0.0, 0.0), (math.nan, 0.0, 0.0), (0.0, 1.0, 0.0)],
+    [(0.0, 0.0, 0.0), (1.0, 0.0, math.inf), (0.0, 1.0, 0.0)],
+    [(0.0, 0.0), (1.0, 1.0), (2.0, 2.0)],
+    [(0.0, 0.0, 0.0)] * 3,
+    "abc",
+    None,
+    [(0.0, 0.0, 0.0), ("a", 0.0, 0.0), (0.0, 1.0, 0.0)],
+    [(0.0, 0.0, 0.0), (20.0, 0.0, 0.0), (0.0, 1.0, 0.0)],  # outside the arena
+]
+
+
+@pytest.mark.parametrize("poses", BAD_POSES)
+def test_bad_reset_poses_are_value_errors_and_the_episode_goes_on_untouched(poses):
+    env, twin = _twins(init="random")
+    good = {agent: np.array([0.2, -1.0], dtype=np.float32) for agent in env.agents}
+    env.step(good)
+    twin.step(good)
+    with pytest.raises(ValueError):
+        env.reset(options={"poses": poses})
+    _same(env, twin)
+    env.step(good)
+    twin.step(good)
+    _same(env, twin)
+    env.reset()  # the next reset draws what the twin's draws: the failed one consumed nothing
+    twin.reset()
+    _same(env, twin)
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "7", True, [1, 2], math.nan])
+def test_a_bad_seed_is_a_value_error_and_changes_nothing(seed):
+    env, twin = _twins(init="random", leader="random")
+    with pytest.raises(ValueError, match="seed"):
+        env.reset(seed=seed)
+    _same(env, twin)
+    env.reset()
+    twin.reset()
+    _same(env, twin)
+
+
+@pytest.mark.parametrize("options", [[("init", "random")], "poses", 3])
+def test_options_that_are_not_a_dict_are_a_value_error(options):
+    env, twin = _twins()
+    with pytest.raises(ValueError, match="options"):
+        env.reset(options=options)
+    _same(env, twin)
+
+
+@FUZZ
+@given(v=st.one_of(finite, bad_number), omega=st.one_of(finite, bad_number))
+def test_the_external_leader_input_is_checked(v, omega):
+    env = leader_follower_v0.parallel_env(leader="external")
+    env.reset(seed=0)
+    program = env.unwrapped.leader
+    ok = math.isfinite(v) and math.isfinite(omega) and abs(v) <= program.v_bound and abs(omega) <= program.omega_bound
+    if ok:
+        env.set_leader_input(v, omega)
+        _, _, _, _, infos = env.step({a: np.zeros(2, dtype=np.float32) for a in env.agents})
+        assert infos["follower_1"]["leader_input"] == (v, omega)
+    else:
+        before = env.poses()
+        with pytest.raises(ValueError):
+            env.set_leader_input(v, omega)
+        assert env.poses() == before
+        _, _, _, _, infos = env.step({a: np.zeros(2, dtype=np.float32) for a in env.agents})
+        assert infos["follower_1"]["leader_input"] == (0.0, 0.0)
+
+
+@FUZZ
+@given(stream=st.lists(st.tuples(st.booleans(), st.data()), min_size=1, max_size=20))
+def test_the_aec_form_rejects_a_bad_action_at_once_and_stays_usable(stream):
+    """In the AEC form a bad action raises on the ``step`` that brings it, naming its agent,
+    and nothing of it is kept: the cycle continues as if it had not been sent."""
+    env, twin = leader_follower_v0.env(), leader_follower_v0.env()
+    env.reset(seed=3)
+    twin.reset(seed=3)
+    for bad, data in stream:
+        if not env.agents:
+            break
+        agent = env.agent_selection
+        assert twin.agent_selection == agent
+        if bad:
+            with pytest.raises(ValueError, match=agent):
+                env.step(data.draw(invalid_actions))
+            assert env.agent_selection == agent
+        else:
+            action = data.draw(valid_actions)
+            env.step(action)
+            twin.step(action)
+    assert np.array_equal(env.state(), twin.state())
+    assert env.agent_selection == twin.agent_selection
+
+
+@st.composite
+def formations(draw):
+    """Random formations of 1–4 followers: mostly well-formed (parents of higher rank, desired
+    points 0.2–1.5 m from the leader), now and then with bad parents or a non-finite point."""
+    n = draw(st.integers(1, 4))
+    followers = []
+    for k in range(1, n + 1):
+        if draw(st.integers(0, 9)):
+            parents = draw(st.lists(st.integers(0, k - 1), min_size=1, max_size=min(2, k), unique=True))
+        else:
+            parents = draw(st.lists(st.integers(-1, n + 1), min_size=0, max_size=3))
+        r, angle = draw(st.floats(0.2, 1.5)), draw(st.floats(-math.pi, math.pi))
+        point = (r * math.cos(angle), r * math.sin(angle))
+        if not draw(st.integers(0, 19)):
+            point = (draw(bad_number), point[1])
+        followers.append((tuple(parents), point))
+    return followers
+
+
+@FUZZ
+@given(followers=formations(), seed=st.integers(0, 2**32 - 1))
+def test_a_random_formation_is_either_rejected_with_a_value_error_or_runs_cleanly(followers, seed):
+    from formation_env import FollowerSpec, FormationSpec
+
+    try:
+        spec = FormationSpec(tuple(FollowerSpec(parents, point) for parents, point in followers))
+        env = leader_follower_v0.parallel_env(formation=spec, init="random", max_cycles=20, dynamics="kinematic")
+    except ValueError as err:
+        assert str(err)
+        return
+    event("formation accepted")
+    obs, infos = env.reset(seed=seed)
+    _assert_sane(env, obs, infos=infos)
+    while env.agents:
+        obs, rewards, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+        _assert_sane(env, obs, rewards, infos)
