@@ -192,6 +192,10 @@ def _run(args: argparse.Namespace) -> int:
           f"(stop-all events: {summary['safety_stops']}"
           + (f", tripped: {summary['tripped']}" if summary["tripped"] else "") + ")")
     print(f"log: {summary['log']}")
+    if summary["unstopped"]:  # a port vanished: no stop could reach these robots
+        print(f"NOT STOPPED (no stop could be sent; stop them by hand): {', '.join(summary['unstopped'])}",
+              file=sys.stderr)
+        status = 1
     return status
 
 
@@ -294,7 +298,7 @@ def _calibration_rig(args: argparse.Namespace):
 
     from formation_env.hardware.camera import SimulatedCamera
     from formation_env.hardware.clock import SimulatedClock
-    from formation_env.hardware.emulator import Emulated3pi, EmulatedFleet
+    from formation_env.hardware.emulator import Emulated3pi, EmulatedFleet, FleetClock
     from formation_env.hardware.wheels import WheelCalibration
 
     clock = SimulatedClock()
@@ -305,7 +309,8 @@ def _calibration_rig(args: argparse.Namespace):
     links = [Link(r.start_pty(), r.name) for r in robots]
     fleet.links = links
     camera = SimulatedCamera(fleet.poses, clock, noise=0.001, heading_noise=0.005, seed=args.seed)
-    return links, camera, clock, [0], [truth], fleet.close
+    # the bridge sleeps on a FleetClock: a motor command takes effect when it was sent, not after the jump
+    return links, camera, FleetClock(clock, fleet), [0], [truth], fleet.close
 
 
 def _calibrate(args: argparse.Namespace) -> int:

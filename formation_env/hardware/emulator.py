@@ -17,10 +17,36 @@ advanced to ``clock.now()`` when a motor command arrives and when
 :meth:`advance_to` is called (by :class:`~formation_env.hardware.camera.SimulatedCamera`).
 
 Every byte received is recorded (:attr:`received`, with clock times in
-:attr:`events`), dropped or not. Faults: :attr:`drop_probability` and
-:meth:`drop_next` (lose received bytes), :attr:`silent` (never reply),
-:attr:`reply_delay` (answer slowly, s of wall time), :meth:`send_garbage`
-(write bytes now) and :attr:`garbage_before_reply` (prefix the next reply).
+:attr:`events`), dropped or not. Faults, all deterministic:
+
+=============================== ==========================================================
+hook                            fault
+=============================== ==========================================================
+:attr:`drop_probability`,       lose received bytes (at random, seeded; the next ``n``)
+:meth:`drop_next`
+:attr:`silent`                  never reply (commands are still obeyed)
+:attr:`reply_delay`             send each reply this many seconds (wall time) after its
+                                command arrived; commands are still obeyed at once
+:attr:`reply_limit`,            cut every reply / the next ``count`` replies to their first
+:meth:`truncate_next`           bytes (the rest is never sent)
+:meth:`send_garbage`            write bytes to the master now, unasked
+:attr:`garbage_before_reply`,   prefix the next reply / every reply with bytes
+:attr:`garbage_every_reply`
+:attr:`parse_delay`             a busy robot: wait this long (s, wall time) before parsing each
+                                chunk of received bytes (they are recorded when parsed)
+:meth:`vanish`                  the port disappears for good (pty closed, TCP connection and
+                                listener closed); the robot keeps its last motor speeds, as
+                                the firmware has no watchdog
+=============================== ==========================================================
+
+Delayed replies leave in order; a reply is cut (truncation) before its garbage
+prefix is added, so the garbage is always sent whole.
+
+:class:`EmulatedFleet` keeps several robots on one clock; :class:`FleetClock` is
+the clock for the bridge's side of an emulated run: it lets time pass only after
+every robot has parsed every byte written to it, so a command written at clock
+time ``t`` takes effect at ``t`` even when a
+:class:`~formation_env.hardware.clock.SimulatedClock` then jumps ahead.
 """
 
 from __future__ import annotations
@@ -32,6 +58,7 @@ import socket
 import threading
 import time
 import tty
+from collections import deque
 from typing import Any
 
 from formation_env.geometry import unicycle_arc
@@ -158,7 +185,13 @@ class Emulated3pi:
         self._drop_next = 0
         self.silent = False
         self.reply_delay = 0.0
+        self.parse_delay = 0.0
+        self.reply_limit: int | None = None
+        self._truncate: list[int] = []  # kept lengths of the next replies
         self.garbage_before_reply = b""
+        self.garbage_every_reply = b""
+        self.vanished = False
+        self._outbox: deque[tuple[float, bytes]] = deque()  # (wall time due, bytes), in order
         self._rng = random.Random(seed)
         # parser state
         self._cmd: int | None = None
@@ -226,16 +259,22 @@ class Emulated3pi:
 
     def _serve_fd(self) -> None:
         fd = self._fd
+
+        def write(out: bytes) -> None:
+            os.write(fd, out)
+
         while not self._stop.is_set():
             try:
-                ready, _, _ = select.select([fd], [], [], 0.02)
+                self._flush_due(write)
+                ready, _, _ = select.select([fd], [], [], self._poll_interval())
                 if not ready:
                     continue
                 data = os.read(fd, 256)
             except OSError:
                 return
             if data:
-                self._feed(data, lambda out: os.write(fd, out))
+                self._feed(data)
+                self._flush_due(write)
 
     def _serve_tcp(self) -> None:
         server = self._server
@@ -246,9 +285,10 @@ class Emulated3pi:
             except (socket.timeout, OSError):
                 continue
             self._conn = conn
-            conn.settimeout(0.02)
             while not self._stop.is_set():
                 try:
+                    self._flush_due(conn.sendall)
+                    conn.settimeout(self._poll_interval())
                     data = conn.recv(256)
                 except socket.timeout:
                     continue
@@ -256,14 +296,47 @@ class Emulated3pi:
                     break
                 if not data:
                     break
-                self._feed(data, conn.sendall)
+                self._feed(data)
+                try:
+                    self._flush_due(conn.sendall)
+                except OSError:
+                    break
             try:
                 conn.close()
             except OSError:
                 pass
             self._conn = None
 
+    def _poll_interval(self) -> float:
+        """How long the serve loop may wait for input (s): until the next delayed reply is due."""
+        with self._lock:
+            if not self._outbox:
+                return 0.02
+            return min(0.02, max(self._outbox[0][0] - time.monotonic(), 0.0005))
+
+    def _flush_due(self, write) -> None:
+        """Send the replies whose time has come, in order."""
+        while True:
+            with self._lock:
+                if not self._outbox or self._outbox[0][0] > time.monotonic():
+                    return
+                _, out = self._outbox.popleft()
+                self.replies += out
+            write(out)
+
     # --- faults -------------------------------------------------------------------------
+    def truncate_next(self, keep: int, count: int = 1) -> None:
+        """Cut each of the next ``count`` replies to its first ``keep`` bytes."""
+        with self._lock:
+            self._truncate += [int(keep)] * int(count)
+
+    def vanish(self) -> None:
+        """The port disappears for good: the serve thread ends and the pty or TCP socket
+        (connection and listener) is closed under the link. The robot is untouched: its motors
+        keep their last speeds (no watchdog), and :attr:`vanished` is set."""
+        self.vanished = True
+        self.close()
+
     def drop_next(self, n: int) -> None:
         """Lose the next ``n`` received bytes (they are still recorded in :attr:`received`)."""
         with self._lock:
@@ -283,7 +356,10 @@ class Emulated3pi:
             pass
 
     # --- protocol -----------------------------------------------------------------------
-    def _feed(self, data: bytes, write) -> None:
+    def _feed(self, data: bytes) -> None:
+        """Parse received bytes; replies go to the outbox (sent by the serve loop when due)."""
+        if self.parse_delay > 0:
+            time.sleep(self.parse_delay)
         for b in data:
             with self._lock:
                 now = self.clock.now()
@@ -295,17 +371,18 @@ class Emulated3pi:
                 if self.drop_probability > 0 and self._rng.random() < self.drop_probability:
                     continue
                 reply = self._byte(b, now)
-            if reply and not self.silent:
-                if self.reply_delay > 0:
-                    time.sleep(self.reply_delay)
-                with self._lock:
-                    out = self.garbage_before_reply + reply
-                    self.garbage_before_reply = b""
-                    self.replies += out
-                try:
-                    write(out)
-                except OSError:
-                    pass
+                if not reply or self.silent:
+                    continue
+                if self._truncate:
+                    reply = reply[: self._truncate.pop(0)]
+                if self.reply_limit is not None:
+                    reply = reply[: self.reply_limit]
+                out = self.garbage_before_reply + self.garbage_every_reply + reply
+                self.garbage_before_reply = b""
+                due = time.monotonic() + self.reply_delay
+                if self._outbox:
+                    due = max(due, self._outbox[-1][0])  # replies leave in order
+                self._outbox.append((due, out))
 
     def _byte(self, b: int, now: float) -> bytes:
         if b >= 0x80:  # a command byte, even where data was expected
@@ -398,12 +475,15 @@ class Emulated3pi:
         return self.left_byte != 0 or self.right_byte != 0
 
     def wait_received(self, n: int, timeout: float = 1.0) -> bool:
-        """Wait (wall time) until at least ``n`` bytes have arrived; False on timeout."""
+        """Wait (wall time) until at least ``n`` bytes have arrived; False on timeout, and at
+        once if the port has vanished (nothing more can arrive)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self._lock:
                 if len(self.received) >= n:
                     return True
+            if self.vanished:
+                return False
             time.sleep(0.0002)
         return False
 
@@ -433,3 +513,32 @@ class EmulatedFleet:
     def close(self) -> None:
         for r in self.robots:
             r.close()
+
+
+class FleetClock:
+    """The clock of the bridge in an emulated run (see the module docstring): ``now()`` is the
+    wrapped clock's; ``sleep``, ``sleep_until`` and ``advance`` first wait (wall time, at most
+    ``EmulatedFleet.sync``'s timeout per robot) until every robot has every byte its link wrote."""
+
+    def __init__(self, clock: Any, fleet: EmulatedFleet) -> None:
+        self.clock = clock
+        self.fleet = fleet
+
+    @property
+    def simulated(self) -> bool:
+        return bool(getattr(self.clock, "simulated", False))
+
+    def now(self) -> float:
+        return self.clock.now()
+
+    def sleep(self, seconds: float) -> None:
+        self.fleet.sync()
+        self.clock.sleep(seconds)
+
+    def sleep_until(self, t: float) -> None:
+        self.fleet.sync()
+        self.clock.sleep_until(t)
+
+    def advance(self, seconds: float) -> None:
+        self.fleet.sync()
+        self.clock.advance(seconds)

@@ -28,6 +28,27 @@ Data path of one ``step``::
   the watchdog thread if ``step`` is not called in time. A safety stop raises
   :class:`~formation_env.hardware.safety.SafetyStop`; the env stays stopped until reset.
 * Everything goes to a :class:`~formation_env.hardware.log.RunLog` as it happens.
+
+Link faults (:mod:`formation_env.hardware.link`), by when they strike:
+
+============= ==================================================================================
+when          outcome
+============= ==================================================================================
+``reset``     every link is opened and handshaken on its own (the 0x81 handshake also stops
+              the motors, so robots left moving by an earlier run are stopped even when another
+              link fails); a link that cannot be opened, gives no valid signature or fails the
+              battery read raises ``SafetyStop`` (``link error on <name>: …``) after stopping all
+``step``      motor commands have no reply, so a failed *write* (port gone) raises ``SafetyStop``
+              at once; a robot that stops replying, replies short, garbled or too late is found
+              by the next battery read (every ``battery_every`` steps) and raises ``SafetyStop``
+``close``     sends only stops, never waits for a reply, never raises; a robot whose stop cannot
+              be written is named in the ``stop`` record and in ``summary()["unstopped"]``
+============= ==================================================================================
+
+Faults the link recovers from by retrying (garbage, a reply cut short once, a late
+reply) raise nothing; each retry is logged as an ``event`` (``what="link retry"``)
+and counted in ``summary()["link_retries"]``. The log's last record is ``end``,
+whose summary names the trip reason (``tripped``) and any robot left unstopped.
 """
 
 from __future__ import annotations
@@ -162,13 +183,18 @@ class RobotWorld:
         safety = self.safety
         self.watchdog.disarm()
         try:
+            # every link on its own: one dead link must not keep the robots after it unstopped
+            errors: list[tuple[str, LinkError]] = []
             for name, link in zip(self.names, self.links):
                 if link is not None:
-                    link.open()
                     try:
+                        link.open()
                         link.handshake()  # 0x81 also stops the motors
                     except LinkError as err:
-                        raise safety.trip(f"link error on {name}: {err}") from err
+                        errors.append((name, err))
+            if errors:
+                raise safety.trip("; ".join(f"link error on {name}: {err}" for name, err in errors)) \
+                    from errors[0][1]
             safety.stop_all("reset")
             safety.tripped = None
             if self.links and any(link is not None for link in self.links):
@@ -324,6 +350,10 @@ class RealFormationEnv(LeaderFollowerEnv):
         if self.limits.arena is not None:
             env_kwargs.setdefault("arena", self.limits.arena)
         self.safety = Safety(links, self.robot_names, self.limits, self.clock, log)
+        if log is not None:
+            for name, link in zip(self.robot_names, links):
+                if link is not None:
+                    link.on_retry = self._retry_logger(name)
         super().__init__(**env_kwargs)
         if self._n != n:
             raise ValueError(f"the formation has {self._n} robots but {n} links were given")
@@ -388,8 +418,15 @@ class RealFormationEnv(LeaderFollowerEnv):
         self.close()
 
     # --- reporting ------------------------------------------------------------------------------
+    def _retry_logger(self, name: str) -> Callable[[str], None]:
+        def on_retry(message: str) -> None:
+            self.run_log.write("event", self.clock.now(), what="link retry", robot=name, error=message)
+
+        return on_retry
+
     def summary(self) -> dict[str, Any]:
-        """Steps, final formation errors (m), stops sent, safety stops, overruns, log path."""
+        """Steps, final formation errors (m), stops sent, safety stops, the trip reason, robots left
+        unstopped, link retries per robot, overruns, log path."""
         world = self._world
         errors = list(getattr(self, "_frame", None).local_errors) if getattr(self, "_frame", None) else []
         return {
@@ -400,6 +437,9 @@ class RealFormationEnv(LeaderFollowerEnv):
             "stops_sent": sum(link.stops_sent for link in self.links if link is not None),
             "safety_stops": self.safety.stops,
             "tripped": self.safety.tripped,
+            "unstopped": sorted(self.safety.unstopped),
+            "link_retries": {name: link.retries_done for name, link in zip(self.robot_names, self.links)
+                             if link is not None},
             "overruns": getattr(world, "overruns", 0),
             "watchdog_fired": getattr(getattr(world, "watchdog", None), "fired", 0),
             "log": None if self.run_log is None else str(self.run_log.path),

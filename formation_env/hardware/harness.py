@@ -7,7 +7,9 @@ per robot (on a pty or a TCP socket), opens a real
 builds a :class:`~formation_env.hardware.env.RealFormationEnv` on top — the code
 path of a real run except for the bytes' destination and the poses' origin.
 With a :class:`~formation_env.hardware.clock.SimulatedClock` (default) it runs
-faster than real time. Units: metres, seconds, radians.
+faster than real time; the env paces itself on a
+:class:`~formation_env.hardware.emulator.FleetClock` around that clock, so every
+command takes effect at the clock time it was sent. Units: metres, seconds, radians.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from formation_env.formation import FormationSpec, preset
 from formation_env.hardware.camera import SimulatedCamera
 from formation_env.hardware.clock import SimulatedClock
-from formation_env.hardware.emulator import Emulated3pi, EmulatedFleet
+from formation_env.hardware.emulator import Emulated3pi, EmulatedFleet, FleetClock
 from formation_env.hardware.env import RealFormationEnv
 from formation_env.hardware.link import Link
 from formation_env.hardware.log import RunLog
@@ -108,7 +110,8 @@ def emulated_run(
                                  latency=latency, seed=seed)
         log = RunLog(log_path) if log_path is not None else None
         limits = limits or SafetyLimits(arena=3.0)
-        env = RealFormationEnv(links, camera, calibrations=[calibration] * len(robots), limits=limits, clock=clock,
+        env = RealFormationEnv(links, camera, calibrations=[calibration] * len(robots), limits=limits,
+                               clock=FleetClock(clock, fleet),
                                log=log, formation=spec, leader=leader, max_cycles=max_cycles, dt=dt, **env_kwargs)
     except BaseException:
         fleet.close()

@@ -19,6 +19,33 @@ treated as corrupt and the query is retried; a command byte always re-frames
 the robot's parser (a byte ≥ 0x80 where data is expected is re-read as a
 command), so a dropped data byte costs one command, not the link.
 
+What each link fault does (a query is the signature or a sensor / battery read;
+motor commands and stops are writes without a reply):
+
+=============================== ============================================================
+fault                           outcome
+=============================== ============================================================
+garbage before a reply,         skipped (signature) or retried (other queries): recovers
+unasked garbage
+a reply cut short, once         the attempt times out and is retried: recovers
+a reply later than ``timeout``  the attempt times out and is retried; a reply that arrives
+                                during a retry is taken as the retry's reply (the protocol
+                                has no sequence numbers; the retry repeats the same command)
+every attempt fails             :class:`LinkTimeout` (nothing or too little arrived) or
+                                :class:`LinkError` (wrong signature, extra bytes), after
+                                ``retries + 1`` attempts: about ``(retries + 1) · timeout``
+a silent robot                  writes succeed (nothing to acknowledge them); the next query
+                                raises :class:`LinkTimeout`
+the port disappears             the next write or query raises :class:`LinkError` at once
+                                (a pty or serial device fails the write; a TCP socket whose
+                                other end closed is noticed by reading before every write)
+=============================== ============================================================
+
+A write never waits longer than ``timeout`` (pyserial's ``write_timeout``), and a
+query never longer than about ``(retries + 1) · timeout``: no fault hangs the
+caller. Every failed attempt that is retried is counted in ``retries_done`` and
+reported to ``on_retry`` (the env logs it), so recovered faults stay visible.
+
 Times are in seconds, voltages in millivolts / volts as named.
 """
 
@@ -26,6 +53,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 #: command bytes (Pololu 3pi serial slave)
@@ -91,7 +119,8 @@ class Link:
 
     Thread-safe: a lock serialises whole commands (the safety watchdog may stop the
     robot from its own thread). ``stops_sent`` counts stop commands written,
-    ``bytes_written`` every byte written.
+    ``bytes_written`` every byte written, ``retries_done`` failed attempts that were
+    retried; ``on_retry(message)``, if set, is called for each of them.
     """
 
     def __init__(
@@ -115,6 +144,8 @@ class Link:
         self._lock = threading.RLock()
         self.stops_sent = 0
         self.bytes_written = 0
+        self.retries_done = 0
+        self.on_retry: Callable[[str], None] | None = None
         self.signature: str | None = None
 
     # --- port ---------------------------------------------------------------------------
@@ -162,6 +193,7 @@ class Link:
     def _write(self, data: bytes) -> None:
         if self._port is None:
             raise LinkError(f"{self.name}: link is not open")
+        self._check_hangup()
         try:
             n = self._port.write(data)
             self._port.flush()
@@ -187,6 +219,19 @@ class Link:
             out += chunk
         return bytes(out)
 
+    def _check_hangup(self) -> None:
+        """Read (and drop) what input is pending before a write: nothing is expected then, and
+        reading is how a port closed by the other end shows up. A TCP socket takes the first
+        write after the peer closed without error, so without this check a stop could be
+        counted as sent when it reached nobody."""
+        n = self._pending()
+        if n <= 0:
+            return
+        try:
+            self._port.read(n)
+        except Exception as err:  # SerialException("socket disconnected"), OSError
+            raise LinkError(f"{self.name}: the port was closed: {err}") from err
+
     def _discard_input(self) -> None:
         try:
             self._port.reset_input_buffer()
@@ -198,6 +243,15 @@ class Link:
             return int(self._port.in_waiting)
         except Exception:  # noqa: BLE001 - not every port type knows
             return 0
+
+    def _retrying(self, error: LinkError) -> None:
+        """Count a failed attempt that is about to be retried and report it."""
+        self.retries_done += 1
+        if self.on_retry is not None:
+            try:
+                self.on_retry(f"retrying after: {error}")
+            except Exception:  # noqa: BLE001 - reporting must not break the link
+                pass
 
     def send(self, data: bytes) -> None:
         """Write raw protocol bytes (a command without reply)."""
@@ -213,6 +267,8 @@ class Link:
         with self._lock:
             last: LinkError | None = None
             for _ in range(self.retries + 1):
+                if last is not None:
+                    self._retrying(last)
                 self._discard_input()
                 self._write(bytes((command,)) + bytes(data))
                 reply = self._read(n_reply, time.monotonic() + self.timeout)
@@ -239,7 +295,10 @@ class Link:
         """
         with self._lock:
             seen = bytearray()
-            for _ in range(self.retries + 1):
+            for attempt in range(self.retries + 1):
+                if attempt:
+                    self._retrying(LinkError(f"{self.name}: no 3pi signature in reply {bytes(seen)!r}")
+                                   if seen else LinkTimeout(f"{self.name}: no reply to 0x81 within {self.timeout} s"))
                 self._discard_input()
                 self._write(bytes((SIGNATURE,)))
                 deadline = time.monotonic() + self.timeout

@@ -10,9 +10,10 @@ kind        fields
 ``command`` ``step``; per robot ``v``, ``omega`` (m/s, rad/s) and ``bytes`` (signed left, right)
 ``poses``   ``step``, ``t_capture`` (s), ``poses`` (``[x, y, θ]`` or ``null``), ``used`` (the
             poses the env used, after holding lost markers)
-``stop``    ``reason``; ``robots``: names stopped
-``event``   ``what`` and free fields (battery readings, overruns, …)
-``end``     ``summary``
+``stop``    ``reason``; ``robots``: names sent a stop; ``failed``: those whose stop could not be
+            written, with the error per name in ``errors``
+``event``   ``what`` and free fields (battery readings, overruns, link retries, …)
+``end``     ``summary`` (steps, ``tripped``: the last safety-stop reason, ``unstopped``, …)
 =========== ==================================================================
 
 Each line is flushed (and by default ``os.fsync``-ed) before the next one is

@@ -13,6 +13,16 @@ tried on its own, so one dead link does not keep the others moving):
   ``watchdog_timeout`` (s); the env then refuses to move until reset.
 
 :meth:`SafetyLimits.clip` bounds every command (speed limits always apply).
+
+A stop is a write without acknowledgement. When it cannot be written (the port
+has disappeared, the link was never opened) the robot keeps its last speed: the
+bridge cannot stop it, so it says so — the ``stop`` record names it in
+``failed`` with the error in ``errors``, and :attr:`Safety.unstopped` (and the
+env's summary) keeps it until a later stop reaches it. Such a robot must be
+stopped by hand. A stop that was written but lost on the way (a radio out of
+range) cannot be seen by the link at all; only the camera (stale poses, the
+arena check) can show that robot still moving.
+
 Units: m, s, rad, mV.
 """
 
@@ -86,11 +96,13 @@ class Safety:
         self.log = log
         self.tripped: str | None = None  #: reason of the last safety stop, until reset
         self.stops = 0  #: stop_all calls
+        self.unstopped: set[str] = set()  #: robots whose last stop could not be sent
         self._lock = threading.Lock()
 
     def stop_all(self, reason: str) -> list[str]:
-        """Send a stop to every robot with a link; returns the names that failed."""
-        failed = []
+        """Send a stop to every robot with a link, each on its own; returns the names that failed
+        (also kept in :attr:`unstopped` until a later stop reaches them). Never raises."""
+        errors: dict[str, str] = {}
         with self._lock:
             self.stops += 1
             for name, link in zip(self.names, self.links):
@@ -98,13 +110,16 @@ class Safety:
                     continue
                 try:
                     link.stop()
-                except LinkError:
-                    failed.append(name)
-                except Exception:  # noqa: BLE001 - keep stopping the others whatever happens
-                    failed.append(name)
+                except Exception as err:  # noqa: BLE001 - keep stopping the others whatever happens
+                    errors[name] = f"{type(err).__name__}: {err}"
+                    self.unstopped.add(name)
+                else:
+                    self.unstopped.discard(name)
+        failed = list(errors)
         if self.log is not None:
             self.log.write("stop", self.clock.now(), reason=reason,
-                           robots=[n for n, l in zip(self.names, self.links) if l is not None], failed=failed)
+                           robots=[n for n, l in zip(self.names, self.links) if l is not None], failed=failed,
+                           errors=errors)
         return failed
 
     def trip(self, reason: str) -> SafetyStop:
@@ -150,7 +165,10 @@ class Watchdog:
     """Stops every robot if :meth:`kick` is not called within ``timeout`` seconds of the clock.
 
     A thread polls every ``timeout / 5`` s of wall time; after firing it stays
-    quiet until kicked again (and :attr:`fired` holds the count).
+    quiet until kicked again (and :attr:`fired` holds the count). It does not fire
+    while a safety stop is in force (``safety.tripped``): the robots are already
+    stopped, the env refuses to move until reset, and the trip's reason stays the
+    one reported.
     """
 
     def __init__(self, safety: Safety, timeout: float, clock: Any) -> None:
@@ -188,6 +206,7 @@ class Watchdog:
                 late = self._armed and self.clock.now() - self._last > self.timeout
                 if late:
                     self._armed = False
+                    late = not self.safety.tripped
             if late:
                 self.fired += 1
                 self.safety.tripped = f"watchdog: no step for more than {self.timeout} s"
