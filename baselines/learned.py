@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from baselines.rl.history import ObservationHistory
+from formation_env.observation import check_observation
 
 FORMAT = "formation_env.mlp_policy"
 
@@ -144,6 +145,24 @@ class NumpyMLPPolicy:
         a = np.clip(np.asarray(normalised, dtype=np.float32), -1.0, 1.0)
         return (self._centre + self._half * a).astype(np.float32)
 
+    def _observation_rows(self, agents: list[str], observations: dict[str, np.ndarray]) -> np.ndarray:
+        """The agents' observations as float64 rows; ``ValueError`` naming the agent for a
+        wrong shape or dtype or a non-finite entry (never a NaN command)."""
+        try:
+            obs = np.array([observations[a] for a in agents])
+        except (ValueError, TypeError):  # ragged
+            obs = None
+        if (
+            obs is None
+            or obs.dtype.kind not in "fiu"
+            or obs.shape != (len(agents), self.obs_size)
+            or not np.isfinite(obs).all()
+        ):
+            for a in agents:  # find the bad one and say what is wrong with it
+                check_observation(a, observations[a])
+            raise ValueError(f"observations must be {self.obs_size} finite numbers each, got {observations!r}")
+        return obs.astype(np.float64, copy=False)
+
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
         """``(v, ω)`` (m/s, rad/s, float32) for every follower in ``observations``."""
         if self._history is None:
@@ -153,8 +172,8 @@ class NumpyMLPPolicy:
             unknown = sorted(set(observations) - set(self.agents))
             raise ValueError(f"observations for agents the policy was not bound to: {unknown}")
         hist = self._history
+        obs = self._observation_rows(agents, observations)
         if len(agents) == len(self.agents):  # the usual case: every follower, one shift of the whole buffer
-            obs = np.array([observations[a] for a in agents], dtype=np.float64)
             if self._started.all():
                 hist.push(obs)
             else:
@@ -165,7 +184,6 @@ class NumpyMLPPolicy:
             inputs = hist.buffer
         else:  # some followers only: the others' stacks wait
             rows = np.array([self._rows[a] for a in agents], dtype=np.intp)
-            obs = np.stack([observations[a] for a in agents]).astype(np.float64)
             buf, size = hist.buffer, self.obs_size
             old = self._started[rows]
             shifted = buf[rows]

@@ -27,7 +27,9 @@ relative heading for one parent, and the desired offsets.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -40,6 +42,21 @@ OBS_SIZE = 2 * SLOT_SIZE + 2
 #: index of each field's first entry
 MASK, REF, HEADING, GOAL = 0, 1, 3, 5
 LAST_ACTION = 2 * SLOT_SIZE
+
+
+def check_observation(agent: str, obs: Any) -> list[float]:
+    """The entries of follower ``agent``'s observation ``obs`` as floats, for policies that read
+    it: ``ValueError`` naming the agent unless it is a numeric vector of :data:`OBS_SIZE` finite
+    entries (a policy must not turn a NaN observation into a NaN or a silent zero command)."""
+    arr = np.asarray(obs)
+    if arr.shape != (OBS_SIZE,) or arr.dtype.kind not in "fiu":
+        raise ValueError(
+            f"observation of {agent} must be {OBS_SIZE} numbers, got shape {arr.shape} and dtype {arr.dtype}"
+        )
+    values = arr.tolist()
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"observation of {agent} is not finite: {arr!r}")
+    return values
 
 
 def reference_points(
