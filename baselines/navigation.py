@@ -31,7 +31,8 @@ from formation_env.validation import number
 InsideRate = Literal["product", "gradient"]
 Saturation = Literal["scale", "clip", "none"]
 
-#: below this, a distance is treated as zero: the chart is undefined there
+#: below this, a distance (m; in the two-parent charts, of the configuration magnified by the
+#: scaling (12)) is treated as zero: the chart is undefined there
 TINY = 1e-9
 
 
@@ -55,12 +56,27 @@ class Gains:
 # --- barrier functions f(l) and their rates ρ(l) ------------------------------------------
 
 
+def _excess(x: float, ratio: float) -> float:
+    """``x − ln(1 + x) ≥ 0``, given ``ratio = 1 + x`` computed accurately by the caller.
+
+    Near the goal (``|x| < 1e-3``) the difference cancels, and round-off would make ``V`` slightly
+    negative (about −1e-18) and wrong in its leading digits; there the Taylor series
+    ``x²/2 − x³/3 + …`` is used instead. Near a barrier the logarithm is of ``ratio`` itself,
+    never of a clamped argument (§4)."""
+    if abs(x) < 1e-3:
+        return x * x * (0.5 - x * (1.0 / 3.0 - x * (0.25 - x * (0.2 - x / 6.0))))
+    return x - math.log(ratio)
+
+
 def lower_barrier(l: float, a: float, l_des: float, ka: float) -> float:
-    """``f(l) = ½ l̃² + ka[(a − l_des) ln((l − a)/(l_des − a)) + l̃]`` (eq. (5)); ``+∞`` for ``l ≤ a``."""
+    """``f(l) = ½ l̃² + ka[(a − l_des) ln((l − a)/(l_des − a)) + l̃]`` (eq. (5)); ``+∞`` for ``l ≤ a``.
+
+    Written ``½ l̃² + ka (l_des − a)(x − ln(1 + x))`` with ``x = l̃ / (l_des − a)``: the same
+    function, with both terms ≥ 0 in floating point too."""
     if not l > a:
         return math.inf
     lt = l - l_des
-    return 0.5 * lt * lt + ka * ((a - l_des) * math.log((l - a) / (l_des - a)) + lt)
+    return 0.5 * lt * lt + ka * (l_des - a) * _excess(lt / (l_des - a), (l - a) / (l_des - a))
 
 
 def lower_barrier_rate(l: float, a: float, l_des: float, ka: float) -> float:
@@ -69,13 +85,17 @@ def lower_barrier_rate(l: float, a: float, l_des: float, ka: float) -> float:
 
 
 def ring_barrier(l: float, a: float, b: float, l_des: float, ka: float, kb: float) -> float:
-    """The inside function's ``f_in`` (eq. (11)), barriers at ``a`` and ``b``; ``+∞`` outside ``(a, b)``."""
+    """The inside function's ``f_in`` (eq. (11)), barriers at ``a`` and ``b``; ``+∞`` outside ``(a, b)``.
+
+    ``ka[l̃ + (a − l_des) ln((l − a)/(l_des − a))] = ka (l_des − a)(x − ln(1 + x))`` with
+    ``x = l̃ / (l_des − a)``, and ``−kb[l̃ + (b − l_des) ln((b − l)/(b − l_des))] =
+    kb (b − l_des)(y − ln(1 + y))`` with ``y = −l̃ / (b − l_des)``: each term ≥ 0."""
     if not a < l < b:
         return math.inf
     lt = l - l_des
-    inner = lt + (a - l_des) * math.log((l - a) / (l_des - a))
-    outer = lt + (b - l_des) * math.log((b - l) / (b - l_des))
-    return 0.5 * lt * lt + ka * inner - kb * outer
+    inner = (l_des - a) * _excess(lt / (l_des - a), (l - a) / (l_des - a))
+    outer = (b - l_des) * _excess(-lt / (b - l_des), (b - l) / (b - l_des))
+    return 0.5 * lt * lt + ka * inner + kb * outer
 
 
 def ring_barrier_rate(l: float, a: float, b: float, l_des: float, ka: float, kb: float, form: InsideRate) -> float:
@@ -156,14 +176,24 @@ def solve_output(
     min_det: float = 1e-12,
 ) -> tuple[float, float] | None:
     """The input ``u = (v, ω)`` with ``[row_1 ; row_2] · J(0) · u = (target_1, target_2)``, where
-    the rows are gradients (w.r.t. the output point, follower frame) of two chart coordinates and
-    ``J(0) = diag(1, d)``: input–output linearisation. ``None`` where ``|det| < min_det``."""
-    f11, f12 = row_1[0], d * row_1[1]
-    f21, f22 = row_2[0], d * row_2[1]
-    det = f11 * f22 - f12 * f21
-    if not abs(det) >= min_det or det == 0.0:
+    the rows are gradients (w.r.t. the output point, follower frame) of two chart coordinates, a
+    distance-like one and an angle, and ``J(0) = diag(1, d)``: input–output linearisation.
+
+    ``None`` where the chart is singular: where the part of ``row_1`` across ``row_2``,
+    ``|det[row_1 ; row_2]| / |row_2|``, is below ``min_det`` (``det F = d · det[row_1 ; row_2]``
+    since ``det J = d > 0``, §1). For a one-parent chart that part is 1; for the outside function
+    it is ``s (1 + cos(β21 − β20))``, zero only on the segment between the parents (§3, (12)).
+    Dividing by ``|row_2|``, the angle's gradient ``t / l``, keeps the test independent of the
+    distance: an absolute threshold on ``det F ∝ 1/l`` would call a well-conditioned chart
+    singular far from the parents (``l ≳ d / min_det``; for two parents
+    ``l10 l21 ≳ l10des d / min_det``) and send the follower into recovery, away from them (§4),
+    for good."""
+    g11, g12, g21, g22 = row_1[0], row_1[1], row_2[0], row_2[1]
+    det_g = g11 * g22 - g12 * g21
+    if not abs(det_g) >= min_det * math.hypot(g21, g22) or det_g == 0.0:
         return None
-    return (f22 * target_1 - f12 * target_2) / det, (f11 * target_2 - f21 * target_1) / det
+    det = d * det_g
+    return (d * g22 * target_1 - d * g12 * target_2) / det, (g11 * target_2 - g21 * target_1) / det
 
 
 def chart_command(
@@ -241,18 +271,26 @@ def evaluate_two_parents(
     inside_rate: InsideRate = "product",
 ) -> tuple[Evaluation, Evaluation]:
     """The outside and inside functions (eqs. (6)–(12)) of a follower with parents ``a``
-    (the leader's role) and ``b`` (follower 1's), with the scaling (12) ``s = l10des / l10``."""
+    (the leader's role) and ``b`` (follower 1's), with the scaling (12) ``s = l10des / l10``.
+
+    The scaled functions are the unscaled ones evaluated on the configuration magnified by ``s``
+    about the output point (there ``l' = s l``, the inside offset ``rc / s`` of (12) is ``rc``,
+    and ψ21 is unchanged), and that is how they are computed: then ``TINY``, below which a
+    distance has no direction, is judged relative to the parents' spacing, as everything else in
+    the scaled charts is, rather than in metres. Gradients come back to the real output point by
+    ``∂/∂p = s ∂/∂p'``, which is ``F' = diag(s, 1) F``."""
     g = geometry
-    psi, grad_psi = shared_angle(ax, ay, bx, by)
-    psi_error = wrap_angle(psi - g.psi21des)
     l10 = math.hypot(bx - ax, by - ay)
     s = g.l10des / l10 if scaling and l10 > TINY else 1.0
+    ax, ay, bx, by = s * ax, s * ay, s * bx, s * by  # the magnified configuration (12)
+    psi, grad_psi = shared_angle(ax, ay, bx, by)
+    grad_psi = (s * grad_psi[0], s * grad_psi[1])  # ∂ψ21/∂p = t21ᵀ / l21
+    psi_error = wrap_angle(psi - g.psi21des)
     k1, k2 = gains.k1, gains.k2
     angle_term = 0.5 * k2 * psi_error * psi_error
 
-    l_out, grad_out = outside_distance(ax, ay, bx, by)
-    l_out *= s
-    grad_out = (s * grad_out[0], s * grad_out[1])  # F' = diag(s, 1) F
+    l_out, grad_out = outside_distance(ax, ay, bx, by)  # l' = s l_out
+    grad_out = (s * grad_out[0], s * grad_out[1])  # s (e20 + e21)ᵀ: F' = diag(s, 1) F
     f_out = lower_barrier(l_out, g.a_out, g.l_outdes, gains.ka)
     rate_out = lower_barrier_rate(l_out, g.a_out, g.l_outdes, gains.ka) if l_out > g.a_out else math.nan
     outside = Evaluation(
@@ -260,8 +298,7 @@ def evaluate_two_parents(
         (l_out - g.a_out) / (g.l_outdes - g.a_out),
     )
 
-    l_in, grad_in = inside_distance(ax, ay, bx, by, g.rc / s, g.psi21des)
-    l_in *= s
+    l_in, grad_in = inside_distance(ax, ay, bx, by, g.rc, g.psi21des)  # l' = s l_in
     grad_in = (s * grad_in[0], s * grad_in[1])
     f_in = ring_barrier(l_in, g.a_in, g.b, g.l_indes, gains.ka, gains.kb)
     rate_in = math.nan
