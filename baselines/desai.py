@@ -176,7 +176,7 @@ class ConventionalPolicy:
         for agent, law, parents, offsets in self._plan:
             if agent not in observations:
                 continue
-            seen = parents_from_observation(observations[agent])
+            seen = parents_from_observation(observations[agent], agent)
             velocities = infos[agent]["parent_velocities"] if self.privileged else None
             det = math.nan
             if law == "l-l":

@@ -45,7 +45,7 @@ from baselines.navigation import (
 )
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.observation import HEADING, MASK, REF, SLOT_SIZE
+from formation_env.observation import HEADING, MASK, REF, SLOT_SIZE, check_observation
 from formation_env.robot import RobotParams
 
 #: keep the active function unless the other is smaller by more than this (§3, switching)
@@ -200,9 +200,10 @@ def follower_geometry(
         raise ValueError(f"navigation functions for follower_{k}: {err}") from None
 
 
-def parents_from_observation(obs: np.ndarray) -> list[Parent]:
-    """The parents a follower sees, read from its observation vector."""
-    values = obs.tolist()
+def parents_from_observation(obs: np.ndarray, agent: str = "the follower") -> list[Parent]:
+    """The parents a follower sees, read from its observation vector (``ValueError`` naming
+    ``agent`` unless it is 16 finite numbers: :func:`formation_env.observation.check_observation`)."""
+    values = check_observation(agent, obs)
     out = []
     for base in (0, SLOT_SIZE):
         if values[base + MASK] > 0.5:
@@ -271,7 +272,7 @@ class NavigationFunctionPolicy:
         """Actions of every observed follower; ``infos`` is not used (the law needs no privileged data)."""
         actions = {}
         for agent, obs in observations.items():
-            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents_from_observation(obs))
+            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents_from_observation(obs, agent))
             actions[agent] = np.array((v, w), dtype=np.float32)
         return actions
 

@@ -363,3 +363,31 @@ def test_a_random_formation_is_either_rejected_with_a_value_error_or_runs_cleanl
     while env.agents:
         obs, rewards, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
         _assert_sane(env, obs, rewards, infos)
+
+
+READING_POLICIES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "learned")
+bad_observations = st.one_of(
+    st.tuples(st.integers(0, 15), bad_number),
+    st.sampled_from(("short", "long", "matrix", "strings", "complex")),
+)
+
+
+@FUZZ
+@given(name=st.sampled_from(READING_POLICIES), which=st.integers(0, 1), bad=bad_observations, seed=st.integers(0, 99))
+def test_policies_that_read_observations_reject_bad_ones_naming_the_follower(name, which, bad, seed):
+    from baselines import make_policy
+
+    env = leader_follower_v0.parallel_env(init="random")
+    obs, infos = env.reset(seed=seed)
+    policy = make_policy(name, env)
+    agent = env.agents[which]
+    o = obs[agent].copy()
+    if isinstance(bad, tuple):
+        o[bad[0]] = bad[1]
+    else:
+        o = {"short": o[:5], "long": np.concatenate([o, o]), "matrix": o.reshape(4, 4),
+             "strings": o.astype(str), "complex": o.astype(complex)}[bad]
+    with pytest.raises(ValueError, match=agent):
+        policy({**obs, agent: o}, infos)
+    actions = policy(obs, infos)  # still usable, and its commands are finite
+    assert all(np.all(np.isfinite(a)) for a in actions.values())
