@@ -48,6 +48,11 @@ def check_observation(agent: str, obs: Any) -> list[float]:
     """The entries of follower ``agent``'s observation ``obs`` as floats, for policies that read
     it: ``ValueError`` naming the agent unless it is a numeric vector of :data:`OBS_SIZE` finite
     entries (a policy must not turn a NaN observation into a NaN or a silent zero command)."""
+    if type(obs) is np.ndarray and obs.shape == (OBS_SIZE,) and obs.dtype.kind == "f":  # the usual case
+        values = obs.tolist()
+        total = sum(values)  # NaN or ±inf in, non-finite out (16 float32s cannot overflow a float64)
+        if total - total == 0.0:
+            return values
     arr = np.asarray(obs)
     if arr.shape != (OBS_SIZE,) or arr.dtype.kind not in "fiu":
         raise ValueError(
