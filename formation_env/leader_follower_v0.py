@@ -105,7 +105,8 @@ Arguments
 ``dynamics``                ``"pymunk"`` or ``"kinematic"``
 ``max_cycles``              steps per episode (1200 = 60 s at the default ``dt``)
 ``dt``                      control period (s), default 0.05
-``physics_substeps``        pymunk steps per control step, default 5
+``physics_substeps``        pymunk steps per control step, default 5; ``dt / physics_substeps``
+                            at most 0.05 s
 ``arena``                   half-width of the square arena (m) or ``None``; default 8
 ``walls``                   fence the arena with static walls (pymunk only)
 ``pose_noise``, ``heading_noise``, ``latency``  observation noise, see above
@@ -142,6 +143,9 @@ from formation_env.validation import number
 from formation_env.worlds import KinematicWorld, PymunkWorld
 
 DYNAMICS = ("pymunk", "kinematic")
+#: longest pymunk substep (s): robots closing at 1 m/s cross two body radii (95 mm) in 95 ms, and
+#: with substeps of 0.1 s some head-on pairs pass through each other (tests/test_stress_physics.py)
+MAX_SUBSTEP = 0.05
 RENDER_MODES = ("human", "rgb_array")
 
 
@@ -231,6 +235,11 @@ class LeaderFollowerEnv(ParallelEnv):
         max_cycles = _integer("max_cycles", max_cycles, 1)
         dt = number("dt", dt, positive=True)
         physics_substeps = _integer("physics_substeps", physics_substeps, 1)
+        if dynamics == "pymunk" and dt / physics_substeps > MAX_SUBSTEP * (1.0 + 1e-12):
+            raise ValueError(
+                f"dt / physics_substeps = {dt / physics_substeps:.3f} s: pymunk substeps longer than {MAX_SUBSTEP} s "
+                f"let robots pass through each other; use physics_substeps ≥ {math.ceil(dt / MAX_SUBSTEP - 1e-9)}"
+            )
         if arena is not None:
             arena = number("arena", arena, positive=True)
         walls = _flag("walls", walls)

@@ -39,14 +39,15 @@ def valid_configs(draw) -> dict:
         init = "formation"
     arena = draw(st.one_of(st.none(), st.floats(3.0, 20.0)))
     dynamics = draw(st.sampled_from(("pymunk", "kinematic")))
-    return {
+    dt = draw(st.floats(0.01, 0.2))
+    config = {
         "formation": formation,
         "leader": draw(st.sampled_from(LEADERS)),
         "init": init,
         "dynamics": dynamics,
         "max_cycles": draw(st.integers(1, 40)),
-        "dt": draw(st.floats(0.01, 0.2)),
-        "physics_substeps": draw(st.integers(1, 8)),
+        "dt": dt,
+        "physics_substeps": draw(st.integers(1, 8)) if dynamics == "kinematic" else None,
         "arena": arena,
         "walls": arena is not None and dynamics == "pymunk" and draw(st.booleans()),
         "pose_noise": draw(st.sampled_from((0.0, 0.0, 0.003, 0.05))),
@@ -58,6 +59,9 @@ def valid_configs(draw) -> dict:
         "terminate_on_collision": draw(st.booleans()),
         "robot": RobotParams(v_max=draw(st.floats(0.3, 0.5)), omega_max=draw(st.floats(1.5, 6.0))),
     }
+    if dynamics == "pymunk":  # substeps of at most 0.05 s
+        config["physics_substeps"] = draw(st.integers(max(1, math.ceil(dt / 0.05 - 1e-9)), 8))
+    return config
 
 
 #: every kind of number and non-number a robot command may arrive as

@@ -37,6 +37,7 @@ def test_unknown_keyword_is_a_type_error_naming_it():
         ({"dt": -0.1}, "dt"),
         ({"dt": math.nan}, "finite"),
         ({"physics_substeps": 0}, "physics_substeps"),
+        ({"dt": 0.2, "physics_substeps": 3}, "pass through each other; use physics_substeps ≥ 4"),
         ({"arena": -1.0}, "arena"),
         ({"arena": 0.3}, "fit"),
         ({"walls": True, "arena": None}, "arena"),

@@ -13,6 +13,10 @@ pymunk's ``tank.py`` example:
 
 Robots collide with each other (and with optional arena walls) as ordinary
 pymunk circles, so they push with bounded force and do not interpenetrate.
+Contacts are inelastic and the drives are the only source of motion, so a
+body never moves much faster than its drive's top speed: at most about
+``√2 · wheel_speed_max`` when it is shoved sideways at full speed while driving
+at full speed, before its grip stops the slip.
 
 Chipmunk integrates positions *before* it solves velocities: a velocity set now
 moves the body during the next substep, when its heading has already turned
@@ -22,10 +26,32 @@ chord length: in free motion every substep is then an exact unicycle arc, one
 substep late.
 
 Contacts are found after each substep's position update, so two robots closing
-at speed ``u`` may overlap by up to ``u · dt / substeps`` before the contact
-pushes them apart (40 % of an overlap is corrected per substep). With the
-default 10 ms substeps and two robots meeting head-on at 0.5 m/s each, the
-overlap stays near 1 mm; with one 50 ms substep it can reach a centimetre.
+at speed ``u`` first overlap by up to ``u τ`` (``τ = dt / substeps``, one
+substep) before the contact stops them; then 40 % of the overlap is corrected
+per substep, down to ``COLLISION_SLOP``. Two robots meeting head-on at 0.5 m/s
+each overlap by up to 1 cm in the 10 ms substep they meet (the default), 2.2 mm
+three substeps later and under 1 mm a control step later; with one 50 ms
+substep, by up to 5 cm. A contact the drives keep pushing rests within about
+``F τ² / m`` of touching (``F`` the traction force): 1 mm with 10 ms substeps.
+Robots closing by more than ``2 h`` (two body radii) in one substep can pass
+through each other: at 1 m/s, substeps longer than 95 ms.
+``tests/test_stress_physics.py`` measures these bounds.
+
+Overlapping starts are pushed apart by the same correction. Positions then jump
+(by up to 40 % of an overlap per substep, metres per second if read as speed)
+while the bodies' velocities stay those the drives give them; twelve robots
+started at one point are apart within 0.3 s (0.4 s with one 50 ms substep).
+Robots started at exactly the same point are separated along +x (Chipmunk's
+contact normal for coincident circles) and stay in a line; where the line does
+not fit between walls they stay jammed, overlapping but at rest.
+
+Arena walls are static segments of radius ``r ≥ WALL_RADIUS`` (1 m) laid along
+the outside of the arena, their inner faces on its boundary. A contact pushes a
+robot away from the wall's centre line, so a thin wall let a robot through once
+it moved further than its radius plus the wall's in one substep (a robot at
+0.5 m/s with 0.2 s substeps escaped the arena); a robot would now have to cross
+``r`` in one substep, and ``r`` grows with the substep (to ``2 wheel_speed_max τ``)
+to stay out of reach.
 
 The hot path calls the Chipmunk functions that pymunk's ``Body`` properties and
 ``Space.step`` wrap, through pymunk's own CFFI handles, skipping the Python
@@ -35,7 +61,14 @@ additions and post-step callbacks, of which this world registers none).
 pymunk's public attributes and ``Space.step``.
 
 A new ``pymunk.Space`` is built at every reset (Chipmunk caches
-contact impulses, so reusing one would break replay).
+contact impulses, so reusing one would break replay). The old one is dropped
+raw handles first, so that Chipmunk frees it while pymunk's ``Space`` still
+holds its bodies and shapes, as pymunk does on its own. In the other order the
+``Space`` and the bodies went first, the bodies to be collected later as
+cyclic garbage; a garbage collection that ran while Chipmunk iterated over the
+space being freed (a tracer or profiler allocating in pymunk's callbacks is
+enough) then removed a body's shapes from the locked space, and Chipmunk
+aborted the process.
 """
 
 from __future__ import annotations
@@ -54,6 +87,8 @@ COLLISION_SLOP = 2e-4  # m
 #: robots closing at 1 m/s sink in by half a centimetre)
 CONTACT_CORRECTION = 0.4
 SOLVER_ITERATIONS = 10
+#: least radius of the arena walls (m): far more than a robot moves in one substep
+WALL_RADIUS = 1.0
 
 
 class PymunkWorld:
@@ -91,13 +126,13 @@ class PymunkWorld:
         self.controls: list[pymunk.Body] = []
 
     def reset(self, poses: Sequence[tuple[float, float, float]]) -> None:
+        self._release()
         robot = self.robot
         space = pymunk.Space()
         space.collision_slop = COLLISION_SLOP
         space.collision_bias = (1.0 - CONTACT_CORRECTION) ** (1.0 / self.h)
         space.iterations = SOLVER_ITERATIONS
         moment = pymunk.moment_for_circle(robot.mass, 0.0, robot.body_radius)
-        self.bodies, self.controls = [], []
         for x, y, theta in poses:
             body = pymunk.Body(robot.mass, moment)
             body.position = (float(x), float(y))
@@ -117,10 +152,12 @@ class PymunkWorld:
             self.bodies.append(body)
             self.controls.append(control)
         if self.walls and self.arena is not None:
-            a = self.arena
-            corners = [(-a, -a), (a, -a), (a, a), (-a, a)]
+            # thick walls outside the arena, inner faces on its boundary (see the module docstring)
+            r = max(WALL_RADIUS, 2.0 * robot.wheel_speed_max * self.h)
+            c = self.arena + r  # the walls' core lines
+            corners = [(-c, -c), (c, -c), (c, c), (-c, c)]
             for k in range(4):
-                wall = pymunk.Segment(space.static_body, corners[k], corners[(k + 1) % 4], 0.005)
+                wall = pymunk.Segment(space.static_body, corners[k], corners[(k + 1) % 4], r)
                 wall.friction = 0.3
                 space.add(wall)
         self.space = space
@@ -174,6 +211,11 @@ class PymunkWorld:
         return [(b.velocity.x, b.velocity.y, b.angular_velocity) for b in self.bodies]
 
     def close(self) -> None:
-        self.space = None
-        self.bodies, self.controls, self._pointers = [], [], []
+        self._release()
+
+    def _release(self) -> None:
+        """Drop the space, the raw handles first (see the module docstring)."""
+        self._pointers = []
         self._space_handle = None
+        self.bodies, self.controls = [], []
+        self.space = None
