@@ -174,22 +174,20 @@ class PymunkWorld:
         sin, cos = math.sin, math.cos
         set_velocity, set_spin = _chipmunk.cpBodySetVelocity, _chipmunk.cpBodySetAngularVelocity
         get_angle, get_spin = _chipmunk.cpBodyGetAngle, _chipmunk.cpBodyGetAngularVelocity
-        # per robot and constant over the control step: the turn over half a substep and the
-        # speed along the chord of a substep's arc
+        # the first substep: heading mid-way through the next substep's position update (see the
+        # module docstring) from the angles read after the last step; the turn over half a substep
+        # and the speed along the chord of a substep's arc stay the same for the whole control step
         plan = []
-        for (body, control), vi, w in zip(self._pointers, v, omega):
+        for (body, control), vi, w, theta, spin in zip(self._pointers, v, omega, self.theta, self._spin):
             half = w * half_h
             chord = vi * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)
-            plan.append((body, control, w, half, chord))
-        # heading mid-way through the next substep's position update (see module docstring);
-        # the first substep uses the angles read after the last step
-        for (_, control, w, half, chord), theta, spin in zip(plan, self.theta, self._spin):
             mid = theta + spin * h + half
             set_velocity(control, (chord * cos(mid), chord * sin(mid)))
             set_spin(control, w)
+            plan.append((body, control, half, chord))
         space_step(space, h)
         for _ in range(self.substeps - 1):
-            for body, control, _, half, chord in plan:  # a kinematic body keeps its turn rate
+            for body, control, half, chord in plan:  # a kinematic body keeps its turn rate
                 mid = get_angle(body) + get_spin(body) * h + half
                 set_velocity(control, (chord * cos(mid), chord * sin(mid)))
             space_step(space, h)
