@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import datetime as _dt
 import importlib.metadata
+import os
 import platform
 from pathlib import Path
 
@@ -26,6 +28,31 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def machine_facts(*packages: str) -> list[tuple[str, str]]:
+    """``(name, value)`` rows of the machine: platform, CPU, Python, then the versions of ``packages``."""
+    return [
+        ("platform", platform.platform()),
+        ("cpu", f"{cpu_model()}, {os.cpu_count()} logical CPUs"),
+        ("python", f"{platform.python_implementation()} {platform.python_version()}"),
+        *[(package, version(package)) for package in packages],
+    ]
+
+
+def section_head(name: str, title: str, machine: list[tuple[str, str]]) -> list[str]:
+    """The first lines of benchmark ``name``'s section: its start marker, ``title``, the date and
+    the ``machine`` rows as a list."""
+    return [
+        markers(name)[0],
+        f"## {title}",
+        "",
+        f"Date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
+        "",
+        "Machine:",
+        "",
+        *[f"- {k}: {v}" for k, v in machine],
+    ]
 
 
 def markers(name: str) -> tuple[str, str]:

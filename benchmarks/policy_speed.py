@@ -31,10 +31,7 @@ The results go into this script's section of ``benchmarks/RESULTS.md``
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import gc
-import os
-import platform
 import shlex
 import statistics
 import sys
@@ -42,12 +39,12 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from _common import RESULTS, cpu_model, markers, version, write_section
+from _common import RESULTS, machine_facts, markers, section_head, write_section
 
 from baselines import NavigationFunctionPolicy
 from formation_env import leader_follower_v0
 
-START_MARK, END_MARK = markers("policy_speed")
+END_MARK = markers("policy_speed")[1]
 
 TARGET_RATIO = 0.5  # policy call < 0.5 × env step (default env: triangle, substeps=5)
 SEED = 0
@@ -211,23 +208,8 @@ def build_report(args, rows, ratios, notes, elapsed, command) -> tuple[str, str]
     out += ["", *notes, *([""] if notes else []), method, f"wall time {elapsed:.1f} s"]
     text = "\n".join(out)
 
-    machine = [
-        ("platform", platform.platform()),
-        ("cpu", f"{cpu_model()}, {os.cpu_count()} logical CPUs"),
-        ("python", f"{platform.python_implementation()} {platform.python_version()}"),
-        ("numpy", np.__version__),
-        ("pymunk", version("pymunk")),
-    ]
-    md = [
-        START_MARK,
-        "## Policy speed (`benchmarks/policy_speed.py`)",
-        "",
-        f"Date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
-        "",
-        "Machine:",
-        "",
-    ]
-    md += [f"- {k}: {v}" for k, v in machine]
+    machine = machine_facts("numpy", "pymunk")
+    md = section_head("policy_speed", "Policy speed (`benchmarks/policy_speed.py`)", machine)
     md += [
         "",
         "Systems: one call of `baselines.NavigationFunctionPolicy.for_env(env)` (`policy(obs) -> "

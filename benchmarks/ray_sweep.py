@@ -40,10 +40,8 @@ the ``ray_sweep`` markers); other sections are kept.
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import math
 import os
-import platform
 import shlex
 import statistics
 import sys
@@ -51,11 +49,11 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from _common import RESULTS, cpu_model, markers, version, write_section
+from _common import RESULTS, machine_facts, markers, section_head, write_section
 
 from formation_env import compare, compare_ray
 
-START_MARK, END_MARK = markers("ray_sweep")
+END_MARK = markers("ray_sweep")[1]
 RAY_CPUS = 2
 POOL_WORKERS = 2
 
@@ -167,23 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
 
     command = " ".join(["python benchmarks/ray_sweep.py", *map(shlex.quote, argv)])
-    machine = [
-        ("platform", platform.platform()),
-        ("cpu", f"{cpu_model()}, {os.cpu_count()} logical CPUs"),
-        ("python", f"{platform.python_implementation()} {platform.python_version()}"),
-        ("ray", version("ray")),
-        ("pymunk", version("pymunk")),
-        ("numpy", np.__version__),
-    ]
+    machine = machine_facts("ray", "pymunk", "numpy")
     md = [
-        START_MARK,
-        "## Benchmark sweeps on Ray (`benchmarks/ray_sweep.py`)",
-        "",
-        f"Date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
-        "",
-        "Machine:",
-        "",
-        *[f"- {k}: {v}" for k, v in machine],
+        *section_head("ray_sweep", "Benchmark sweeps on Ray (`benchmarks/ray_sweep.py`)", machine),
         "",
         f"Jobs: the episodes `formation-env compare` runs for the policies {', '.join(policies)} on the `default` "
         f"suite (8 leader programs × 4 starts × {seeds} seed(s)), pymunk dynamics, as 60 s episodes (1200 steps) "

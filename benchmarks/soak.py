@@ -61,11 +61,9 @@ steps/s and RSS against steps into ``benchmarks/soak.png``.
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import gc
 import hashlib
 import os
-import platform
 import shlex
 import statistics
 import struct
@@ -79,12 +77,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _common import RESULTS, cpu_model, markers, version, write_section
+from _common import RESULTS, machine_facts, markers, section_head, write_section
 
 from formation_env import leader_follower_v0
 from formation_env.rollout import ProgressBar
 
-START_MARK, END_MARK = markers("soak")
+END_MARK = markers("soak")[1]
 PLOT = RESULTS.parent / "soak.png"
 ROOT = RESULTS.parent.parent
 
@@ -600,14 +598,7 @@ def build_report(args, runners, rows, heap, checks, elapsed, loads, plot_name, c
     text = "\n".join(out)
 
     # markdown
-    machine = [
-        ("platform", platform.platform()),
-        ("cpu", f"{cpu_model()}, {os.cpu_count()} logical CPUs"),
-        ("python", f"{platform.python_implementation()} {platform.python_version()}"),
-        ("pymunk", version("pymunk")),
-        ("numpy", np.__version__),
-        ("pettingzoo", version("pettingzoo")),
-    ]
+    machine = machine_facts("pymunk", "numpy", "pettingzoo")
     systems = "; ".join(f"`{r.config.key}`: `{r.config.env_code}` with {_md_code(r.config.actions)}" for r in runners)
     method = (
         f"{args.steps:,} env steps in all ({per_config:,} per configuration) after {args.warmup:,} warm-up steps "
@@ -628,14 +619,7 @@ def build_report(args, runners, rows, heap, checks, elapsed, loads, plot_name, c
         "trajectories of this code with these library versions: a re-run gives the same."
     )
     md = [
-        START_MARK,
-        "## Soak run (`benchmarks/soak.py`)",
-        "",
-        f"Date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
-        "",
-        "Machine:",
-        "",
-        *[f"- {k}: {v}" for k, v in machine],
+        *section_head("soak", "Soak run (`benchmarks/soak.py`)", machine),
         "",
         f"Systems: {systems}. Each episode ends by truncation, contact or leaving the arena and is followed by "
         "`env.reset()` (the env's seeded stream after one `reset(seed=…)`).",

@@ -29,11 +29,8 @@ The results go into this script's section of ``benchmarks/RESULTS.md``
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import gc
 import math
-import os
-import platform
 import shlex
 import statistics
 import sys
@@ -42,11 +39,11 @@ from collections.abc import Callable
 
 import numpy as np
 import pymunk
-from _common import RESULTS, cpu_model, markers, version, write_section
+from _common import RESULTS, machine_facts, markers, section_head, write_section
 
 from formation_env import leader_follower_v0
 
-START_MARK, END_MARK = markers("step_throughput")
+END_MARK = markers("step_throughput")[1]
 
 DT = 0.05  # control period of the env (s)
 FOLLOWER_ACTION = (0.05, 0.1)  # (v m/s, ω rad/s): slow, never collides or leaves the arena
@@ -290,15 +287,7 @@ def build_report(args, systems, keys, mpe_note, elapsed, command) -> tuple[str, 
         s5 = median(keys["mpe"]) / median(keys["env5"])
         ratios.append(("env(pymunk) steps/s ÷ MPE2 steps/s (substeps=5)", f"{s5:.2f}×", "—", "—"))
 
-    machine = [
-        ("platform", platform.platform()),
-        ("cpu", f"{cpu_model()}, {os.cpu_count()} logical CPUs"),
-        ("python", f"{platform.python_implementation()} {platform.python_version()}"),
-        ("pymunk", pymunk.version),
-        ("numpy", np.__version__),
-        ("pettingzoo", version("pettingzoo")),
-        ("mpe2", version("mpe2")),
-    ]
+    machine = machine_facts("pymunk", "numpy", "pettingzoo", "mpe2")
     method = (
         f"{args.rounds} rounds × {args.steps} steps per system, round-robin (order rotated "
         f"each round), {args.warmup} warm-up steps each, gc.collect() before every block; "
@@ -322,16 +311,7 @@ def build_report(args, systems, keys, mpe_note, elapsed, command) -> tuple[str, 
     text = "\n".join(out)
 
     # markdown
-    md = [
-        START_MARK,
-        "## Step throughput (`benchmarks/step_throughput.py`)",
-        "",
-        f"Date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
-        "",
-        "Machine:",
-        "",
-    ]
-    md += [f"- {k}: {v}" for k, v in machine]
+    md = section_head("step_throughput", "Step throughput (`benchmarks/step_throughput.py`)", machine)
     md += [
         "",
         "Systems: `leader_follower_v0.parallel_env(formation=\"triangle\", leader=\"circle\", "

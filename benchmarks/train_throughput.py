@@ -27,16 +27,13 @@ The results go into this script's section of ``benchmarks/RESULTS.md``
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import os
-import platform
 import shlex
 import sys
 import time
 
-from _common import RESULTS, cpu_model, markers, version, write_section
+from _common import RESULTS, machine_facts, markers, section_head, write_section
 
-START_MARK, END_MARK = markers("train_throughput")
+END_MARK = markers("train_throughput")[1]
 
 TARGET_ENV_SHARE = 0.15  # env time / learn time
 
@@ -108,10 +105,15 @@ def measure(train_argv: list[str], timesteps: int) -> dict:
     }
 
 
+def _env_steps(m: dict) -> float:
+    """Env steps of a measurement (each moves every follower of one copy)."""
+    return m["timesteps"] * m["copies"] / m["sub_envs"]
+
+
 def build_report(m: dict, command: str, reference: dict | None = None) -> tuple[str, str]:
     learn, env, rollout = m["learn"], m["env"], m["rollout"]
     share = env / learn
-    env_steps = m["timesteps"] * m["copies"] / m["sub_envs"]
+    env_steps = _env_steps(m)
     rows = [
         ("timesteps (follower-steps)", f"{m['timesteps']:,}"),
         ("learn wall time", f"{learn:.1f} s"),
@@ -134,7 +136,7 @@ def build_report(m: dict, command: str, reference: dict | None = None) -> tuple[
     ]
     if reference is not None:
         r_share = reference["env"] / reference["learn"]
-        r_steps = reference["timesteps"] * reference["copies"] / reference["sub_envs"]
+        r_steps = _env_steps(reference)
         ratios += [
             ("reference, pymunk world: env time / learn time", f"{100 * r_share:.1f} %", "—", "—"),
             ("reference, pymunk world: env time per env step", f"{1e6 * reference['env'] / r_steps:.1f} µs", "—", "—"),
@@ -150,30 +152,13 @@ def build_report(m: dict, command: str, reference: dict | None = None) -> tuple[
         f"history {a.history}, learning rate {p['learning_rate']:g} ({a.lr_schedule}), gamma {p['gamma']:g}, "
         f"{normalised}, VecMonitor, one torch thread, CPU"
     )
-    machine = [
-        ("platform", platform.platform()),
-        ("cpu", f"{cpu_model()}, {os.cpu_count()} logical CPUs"),
-        ("python", f"{platform.python_implementation()} {platform.python_version()}"),
-        ("torch", version("torch")),
-        ("stable-baselines3", version("stable-baselines3")),
-        ("numpy", version("numpy")),
-        ("pymunk", version("pymunk")),
-    ]
+    machine = machine_facts("torch", "stable-baselines3", "numpy", "pymunk")
     width = max(len(r[0]) for r in rows + ratios)
     text = [f"{name:<{width}}  {value}" for name, value in rows]
     text.append("")
     text += [f"{d:<{width}}  {v:>8}  target {t:<6}  {ok}" for d, v, t, ok in ratios]
     text += ["", setup]
-    md = [
-        START_MARK,
-        "## Training throughput (`benchmarks/train_throughput.py`)",
-        "",
-        f"Date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
-        "",
-        "Machine:",
-        "",
-    ]
-    md += [f"- {k}: {v}" for k, v in machine]
+    md = section_head("train_throughput", "Training throughput (`benchmarks/train_throughput.py`)", machine)
     md += [
         "",
         "System: `formation-env train`'s PPO on the default task (triangle, mixed leader programs and "
