@@ -47,6 +47,7 @@ from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_par
 from formation_env.formation import LEADER, FormationSpec
 from formation_env.observation import HEADING, MASK, REF, SLOT_SIZE, check_observation
 from formation_env.robot import RobotParams
+from formation_env.validation import number
 
 #: keep the active function unless the other is smaller by more than this (§3, switching)
 SWITCH_HYSTERESIS = 1e-5
@@ -85,11 +86,9 @@ class NFOptions:
         if not isinstance(self.scaling, bool):
             raise ValueError(f"scaling must be True or False, got {self.scaling!r}")
         for name in ("ridge_delta", "recovery_speed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
-        if self.a1 is not None and (not isinstance(self.a1, (int, float)) or not math.isfinite(self.a1)):
-            raise ValueError(f"a1 must be a finite length in metres or None, got {self.a1!r}")
+            number(name, getattr(self, name), minimum=0.0)
+        if self.a1 is not None:
+            number("a1 (a length in metres, or None)", self.a1)
 
 
 @dataclass

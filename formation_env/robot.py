@@ -21,6 +21,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 
+from formation_env.validation import number
+
 
 @dataclass(frozen=True)
 class RobotParams:
@@ -56,17 +58,12 @@ class RobotParams:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"RobotParams.{f.name} must be a number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"RobotParams.{f.name} must be finite, got {value!r}")
-            object.__setattr__(self, f.name, float(value))
-            if f.name in ("motor_lag", "dead_band"):
-                if value < 0:
-                    raise ValueError(f"RobotParams.{f.name} must be ≥ 0, got {value!r}")
-            elif value <= 0:
-                raise ValueError(f"RobotParams.{f.name} must be > 0, got {value!r}")
+            may_be_zero = f.name in ("motor_lag", "dead_band")
+            value = number(
+                f"RobotParams.{f.name}", getattr(self, f.name), positive=not may_be_zero,
+                minimum=0.0 if may_be_zero else None,
+            )
+            object.__setattr__(self, f.name, value)
         if self.dead_band >= self.wheel_speed_max:
             raise ValueError(
                 f"RobotParams.dead_band ({self.dead_band}) must be below wheel_speed_max "

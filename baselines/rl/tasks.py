@@ -25,7 +25,6 @@ rad/s, lengths in metres, times in seconds.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,6 +44,7 @@ from formation_env.leaders import (
 )
 from formation_env.robot import RobotParams
 from formation_env.starts import INITS, check_init_name, make_start
+from formation_env.validation import number
 
 
 class Arc(LeaderProgram):
@@ -53,10 +53,7 @@ class Arc(LeaderProgram):
     name = "arc"
 
     def __init__(self, v: float = 0.1, omega: float = -0.1) -> None:
-        for label, value in (("v", v), ("omega", omega)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{label} must be a finite number, got {value!r}")
-        self.v, self.omega = float(v), float(omega)
+        self.v, self.omega = number("v", v), number("omega", omega)
         self.v_bound, self.omega_bound = abs(self.v), abs(self.omega)
 
     def __call__(self, t, pose):
