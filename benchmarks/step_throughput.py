@@ -8,8 +8,9 @@ compares it with
   (:class:`formation_env.worlds.PymunkWorld`) and nothing else: same bodies,
   shapes, constraints, space settings, per-substep control update and pose
   read-out, written against raw pymunk;
-* MPE2's ``simple_spread_v3`` parallel env (N=3, discrete actions), if
-  ``mpe2`` is installed.
+* MPE2's cooperative-navigation env ``simple_spread`` (N=3, discrete actions), if
+  ``mpe2`` is installed: ``simple_spread_v4`` (mpe2 ≥ 1.2) or ``simple_spread_v3``
+  (earlier), whichever the installed mpe2 has; the output names the one it ran.
 
 Actions are built once, so action sampling is not measured. The machine this
 runs on may be noisy, so all systems are timed in one run, interleaved: after a
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import importlib
 import math
 import shlex
 import statistics
@@ -39,7 +41,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pymunk
-from _common import RESULTS, machine_facts, markers, section_head, write_section
+from _common import RESULTS, machine_facts, markers, section_head, version, write_section
 
 from formation_env import leader_follower_v0
 
@@ -193,12 +195,35 @@ def bare_pymunk_system(name: str, substeps: int) -> System:
     return System(name, run, world.reset)
 
 
-def mpe2_system(name: str) -> tuple[System | None, str]:
+SPREAD_VERSIONS = ("simple_spread_v4", "simple_spread_v3")  # newest first; mpe2 1.2 renamed v3 to v4
+
+
+def load_spread(versions: tuple[str, ...] = SPREAD_VERSIONS) -> tuple[object | None, str]:
+    """MPE2's ``simple_spread`` module, the newest of ``versions`` the installed mpe2 has.
+
+    Returns ``(module, name)``, e.g. ``(mpe2.simple_spread_v4, "simple_spread_v4")``, or
+    ``(None, reason)`` when mpe2 is missing or has none of ``versions``."""
     try:
-        from mpe2 import simple_spread_v3
+        import mpe2
     except ImportError as err:
         return None, f"MPE2 skipped: mpe2 is not importable ({err})"
-    env = simple_spread_v3.parallel_env(N=3, max_cycles=10**9, continuous_actions=False)
+    for name in versions:
+        try:
+            return importlib.import_module(f"mpe2.{name}"), name
+        except ModuleNotFoundError as err:
+            if err.name != f"mpe2.{name}":
+                raise  # the module exists but one of its own imports failed: say so
+    have = getattr(mpe2, "__version__", None) or version("mpe2")
+    return None, f"MPE2 skipped: mpe2 {have} has none of {', '.join(versions)}"
+
+
+def mpe2_system() -> tuple[System | None, str]:
+    """The MPE2 system, named after the ``simple_spread`` version it runs, and a note saying
+    which module ran, or why MPE2 is skipped."""
+    module, name = load_spread()
+    if module is None:
+        return None, name
+    env = module.parallel_env(N=3, max_cycles=10**9, continuous_actions=False)
     env.reset(seed=0)
     actions = {a: 0 for a in env.agents}  # Discrete(5): 0 = no move
 
@@ -210,7 +235,8 @@ def mpe2_system(name: str) -> tuple[System | None, str]:
                 return k + 1
         return n
 
-    return System(name, run, lambda: env.reset(seed=0), lambda: not env.agents), ""
+    note = f"MPE2 peer: `mpe2.{name}` (mpe2 {version('mpe2')})"
+    return System(f"MPE2 {name} (N=3)", run, lambda: env.reset(seed=0), lambda: not env.agents), note
 
 
 # --- measurement ------------------------------------------------------------------------
@@ -318,8 +344,10 @@ def build_report(args, systems, keys, mpe_note, elapsed, command) -> tuple[str, 
         f"max_cycles=10**9, physics_substeps=…)` with constant actions {FOLLOWER_ACTION}, "
         "`dynamics=\"pymunk\"` and `\"kinematic\"`; a bare pymunk loop doing the physics work of "
         "the env's world (3 discs, pivot + gear joints to kinematic control bodies, control "
-        "update every substep, poses read back); MPE2 `simple_spread_v3.parallel_env(N=3, "
-        "continuous_actions=False)` with constant no-op actions.",
+        "update every substep, poses read back); MPE2 "
+        + (f"`{keys['mpe'].name.split()[1]}.parallel_env(N=3, continuous_actions=False)` "
+           if "mpe" in keys else "`simple_spread` (not run) ")
+        + "with constant no-op actions.",
         "",
         "The bare loop uses pymunk's public API (`Body` properties, `Space.step`). The env's "
         "world calls the same Chipmunk functions through pymunk's CFFI handles, skipping those "
@@ -376,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     if sub != 5:
         keys["bare5"] = bare_pymunk_system("bare pymunk (substeps=5)", 5)
         keys["env5"] = formation_env_system("env pymunk (substeps=5)", dynamics="pymunk", physics_substeps=5)
-    mpe, mpe_note = mpe2_system("MPE2 simple_spread_v3 (N=3)")
+    mpe, mpe_note = mpe2_system()
     if mpe is not None:
         keys["mpe"] = mpe
     systems = list(keys.values())

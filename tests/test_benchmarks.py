@@ -1,0 +1,47 @@
+"""The benchmark scripts find the peers they compare against."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture
+def step_throughput(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))  # the scripts import their sibling _common
+    spec = importlib.util.spec_from_file_location("step_throughput", BENCH / "step_throughput.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_spread_peer_is_found_under_either_name(step_throughput):
+    pytest.importorskip("mpe2")
+    module, name = step_throughput.load_spread()
+    assert name in ("simple_spread_v4", "simple_spread_v3")
+    env = module.parallel_env(N=3, max_cycles=5, continuous_actions=False)
+    env.reset(seed=0)
+    assert len(env.agents) == 3
+    env.close()
+    # whichever name this mpe2 lacks is passed over, not an error
+    module2, name2 = step_throughput.load_spread(("simple_spread_v999", "simple_spread_v4", "simple_spread_v3"))
+    assert (module2, name2) == (module, name)
+
+
+def test_missing_spread_is_a_skip_note_naming_the_versions(step_throughput):
+    pytest.importorskip("mpe2")
+    module, note = step_throughput.load_spread(("simple_spread_v998", "simple_spread_v999"))
+    assert module is None
+    assert note.startswith("MPE2 skipped") and "simple_spread_v998" in note and "simple_spread_v999" in note
+
+
+def test_mpe_system_says_which_env_it_runs(step_throughput):
+    pytest.importorskip("mpe2")
+    system, note = step_throughput.mpe2_system()
+    _, name = step_throughput.load_spread()
+    assert name in system.name and f"mpe2.{name}" in note
+    assert system.block(3) > 0 and not system.ended()
