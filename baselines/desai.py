@@ -1,6 +1,6 @@
 """Conventional leader-following laws (Desai et al.): separation–bearing and separation–separation.
 
-``navigation-function.md`` §9. Both are input–output linearisations of the
+``docs/navigation-function.md`` §9. Both are input–output linearisations of the
 follower's output point, like the navigation-function law, and share its chart
 geometry (:mod:`baselines.navigation`):
 

@@ -1,6 +1,6 @@
 """The navigation-function formation controller, as pure math.
 
-Everything here follows ``navigation-function.md`` (the settled form of the
+Everything here follows ``docs/navigation-function.md`` (the settled form of the
 paper's equations); section numbers (§) and equation numbers refer to it and to
 the paper. No env, no pymunk: the inputs are the parents' reference points
 *relative to the follower's output point, in the follower's frame* (metres),

@@ -7,7 +7,7 @@ each follower), through the pure math of :mod:`baselines.navigation`. It keeps,
 per follower, the active navigation function, the branch of ``ψ̃`` and whether
 it is recovering; ``reset()`` clears them.
 
-Options (all validated):
+Options (all validated; § are sections of ``docs/navigation-function.md``):
 
 ==================== ========================== ==================================================
 option               values (default first)     meaning

@@ -1,4 +1,4 @@
-"""Reproduce the paper's simulations (Figs. 12–14) and check them against the spec (§10).
+"""Reproduce the paper's simulations (Figs. 12–14) and check them against ``docs/navigation-function.md`` §10.
 
 A thin wrapper around :mod:`formation_env.paper` (also ``formation-env reproduce-paper``):
 runs the Fig. 12 and Fig. 13 starts with the leader on the circle (R = 1 m, 0.1 m/s)

@@ -1,6 +1,6 @@
 """Constants of the navigation-function charts and the feasibility of a formation.
 
-The barrier constants of ``navigation-function.md`` §2, §3, §7 and §8, computed
+The barrier constants of ``docs/navigation-function.md`` §2, §3, §7 and §8, computed
 from a follower's *desired offsets*: the vector from each parent's reference
 point to the follower's desired output point, in the leader's frame (metres).
 Those offsets are part of every observation, so a policy can rebuild these
@@ -37,7 +37,7 @@ class OneParentGeometry:
 class TwoParentGeometry:
     """Chart constants of a follower with two parents a, b (eqs. (6)–(12)); metres, radians.
 
-    Parent a plays the leader's role, parent b follower 1's (spec §8).
+    Parent a plays the leader's role, parent b follower 1's (``docs/navigation-function.md`` §8).
     """
 
     l10des: float  #: desired distance between the parents' reference points

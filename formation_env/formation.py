@@ -5,7 +5,7 @@ A formation has a leader (index 0, the unique root) and ``n`` followers
 one or two parents of higher rank (a smaller index) and its desired output
 point in the leader's body frame (metres; ``x`` forward, ``y`` to the left).
 The leader is referenced by its centre, followers by their output points
-(``navigation-function.md`` §1, §8).
+(``docs/navigation-function.md`` §1, §8).
 
 Presets (side or spacing 0.5 m):
 
@@ -106,7 +106,7 @@ class FormationSpec:
         return [(0.0, 0.0)] + [(f.desired[0] - d, f.desired[1]) for f in self.followers]
 
     def chart_geometry(self, robot: RobotParams) -> tuple[OneParentGeometry | TwoParentGeometry, ...]:
-        """Chart constants of every follower for ``robot`` (paper clearances, spec §2–§3)."""
+        """Chart constants of every follower for ``robot`` (paper clearances, docs §2–§3)."""
         out = []
         for k in range(1, self.n_robots):
             offsets = self.desired_offsets(k)

@@ -2,7 +2,7 @@
 
 Pure functions on Python floats (scalars are several times faster than small
 numpy arrays on the hot path). Every length is in metres, every angle in
-radians. Notation follows ``navigation-function.md`` §1 and the paper:
+radians. Notation follows ``docs/navigation-function.md`` §1 and the paper:
 
 * robot *i* has centre ``c_i = (X_i, Y_i)`` (wheel-axle centre) and heading ``θ_i``;
 * its output point is ``p_i = c_i + d (cos θ_i, sin θ_i)``;
@@ -21,7 +21,7 @@ TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(angle: float) -> float:
-    """Wrap an angle into ``(-π, π]`` (radians); ``±π`` maps to ``+π`` (spec §5 tie-break)."""
+    """Wrap an angle into ``(-π, π]`` (radians); ``±π`` maps to ``+π`` (tie-break of docs §5)."""
     wrapped = math.remainder(angle, TWO_PI)  # in [-π, π]
     return math.pi if wrapped == -math.pi else wrapped
 
@@ -89,7 +89,7 @@ def chart_two_parents(
 ) -> tuple[float, float]:
     """Chart of a follower with parents ``a`` (leader's role) and ``b`` (follower 1's role).
 
-    ``l = |p − r_b|`` and ``ψ = arg(p − r_b) − arg(r_b − r_a)`` (the spec's ``l21``
+    ``l = |p − r_b|`` and ``ψ = arg(p − r_b) − arg(r_b − r_a)`` (``l21``
     and ``ψ21 = β21 − β10``), ψ wrapped into ``(−π, π]``. Rotation invariant.
     """
     dx, dy = px - bx, py - by

@@ -20,7 +20,7 @@ index name           unit    meaning
 ===== ============== ======= =================================================================
 
 An analytic controller can compute its command from this vector alone: the
-charts of ``navigation-function.md`` §2–§3 need only the parents' reference
+charts of ``docs/navigation-function.md`` §2–§3 need only the parents' reference
 points relative to ``p`` (rotation invariance gives the rest), the parent's
 relative heading for one parent, and the desired offsets.
 """

@@ -2,7 +2,7 @@
 
 :func:`run_paper` drives ``baselines.NavigationFunctionPolicy`` with its default
 options (the paper's gains ``k1 = k2 = 3``, ``ka = 0.05``, ``kb = 0.02``,
-``a1 = 2h + d = 0.14`` m) in the scenario of ``navigation-function.md`` §10:
+``a1 = 2h + d = 0.14`` m) in the scenario of ``docs/navigation-function.md`` §10:
 
 * the ``triangle`` formation (side 0.5 m), robots ``RobotParams.ideal(body_radius=0.05)``
   (``h = 0.05`` m, ``d = 0.04`` m, no motor lag, no dead band), ``dt = 0.05`` s;
@@ -213,7 +213,7 @@ class PaperRun:
 
     def max_V_rise(self, k: int) -> float:
         """Largest increase of follower ``k``'s active ``V`` between consecutive samples with
-        the same active function while its parents are at rest (the spec's guarantee, §3);
+        the same active function while its parents are at rest (the guarantee of ``docs/navigation-function.md`` §3);
         ``-inf`` if there is no such pair."""
         names = self.active[k - 1]
         v = self.V[:, k - 1]
@@ -641,7 +641,7 @@ def rows_markdown(rows: Sequence[Row], equilibrium: Equilibrium, steps: int) -> 
 
 def checks_markdown(checks: Sequence[Check]) -> str:
     """The checks as a markdown list with the summary line."""
-    lines = ["## Checks (navigation-function.md §10)", ""]
+    lines = ["## Checks (docs/navigation-function.md §10)", ""]
     lines += [f"- **{c.status}** ({c.label}) {c.name}: {c.measured} [{c.criterion}]" for c in checks]
     lines += ["", summary_line(checks)]
     return "\n".join(lines)
@@ -913,7 +913,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     report = run_paper(args.out, dynamics=dynamics, steps=args.steps, progress=not args.quiet)
     print(rows_markdown(report.rows, report.equilibrium, report.steps))
     print()
-    print("checks (navigation-function.md §10):")
+    print("checks (docs/navigation-function.md §10):")
     for check in report.checks:
         print("  " + check.line())
     print(summary_line(report.checks))

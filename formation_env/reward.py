@@ -9,7 +9,7 @@ Errors of follower ``k`` (metres):
   (chart (3)); two parents carry the desired triangle on their actual base
   (chart (6)). This is what the follower's own controller can correct.
 * **global** — distance from the leader-anchored formation ``c0 + R(θ0) p_des``.
-* **chart** — ``(l̃, ψ̃) = (l − l_des, wrap(ψ − ψ_des))`` in the chart of §2
+* **chart** — ``(l̃, ψ̃) = (l − l_des, wrap(ψ − ψ_des))`` in the chart of ``docs/navigation-function.md`` §2
   (one parent) or of ``(l21, ψ21)`` (two parents); metres and radians.
 
 Reward of follower ``k`` for one control step of ``dt`` seconds::

@@ -8,7 +8,7 @@ the robot really has, once per control step:
 
 1. wheel speeds ``v_R = v + ω L/2``, ``v_L = v − ω L/2`` (m/s);
 2. saturation of both wheels by **one common factor** so ``|v_R|, |v_L| ≤ wheel_speed_max``
-   (keeps the curvature of the path, spec §6);
+   (keeps the curvature of the path, ``docs/navigation-function.md`` §6);
 3. dead band (static friction): a wheel commanded below ``dead_band`` does not turn;
 4. first-order motor lag with time constant ``motor_lag`` (exact discretisation
    for a zero-order hold over the control period);

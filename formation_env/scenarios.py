@@ -125,7 +125,7 @@ SCENARIOS: dict[str, Scenario] = {
     )
 }
 
-#: the scenarios where the navigation function and the conventional laws differ (§9)
+#: the scenarios where the navigation function and the conventional laws differ (``docs/navigation-function.md`` §9)
 SINGULAR_SCENARIOS: tuple[str, ...] = ("mirror", "near_line", "column_on_line")
 
 

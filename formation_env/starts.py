@@ -6,7 +6,7 @@
 ``"formation"``           the leader at the origin heading +x, followers at their goals
 ``"random"``              followers within ``spread`` (m) of their goals, random headings,
                           never overlapping (seeded by the env's reset seed)
-``"paper_outside"``       the paper's Fig. 12 start (spec §10): follower 2 outside first
+``"paper_outside"``       the paper's Fig. 12 start (``docs/navigation-function.md`` §10): follower 2 outside first
 ``"paper_inside"``        the paper's Fig. 13 start: follower 2 passes through the gap
 callable                  ``f(rng, formation, robot) -> [(x, y, θ), ...]`` for all robots
 ========================= ===============================================================

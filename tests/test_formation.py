@@ -69,7 +69,7 @@ def test_geometry_the_baseline_cannot_serve_is_refused():
 
 
 def test_paper_constants_of_the_triangle():
-    """spec §3 with h = 0.05, L = 0.5: a_in < l_indes < b, a_out = l10des + 2h."""
+    """docs/navigation-function.md §3 with h = 0.05, L = 0.5: a_in < l_indes < b, a_out = l10des + 2h."""
     spec = preset("triangle")
     g = two_parent_geometry(*spec.desired_offsets(2), h=0.05, d=0.04)
     assert g.l10des == pytest.approx(0.5) and g.l21des == pytest.approx(0.5)
@@ -79,11 +79,11 @@ def test_paper_constants_of_the_triangle():
     assert g.a_in == pytest.approx(0.05 + math.hypot(-0.125 + 0.05, 0.25 * math.sin(2 * math.pi / 3)))
     assert g.a_in < g.l_indes < g.b
     one = one_parent_geometry(spec.desired_offsets(1)[0], h=0.05, d=0.04)
-    assert one.a == pytest.approx(0.14)  # spec §10: a1 = 2h + d
+    assert one.a == pytest.approx(0.14)  # docs/navigation-function.md §10: a1 = 2h + d
 
 
 def l_in_world(p, c0, p1, rc, psi21des):
-    """l_in of spec §3 evaluated from world points (independent of the barrier code)."""
+    """l_in of docs/navigation-function.md §3 evaluated from world points (independent of the barrier code)."""
     beta10 = math.atan2(p1[1] - c0[1], p1[0] - c0[0])
     c = (p1[0] + rc * math.cos(beta10 + psi21des), p1[1] + rc * math.sin(beta10 + psi21des))
     return math.dist(p, c) + math.dist(p, p1)

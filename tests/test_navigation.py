@@ -121,7 +121,7 @@ def test_two_parent_gradients_of_V_match_finite_differences(case, px, py, scalin
     st.tuples(st.floats(-1, 1), st.floats(-1, 1)),  # parent b's reference point
 )
 def test_F_from_the_charts_matches_the_motion_of_l_and_psi(x, y, theta, v, w, parent, b):
-    """Along a unicycle motion with parents at rest, d(l, ψ)/dt = F u (the spec's F, §1)."""
+    """Along a unicycle motion with parents at rest, d(l, ψ)/dt = F u (F of docs/navigation-function.md §1)."""
     ax, ay, atheta = parent
     p = output_point(x, y, theta, D)
     assume(math.dist(p, (ax, ay)) > 0.1 and math.dist(p, b) > 0.1 and math.dist((ax, ay), b) > 0.1)

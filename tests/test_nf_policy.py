@@ -87,7 +87,7 @@ def test_leader_on_the_circle_follower_1_settles_at_the_analytic_equilibrium():
     residuals = equilibrium_residuals(eq.l, eq.psi, g.l_des, g.psi_des, g.a, 0.1, 0.1)
     assert max(map(abs, residuals)) < 1e-12
     expected = eq.error
-    assert expected == pytest.approx(0.026, abs=0.001)  # the spec's "about 0.026 m"
+    assert expected == pytest.approx(0.026, abs=0.001)  # docs/navigation-function.md §10: about 0.0255 m
     env = leader_follower_v0.parallel_env(
         dynamics="kinematic", leader="circle", robot=PAPER, max_cycles=3000, dt=0.01
     )
@@ -174,7 +174,7 @@ def test_actions_from_observations_equal_actions_from_the_true_state(noise):
 
 @pytest.mark.parametrize("formation", ["triangle", "line", "column", "wedge", "diamond"])
 def test_every_preset_formation_is_served(formation):
-    # a follower avoids only its parents (spec §8), so robots may touch on the way: they pass
+    # a follower avoids only its parents (docs/navigation-function.md §8), so robots may touch on the way: they pass
     # through each other in the kinematic world, and the run goes on
     env = leader_follower_v0.parallel_env(
         formation=formation, init="random", leader="stop", dynamics="kinematic", robot=RobotParams.ideal(),

@@ -2,7 +2,7 @@
 barriers, at extreme scales and all over the plane.
 
 Everywhere: commands are finite and, after the policy's saturation, within the robot's limits.
-Where ``navigation-function.md`` says the controller recovers (§4 outside every domain, §5 the
+Where ``docs/navigation-function.md`` says the controller recovers (§4 outside every domain, §5 the
 ridge at ψ̃ = ±π, singular starts) a closed-loop rollout of bounded length shows that it does.
 Lengths in metres, angles in radians, one step = ``dt`` = 0.05 s.
 """
