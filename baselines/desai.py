@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from baselines.navigation import one_parent_chart, saturate, solve_output
-from baselines.nf_policy import Parent, parents_from_observation
+from baselines.checks import Parent, check_agents, observed_parents, parent_velocities
 from formation_env.formation import LEADER, FormationSpec
 from formation_env.geometry import wrap_angle
 from formation_env.robot import RobotParams
@@ -82,9 +82,12 @@ def separation_separation(
     a_is_leader: bool = True,
 ) -> tuple[tuple[float, float], float]:
     """The l–l law (§9): ``(u, det)`` with ``det = d sin(β_pb − β_pa)``; ``u = (0, 0)`` exactly
-    on the singular line."""
+    on the singular line, and ``(0, 0)`` with ``det = 0`` when a parent's reference point
+    coincides with the output point (its bearing ``e_p·`` is undefined there)."""
     ax, ay, l_a = -parent_a[0], -parent_a[1], math.hypot(parent_a[0], parent_a[1])
     bx, by, l_b = -parent_b[0], -parent_b[1], math.hypot(parent_b[0], parent_b[1])
+    if l_a == 0.0 or l_b == 0.0:  # no direction to a parent: the law is singular, like on the line
+        return (0.0, 0.0), 0.0
     e_a = (ax / l_a, ay / l_a)
     e_b = (bx / l_b, by / l_b)
     target_a = -a * (l_a - l_a_des)
@@ -168,16 +171,32 @@ class ConventionalPolicy:
         self.diagnostics = {}
         self._peak = {}
 
-    def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
+    def _inputs(
+        self, observations: dict[str, np.ndarray], infos: dict | None
+    ) -> dict[str, tuple[list[Parent], tuple[tuple[float, float], ...] | None]]:
+        """Every observed follower's parents and (privileged) parent velocities, all checked
+        before any state changes: ``ValueError`` naming the follower (:mod:`baselines.checks`)."""
+        check_agents(self.agents, observations, f"the {self.label} policy")
         if self.privileged and infos is None:
             raise ValueError("feedforward='privileged' needs the env's infos: call policy(obs, infos)")
+        out = {}
+        for agent, _, parents, _ in self._plan:
+            if agent in observations:
+                seen = observed_parents(agent, observations[agent], len(parents))
+                out[agent] = (seen, parent_velocities(agent, infos, len(parents)) if self.privileged else None)
+        return out
+
+    def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
+        """``(v, ω)`` (m/s, rad/s, float32) of every observed follower; ``ValueError`` naming the
+        follower for an unknown agent, an observation contradicting the formation, or (privileged)
+        infos without its parents' velocities."""
+        inputs = self._inputs(observations, infos)
         robot, d = self.robot, self.robot.d
         actions = {}
         for agent, law, parents, offsets in self._plan:
-            if agent not in observations:
+            if agent not in inputs:
                 continue
-            seen = parents_from_observation(observations[agent], agent)
-            velocities = infos[agent]["parent_velocities"] if self.privileged else None
+            seen, velocities = inputs[agent]
             det = math.nan
             if law == "l-l":
                 (v, w), det = separation_separation(

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from baselines.checks import Parent, check_agents, observed_parents
 from baselines.navigation import (
     Evaluation,
     Gains,
@@ -53,9 +54,6 @@ from formation_env.validation import number
 SWITCH_HYSTERESIS = 1e-5
 #: only enter a function whose l is this share of its barrier gap away from its barriers (§3, §4)
 SWITCH_MARGIN = 0.1
-
-#: a parent as the follower sees it: reference point (m) and heading cosine/sine, follower frame
-Parent = tuple[float, float, float, float]
 
 _CHOICES = {
     "clearance": ("paper", "safe"),
@@ -250,6 +248,7 @@ class NavigationFunctionPolicy:
             agent: FollowerController(follower_geometry(formation, k, robot, self.options), robot, self.options)
             for k, agent in enumerate(self.agents, start=1)
         }
+        self._n_parents = {agent: len(formation.parents(k)) for k, agent in enumerate(self.agents, start=1)}
         self.diagnostics: dict[str, Diagnostics] = {}
 
     @classmethod
@@ -268,10 +267,16 @@ class NavigationFunctionPolicy:
         self.diagnostics = {}
 
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
-        """Actions of every observed follower; ``infos`` is not used (the law needs no privileged data)."""
+        """Actions of every observed follower; ``infos`` is not used (the law needs no privileged data).
+
+        ``ValueError`` naming the follower for an agent the formation does not have, or an
+        observation that is not 16 finite numbers or whose mask entries contradict the formation
+        (:func:`baselines.checks.observed_parents`); nothing is changed then."""
+        check_agents(self.agents, observations, "the navigation-function policy")
+        seen = {agent: observed_parents(agent, obs, self._n_parents[agent]) for agent, obs in observations.items()}
         actions = {}
-        for agent, obs in observations.items():
-            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents_from_observation(obs, agent))
+        for agent, parents in seen.items():
+            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents)
             actions[agent] = np.array((v, w), dtype=np.float32)
         return actions
 

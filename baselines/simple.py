@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from baselines.checks import check_agents
+
 
 class ZeroPolicy:
     """Commands ``(v, ω) = (0, 0)`` for every follower."""
@@ -19,6 +21,9 @@ class ZeroPolicy:
         pass
 
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
+        """``(0, 0)`` for every observed follower (observations are not read); ``ValueError``
+        naming an agent the policy was not built for."""
+        check_agents(self.agents, observations, "the zero policy")
         return {agent: np.zeros(2, dtype=np.float32) for agent in observations}
 
 
@@ -41,6 +46,9 @@ class RandomPolicy:
             self.rng = np.random.default_rng(seed)
 
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
+        """Uniform ``(v m/s, ω rad/s)`` for every observed follower (observations are not read);
+        ``ValueError`` naming an agent the policy was not built for."""
+        check_agents(self.agents, observations, "the random policy")
         return {
             agent: self.rng.uniform(self.low, self.high).astype(np.float32) for agent in observations
         }

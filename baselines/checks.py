@@ -1,0 +1,83 @@
+"""Checks every policy applies to what it is given, so that bad input is a ``ValueError`` naming
+the follower, never an ``IndexError``, a ``KeyError`` or a NaN command.
+
+A policy serves the followers it was built for; an observation inside the observation space
+can still contradict the formation (a mask entry of 0 where the follower has a parent), and
+the privileged ``infos`` can lack a follower. These functions say so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from formation_env.observation import HEADING, MASK, REF, SLOT_SIZE, check_observation
+from formation_env.validation import number
+
+#: a parent as the follower sees it: reference point (m) and heading cosine/sine, follower frame
+Parent = tuple[float, float, float, float]
+
+#: a mask entry above this marks its slot as a parent (the env writes exactly 0 or 1)
+MASK_THRESHOLD = 0.5
+
+
+def check_agents(known: Sequence[str], observations: Mapping[str, Any], policy: str = "the policy") -> None:
+    """``ValueError`` naming every agent of ``observations`` that is not among ``known`` (the
+    followers ``policy`` was built for), and the ones allowed."""
+    unknown = sorted(str(a) for a in observations if a not in known)
+    if unknown:
+        raise ValueError(f"{policy} serves the followers {list(known)}; got observations for {unknown}")
+
+
+def observed_parents(agent: str, obs: Any, n_parents: int) -> list[Parent]:
+    """The ``n_parents`` parents follower ``agent`` sees in its observation ``obs``.
+
+    ``ValueError`` naming ``agent`` unless ``obs`` is 16 finite numbers
+    (:func:`formation_env.observation.check_observation`) whose mask entries say what the
+    formation says: slot ``i`` marked (mask > 0.5) exactly when ``i < n_parents``.
+    """
+    values = check_observation(agent, obs)
+    masks = [values[base + MASK] for base in (0, SLOT_SIZE)]
+    marked = [m > MASK_THRESHOLD for m in masks]
+    expected = [slot < n_parents for slot in range(2)]
+    if marked != expected:
+        needed = " and ".join(
+            f"mask_{slot + 1} {'>' if e else '≤'} {MASK_THRESHOLD}" for slot, e in enumerate(expected)
+        )
+        raise ValueError(
+            f"observation of {agent} has mask entries {masks} (indices {MASK} and {SLOT_SIZE + MASK}), "
+            f"but {agent} has {n_parents} parent(s) in this formation, so it needs {needed}"
+        )
+    return [
+        (values[base + REF], values[base + REF + 1], values[base + HEADING], values[base + HEADING + 1])
+        for base in (0, SLOT_SIZE)[:n_parents]
+    ]
+
+
+def parent_velocities(agent: str, infos: Any, n_parents: int) -> tuple[tuple[float, float], ...]:
+    """``infos[agent]["parent_velocities"]``: one finite ``(v m/s, ω rad/s)`` per parent, or
+    ``ValueError`` naming ``agent`` and what is missing or wrong."""
+    if not isinstance(infos, Mapping):
+        raise ValueError(f"infos must be the env's dict of per-follower infos, got {type(infos).__name__}")
+    if agent not in infos:
+        raise ValueError(f"infos has no entry for {agent} (it has {sorted(map(str, infos))}): privileged "
+                         "feed-forward reads its parents' velocities there")
+    info = infos[agent]
+    if not isinstance(info, Mapping) or "parent_velocities" not in info:
+        raise ValueError(f"infos[{agent!r}] has no 'parent_velocities' (privileged feed-forward needs them)")
+    raw = info["parent_velocities"]
+    pairs = list(raw) if isinstance(raw, Iterable) and not isinstance(raw, (str, bytes)) else None
+    if pairs is None or len(pairs) != n_parents:
+        raise ValueError(
+            f"infos[{agent!r}]['parent_velocities'] must hold {n_parents} (v, ω) pair(s), one per parent, got {raw!r}"
+        )
+    out = []
+    for i, pair in enumerate(pairs):
+        arr = np.asarray(pair, dtype=object) if not isinstance(pair, np.ndarray) else pair
+        if arr.shape != (2,):
+            raise ValueError(f"infos[{agent!r}]['parent_velocities'][{i}] must be (v m/s, ω rad/s), got {pair!r}")
+        name = f"infos[{agent!r}]['parent_velocities'][{i}]"
+        out.append((number(f"{name} v (m/s)", arr[0]), number(f"{name} ω (rad/s)", arr[1])))
+    return tuple(out)
