@@ -12,6 +12,7 @@ from typing import Any
 
 from baselines.desai import SeparationBearingPolicy, SeparationSeparationPolicy
 from baselines.nf_policy import NavigationFunctionPolicy
+from baselines.policy_file import PolicyFileError
 from baselines.simple import RandomPolicy, ZeroPolicy
 
 #: policies by the name the command line uses; "+ff" marks privileged feed-forward
@@ -32,11 +33,13 @@ SHIPPED_POLICY = Path(__file__).resolve().parent / "trained" / "ppo_triangle.npz
 
 def make_policy(name: str, env: Any, seed: int | None = None) -> Any:
     """A policy for ``env`` by name (see :data:`POLICIES`), ``"learned"`` for the shipped learned
-    policy, or the path of an exported ``.npz`` policy; ``ValueError`` for anything else."""
+    policy, or the path of an exported ``.npz`` policy; ``ValueError`` for anything else
+    (:class:`~baselines.policy_file.PolicyFileError`, a ``ValueError``, for a missing or bad
+    policy file)."""
     if name == "learned" or str(name).endswith(".npz"):
         path = SHIPPED_POLICY if name == "learned" else Path(name)
-        if not path.exists():
-            raise ValueError(f"no learned policy at {path}")
+        if not path.is_file():
+            raise PolicyFileError(f"no learned policy at {path}")
         from baselines.learned import NumpyMLPPolicy
 
         return NumpyMLPPolicy.load(path).for_env(env)
@@ -53,6 +56,7 @@ def make_policy(name: str, env: Any, seed: int | None = None) -> Any:
 __all__ = [
     "POLICIES",
     "NavigationFunctionPolicy",
+    "PolicyFileError",
     "RandomPolicy",
     "SeparationBearingPolicy",
     "SeparationSeparationPolicy",

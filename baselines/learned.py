@@ -22,16 +22,16 @@ all followers in one batch:
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from baselines.policy_file import FORMAT, PolicyFileError, check_policy_arrays, read_policy_arrays
 from baselines.rl.history import ObservationHistory
 from formation_env.observation import check_observation
 
-FORMAT = "formation_env.mlp_policy"
+__all__ = ["FORMAT", "NumpyMLPPolicy", "PolicyFileError"]
 
 _ACTIVATIONS = {
     "tanh": np.tanh,
@@ -47,37 +47,32 @@ class NumpyMLPPolicy:
     label = "learned"
 
     def __init__(self, arrays: dict[str, np.ndarray], source: str = "") -> None:
-        if str(arrays.get("format", "")) != FORMAT:
-            raise ValueError(f"{source or 'arrays'} is not an exported policy (format {FORMAT!r})")
-        n = int(arrays["n_layers"])
+        """The policy of an exported file's ``arrays`` (``source``: its path, for messages);
+        :class:`~baselines.policy_file.PolicyFileError` naming the key for any array that is
+        missing or wrong (:func:`~baselines.policy_file.check_policy_arrays`)."""
+        spec = check_policy_arrays(arrays, source)
         # float64 weights: the matmuls are tiny and match torch's float32 to ~1e-7
-        self.weights = [np.asarray(arrays[f"W{i}"], dtype=np.float64).T.copy() for i in range(n)]
-        self.biases = [np.asarray(arrays[f"b{i}"], dtype=np.float64) for i in range(n)]
-        self.activation = str(arrays["activation"])
-        if self.activation not in _ACTIVATIONS:
-            raise ValueError(f"unknown activation {self.activation!r} in {source}")
+        self.weights: list[np.ndarray] = spec["weights"]  # (in, out) per layer
+        self.biases: list[np.ndarray] = spec["biases"]
+        self.activation: str = spec["activation"]
         self._act = _ACTIVATIONS[self.activation]
-        self.output = str(arrays["output"])
-        if self.output not in ("clip", "tanh"):
-            raise ValueError(f"unknown output map {self.output!r} in {source}")
-        self.mean_clip = float(arrays.get("mean_clip", np.inf))
-        self.history = int(arrays["history"])
-        self.obs_size = int(arrays["obs_size"])
+        self.output: str = spec["output"]
+        self.mean_clip: float = spec["mean_clip"]
+        self.history: int = spec["history"]
+        self.obs_size: int = spec["obs_size"]
         self.n_inputs = self.weights[0].shape[0]
-        if self.n_inputs != self.history * self.obs_size:
-            raise ValueError(f"{source}: {self.n_inputs} inputs ≠ history {self.history} × obs_size {self.obs_size}")
-        self.action_low = np.asarray(arrays["action_low"], dtype=np.float32)
-        self.action_high = np.asarray(arrays["action_high"], dtype=np.float32)
+        self.action_low: np.ndarray = spec["action_low"]
+        self.action_high: np.ndarray = spec["action_high"]
         self._centre = 0.5 * (self.action_high + self.action_low)
         self._half = 0.5 * (self.action_high - self.action_low)
-        self.obs_norm = bool(int(arrays.get("obs_norm", 0)))
+        self.obs_norm: bool = spec["obs_norm"]
         if self.obs_norm:
-            self.obs_mean = np.asarray(arrays["obs_mean"], dtype=np.float64)
-            self.obs_scale = 1.0 / np.sqrt(np.asarray(arrays["obs_var"], dtype=np.float64) + float(arrays["obs_eps"]))
-            self.obs_clip = float(arrays["obs_clip"])
-        self.algo = str(arrays.get("algo", ""))
-        self.env_settings: dict[str, Any] = json.loads(str(arrays.get("env_json", "{}")))
-        self.metadata: dict[str, Any] = json.loads(str(arrays.get("meta_json", "{}")))
+            self.obs_mean = spec["obs_mean"]
+            self.obs_scale = spec["obs_scale"]
+            self.obs_clip = spec["obs_clip"]
+        self.algo: str = spec["algo"]
+        self.env_settings: dict[str, Any] = spec["env_settings"]
+        self.metadata: dict[str, Any] = spec["metadata"]
         self.source = source
         self.agents: list[str] = []
         self._rows: dict[str, int] = {}
@@ -87,11 +82,11 @@ class NumpyMLPPolicy:
     # --- construction -------------------------------------------------------------------
     @classmethod
     def load(cls, path: str | Path) -> "NumpyMLPPolicy":
-        """Read an exported ``.npz`` (no pickle)."""
+        """Read an exported ``.npz`` (no pickle) and check every array:
+        :class:`~baselines.policy_file.PolicyFileError` (a ``ValueError``) naming the file, and
+        the key, for a missing, truncated, empty or non-zip file, a missing key or a wrong array."""
         path = Path(path)
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-        return cls(arrays, source=str(path))
+        return cls(read_policy_arrays(path), source=str(path))
 
     def for_env(self, env: Any) -> "NumpyMLPPolicy":
         """Bind to ``env``'s followers; ``ValueError`` if its observations or actions do not fit.
@@ -132,9 +127,13 @@ class NumpyMLPPolicy:
         if self.obs_norm:
             x = np.clip((x - self.obs_mean) * self.obs_scale, -self.obs_clip, self.obs_clip)
         act = self._act
-        for w, b in zip(self.weights[:-1], self.biases[:-1]):
-            x = act(x @ w + b)
-        x = x @ self.weights[-1] + self.biases[-1]
+        with np.errstate(over="ignore", invalid="ignore"):  # huge finite weights: caught below
+            for w, b in zip(self.weights[:-1], self.biases[:-1]):
+                x = act(x @ w + b)
+            x = x @ self.weights[-1] + self.biases[-1]
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"the policy {self.source or '(arrays)'} computed a non-finite action from finite "
+                             "inputs: its weights overflow float64")
         if self.mean_clip != np.inf:
             x = np.clip(x, -self.mean_clip, self.mean_clip)
         x = np.tanh(x) if self.output == "tanh" else np.clip(x, -1.0, 1.0)
