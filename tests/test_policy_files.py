@@ -226,9 +226,11 @@ def tampered(draw) -> dict:
             bad[draw(st.integers(0, bad.size - 1))] = draw(st.sampled_from((np.nan, np.inf, -np.inf)))
             arrays[key] = bad.reshape(value.shape)
         elif action == "dtype" and value.dtype.kind in "fiu":
-            arrays[key] = value.astype(draw(st.sampled_from((np.float16, np.float64, np.int64, np.int8, np.bool_))))
+            with np.errstate(all="ignore"):  # inf to int: whatever the cast gives
+                arrays[key] = value.astype(draw(st.sampled_from((np.float16, np.float64, np.int64, np.int8, np.bool_))))
         elif action == "scale" and value.dtype.kind in "fiu":
-            arrays[key] = (value * draw(st.sampled_from((-1, 0, 2, 1e30)))).astype(value.dtype)
+            with np.errstate(all="ignore"):
+                arrays[key] = (value * draw(st.sampled_from((-1, 0, 2, 1e30)))).astype(value.dtype)
         elif action == "extend" and value.ndim >= 1:
             arrays[key] = np.concatenate([value, value[:1]])
     return arrays
