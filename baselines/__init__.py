@@ -31,18 +31,19 @@ POLICIES: dict[str, type] = {
 SHIPPED_POLICY = Path(__file__).resolve().parent / "trained" / "ppo_triangle.npz"
 
 
-def make_policy(name: str, env: Any, seed: int | None = None) -> Any:
+def make_policy(name: str, env: Any, seed: int | None = None, *, allow_other_formation: bool = False) -> Any:
     """A policy for ``env`` by name (see :data:`POLICIES`), ``"learned"`` for the shipped learned
     policy, or the path of an exported ``.npz`` policy; ``ValueError`` for anything else
     (:class:`~baselines.policy_file.PolicyFileError`, a ``ValueError``, for a missing or bad
-    policy file)."""
+    policy file, and for a learned policy trained on another formation than ``env``'s unless
+    ``allow_other_formation``: :meth:`baselines.learned.NumpyMLPPolicy.check_formation`)."""
     if name == "learned" or str(name).endswith(".npz"):
         path = SHIPPED_POLICY if name == "learned" else Path(name)
         if not path.is_file():
             raise PolicyFileError(f"no learned policy at {path}")
         from baselines.learned import NumpyMLPPolicy
 
-        return NumpyMLPPolicy.load(path).for_env(env)
+        return NumpyMLPPolicy.load(path).for_env(env, allow_other_formation=allow_other_formation)
     if name not in POLICIES:
         raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}, 'learned' or a .npz path")
     cls = POLICIES[name]

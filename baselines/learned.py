@@ -18,10 +18,18 @@ all followers in one batch:
    :class:`baselines.rl.vec_env.FollowerVecEnv` does during training.
 
 ``reset()`` clears the history; call it at the start of every episode.
+
+A policy is trained on one formation, which its file records (``env_json``); ``for_env``
+refuses an env of another formation with a ``ValueError`` unless
+``allow_other_formation=True``, which warns with :class:`OtherFormationWarning` instead (as
+does a file that records no formation). Files are checked on load
+(:mod:`baselines.policy_file`).
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +37,25 @@ import numpy as np
 
 from baselines.policy_file import FORMAT, PolicyFileError, check_policy_arrays, read_policy_arrays
 from baselines.rl.history import ObservationHistory
+from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.observation import check_observation
 
-__all__ = ["FORMAT", "NumpyMLPPolicy", "PolicyFileError"]
+__all__ = ["FORMAT", "NumpyMLPPolicy", "OtherFormationWarning", "PolicyFileError"]
+
+
+class OtherFormationWarning(UserWarning):
+    """A learned policy serves a formation other than the one its file records it was trained
+    on, or its file records none. Filter it with ``warnings.simplefilter("ignore",
+    OtherFormationWarning)`` (or ``"error"`` to refuse)."""
+
+
+def _same_geometry(a: FormationSpec, b: FormationSpec, tol: float = 1e-9) -> bool:
+    """Whether two formations have the same parents and desired points (m), whatever their names."""
+    if a.n_followers != b.n_followers:
+        return False
+    return all(
+        fa.parents == fb.parents and math.dist(fa.desired, fb.desired) <= tol for fa, fb in zip(a.followers, b.followers)
+    )
 
 _ACTIVATIONS = {
     "tanh": np.tanh,
@@ -88,9 +112,48 @@ class NumpyMLPPolicy:
         path = Path(path)
         return cls(read_policy_arrays(path), source=str(path))
 
-    def for_env(self, env: Any) -> "NumpyMLPPolicy":
-        """Bind to ``env``'s followers; ``ValueError`` if its observations or actions do not fit.
-        Returns ``self``."""
+    @property
+    def trained_formation(self) -> FormationSpec | None:
+        """The formation the file records the policy was trained on (its ``env_json``
+        ``"formation"``, a preset name), or ``None`` if it records none this package knows."""
+        name = self.env_settings.get("formation")
+        if not isinstance(name, str) or name not in PRESETS:
+            return None
+        return preset(name)
+
+    def check_formation(self, formation: FormationSpec, *, allow_other_formation: bool = False) -> None:
+        """Check ``formation`` against the one the policy was trained on (by what its file records):
+
+        * the same geometry (parents and desired points; the name does not matter): silent;
+        * another formation: ``ValueError`` naming both, unless ``allow_other_formation``, then
+          an :class:`OtherFormationWarning` (the shipped triangle policy, for one, fails on the
+          other presets: large errors and collisions);
+        * the file records no known formation: an :class:`OtherFormationWarning` (it cannot be
+          checked)."""
+        trained = self.trained_formation
+        who = f"the policy {self.source or '(arrays)'}"
+        if trained is None:
+            recorded = self.env_settings.get("formation")
+            warnings.warn(
+                f"{who} records no training formation this package knows ({recorded!r}), so it cannot be "
+                f"checked against the {formation.name!r} formation it is used for",
+                OtherFormationWarning, stacklevel=3,
+            )
+            return
+        if _same_geometry(trained, formation):
+            return
+        message = (
+            f"{who} was trained on the {trained.name!r} formation; this env's formation is {formation.name!r} "
+            "with other parents or desired points, where it has never been tried"
+        )
+        if not allow_other_formation:
+            raise ValueError(message + " (pass allow_other_formation=True to use it anyway, with a warning)")
+        warnings.warn(message, OtherFormationWarning, stacklevel=3)
+
+    def for_env(self, env: Any, *, allow_other_formation: bool = False) -> "NumpyMLPPolicy":
+        """Bind to ``env``'s followers; ``ValueError`` if its observations or actions do not fit,
+        or if its formation is not the one the policy was trained on and not
+        ``allow_other_formation`` (:meth:`check_formation`). Returns ``self``."""
         agents = list(env.possible_agents)
         shape = env.observation_space(agents[0]).shape
         size = int(np.prod(shape))
@@ -101,6 +164,10 @@ class NumpyMLPPolicy:
         space = env.action_space(agents[0])
         if space.shape != (2,):
             raise ValueError(f"the policy acts (v, ω); this env's action space is {space}")
+        spec = getattr(getattr(env, "unwrapped", env), "spec", None)
+        formation = getattr(spec, "formation", None)
+        if isinstance(formation, FormationSpec):
+            self.check_formation(formation, allow_other_formation=allow_other_formation)
         self.bind(agents)
         return self
 

@@ -3,12 +3,15 @@
 import json
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
 
 from baselines import SHIPPED_POLICY, make_policy
-from formation_env import compare, leader_follower_v0
+from baselines.learned import OtherFormationWarning
+from formation_env import FormationSpec, compare, leader_follower_v0, preset
+from formation_env.formation import PRESETS
 
 
 def test_the_shipped_policy_is_small_and_documented():
@@ -76,3 +79,66 @@ def test_it_performs_alike_in_the_kinematic_training_world_and_in_pymunk():
         assert ev.collisions == 0
         errors[dynamics] = ev.mean_local_error
     assert errors["pymunk"] == pytest.approx(errors["kinematic"], rel=0.1), errors
+
+
+# --- the formation it was trained on ------------------------------------------------------------
+OTHER_PRESETS = [name for name in PRESETS if name != "triangle"]
+
+
+def test_the_shipped_file_records_its_training_formation():
+    from baselines.learned import NumpyMLPPolicy
+
+    policy = NumpyMLPPolicy.load(SHIPPED_POLICY)
+    assert policy.env_settings["formation"] == "triangle"
+    assert policy.trained_formation == preset("triangle")
+
+
+def test_it_loads_silently_for_the_triangle_by_any_name():
+    same = FormationSpec(preset("triangle").followers, name="my_triangle")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", OtherFormationWarning)
+        make_policy("learned", leader_follower_v0.parallel_env())
+        make_policy("learned", leader_follower_v0.parallel_env(formation=same))
+
+
+@pytest.mark.parametrize("formation", OTHER_PRESETS)
+def test_it_is_refused_for_another_formation_naming_both(formation):
+    env = leader_follower_v0.parallel_env(formation=formation)
+    with pytest.raises(ValueError, match=f"trained on the 'triangle' formation; this env's formation is '{formation}'"):
+        make_policy("learned", env)
+
+
+def test_a_triangle_of_another_size_is_another_formation():
+    env = leader_follower_v0.parallel_env(formation=preset("triangle", side=0.7))
+    with pytest.raises(ValueError, match="allow_other_formation=True"):
+        make_policy("learned", env)
+
+
+@pytest.mark.parametrize("formation", OTHER_PRESETS)
+def test_allow_other_formation_loads_it_with_a_warning_of_our_own(formation):
+    env = leader_follower_v0.parallel_env(formation=formation)
+    with pytest.warns(OtherFormationWarning, match="trained on the 'triangle'"):
+        policy = make_policy("learned", env, allow_other_formation=True)
+    obs, _ = env.reset(seed=0)
+    assert set(policy(obs)) == set(env.possible_agents)
+    with warnings.catch_warnings():  # users can silence exactly this warning
+        warnings.simplefilter("error")
+        warnings.simplefilter("ignore", OtherFormationWarning)
+        make_policy("learned", env, allow_other_formation=True)
+
+
+@pytest.mark.parametrize("recorded", [None, "hexagon", 3])
+def test_a_file_that_records_no_known_formation_warns_that_it_cannot_be_checked(tmp_path, recorded):
+    from baselines.learned import NumpyMLPPolicy
+
+    with np.load(SHIPPED_POLICY, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    settings = json.loads(str(arrays["env_json"]))
+    settings.pop("formation")
+    if recorded is not None:
+        settings["formation"] = recorded
+    arrays["env_json"] = np.str_(json.dumps(settings))
+    path = tmp_path / "p.npz"
+    np.savez(path, **arrays)
+    with pytest.warns(OtherFormationWarning, match="records no training formation"):
+        NumpyMLPPolicy.load(path).for_env(leader_follower_v0.parallel_env(formation="line"))
