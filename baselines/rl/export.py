@@ -25,7 +25,9 @@ key                    content
 ``meta_json``          JSON of anything else (versions, training config)
 ====================== ==================================================================
 
-:class:`baselines.learned.NumpyMLPPolicy` loads it without torch.
+:class:`baselines.learned.NumpyMLPPolicy` loads it without torch, checking every array
+(:mod:`baselines.policy_file`), and refuses an env whose formation is not the ``env_json``
+``"formation"`` it records unless asked to allow it.
 """
 
 from __future__ import annotations
