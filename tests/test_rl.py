@@ -299,7 +299,10 @@ def test_learned_policy_refuses_an_env_it_does_not_fit(tmp_path):
 
     with pytest.raises(ValueError, match="16"):
         policy.for_env(Fake())
-    assert policy.for_env(leader_follower_v0.parallel_env()) is policy
+    from baselines.learned import OtherFormationWarning
+
+    with pytest.warns(OtherFormationWarning, match="records no training formation"):  # exported without a task
+        assert policy.for_env(leader_follower_v0.parallel_env()) is policy
 
 
 def test_importing_the_learned_policy_does_not_import_torch():
