@@ -25,7 +25,12 @@ MASK_THRESHOLD = 0.5
 
 def check_agents(known: Sequence[str], observations: Mapping[str, Any], policy: str = "the policy") -> None:
     """``ValueError`` naming every agent of ``observations`` that is not among ``known`` (the
-    followers ``policy`` was built for), and the ones allowed."""
+    followers ``policy`` was built for), and the ones allowed; ``ValueError`` too if
+    ``observations`` is not a dict."""
+    if not isinstance(observations, Mapping):
+        raise ValueError(
+            f"{policy} takes a dict {{agent: observation}}, got {type(observations).__name__}"
+        )
     unknown = sorted(str(a) for a in observations if a not in known)
     if unknown:
         raise ValueError(f"{policy} serves the followers {list(known)}; got observations for {unknown}")

@@ -30,11 +30,13 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from baselines.checks import check_agents
 from baselines.policy_file import FORMAT, PolicyFileError, check_policy_arrays, read_policy_arrays
 from baselines.rl.history import ObservationHistory
 from formation_env.formation import PRESETS, FormationSpec, preset
@@ -231,12 +233,10 @@ class NumpyMLPPolicy:
 
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
         """``(v, ω)`` (m/s, rad/s, float32) for every follower in ``observations``."""
-        if self._history is None:
+        if self._history is None and isinstance(observations, Mapping):  # not bound yet: these followers
             self.bind(list(observations))
+        check_agents(self.agents, observations, f"the learned policy {self.source}".rstrip())
         agents = [a for a in self.agents if a in observations]
-        if len(agents) != len(observations):
-            unknown = sorted(set(observations) - set(self.agents))
-            raise ValueError(f"observations for agents the policy was not bound to: {unknown}")
         hist = self._history
         obs = self._observation_rows(agents, observations)
         if len(agents) == len(self.agents):  # the usual case: every follower, one shift of the whole buffer

@@ -96,8 +96,11 @@ def check_policy_on(name: str, formation: str, observations, infos, good) -> Non
 
 
 @FUZZ
-@given(data=st.data(), formation=st.sampled_from(PRESETS), name=st.sampled_from(ANALYTIC), seed=st.integers(0, 99))
+@given(data=st.data(), formation=st.sampled_from(PRESETS), name=st.sampled_from(ANALYTIC + ("learned",)),
+       seed=st.integers(0, 99))
 def test_every_policy_answers_or_names_the_follower_on_any_observation_inside_the_space(data, formation, name, seed):
+    if name == "learned":  # the shipped policy serves the formation it was trained on
+        formation = "triangle"
     env = env_for(formation)
     spec = env.unwrapped.spec
     good = env_step(formation, seed)
@@ -168,6 +171,13 @@ def test_an_unknown_agent_is_a_value_error_naming_it(name):
     obs, infos = env_step("triangle", 0)
     with pytest.raises(ValueError, match="follower_9"):
         policy_for(name, "triangle")({"follower_9": obs["follower_1"]}, infos)
+
+
+@pytest.mark.parametrize("name", ANALYTIC + ("learned",))
+def test_observations_that_are_not_a_dict_are_a_value_error(name):
+    obs, infos = env_step("triangle", 0)
+    with pytest.raises(ValueError, match="dict"):
+        policy_for(name, "triangle")(list(obs.values()), infos)
 
 
 @pytest.mark.parametrize("name", ["ll+ff", "lpsi+ff"])
