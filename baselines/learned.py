@@ -237,6 +237,8 @@ class NumpyMLPPolicy:
             self.bind(list(observations))
         check_agents(self.agents, observations, f"the learned policy {self.source}".rstrip())
         agents = [a for a in self.agents if a in observations]
+        if not agents:  # no follower left to act (as every policy answers)
+            return {}
         hist = self._history
         obs = self._observation_rows(agents, observations)
         if len(agents) == len(self.agents):  # the usual case: every follower, one shift of the whole buffer

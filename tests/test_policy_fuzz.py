@@ -174,6 +174,11 @@ def test_an_unknown_agent_is_a_value_error_naming_it(name):
 
 
 @pytest.mark.parametrize("name", ANALYTIC + ("learned",))
+def test_no_observation_gets_no_action(name):
+    assert policy_for(name, "triangle")({}, {}) == {}
+
+
+@pytest.mark.parametrize("name", ANALYTIC + ("learned",))
 def test_observations_that_are_not_a_dict_are_a_value_error(name):
     obs, infos = env_step("triangle", 0)
     with pytest.raises(ValueError, match="dict"):
