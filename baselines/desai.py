@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from baselines.navigation import one_parent_chart, saturate, solve_output
 from baselines.checks import Parent, check_agents, observed_parents, parent_velocities
+from baselines.navigation import one_parent_chart, saturate, solve_output
 from formation_env.formation import LEADER, FormationSpec
 from formation_env.geometry import wrap_angle
 from formation_env.robot import RobotParams

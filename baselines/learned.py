@@ -56,7 +56,8 @@ def _same_geometry(a: FormationSpec, b: FormationSpec, tol: float = 1e-9) -> boo
     if a.n_followers != b.n_followers:
         return False
     return all(
-        fa.parents == fb.parents and math.dist(fa.desired, fb.desired) <= tol for fa, fb in zip(a.followers, b.followers)
+        fa.parents == fb.parents and math.dist(fa.desired, fb.desired) <= tol
+        for fa, fb in zip(a.followers, b.followers)
     )
 
 _ACTIVATIONS = {

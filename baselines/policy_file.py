@@ -13,7 +13,6 @@ the file and the key. Numpy only.
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 from typing import Any
 
