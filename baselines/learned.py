@@ -18,20 +18,47 @@ all followers in one batch:
    :class:`baselines.rl.vec_env.FollowerVecEnv` does during training.
 
 ``reset()`` clears the history; call it at the start of every episode.
+
+A policy is trained on one formation, which its file records (``env_json``); ``for_env``
+refuses an env of another formation with a ``ValueError`` unless
+``allow_other_formation=True``, which warns with :class:`OtherFormationWarning` instead (as
+does a file that records no formation). Files are checked on load
+(:mod:`baselines.policy_file`).
 """
 
 from __future__ import annotations
 
-import json
+import math
+import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from baselines.checks import check_agents
+from baselines.policy_file import FORMAT, PolicyFileError, check_policy_arrays, read_policy_arrays
 from baselines.rl.history import ObservationHistory
+from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.observation import check_observation
 
-FORMAT = "formation_env.mlp_policy"
+__all__ = ["FORMAT", "NumpyMLPPolicy", "OtherFormationWarning", "PolicyFileError"]
+
+
+class OtherFormationWarning(UserWarning):
+    """A learned policy serves a formation other than the one its file records it was trained
+    on, or its file records none. Filter it with ``warnings.simplefilter("ignore",
+    OtherFormationWarning)`` (or ``"error"`` to refuse)."""
+
+
+def _same_geometry(a: FormationSpec, b: FormationSpec, tol: float = 1e-9) -> bool:
+    """Whether two formations have the same parents and desired points (m), whatever their names."""
+    if a.n_followers != b.n_followers:
+        return False
+    return all(
+        fa.parents == fb.parents and math.dist(fa.desired, fb.desired) <= tol
+        for fa, fb in zip(a.followers, b.followers)
+    )
 
 _ACTIVATIONS = {
     "tanh": np.tanh,
@@ -47,37 +74,32 @@ class NumpyMLPPolicy:
     label = "learned"
 
     def __init__(self, arrays: dict[str, np.ndarray], source: str = "") -> None:
-        if str(arrays.get("format", "")) != FORMAT:
-            raise ValueError(f"{source or 'arrays'} is not an exported policy (format {FORMAT!r})")
-        n = int(arrays["n_layers"])
+        """The policy of an exported file's ``arrays`` (``source``: its path, for messages);
+        :class:`~baselines.policy_file.PolicyFileError` naming the key for any array that is
+        missing or wrong (:func:`~baselines.policy_file.check_policy_arrays`)."""
+        spec = check_policy_arrays(arrays, source)
         # float64 weights: the matmuls are tiny and match torch's float32 to ~1e-7
-        self.weights = [np.asarray(arrays[f"W{i}"], dtype=np.float64).T.copy() for i in range(n)]
-        self.biases = [np.asarray(arrays[f"b{i}"], dtype=np.float64) for i in range(n)]
-        self.activation = str(arrays["activation"])
-        if self.activation not in _ACTIVATIONS:
-            raise ValueError(f"unknown activation {self.activation!r} in {source}")
+        self.weights: list[np.ndarray] = spec["weights"]  # (in, out) per layer
+        self.biases: list[np.ndarray] = spec["biases"]
+        self.activation: str = spec["activation"]
         self._act = _ACTIVATIONS[self.activation]
-        self.output = str(arrays["output"])
-        if self.output not in ("clip", "tanh"):
-            raise ValueError(f"unknown output map {self.output!r} in {source}")
-        self.mean_clip = float(arrays.get("mean_clip", np.inf))
-        self.history = int(arrays["history"])
-        self.obs_size = int(arrays["obs_size"])
+        self.output: str = spec["output"]
+        self.mean_clip: float = spec["mean_clip"]
+        self.history: int = spec["history"]
+        self.obs_size: int = spec["obs_size"]
         self.n_inputs = self.weights[0].shape[0]
-        if self.n_inputs != self.history * self.obs_size:
-            raise ValueError(f"{source}: {self.n_inputs} inputs ≠ history {self.history} × obs_size {self.obs_size}")
-        self.action_low = np.asarray(arrays["action_low"], dtype=np.float32)
-        self.action_high = np.asarray(arrays["action_high"], dtype=np.float32)
+        self.action_low: np.ndarray = spec["action_low"]
+        self.action_high: np.ndarray = spec["action_high"]
         self._centre = 0.5 * (self.action_high + self.action_low)
         self._half = 0.5 * (self.action_high - self.action_low)
-        self.obs_norm = bool(int(arrays.get("obs_norm", 0)))
+        self.obs_norm: bool = spec["obs_norm"]
         if self.obs_norm:
-            self.obs_mean = np.asarray(arrays["obs_mean"], dtype=np.float64)
-            self.obs_scale = 1.0 / np.sqrt(np.asarray(arrays["obs_var"], dtype=np.float64) + float(arrays["obs_eps"]))
-            self.obs_clip = float(arrays["obs_clip"])
-        self.algo = str(arrays.get("algo", ""))
-        self.env_settings: dict[str, Any] = json.loads(str(arrays.get("env_json", "{}")))
-        self.metadata: dict[str, Any] = json.loads(str(arrays.get("meta_json", "{}")))
+            self.obs_mean = spec["obs_mean"]
+            self.obs_scale = spec["obs_scale"]
+            self.obs_clip = spec["obs_clip"]
+        self.algo: str = spec["algo"]
+        self.env_settings: dict[str, Any] = spec["env_settings"]
+        self.metadata: dict[str, Any] = spec["metadata"]
         self.source = source
         self.agents: list[str] = []
         self._rows: dict[str, int] = {}
@@ -87,15 +109,54 @@ class NumpyMLPPolicy:
     # --- construction -------------------------------------------------------------------
     @classmethod
     def load(cls, path: str | Path) -> "NumpyMLPPolicy":
-        """Read an exported ``.npz`` (no pickle)."""
+        """Read an exported ``.npz`` (no pickle) and check every array:
+        :class:`~baselines.policy_file.PolicyFileError` (a ``ValueError``) naming the file, and
+        the key, for a missing, truncated, empty or non-zip file, a missing key or a wrong array."""
         path = Path(path)
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-        return cls(arrays, source=str(path))
+        return cls(read_policy_arrays(path), source=str(path))
 
-    def for_env(self, env: Any) -> "NumpyMLPPolicy":
-        """Bind to ``env``'s followers; ``ValueError`` if its observations or actions do not fit.
-        Returns ``self``."""
+    @property
+    def trained_formation(self) -> FormationSpec | None:
+        """The formation the file records the policy was trained on (its ``env_json``
+        ``"formation"``, a preset name), or ``None`` if it records none this package knows."""
+        name = self.env_settings.get("formation")
+        if not isinstance(name, str) or name not in PRESETS:
+            return None
+        return preset(name)
+
+    def check_formation(self, formation: FormationSpec, *, allow_other_formation: bool = False) -> None:
+        """Check ``formation`` against the one the policy was trained on (by what its file records):
+
+        * the same geometry (parents and desired points; the name does not matter): silent;
+        * another formation: ``ValueError`` naming both, unless ``allow_other_formation``, then
+          an :class:`OtherFormationWarning` (the shipped triangle policy, for one, fails on the
+          other presets: large errors and collisions);
+        * the file records no known formation: an :class:`OtherFormationWarning` (it cannot be
+          checked)."""
+        trained = self.trained_formation
+        who = f"the policy {self.source or '(arrays)'}"
+        if trained is None:
+            recorded = self.env_settings.get("formation")
+            warnings.warn(
+                f"{who} records no training formation this package knows ({recorded!r}), so it cannot be "
+                f"checked against the {formation.name!r} formation it is used for",
+                OtherFormationWarning, stacklevel=3,
+            )
+            return
+        if _same_geometry(trained, formation):
+            return
+        message = (
+            f"{who} was trained on the {trained.name!r} formation; this env's formation is {formation.name!r} "
+            "with other parents or desired points, where it has never been tried"
+        )
+        if not allow_other_formation:
+            raise ValueError(message + " (pass allow_other_formation=True to use it anyway, with a warning)")
+        warnings.warn(message, OtherFormationWarning, stacklevel=3)
+
+    def for_env(self, env: Any, *, allow_other_formation: bool = False) -> "NumpyMLPPolicy":
+        """Bind to ``env``'s followers; ``ValueError`` if its observations or actions do not fit,
+        or if its formation is not the one the policy was trained on and not
+        ``allow_other_formation`` (:meth:`check_formation`). Returns ``self``."""
         agents = list(env.possible_agents)
         shape = env.observation_space(agents[0]).shape
         size = int(np.prod(shape))
@@ -106,6 +167,10 @@ class NumpyMLPPolicy:
         space = env.action_space(agents[0])
         if space.shape != (2,):
             raise ValueError(f"the policy acts (v, ω); this env's action space is {space}")
+        spec = getattr(getattr(env, "unwrapped", env), "spec", None)
+        formation = getattr(spec, "formation", None)
+        if isinstance(formation, FormationSpec):
+            self.check_formation(formation, allow_other_formation=allow_other_formation)
         self.bind(agents)
         return self
 
@@ -132,9 +197,13 @@ class NumpyMLPPolicy:
         if self.obs_norm:
             x = np.clip((x - self.obs_mean) * self.obs_scale, -self.obs_clip, self.obs_clip)
         act = self._act
-        for w, b in zip(self.weights[:-1], self.biases[:-1]):
-            x = act(x @ w + b)
-        x = x @ self.weights[-1] + self.biases[-1]
+        with np.errstate(over="ignore", invalid="ignore"):  # huge finite weights: caught below
+            for w, b in zip(self.weights[:-1], self.biases[:-1]):
+                x = act(x @ w + b)
+            x = x @ self.weights[-1] + self.biases[-1]
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"the policy {self.source or '(arrays)'} computed a non-finite action from finite "
+                             "inputs: its weights overflow float64")
         if self.mean_clip != np.inf:
             x = np.clip(x, -self.mean_clip, self.mean_clip)
         x = np.tanh(x) if self.output == "tanh" else np.clip(x, -1.0, 1.0)
@@ -165,12 +234,12 @@ class NumpyMLPPolicy:
 
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
         """``(v, ω)`` (m/s, rad/s, float32) for every follower in ``observations``."""
-        if self._history is None:
+        if self._history is None and isinstance(observations, Mapping):  # not bound yet: these followers
             self.bind(list(observations))
+        check_agents(self.agents, observations, f"the learned policy {self.source}".rstrip())
         agents = [a for a in self.agents if a in observations]
-        if len(agents) != len(observations):
-            unknown = sorted(set(observations) - set(self.agents))
-            raise ValueError(f"observations for agents the policy was not bound to: {unknown}")
+        if not agents:  # no follower left to act (as every policy answers)
+            return {}
         hist = self._history
         obs = self._observation_rows(agents, observations)
         if len(agents) == len(self.agents):  # the usual case: every follower, one shift of the whole buffer
