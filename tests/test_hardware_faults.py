@@ -160,7 +160,8 @@ def strict_records(path):
 def make_run(tmp_path, transport="pty"):
     return emulated_run(leader="straight", init="random", max_cycles=200, noise=0.0, heading_noise=0.0,
                         latency=0.0, transport=transport, link_timeout=TIMEOUT,
-                        limits=SafetyLimits(arena=3.0, battery_every=BATTERY_EVERY),
+                        # liveness query every step: a simulated clock outruns the wall-time interval
+                        limits=SafetyLimits(arena=3.0, battery_every=BATTERY_EVERY, liveness_interval=0.0),
                         log_path=tmp_path / "run.jsonl")
 
 
@@ -222,7 +223,7 @@ def test_fault_matrix(tmp_path, hard_limit, fault, moment):
         assert isinstance(raised.__cause__, CAUSE.get(fault, LinkError))
         assert summary["tripped"] == raised.reason
         if moment == "mid_run":  # at the first step whose I/O meets the fault
-            first = INJECT_AFTER + 1 if vanished else 2 * BATTERY_EVERY  # a motor write; a battery read
+            first = INJECT_AFTER + 1  # a motor write, or the liveness query after it
             assert raised_at == first
     else:
         assert raised is None, f"{fault} at {moment} should not be fatal: {raised}"
@@ -250,7 +251,9 @@ def test_fault_matrix(tmp_path, hard_limit, fault, moment):
     assert records[-1]["summary"]["unstopped"] == summary["unstopped"]
     commands = [r["step"] for r in records if r["kind"] == "command"]
     assert commands == list(range(1, len(commands) + 1))
-    assert [r["step"] for r in records if r["kind"] == "poses"] == commands
+    # the step that failed is logged with what it sent, but read no poses
+    failed_step = expect == "stop" and moment == "mid_run"
+    assert [r["step"] for r in records if r["kind"] == "poses"] == (commands[:-1] if failed_step else commands)
     stops = [r for r in records if r["kind"] == "stop"]
     assert stops[-1]["reason"] == "close"
     assert stops[-1]["robots"] == ["leader", "follower_1", "follower_2"]

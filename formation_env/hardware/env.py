@@ -54,15 +54,98 @@ whose summary names the trip reason (``tripped``) and any robot left unstopped.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+import signal
+import sys
+import threading
+import weakref
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 from formation_env.hardware.camera import PoseFrame
 from formation_env.hardware.clock import RealClock
 from formation_env.hardware.link import LinkError
-from formation_env.hardware.safety import Safety, SafetyLimits, SafetyStop, Watchdog
+from formation_env.hardware.safety import Safety, SafetyLimits, SafetyStop, Terminated, Watchdog
 from formation_env.hardware.wheels import WheelCalibration, WheelMapper, ideal_robot
 from formation_env.leader_follower_v0 import DYNAMICS, LeaderFollowerEnv
+
+
+#: signals that end a run; SIGTERM and SIGHUP get a handler raising :class:`Terminated`
+END_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_LIVE: weakref.WeakSet = weakref.WeakSet()  # envs not yet closed (for the excepthook)
+_hooks_installed = False
+
+
+def describe_end(err: BaseException) -> str:
+    """The log's words for what ended a run: ``SIGINT``, ``SIGTERM``, ``ValueError: …``."""
+    if isinstance(err, Terminated):
+        return err.signame
+    if isinstance(err, KeyboardInterrupt):
+        return "SIGINT (KeyboardInterrupt" + (f": {err})" if str(err) else ")")
+    return f"{type(err).__name__}: {err}"
+
+
+def _on_terminate(signum: int, frame: Any) -> None:
+    """SIGTERM / SIGHUP: raise :class:`Terminated` in the main thread while a run is live;
+    with none live, do what the signal does by default."""
+    if not len(_LIVE):
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)
+        return
+    raise Terminated(signum)
+
+
+def _excepthook(kind: type, value: BaseException, tb: Any, _previous: Any = None) -> None:
+    """An exception nobody caught (anywhere in the user's script): stop every live run first."""
+    for env in list(_LIVE):
+        env._end(f"uncaught {describe_end(value)}")
+    (_previous or sys.__excepthook__)(kind, value, tb)
+
+
+def _install_hooks() -> None:
+    """Once per process, from the main thread: SIGTERM/SIGHUP handlers (where the default is in
+    force) and the excepthook; interpreter exit is covered by each env's ``weakref.finalize``."""
+    global _hooks_installed
+    if _hooks_installed or threading.current_thread() is not threading.main_thread():
+        return
+    _hooks_installed = True
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(sig) is signal.SIG_DFL:
+            signal.signal(sig, _on_terminate)
+    previous = sys.excepthook
+    sys.excepthook = lambda kind, value, tb: _excepthook(kind, value, tb, previous)
+
+
+@contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT/SIGTERM/SIGHUP while the robots are being stopped (a second Ctrl-C must not
+    abort the stop); a signal that came meanwhile is raised after, as it would have been."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    saved = {sig: signal.getsignal(sig) for sig in END_SIGNALS}
+    for sig in END_SIGNALS:
+        signal.signal(sig, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+        if pending:
+            if pending[0] == signal.SIGINT:
+                raise KeyboardInterrupt
+            raise Terminated(pending[0])
+
+
+def _stop_at_exit(safety: Safety, log: Any, clock: Any, why: str) -> None:
+    """``weakref.finalize`` callback of an env never closed (interpreter exit, or garbage
+    collection): stop every robot and end the log. Holds no reference to the env."""
+    safety.stop_all(why, confirm=True)
+    if log is not None:
+        log.write("end", clock.now(), why=why,
+                  summary={"tripped": safety.tripped, "unstopped": sorted(safety.unstopped)})
+        log.close()
 
 
 class LeaderInput:
@@ -182,6 +265,7 @@ class RobotWorld:
         they are; ``poses`` (what the env asked for) are only logged."""
         safety = self.safety
         self.watchdog.disarm()
+        self.closed = False
         try:
             # every link on its own: one dead link must not keep the robots after it unstopped
             errors: list[tuple[str, LinkError]] = []
@@ -235,21 +319,31 @@ class RobotWorld:
             raise SafetyStop(f"robots are stopped ({safety.tripped}); reset first")
         self.watchdog.kick()
         now = self.clock.now()
-        sent = []
-        for i, (name, link) in enumerate(zip(self.names, self.links)):
-            if link is None:
-                sent.append(None)
-                continue
-            vi, wi = self.limits.clip(float(v[i]), float(omega[i]))
-            cmd = self.mappers[i].command(vi, wi)
-            try:
-                link.motors(cmd.left, cmd.right)
-            except LinkError as err:
-                raise safety.trip(f"link error on {name}: {err}") from err
-            sent.append({"v": vi, "omega": wi, "bytes": [cmd.left, cmd.right]})
+        sent: list[Any] = []
+        failed: dict[str, str] = {}
+        try:
+            for i, (name, link) in enumerate(zip(self.names, self.links)):
+                if link is None:
+                    sent.append(None)
+                    continue
+                vi, wi = self.limits.clip(float(v[i]), float(omega[i]))
+                cmd = self.mappers[i].command(vi, wi)
+                try:
+                    link.motors(cmd.left, cmd.right)
+                except LinkError as err:
+                    failed[name] = str(err)
+                    raise safety.trip(f"link error on {name}: {err}") from err
+                sent.append({"v": vi, "omega": wi, "bytes": [cmd.left, cmd.right]})
+        finally:
+            # every byte sent is logged, also in a step that fails half-way (then the robots
+            # not reached are missing from ``robots`` and the failure is named in ``failed``)
+            if self.log is not None:
+                self.log.write("command", now, step=self.steps + 1, robots=sent,
+                               **({"failed": failed} if failed or len(sent) < self.n else {}))
         self.steps += 1
-        if self.log is not None:
-            self.log.write("command", now, step=self.steps, robots=sent)
+        # liveness (motor commands have no reply): a silent robot stops the run within
+        # ``limits.link_silence`` of its last good reply; the query's wait falls in the pacing sleep
+        safety.check_alive()
         # pace: one control period from the previous deadline
         self._next += self.dt
         if self.clock.now() > self._next + self.dt:  # more than a period late: start again from now
@@ -268,13 +362,15 @@ class RobotWorld:
         if every and self.steps % every == 0 and any(link is not None for link in self.links):
             self.battery = safety.check_battery()
 
-    def close(self) -> None:
-        """Stop every robot, stop the watchdog, close the links and the pose source."""
+    def close(self, reason: str = "close") -> None:
+        """Stop every robot (sent, then confirmed by a reply where the link allows), stop the
+        watchdog, close the links and the pose source. Re-entrant and complete: every call
+        first stops every robot again, and a call interrupted half-way (a second Ctrl-C) leaves
+        the rest to the next one; :attr:`closed` is set only when everything is done."""
         if self.closed:
             return
-        self.closed = True
+        self.safety.stop_all(reason, confirm=True)
         self.watchdog.close()
-        self.safety.stop_all("close")
         for link in self.links:
             if link is not None:
                 link.close()
@@ -282,6 +378,7 @@ class RobotWorld:
             self.source.close()
         finally:
             self._started = False
+        self.closed = True
 
     # --- helpers --------------------------------------------------------------------------
     def _take(self, frame: PoseFrame, count_missed: bool = True) -> None:
@@ -359,6 +456,17 @@ class RealFormationEnv(LeaderFollowerEnv):
             raise ValueError(f"the formation has {self._n} robots but {n} links were given")
         if log is not None:
             log.write("header", self.clock.now(), meta=self._meta())
+        self._causes: list[str] = []
+        self._ended = False
+        self._arm_exit_stop()
+
+    def _arm_exit_stop(self) -> None:
+        """Stop the robots however the script ends: SIGTERM/SIGHUP handlers, the excepthook,
+        and a finalizer run at interpreter exit (or if the env is collected) without close()."""
+        _install_hooks()
+        _LIVE.add(self)
+        self._finalizer = weakref.finalize(self, _stop_at_exit, self.safety, self.run_log, self.clock,
+                                           "interpreter exit without close()")
 
     # --- the one override of the data path ----------------------------------------------------
     def _make_world(self) -> Any:
@@ -371,6 +479,10 @@ class RealFormationEnv(LeaderFollowerEnv):
     # --- safety around the API ------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         """As the simulator's reset, but the robots stay where they are (see the module docstring)."""
+        if self._ended:  # closed, used again: arm the exit stop again
+            self._ended = False
+            self._causes = []
+            self._arm_exit_stop()
         try:
             if self.leader_input is not None:
                 self.leader_input.start()
@@ -390,32 +502,48 @@ class RealFormationEnv(LeaderFollowerEnv):
             result = super().step(actions)
         except SafetyStop:
             raise
-        except BaseException as err:  # KeyboardInterrupt included
+        except BaseException as err:  # KeyboardInterrupt, Terminated included
+            self._causes.append(describe_end(err))
             if not self.safety.tripped:
-                self.safety.trip(f"{type(err).__name__}: {err}")
+                self.safety.trip(describe_end(err))
             raise
         if not self.agents:
+            self._causes.append("episode end")
             self.safety.stop_all("episode end")
             if isinstance(self._world, RobotWorld):
                 self._world.watchdog.disarm()
         return result
 
-    def close(self) -> None:
-        """Stop every robot and end the run: links, camera and log are closed."""
-        try:
-            super().close()
-        finally:
-            if self.leader_input is not None:
-                self.leader_input.close()
-            if self.run_log is not None:
-                self.run_log.write("end", self.clock.now(), summary=self.summary())
-                self.run_log.close()
+    def close(self, why: str | None = None) -> None:
+        """Stop every robot and end the run: links, camera and log are closed. The log's last
+        record (``end``) says why in ``why`` (``why`` given here, else what ended the episode
+        or the step, then ``close()``). Safe to call again: a close interrupted half-way (a
+        second Ctrl-C is held until the stop is done) is completed by the next call."""
+        self._end(why or "close()")
+
+    def _end(self, via: str) -> None:
+        """The one way a run ends (close, ``with``, excepthook): stop, close, log ``end``."""
+        if self._ended:
+            return
+        with _signals_deferred():
+            why = "; ".join([*self._causes, via])
+            try:
+                super().close()
+            finally:
+                if self.leader_input is not None:
+                    self.leader_input.close()
+                if self.run_log is not None:
+                    self.run_log.write("end", self.clock.now(), why=why, summary=self.summary())
+                    self.run_log.close()
+                self._ended = True
+                self._finalizer.detach()
+                _LIVE.discard(self)
 
     def __enter__(self) -> RealFormationEnv:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, kind: type | None, value: BaseException | None, tb: object) -> None:
+        self._end("with" if value is None else f"with, on {describe_end(value)}")
 
     # --- reporting ------------------------------------------------------------------------------
     def _retry_logger(self, name: str) -> Callable[[str], None]:

@@ -82,6 +82,10 @@ SIGNATURES = (b"3pi1.1", b"3pi1.0")
 SIGNATURE_LENGTH = 6
 MAX_SPEED_BYTE = 127
 BAUDRATE = 115200
+#: battery readings (mV) four AAA cells can give: below 2.5 V the 3pi's regulator has long
+#: browned out, above 7 V no AAA chemistry reaches (4 × 1.65 V fresh alkaline ≈ 6.6 V);
+#: a reply outside is junk of the right length and is retried like a garbled one
+BATTERY_PLAUSIBLE_MV = (2500, 7000)
 
 
 class LinkError(Exception):
@@ -104,6 +108,13 @@ def motor_bytes(left: int, right: int) -> bytes:
 
 #: the bytes of a stop: both motors forward at speed 0
 STOP_BYTES = motor_bytes(0, 0)
+
+
+def _battery_check(reply: bytes) -> str | None:
+    """Why a battery reply is implausible, or None (see :data:`BATTERY_PLAUSIBLE_MV`)."""
+    mv = int.from_bytes(reply, "little")
+    lo, hi = BATTERY_PLAUSIBLE_MV
+    return None if lo <= mv <= hi else f"implausible battery reading {mv} mV (4 AAA cells read {lo}–{hi} mV)"
 
 
 class Link:
@@ -147,6 +158,8 @@ class Link:
         self.retries_done = 0
         self.on_retry: Callable[[str], None] | None = None
         self.signature: str | None = None
+        #: ``time.monotonic()`` of the last complete, plausible reply (None: none yet)
+        self.last_reply: float | None = None
 
     # --- port ---------------------------------------------------------------------------
     def open(self) -> Link:
@@ -258,30 +271,45 @@ class Link:
         with self._lock:
             self._write(bytes(data))
 
-    def query(self, command: int, n_reply: int, data: bytes = b"") -> bytes:
+    def query(self, command: int, n_reply: int, data: bytes = b"", *,
+              check: Callable[[bytes], str | None] | None = None, deadline: float | None = None) -> bytes:
         """Send ``command`` (+ ``data``) and return its ``n_reply``-byte reply.
 
         Stale input is discarded first; a short reply is :class:`LinkTimeout`, a
-        reply followed by unexpected extra bytes is retried (``retries`` times).
+        reply followed by unexpected extra bytes, or one that ``check(reply)`` calls
+        implausible (it returns why, or None), is retried (``retries`` times).
+        ``deadline`` (``time.monotonic()``) bounds all attempts together: none starts after
+        it, each waits at most until it; if it has already passed, one attempt of ``timeout``
+        is still made (a stalled caller must not condemn a healthy robot).
         """
         with self._lock:
             last: LinkError | None = None
-            for _ in range(self.retries + 1):
+            for attempt in range(self.retries + 1):
+                now = time.monotonic()
+                if attempt and deadline is not None and now >= deadline:
+                    break
                 if last is not None:
                     self._retrying(last)
+                wait = self.timeout if deadline is None or deadline <= now and not attempt \
+                    else min(self.timeout, deadline - now)
                 self._discard_input()
                 self._write(bytes((command,)) + bytes(data))
-                reply = self._read(n_reply, time.monotonic() + self.timeout)
+                reply = self._read(n_reply, time.monotonic() + wait)
                 if len(reply) < n_reply:
                     last = LinkTimeout(
                         f"{self.name}: command 0x{command:02X}: {len(reply)} of {n_reply} reply bytes "
-                        f"within {self.timeout} s"
+                        f"within {wait:.3g} s"
                     )
                     continue
                 time.sleep(min(0.002, self.timeout))  # anything after the reply means it was garbled
                 if self._pending():
                     last = LinkError(f"{self.name}: command 0x{command:02X}: extra bytes after the reply")
                     continue
+                why = check(reply) if check is not None else None
+                if why is not None:
+                    last = LinkError(f"{self.name}: command 0x{command:02X}: {why}")
+                    continue
+                self.last_reply = time.monotonic()
                 return reply
             assert last is not None
             raise last
@@ -308,6 +336,7 @@ class Link:
                     for sig in SIGNATURES:
                         if seen.endswith(sig):
                             self.signature = sig.decode("ascii")
+                            self.last_reply = time.monotonic()
                             return self.signature
                     if len(seen) > 64:
                         break
@@ -327,14 +356,31 @@ class Link:
             self._write(STOP_BYTES)
             self.stops_sent += 1
 
-    def battery_mv(self) -> int:
-        """Battery voltage (mV), command 0xB1, u16 little-endian."""
-        reply = self.query(BATTERY, 2)
+    def battery_mv(self, deadline: float | None = None) -> int:
+        """Battery voltage (mV), command 0xB1, u16 little-endian; a reading outside
+        :data:`BATTERY_PLAUSIBLE_MV` is junk and retried, then :class:`LinkError`.
+        ``deadline`` as in :meth:`query`. Also the bridge's liveness query (2 reply bytes)."""
+        reply = self.query(BATTERY, 2, check=_battery_check, deadline=deadline)
         return int.from_bytes(reply, "little")
 
+    def confirm_stop(self) -> bool:
+        """Stop the motors with 0x81 (the signature command also stops them) and wait for its
+        reply: True if the robot answered, so it parsed the stop. One attempt of ``timeout``."""
+        with self._lock:
+            retries, self.retries = self.retries, 0
+            try:
+                self.handshake()
+            except LinkError:
+                return False
+            finally:
+                self.retries = retries
+            return True
+
     def trimpot(self) -> int:
-        """Trimpot position 0–1023 (command 0xB0)."""
-        return int.from_bytes(self.query(TRIMPOT, 2), "little")
+        """Trimpot position 0–1023 (command 0xB0); a reply above 1023 is junk and retried."""
+        reply = self.query(TRIMPOT, 2, check=lambda r: None if int.from_bytes(r, "little") <= 1023
+                           else f"implausible trimpot {int.from_bytes(r, 'little')} (0–1023)")
+        return int.from_bytes(reply, "little")
 
     def round_trip(self) -> float:
         """Seconds for one signature exchange (the radio's latency)."""

@@ -30,11 +30,26 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from formation_env.hardware.link import LinkError
+from formation_env.hardware.link import BATTERY_PLAUSIBLE_MV, LinkError
+from formation_env.validation import number
+
+
+class Terminated(BaseException):
+    """A termination signal (SIGTERM, SIGHUP) arrived: raised in the main thread by the handler
+    the bridge installs, so that every ``finally`` and the env's stop path run. A
+    ``BaseException`` like ``KeyboardInterrupt``: ``except Exception`` does not swallow it."""
+
+    def __init__(self, signum: int) -> None:
+        import signal
+
+        self.signum = int(signum)
+        self.signame = signal.Signals(signum).name
+        super().__init__(self.signame)
 
 
 class SafetyStop(RuntimeError):
@@ -58,6 +73,14 @@ class SafetyLimits:
         battery_min_mv: stop below this voltage (mV); 4 AAA NiMH cells: ≈ 4.2 V empty.
         battery_every: steps between battery checks (0: only at reset).
         watchdog_timeout: stop if ``step`` is not called for this long (s).
+        link_silence: a robot whose last good reply is older than this (s of wall time) when
+            the liveness query gives up is declared lost and every robot is stopped.
+        liveness_interval: a robot is queried (battery read, 2 reply bytes) in a step when its
+            last good reply is at least this old (s of wall time); at the default 20 Hz every
+            robot is queried every step. A silent robot is so detected at most
+            ``link_silence`` after its last good reply (plus the stop's write time).
+
+    Every value is checked (finite, in range): ``ValueError`` names the field.
     """
 
     v_max: float = 0.3
@@ -69,6 +92,28 @@ class SafetyLimits:
     battery_min_mv: float = 4200.0
     battery_every: int = 100
     watchdog_timeout: float = 0.5
+    link_silence: float = 0.2
+    liveness_interval: float = 0.04
+
+    def __post_init__(self) -> None:
+        for name in ("v_max", "omega_max", "pose_timeout", "watchdog_timeout", "link_silence"):
+            number(f"SafetyLimits.{name}", getattr(self, name), positive=True)
+        number("SafetyLimits.liveness_interval", self.liveness_interval, minimum=0.0)
+        number("SafetyLimits.arena_margin", self.arena_margin, minimum=0.0)
+        for name in ("max_missed_frames", "battery_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"SafetyLimits.{name} must be an integer ≥ 0, got {value!r}")
+        lo, hi = BATTERY_PLAUSIBLE_MV
+        mv = number("SafetyLimits.battery_min_mv", self.battery_min_mv, minimum=0.0)
+        if mv > hi:
+            raise ValueError(f"SafetyLimits.battery_min_mv must be ≤ {hi} mV (4 AAA cells never read more), "
+                             f"got {mv!r}")
+        if self.arena is not None:
+            arena = number("SafetyLimits.arena", self.arena, positive=True)
+            if self.arena_margin >= arena:
+                raise ValueError(f"SafetyLimits.arena_margin ({self.arena_margin!r} m) must be below the arena "
+                                 f"half-width ({arena!r} m)")
 
     def clip(self, v: float, omega: float) -> tuple[float, float]:
         v = max(-self.v_max, min(self.v_max, v))
@@ -99,10 +144,15 @@ class Safety:
         self.unstopped: set[str] = set()  #: robots whose last stop could not be sent
         self._lock = threading.Lock()
 
-    def stop_all(self, reason: str) -> list[str]:
+    def stop_all(self, reason: str, *, confirm: bool = False) -> list[str]:
         """Send a stop to every robot with a link, each on its own; returns the names that failed
-        (also kept in :attr:`unstopped` until a later stop reaches them). Never raises."""
+        (also kept in :attr:`unstopped` until a later stop reaches them). Never raises.
+
+        ``confirm``: then ask each robot stopped for a reply to 0x81 (which stops it again),
+        one attempt of its link's timeout each; the ``stop`` record lists in ``confirmed``
+        those that answered (used on close: not from the watchdog or in a step)."""
         errors: dict[str, str] = {}
+        confirmed: list[str] = []
         with self._lock:
             self.stops += 1
             for name, link in zip(self.names, self.links):
@@ -115,11 +165,20 @@ class Safety:
                     self.unstopped.add(name)
                 else:
                     self.unstopped.discard(name)
+            if confirm:
+                for name, link in zip(self.names, self.links):
+                    if link is not None and name not in errors:
+                        try:
+                            if link.confirm_stop():
+                                confirmed.append(name)
+                        except Exception:  # noqa: BLE001 - a confirmation must not break the stop
+                            pass
         failed = list(errors)
         if self.log is not None:
+            extra = {"confirmed": confirmed} if confirm else {}
             self.log.write("stop", self.clock.now(), reason=reason,
                            robots=[n for n, l in zip(self.names, self.links) if l is not None], failed=failed,
-                           errors=errors)
+                           errors=errors, **extra)
         return failed
 
     def trip(self, reason: str) -> SafetyStop:
@@ -142,6 +201,25 @@ class Safety:
             for name, p in zip(self.names, poses):
                 if p is not None and (abs(p[0]) > edge or abs(p[1]) > edge):
                     raise self.trip(f"{name} left the arena at ({p[0]:.3f}, {p[1]:.3f}) m (edge ±{edge:.3f} m)")
+
+    def check_alive(self) -> None:
+        """The liveness query: read the battery of every robot whose last good reply is
+        ``liveness_interval`` old or more, giving up at ``last reply + link_silence`` (wall
+        time, :func:`time.monotonic`); a robot that has not answered by then is lost:
+        stop all and raise :class:`SafetyStop` naming it. Readings must be plausible."""
+        lim = self.limits
+        for name, link in zip(self.names, self.links):
+            if link is None:
+                continue
+            last = link.last_reply
+            if last is not None and time.monotonic() - last < lim.liveness_interval:
+                continue
+            deadline = None if last is None else last + lim.link_silence
+            try:
+                link.battery_mv(deadline=deadline)
+            except LinkError as err:
+                silent = "" if last is None else f"no good reply for {time.monotonic() - last:.3f} s: "
+                raise self.trip(f"link error on {name}: {silent}{err}") from err
 
     def check_battery(self) -> dict[str, int]:
         """Read every link's battery (mV); stop all and raise below ``battery_min_mv``."""
