@@ -39,6 +39,11 @@ hook                            fault
                                 the firmware has no watchdog
 =============================== ==========================================================
 
+:meth:`report_to` makes a robot append its motor state to a file (one JSON line per
+command that changes it: ``{"name", "left", "right", "wall"}``, signed bytes, the wall
+time in s), written as the byte arrives, so another process can read what the motors
+were last told even after the bridge's process was killed.
+
 Delayed replies leave in order; a reply is cut (truncation) before its garbage
 prefix is added, so the garbage is always sent whole.
 
@@ -51,6 +56,7 @@ time ``t`` takes effect at ``t`` even when a
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import select
@@ -205,6 +211,7 @@ class Emulated3pi:
         self._server: socket.socket | None = None
         self._conn: socket.socket | None = None
         self.url: str | None = None
+        self._report_fd: int | None = None
 
     # --- transports -----------------------------------------------------------------------
     def start_pty(self) -> str:
@@ -228,6 +235,21 @@ class Emulated3pi:
         self._start(self._serve_tcp)
         return self.url
 
+    def report_to(self, path: str) -> None:
+        """Append the motor state to ``path`` after every motor-changing command (see the
+        module docstring); one ``write`` per line on an ``O_APPEND`` file, so robots may share it."""
+        self._report_fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        self._report()
+
+    def _report(self) -> None:
+        if self._report_fd is not None:
+            line = json.dumps({"name": self.name, "left": self.left_byte, "right": self.right_byte,
+                               "wall": time.time()})
+            try:
+                os.write(self._report_fd, (line + "\n").encode())
+            except OSError:
+                pass
+
     def _start(self, target) -> None:
         self._thread = threading.Thread(target=target, name=f"emulated-{self.name}", daemon=True)
         self._thread.start()
@@ -250,6 +272,12 @@ class Emulated3pi:
                 except OSError:
                     pass
         self._conn = self._server = None
+        if self._report_fd is not None:
+            try:
+                os.close(self._report_fd)
+            except OSError:
+                pass
+            self._report_fd = None
 
     def __enter__(self) -> Emulated3pi:
         return self
@@ -415,10 +443,12 @@ class Emulated3pi:
                 self.left_byte = speed
             else:
                 self.right_byte = speed
+            self._report()
             return b""
         if cmd in (SIGNATURE, STOP_PID):
             self._advance_locked(now)
             self.left_byte = self.right_byte = 0
+            self._report()
             return self.signature if cmd == SIGNATURE else b""
         if cmd == BATTERY:
             return int(self.battery_mv).to_bytes(2, "little")

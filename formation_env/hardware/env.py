@@ -319,27 +319,30 @@ class RobotWorld:
             raise SafetyStop(f"robots are stopped ({safety.tripped}); reset first")
         self.watchdog.kick()
         now = self.clock.now()
-        sent: list[Any] = []
-        failed: dict[str, str] = {}
-        try:
-            for i, (name, link) in enumerate(zip(self.names, self.links)):
-                if link is None:
-                    sent.append(None)
-                    continue
-                vi, wi = self.limits.clip(float(v[i]), float(omega[i]))
-                cmd = self.mappers[i].command(vi, wi)
-                try:
-                    link.motors(cmd.left, cmd.right)
-                except LinkError as err:
-                    failed[name] = str(err)
-                    raise safety.trip(f"link error on {name}: {err}") from err
-                sent.append({"v": vi, "omega": wi, "bytes": [cmd.left, cmd.right]})
-        finally:
-            # every byte sent is logged, also in a step that fails half-way (then the robots
-            # not reached are missing from ``robots`` and the failure is named in ``failed``)
-            if self.log is not None:
-                self.log.write("command", now, step=self.steps + 1, robots=sent,
-                               **({"failed": failed} if failed or len(sent) < self.n else {}))
+        commands: list[Any] = []
+        for i, link in enumerate(self.links):
+            if link is None:
+                commands.append(None)
+                continue
+            vi, wi = self.limits.clip(float(v[i]), float(omega[i]))
+            cmd = self.mappers[i].command(vi, wi)
+            commands.append({"v": vi, "omega": wi, "bytes": [cmd.left, cmd.right]})
+        # write-ahead: the log holds every byte before it is sent (a kill in between logs a
+        # command that some robots never got, never the other way round)
+        if self.log is not None:
+            self.log.write("command", now, step=self.steps + 1, robots=commands)
+        reached: list[str] = []
+        for name, link, command in zip(self.names, self.links, commands):
+            if link is None:
+                continue
+            try:
+                link.motors(*command["bytes"])
+            except LinkError as err:
+                if self.log is not None:
+                    self.log.write("event", self.clock.now(), what="command failed", step=self.steps + 1,
+                                   failed={name: str(err)}, reached=reached)
+                raise safety.trip(f"link error on {name}: {err}") from err
+            reached.append(name)
         self.steps += 1
         # liveness (motor commands have no reply): a silent robot stops the run within
         # ``limits.link_silence`` of its last good reply; the query's wait falls in the pacing sleep

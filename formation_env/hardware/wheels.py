@@ -33,11 +33,16 @@ A calibration file (JSON or TOML) lists the robots::
 
     [[robots]]
     name = "follower_1"
+    port = "none"              # no link on purpose: moved by something else (a leader driven by hand)
     ...
 
 The same keys in JSON: ``{"defaults": {...}, "robots": [{...}, ...]}``; optional
 top-level ``arena`` (half-width, m), ``battery_min_mv`` and ``camera`` sections are
 read by :func:`load_config` too. Units: metres, seconds, radians.
+
+Every robot needs a ``port``: its serial URL, or ``"none"`` to declare that the bridge
+does not drive it. Every value is checked (type, finite, range); a bad one is a
+``ValueError`` naming the robot and the key and saying what is allowed.
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ from pathlib import Path
 from typing import Any
 
 from formation_env.robot import RobotParams, saturate_common, wheel_speeds
+from formation_env.validation import number
 
 MAX_BYTE = 127
 
@@ -91,7 +97,7 @@ class WheelCalibration:
         if self.b0 >= MAX_BYTE:
             raise ValueError(f"WheelCalibration.b0 must be below {MAX_BYTE}, got {self.b0!r}")
         for name in ("left_direction", "right_direction"):
-            if getattr(self, name) not in (1, -1):
+            if isinstance(getattr(self, name), bool) or getattr(self, name) not in (1, -1):
                 raise ValueError(f"WheelCalibration.{name} must be 1 or -1, got {getattr(self, name)!r}")
         if not _finite(self.marker_heading_offset):
             raise ValueError(f"marker_heading_offset must be finite, got {self.marker_heading_offset!r}")
@@ -171,7 +177,8 @@ def _signed(byte: int, speed: float) -> int:
 # --- configuration files --------------------------------------------------------------------
 @dataclass(frozen=True)
 class RobotConfig:
-    """One robot of the fleet: its name, serial URL, marker id and calibration."""
+    """One robot of the fleet: its name, serial URL (None: not driven by the bridge, declared
+    ``port = "none"``), marker id and calibration."""
 
     name: str
     port: str | None = None
@@ -195,57 +202,116 @@ class FleetConfig:
             "battery_min_mv": self.battery_min_mv,
             "camera": dict(self.camera),
             "robots": [
-                {"name": r.name, "port": r.port, "marker_id": r.marker_id, **asdict(r.calibration)}
+                {"name": r.name, "port": NO_PORT if r.port is None else r.port,
+                 **({} if r.marker_id is None else {"marker_id": r.marker_id}), **asdict(r.calibration)}
                 for r in self.robots
             ],
         }
 
 
 _CAL_KEYS = {f.name for f in fields(WheelCalibration)}
+_DIRECTION_KEYS = {"left_direction", "right_direction"}
+_TOP_KEYS = {"robots", "defaults", "arena", "battery_min_mv", "camera"}
+#: the ``port`` of a robot the bridge does not drive (moved by hand or by something else)
+NO_PORT = "none"
 
 
-def parse_config(data: dict) -> FleetConfig:
-    """A :class:`FleetConfig` from the parsed contents of a JSON or TOML file (see the module docstring)."""
-    if not isinstance(data, dict) or not isinstance(data.get("robots"), list) or not data["robots"]:
-        raise ValueError("a robot config needs a non-empty list 'robots'")
-    defaults = dict(data.get("defaults", {}))
-    unknown = set(defaults) - _CAL_KEYS
+def _calibration_values(where: str, table: Any) -> dict[str, Any]:
+    """The calibration keys of ``table`` checked by type (numbers finite, directions ±1)."""
+    if not isinstance(table, dict):
+        raise ValueError(f"{where} must be a table of calibration keys, got {table!r}")
+    unknown = set(table) - _CAL_KEYS
     if unknown:
-        raise ValueError(f"unknown calibration keys in 'defaults': {sorted(unknown)}; known: {sorted(_CAL_KEYS)}")
-    robots = []
-    for i, entry in enumerate(data["robots"]):
-        entry = dict(entry)
-        name = str(entry.pop("name", "leader" if i == 0 else f"follower_{i}"))
-        port = entry.pop("port", None)
-        marker = entry.pop("marker_id", None)
-        unknown = set(entry) - _CAL_KEYS
-        if unknown:
-            raise ValueError(f"robot {name!r}: unknown keys {sorted(unknown)}; known: {sorted(_CAL_KEYS)}")
-        robots.append(RobotConfig(name, port, None if marker is None else int(marker),
-                                  WheelCalibration(**{**defaults, **entry})))
+        raise ValueError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(_CAL_KEYS)}")
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        if key in _DIRECTION_KEYS:
+            if isinstance(value, bool) or value not in (1, -1) or not isinstance(value, int):
+                raise ValueError(f"{where}: {key} must be 1 or -1, got {value!r}")
+            out[key] = value
+        else:
+            out[key] = number(f"{where}: {key}", value)
+    return out
+
+
+def _robot(i: int, entry: Any, defaults: dict[str, Any]) -> RobotConfig:
+    where = f"robots[{i}]"
+    if not isinstance(entry, dict):
+        raise ValueError(f"{where} must be a table (name, port, marker_id, calibration keys), got {entry!r}")
+    entry = dict(entry)
+    name = entry.pop("name", "leader" if i == 0 else f"follower_{i}")
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"{where}: name must be a non-empty string, got {name!r}")
+    where = f"robot {name!r}"
+    unknown = set(entry) - _CAL_KEYS - {"port", "marker_id"}
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {sorted(unknown)}; known: port, marker_id, {sorted(_CAL_KEYS)}")
+    if "port" not in entry:
+        raise ValueError(f"{where} has no 'port': give its serial URL (/dev/ttyUSB0, socket://host:port, …), "
+                         f"or port = {NO_PORT!r} for a robot the bridge does not drive")
+    port = entry.pop("port")
+    if not isinstance(port, str) or not port.strip():
+        raise ValueError(f"{where}: port must be a serial URL string or {NO_PORT!r}, got {port!r}")
+    marker = entry.pop("marker_id", None)
+    if marker is not None and (isinstance(marker, bool) or not isinstance(marker, int) or marker < 0):
+        raise ValueError(f"{where}: marker_id must be an integer ≥ 0, got {marker!r}")
+    values = {**defaults, **_calibration_values(where, entry)}
+    try:
+        calibration = WheelCalibration(**values)
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from None
+    return RobotConfig(name, None if port.strip().lower() == NO_PORT else port, marker, calibration)
+
+
+def parse_config(data: Any) -> FleetConfig:
+    """A :class:`FleetConfig` from the parsed contents of a JSON or TOML file (see the module
+    docstring); ``ValueError`` naming the robot and key for anything not allowed."""
+    if not isinstance(data, dict) or not isinstance(data.get("robots"), list) or not data["robots"]:
+        raise ValueError("a robot config needs a non-empty list 'robots' of tables ([[robots]] in TOML)")
+    unknown = set(data) - _TOP_KEYS
+    if unknown:
+        raise ValueError(f"unknown top-level keys {sorted(unknown)}; known: {sorted(_TOP_KEYS)}")
+    defaults = _calibration_values("defaults", data.get("defaults", {}))
+    robots = [_robot(i, entry, defaults) for i, entry in enumerate(data["robots"])]
+    names = [r.name for r in robots]
+    if len(names) != len(set(names)):
+        raise ValueError(f"robot names must be distinct, got {names}")
     ids = [r.marker_id for r in robots if r.marker_id is not None]
     if len(ids) != len(set(ids)):
         raise ValueError(f"marker ids must be distinct, got {ids}")
     arena = data.get("arena")
-    return FleetConfig(
-        tuple(robots),
-        None if arena is None else float(arena),
-        float(data.get("battery_min_mv", 4200.0)),
-        dict(data.get("camera", {})),
-    )
+    if arena is not None:
+        arena = number("arena (half-width, m)", arena, positive=True)
+    battery = number("battery_min_mv", data.get("battery_min_mv", 4200.0), minimum=0.0)
+    if battery > 7000:
+        raise ValueError(f"battery_min_mv must be ≤ 7000 mV (4 AAA cells never read more), got {battery!r}")
+    camera = data.get("camera", {})
+    if not isinstance(camera, dict):
+        raise ValueError(f"camera must be a table of camera settings, got {camera!r}")
+    return FleetConfig(tuple(robots), arena, battery, dict(camera))
 
 
 def load_config(path: str | Path) -> FleetConfig:
     """Read a fleet config from a ``.json`` or ``.toml`` file."""
     path = Path(path)
-    text = path.read_text(encoding="utf-8")
-    if path.suffix.lower() == ".toml":
-        import tomllib
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot read the robot config: {err}") from None
+    try:
+        if path.suffix.lower() == ".toml":
+            import tomllib
 
-        data = tomllib.loads(text)
-    else:
-        data = json.loads(text)
-    return parse_config(data)
+            data = tomllib.loads(text)
+        else:
+            data = json.loads(text)
+    except ValueError as err:  # tomllib.TOMLDecodeError, json.JSONDecodeError
+        raise ValueError(f"{path}: not valid {'TOML' if path.suffix.lower() == '.toml' else 'JSON'}: {err}") \
+            from None
+    try:
+        return parse_config(data)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
 
 
 def save_config(config: FleetConfig, path: str | Path) -> Path:
