@@ -32,6 +32,34 @@ from formation_env.leaders import PROGRAMS
 from formation_env.starts import INITS
 
 
+def _number(*, positive: bool = False, minimum: float | None = None, maximum: float | None = None,
+            integer: bool = False):
+    """An argparse ``type`` checking a number with :func:`formation_env.validation.number`:
+    argparse then names the option and exits 2 with the reason (no traceback)."""
+    from formation_env.validation import number
+
+    def parse(text: str) -> float | int:
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {'an integer' if integer else 'a number'}, "
+                                             f"got {text!r}") from None
+        try:
+            number("the value", value, positive=positive, minimum=minimum)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err).removeprefix("the value ")) from None
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"must be ≤ {maximum:g}, got {value!r}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+POSITIVE = _number(positive=True)
+NON_NEGATIVE = _number(minimum=0.0)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="robots_command", required=True)
 
@@ -45,50 +73,93 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--emulate", action="store_true", help="emulated robots and a simulated camera")
         p.add_argument("--formation", default="triangle", choices=sorted(PRESETS))
         p.add_argument("--leader", default="stop", choices=sorted(PROGRAMS))
-        p.add_argument("--max-cycles", type=int, default=600, help="steps of the episode (default 600 = 30 s)")
-        p.add_argument("--dt", type=float, default=0.05, help="control period (s)")
-        p.add_argument("--arena", type=float, default=None, help="arena half-width (m)")
-        p.add_argument("--v-max", type=float, default=0.3, help="speed limit (m/s)")
-        p.add_argument("--omega-max", type=float, default=4.0, help="turn-rate limit (rad/s)")
-        p.add_argument("--battery-min", type=float, default=None, help="battery floor (mV)")
-        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--max-cycles", type=_number(integer=True, minimum=1), default=600, help="steps of the episode (default 600 = 30 s)")
+        p.add_argument("--dt", type=POSITIVE, default=0.05, help="control period (s)")
+        p.add_argument("--arena", type=POSITIVE, default=None, help="arena half-width (m)")
+        p.add_argument("--v-max", type=POSITIVE, default=0.3, help="speed limit (m/s)")
+        p.add_argument("--omega-max", type=POSITIVE, default=4.0, help="turn-rate limit (rad/s)")
+        p.add_argument("--battery-min", type=_number(minimum=0.0, maximum=7000.0), default=None,
+                       help="battery floor (mV, 0–7000)")
+        p.add_argument("--seed", type=_number(integer=True, minimum=0), default=0)
 
     run = sub.add_parser("run", help="one episode with the navigation-function baseline")
     common(run)
     run.add_argument("--init", default="random", choices=sorted(INITS),
                      help="where emulated robots start (real robots start where they are)")
     run.add_argument("--log-dir", default=".", help="folder for the run log (default: current folder)")
-    run.add_argument("--noise", type=float, default=0.002, help="simulated camera position noise (m)")
-    run.add_argument("--heading-noise", type=float, default=0.01, help="simulated camera heading noise (rad)")
-    run.add_argument("--latency", type=float, default=0.1, help="simulated camera latency (s)")
+    run.add_argument("--noise", type=NON_NEGATIVE, default=0.002, help="simulated camera position noise (m)")
+    run.add_argument("--heading-noise", type=NON_NEGATIVE, default=0.01, help="simulated camera heading noise (rad)")
+    run.add_argument("--latency", type=NON_NEGATIVE, default=0.1, help="simulated camera latency (s)")
     run.add_argument("--real-time", action="store_true", help="emulate on the wall clock, not a simulated one")
     camera_options(run)
     run.add_argument("--keyboard", action="store_true", help="drive the leader from the keyboard (leader external)")
+    run.add_argument("--motor-report", metavar="FILE",
+                     help="with --emulate: the emulated robots append their motor bytes here (JSON lines)")
 
     check = sub.add_parser("check", help="does a planned run fit the hardware?")
     common(check)
-    check.add_argument("--margin", type=float, default=0.02, help="clearance required between bodies (m)")
+    check.add_argument("--margin", type=NON_NEGATIVE, default=0.02, help="clearance required between bodies (m)")
+    check.add_argument("--homography", help="JSON file with the 3x3 image-to-floor homography, to check")
 
     cal = sub.add_parser("calibrate", help="fit speed per byte, dead band and wheel base")
     common(cal)
     cal.add_argument("--robot", action="append", help="robot name to calibrate (default: all)")
     cal.add_argument("--bytes", default="20,40,60", help="speed bytes to test (comma-separated)")
-    cal.add_argument("--seconds", type=float, default=1.0, help="duration of each test drive (s)")
+    cal.add_argument("--seconds", type=POSITIVE, default=1.0, help="duration of each test drive (s)")
     cal.add_argument("--out", help="write the fitted config (JSON) here")
     camera_options(cal)
     parser.set_defaults(func=run_from_args)
 
 
 def run_from_args(args: argparse.Namespace) -> int:
+    """Run a ``robots`` command; exit status 0 ok, 1 failed check / safety stop, 2 bad input,
+    130 Ctrl-C, 128 + n for a termination signal n (SIGTERM 143, SIGHUP 129)."""
+    from formation_env.hardware.safety import Terminated
+
     handlers = {"run": _run, "check": _check, "calibrate": _calibrate}
     try:
         return handlers[args.robots_command](args)
     except KeyboardInterrupt:
         print("interrupted: robots stopped", file=sys.stderr)
         return 130
+    except Terminated as err:
+        print(f"terminated by {err.signame}: robots stopped", file=sys.stderr)
+        return 128 + err.signum
     except (ValueError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except ImportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+def _require_serial() -> None:
+    """The links need pyserial (the ``hardware`` extra); the emulator itself needs nothing."""
+    try:
+        import serial  # noqa: F401
+    except ImportError:
+        raise ImportError("robots run needs pyserial for the serial links, also with --emulate: "
+                          "install the 'hardware' extra (pip install 'formation-env[hardware]')") from None
+
+
+def load_homography(path: str | Path) -> list[list[float]]:
+    """A 3x3 image-to-floor homography from a JSON file (a list of 3 rows of 3 numbers, finite,
+    invertible); ``ValueError`` naming the file otherwise."""
+    import numpy as np
+
+    from formation_env.validation import number
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path}: cannot read the homography (JSON, 3 rows of 3 numbers): {err}") from None
+    if not (isinstance(data, list) and len(data) == 3 and all(isinstance(r, list) and len(r) == 3 for r in data)):
+        raise ValueError(f"{path}: the homography must be 3 rows of 3 numbers, got {data!r}")
+    H = [[number(f"{path}: H[{i}][{j}]", v) for j, v in enumerate(row)] for i, row in enumerate(data)]
+    if abs(float(np.linalg.det(np.array(H)))) < 1e-12:
+        raise ValueError(f"{path}: the homography is singular (determinant 0): it maps no image to the floor")
+    return H
 
 
 # --- helpers ------------------------------------------------------------------------------------
@@ -121,7 +192,7 @@ def _real_camera(args: argparse.Namespace, config: Any):
 
     if args.homography is None:
         raise ValueError("real robots need --homography H.json (3x3 image-to-floor matrix)")
-    H = json.loads(Path(args.homography).read_text())
+    H = load_homography(args.homography)
     source = int(args.camera) if args.camera.isdigit() else args.camera
     robots = config.robots
     if any(r.marker_id is None for r in robots):
@@ -137,12 +208,23 @@ def _real_env(args: argparse.Namespace, config: Any, limits: Any, log: Any):
 
     camera = _real_camera(args, config)
     robots = config.robots
-    links = [None if r.port is None else Link(r.port, r.name) for r in robots]
+    links = [None if r.port is None else Link(r.port, r.name) for r in robots]  # None: declared port "none"
     leader = "external" if args.keyboard else args.leader
     return RealFormationEnv(links, camera, calibrations=[r.calibration for r in robots],
                             names=[r.name for r in robots], limits=limits, log=log,
                             leader_input=KeyboardInput() if args.keyboard else None,
                             formation=args.formation, leader=leader, max_cycles=args.max_cycles, dt=args.dt)
+
+
+def _check_links(config: Any, formation: str) -> None:
+    """A real run drives every robot the config names; their number must fit the formation."""
+    from formation_env.formation import preset
+
+    need = preset(formation).n_robots
+    if len(config.robots) != need:
+        raise ValueError(f"the config has {len(config.robots)} robots, the formation {formation!r} needs {need}")
+    if all(r.port is None for r in config.robots):
+        raise ValueError("no robot in the config has a port: nothing to drive")
 
 
 # --- run ----------------------------------------------------------------------------------------
@@ -153,21 +235,36 @@ def _run(args: argparse.Namespace) -> int:
     from formation_env.hardware.log import RunLog
     from formation_env.hardware.safety import SafetyStop
 
+    from formation_env.hardware.env import describe_end
+
     config = _config(args)
     limits = _limits(args, config)
+    _require_serial()  # before the log exists: a missing extra leaves no file behind
+    if args.motor_report is not None and not args.emulate:
+        raise ValueError("--motor-report needs --emulate (it is written by the emulated robots)")
+    if not args.emulate:
+        _check_links(config, args.formation)
     log = RunLog.in_folder(args.log_dir)
     run = None
-    if args.emulate:
-        cal = config.robots[1].calibration if config is not None and len(config.robots) > 1 else None
+    try:
+        if args.emulate:
+            cal = config.robots[1].calibration if config is not None and len(config.robots) > 1 else None
+            log.close()
+            run = emulated_run(formation=args.formation, leader=args.leader, init=args.init, seed=args.seed,
+                               max_cycles=args.max_cycles, dt=args.dt, noise=args.noise,
+                               heading_noise=args.heading_noise, latency=args.latency, limits=limits,
+                               clock=RealClock() if args.real_time else None, log_path=log.path, calibration=cal,
+                               motor_report=args.motor_report)
+            env = run.env
+        else:
+            env = _real_env(args, config, limits, log)
+    except BaseException:
         log.close()
-        run = emulated_run(formation=args.formation, leader=args.leader, init=args.init, seed=args.seed,
-                           max_cycles=args.max_cycles, dt=args.dt, noise=args.noise,
-                           heading_noise=args.heading_noise, latency=args.latency, limits=limits,
-                           clock=RealClock() if args.real_time else None, log_path=log.path, calibration=cal)
-        env = run.env
-    else:
-        env = _real_env(args, config, limits, log)
+        if log.path.exists() and log.path.stat().st_size == 0:
+            log.path.unlink()  # nothing ran: no empty log left behind
+        raise
     status = 0
+    why = None
     try:
         policy = NavigationFunctionPolicy.for_env(env)
         obs, infos = env.reset(seed=args.seed)
@@ -177,11 +274,14 @@ def _run(args: argparse.Namespace) -> int:
     except SafetyStop as err:
         print(f"safety stop: {err.reason}", file=sys.stderr)
         status = 1
+    except BaseException as err:  # Ctrl-C, SIGTERM/SIGHUP (Terminated), anything else: stop, then re-raise
+        why = describe_end(err)
+        raise
     finally:
         if run is not None:
-            run.close()
+            run.close(why)
         else:
-            env.close()
+            env.close(why)
         summary = env.summary()
     errors = summary["final_local_error"]
     print(f"robots run ({'emulated' if args.emulate else 'real'}): {args.formation}, leader {args.leader}, "
@@ -218,6 +318,13 @@ def _check(args: argparse.Namespace) -> int:
     results: list[tuple[bool, str]] = []
     if names is not None and len(names) != formation.n_robots:
         results.append((False, f"the config has {len(names)} robots, the formation needs {formation.n_robots}"))
+    if config is not None:
+        for r in config.robots:
+            results.append((True, f"{r.name}: link {r.port}" if r.port is not None else
+                            f"{r.name}: no link (port = \"none\"): not driven by the bridge, moved by something else"))
+    if args.homography is not None:
+        load_homography(args.homography)
+        results.append((True, f"homography {args.homography}: 3x3, finite, invertible"))
     # speed and wheel limits
     for i, cal in enumerate(cals[: formation.n_robots]):
         name = names[i] if names else ("leader" if i == 0 else f"follower_{i}")
@@ -353,7 +460,9 @@ def _calibrate(args: argparse.Namespace) -> int:
             rates = [abs(drive(-b, b)[1]) for b in test_bytes]
             rims = [k * (b - b0) for b in test_bytes]
             wheel_base = float(np.mean([2 * r / w for r, w in zip(rims, rates) if w > 0]))
-            fitted.append((link.name, WheelCalibration(speed_per_byte=float(k), b0=float(b0), wheel_base=wheel_base)))
+            port = None if args.emulate else link.url
+            fitted.append((link.name, port, WheelCalibration(speed_per_byte=float(k), b0=float(b0),
+                                                             wheel_base=wheel_base)))
             line = (f"{link.name}: speed per byte {k * 1000:.2f} mm/s, dead band b0 {b0:.2f}, wheel base "
                     f"{wheel_base * 1000:.1f} mm")
             if truth is not None:
@@ -365,7 +474,8 @@ def _calibrate(args: argparse.Namespace) -> int:
             link.close()  # stops the robot
         close()
     if args.out:
-        path = save_config(FleetConfig(tuple(RobotConfig(name, calibration=c) for name, c in fitted)), args.out)
+        path = save_config(FleetConfig(tuple(RobotConfig(name, port, calibration=c) for name, port, c in fitted)),
+                           args.out)
         print(f"wrote {path}")
     return 0
 

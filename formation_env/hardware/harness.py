@@ -31,6 +31,7 @@ from formation_env.hardware.safety import SafetyLimits
 from formation_env.hardware.wheels import WheelCalibration, ideal_robot
 from formation_env.robot import RobotParams
 from formation_env.starts import make_start
+from formation_env.validation import number
 
 
 @dataclass
@@ -45,9 +46,10 @@ class EmulatedRun:
     log: RunLog | None
     start_poses: list = field(default_factory=list)
 
-    def close(self) -> None:
+    def close(self, why: str | None = None) -> None:
+        """Close the env (``why`` as in :meth:`RealFormationEnv.close`), then the emulators."""
         try:
-            self.env.close()
+            self.env.close(why)
         finally:
             self.fleet.close()
 
@@ -78,14 +80,20 @@ def emulated_run(
     emulated_robot: RobotParams | None = None,
     drive_leader: bool = True,
     link_timeout: float = 0.1,
+    motor_report: str | Path | None = None,
     **env_kwargs: Any,
 ) -> EmulatedRun:
     """Emulated robots at a start drawn like the env's ``init`` (seeded), links, a simulated
     camera and a :class:`RealFormationEnv`; see the module docstring.
 
     ``calibration`` is the bridge's, ``true_calibration`` the emulated motors' (default:
-    the same), ``emulated_robot`` the emulated drive physics (3pi lag and dead band).
+    the same), ``emulated_robot`` the emulated drive physics (3pi lag and dead band),
+    ``motor_report`` a file the emulated robots append their motor bytes to
+    (:meth:`~formation_env.hardware.emulator.Emulated3pi.report_to`). ``noise``,
+    ``heading_noise`` and ``latency`` (m, rad, s) must be finite and ≥ 0.
     """
+    for key, value in (("noise", noise), ("heading_noise", heading_noise), ("latency", latency)):
+        number(key, value, minimum=0.0)
     if transport not in ("pty", "tcp"):
         raise ValueError(f"transport must be 'pty' or 'tcp', got {transport!r}")
     clock = clock or SimulatedClock()
@@ -101,6 +109,9 @@ def emulated_run(
     ]
     fleet = EmulatedFleet(robots)
     try:
+        if motor_report is not None:
+            for r in robots:
+                r.report_to(str(motor_report))
         urls = [r.start_pty() if transport == "pty" else r.start_tcp() for r in robots]
         links = [Link(url, robot.name, timeout=link_timeout) for url, robot in zip(urls, robots)]
         if not drive_leader:
