@@ -530,17 +530,20 @@ class RealFormationEnv(LeaderFollowerEnv):
             return
         with _signals_deferred():
             why = "; ".join([*self._causes, via])
+            done = False
             try:
-                super().close()
+                super().close()  # the world: stop (sent, confirmed), watchdog, links, pose source
+                done = True
             finally:
                 if self.leader_input is not None:
                     self.leader_input.close()
-                if self.run_log is not None:
-                    self.run_log.write("end", self.clock.now(), why=why, summary=self.summary())
-                    self.run_log.close()
-                self._ended = True
-                self._finalizer.detach()
-                _LIVE.discard(self)
+                if done:  # else the next close() (or the exit finalizer) finishes the job
+                    if self.run_log is not None:
+                        self.run_log.write("end", self.clock.now(), why=why, summary=self.summary())
+                        self.run_log.close()
+                    self._ended = True
+                    self._finalizer.detach()
+                    _LIVE.discard(self)
 
     def __enter__(self) -> RealFormationEnv:
         return self
