@@ -249,6 +249,12 @@ def good_config():
     (lambda c: c.update(camera=5), "camera must be a table"),
     (lambda c: c.update(battery_min_mv=math.nan), "battery_min_mv must be finite"),
     (lambda c: c.update(pose_timeout=math.nan), "unknown top-level keys.*pose_timeout"),
+    (lambda c: c.update(limits={"pose_timeout": math.nan}), "limits: SafetyLimits.pose_timeout must be finite"),
+    (lambda c: c.update(limits={"arena_margin": math.nan}), "limits: SafetyLimits.arena_margin must be finite"),
+    (lambda c: c.update(limits={"arena_margin": 2.0}), "arena_margin .* must be below the arena"),
+    (lambda c: c.update(limits={"link_silence": -1}), "link_silence must be > 0"),
+    (lambda c: c.update(limits={"pose_timout": 0.3}), "limits: unknown keys"),
+    (lambda c: c.update(limits=[1]), "limits must be a table"),
     (lambda c: c["robots"][1].update(marker_id=[1]), "follower_1.*marker_id must be an integer"),
     (lambda c: c["robots"][1].update(marker_id=1.7), "follower_1.*marker_id must be an integer"),
     (lambda c: c["robots"][1].update(left_direction=True), "follower_1.*left_direction must be 1 or -1"),
@@ -265,6 +271,20 @@ def test_bad_configs_are_refused_naming_the_key(change, match):
         parse_config(config)
 
 
+def test_the_limits_table_reaches_the_run(tmp_path):
+    import argparse
+
+    from formation_env.hardware.cli import _limits
+
+    path = tmp_path / "robots.toml"
+    path.write_text("[limits]\npose_timeout = 0.2\nv_max = 0.2\n[[robots]]\nport = 'x'\n")
+    config = load_config(path)
+    args = argparse.Namespace(arena=None, emulate=False, battery_min=None, v_max=None, omega_max=None)
+    assert _limits(args, config).pose_timeout == 0.2 and _limits(args, config).v_max == 0.2
+    args.v_max = 0.25  # the command line wins
+    assert _limits(args, config).v_max == 0.25
+
+
 def test_port_none_declares_a_robot_the_bridge_does_not_drive():
     config = good_config()
     config["robots"][0]["port"] = NO_PORT
@@ -278,7 +298,7 @@ JSONISH = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(-5, 200),
                                                                                   max_size=3), max_leaves=6)
 ROBOT_KEYS = ["name", "port", "marker_id", "wheel_base", "b0", "speed_per_byte", "left_direction",
               "right_direction", "v_stop", "marker_heading_offset", "wheel_speed_max"]
-TOP_KEYS = ["arena", "battery_min_mv", "camera", "defaults", "robots"]
+TOP_KEYS = ["arena", "battery_min_mv", "camera", "defaults", "robots", "limits"]
 
 
 @settings(max_examples=300, deadline=None)

@@ -76,8 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--max-cycles", type=_number(integer=True, minimum=1), default=600, help="steps of the episode (default 600 = 30 s)")
         p.add_argument("--dt", type=POSITIVE, default=0.05, help="control period (s)")
         p.add_argument("--arena", type=POSITIVE, default=None, help="arena half-width (m)")
-        p.add_argument("--v-max", type=POSITIVE, default=0.3, help="speed limit (m/s)")
-        p.add_argument("--omega-max", type=POSITIVE, default=4.0, help="turn-rate limit (rad/s)")
+        p.add_argument("--v-max", type=POSITIVE, default=None,
+                       help="speed limit (m/s; default: the config's [limits], else 0.3)")
+        p.add_argument("--omega-max", type=POSITIVE, default=None,
+                       help="turn-rate limit (rad/s; default: the config's [limits], else 4.0)")
         p.add_argument("--battery-min", type=_number(minimum=0.0, maximum=7000.0), default=None,
                        help="battery floor (mV, 0–7000)")
         p.add_argument("--seed", type=_number(integer=True, minimum=0), default=0)
@@ -164,6 +166,7 @@ def load_homography(path: str | Path) -> list[list[float]]:
 
 # --- helpers ------------------------------------------------------------------------------------
 def _limits(args: argparse.Namespace, config: Any = None):
+    """The run's :class:`SafetyLimits`: the command line over the config's ``[limits]`` table."""
     from formation_env.hardware.safety import SafetyLimits
 
     arena = args.arena if args.arena is not None else (config.arena if config is not None else None)
@@ -171,7 +174,11 @@ def _limits(args: argparse.Namespace, config: Any = None):
         arena = 3.0
     battery = args.battery_min if args.battery_min is not None else (
         config.battery_min_mv if config is not None else 4200.0)
-    return SafetyLimits(v_max=args.v_max, omega_max=args.omega_max, arena=arena, battery_min_mv=battery)
+    table = dict(config.limits) if config is not None else {}
+    for key in ("v_max", "omega_max"):
+        if getattr(args, key) is not None:
+            table[key] = getattr(args, key)
+    return SafetyLimits(arena=arena, battery_min_mv=battery, **table)
 
 
 def _config(args: argparse.Namespace):

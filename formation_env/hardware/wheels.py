@@ -38,7 +38,9 @@ A calibration file (JSON or TOML) lists the robots::
 
 The same keys in JSON: ``{"defaults": {...}, "robots": [{...}, ...]}``; optional
 top-level ``arena`` (half-width, m), ``battery_min_mv`` and ``camera`` sections are
-read by :func:`load_config` too. Units: metres, seconds, radians.
+read by :func:`load_config` too, and a ``[limits]`` table of
+:class:`~formation_env.hardware.safety.SafetyLimits` fields (``pose_timeout``,
+``arena_margin``, ``link_silence``, …; see :data:`LIMIT_KEYS`). Units: metres, seconds, radians.
 
 Every robot needs a ``port``: its serial URL, or ``"none"`` to declare that the bridge
 does not drive it. Every value is checked (type, finite, range); a bad one is a
@@ -195,12 +197,14 @@ class FleetConfig:
     arena: float | None = None
     battery_min_mv: float = 4200.0
     camera: dict = field(default_factory=dict)
+    limits: dict = field(default_factory=dict)  #: SafetyLimits fields of the ``[limits]`` table
 
     def as_dict(self) -> dict:
         return {
             "arena": self.arena,
             "battery_min_mv": self.battery_min_mv,
             "camera": dict(self.camera),
+            **({"limits": dict(self.limits)} if self.limits else {}),
             "robots": [
                 {"name": r.name, "port": NO_PORT if r.port is None else r.port,
                  **({} if r.marker_id is None else {"marker_id": r.marker_id}), **asdict(r.calibration)}
@@ -211,7 +215,10 @@ class FleetConfig:
 
 _CAL_KEYS = {f.name for f in fields(WheelCalibration)}
 _DIRECTION_KEYS = {"left_direction", "right_direction"}
-_TOP_KEYS = {"robots", "defaults", "arena", "battery_min_mv", "camera"}
+_TOP_KEYS = {"robots", "defaults", "arena", "battery_min_mv", "camera", "limits"}
+#: keys of the optional ``[limits]`` table (:class:`~formation_env.hardware.safety.SafetyLimits`)
+LIMIT_KEYS = ("v_max", "omega_max", "pose_timeout", "max_missed_frames", "arena_margin", "battery_every",
+              "watchdog_timeout", "link_silence", "liveness_interval")
 #: the ``port`` of a robot the bridge does not drive (moved by hand or by something else)
 NO_PORT = "none"
 
@@ -288,7 +295,19 @@ def parse_config(data: Any) -> FleetConfig:
     camera = data.get("camera", {})
     if not isinstance(camera, dict):
         raise ValueError(f"camera must be a table of camera settings, got {camera!r}")
-    return FleetConfig(tuple(robots), arena, battery, dict(camera))
+    limits = data.get("limits", {})
+    if not isinstance(limits, dict):
+        raise ValueError(f"limits must be a table of {list(LIMIT_KEYS)}, got {limits!r}")
+    unknown = set(limits) - set(LIMIT_KEYS)
+    if unknown:
+        raise ValueError(f"limits: unknown keys {sorted(unknown)}; known: {list(LIMIT_KEYS)}")
+    from formation_env.hardware.safety import SafetyLimits  # checks every value, naming the field
+
+    try:
+        SafetyLimits(arena=arena, battery_min_mv=battery, **limits)
+    except ValueError as err:
+        raise ValueError(f"limits: {err}") from None
+    return FleetConfig(tuple(robots), arena, battery, dict(camera), dict(limits))
 
 
 def load_config(path: str | Path) -> FleetConfig:
