@@ -24,10 +24,21 @@ Data path of one ``step``::
   poses the env asked for are logged next to the actual ones.
 * Safety (:mod:`formation_env.hardware.safety`): every robot is stopped at the end
   of an episode, on ``close()``, on any exception or Ctrl-C in ``step``/``reset``,
-  on stale poses, lost markers, link errors, leaving the arena, low battery, and by
-  the watchdog thread if ``step`` is not called in time. A safety stop raises
+  on stale poses, lost markers, link errors, a robot silent for ``link_silence``
+  (0.2 s), leaving the arena, low battery, and by the watchdog thread if ``step`` is
+  not called in time. A safety stop raises
   :class:`~formation_env.hardware.safety.SafetyStop`; the env stays stopped until reset.
-* Everything goes to a :class:`~formation_env.hardware.log.RunLog` as it happens.
+* However the script ends, the robots are stopped: ``close()`` / ``with`` (stops sent,
+  then confirmed by a reply to 0x81; re-entrant: a close cut short is completed by the
+  next call, and SIGINT/SIGTERM/SIGHUP are held while it stops the robots), SIGTERM and
+  SIGHUP (a handler installed with the first env raises
+  :class:`~formation_env.hardware.safety.Terminated` in the main thread), an uncaught
+  exception anywhere (an excepthook stops every live env first), and interpreter exit
+  without ``close()`` (``weakref.finalize``, run by ``atexit``). SIGKILL and power loss
+  cannot be handled: the robots keep their last command. The log's last record ``end``
+  says why the run ended (``why``).
+* Everything goes to a :class:`~formation_env.hardware.log.RunLog` as it happens; a
+  step's ``command`` record is written before its first byte is sent.
 
 Link faults (:mod:`formation_env.hardware.link`), by when they strike:
 
@@ -39,10 +50,13 @@ when          outcome
               link fails); a link that cannot be opened, gives no valid signature or fails the
               battery read raises ``SafetyStop`` (``link error on <name>: …``) after stopping all
 ``step``      motor commands have no reply, so a failed *write* (port gone) raises ``SafetyStop``
-              at once; a robot that stops replying, replies short, garbled or too late is found
-              by the next battery read (every ``battery_every`` steps) and raises ``SafetyStop``
-``close``     sends only stops, never waits for a reply, never raises; a robot whose stop cannot
-              be written is named in the ``stop`` record and in ``summary()["unstopped"]``
+              at once; after the motor commands, each robot whose last good reply is
+              ``liveness_interval`` (40 ms) old is queried (battery, 2 bytes): one that stops
+              replying, replies short, garbled, implausibly or too late raises ``SafetyStop``
+              at most ``link_silence`` (0.2 s) after its last good reply
+``close``     sends stops to all, then asks each for a reply to 0x81 (one attempt of the link's
+              timeout) to confirm it, never raises; a robot whose stop cannot be written is named
+              in the ``stop`` record and in ``summary()["unstopped"]``
 ============= ==================================================================================
 
 Faults the link recovers from by retrying (garbage, a reply cut short once, a late
@@ -503,7 +517,8 @@ class RealFormationEnv(LeaderFollowerEnv):
             if self.leader_input is not None:
                 self.set_leader_input(*self.leader_input.poll())
             result = super().step(actions)
-        except SafetyStop:
+        except SafetyStop as err:
+            self._causes.append(f"safety stop: {err.reason}")
             raise
         except BaseException as err:  # KeyboardInterrupt, Terminated included
             self._causes.append(describe_end(err))

@@ -10,7 +10,12 @@ tried on its own, so one dead link does not keep the others moving):
   closer than ``arena_margin`` to the edge), low battery — :meth:`check_frame`
   and :meth:`check_battery` raise :class:`SafetyStop` after stopping;
 * from the :class:`Watchdog` thread if ``step`` is not called within
-  ``watchdog_timeout`` (s); the env then refuses to move until reset.
+  ``watchdog_timeout`` (s); the env then refuses to move until reset;
+* when a robot stops answering: :meth:`Safety.check_alive`, every step, reads the
+  battery of each robot whose last good reply is ``liveness_interval`` old and gives
+  up ``link_silence`` (0.2 s) after that reply. Cost measured with three emulated
+  robots over ptys at 20 Hz on a loaded 2-core machine: 7.6 ms mean, 13 ms p99 per
+  step (each query waits 2 ms for trailing garbage), inside the pacing sleep.
 
 :meth:`SafetyLimits.clip` bounds every command (speed limits always apply).
 
