@@ -61,6 +61,8 @@ def test_a_silent_robot_is_stopped_within_a_quarter_second_at_the_default_rate(t
         assert "no good reply" in stop.value.reason
         assert detected - last_good <= 0.25, f"detected {detected - last_good:.3f} s after the last good reply"
         all_stopped(run)
+    end = read_log(tmp_path / "run.jsonl")[-1]
+    assert end["kind"] == "end" and end["why"].startswith("safety stop: link error on follower_1")
 
 
 def test_liveness_queries_are_logged_as_nothing_but_cost_one_reply_per_robot(tmp_path):
@@ -283,6 +285,32 @@ def test_the_limits_table_reaches_the_run(tmp_path):
     assert _limits(args, config).pose_timeout == 0.2 and _limits(args, config).v_max == 0.2
     args.v_max = 0.25  # the command line wins
     assert _limits(args, config).v_max == 0.25
+
+
+def test_robots_check_says_which_robot_is_not_driven(tmp_path, capsys):
+    path = tmp_path / "robots.toml"
+    path.write_text("[[robots]]\nname = 'leader'\nport = 'none'\n[[robots]]\nname = 'follower_1'\nport = 'a'\n"
+                    "[[robots]]\nname = 'follower_2'\nport = 'b'\n")
+    assert cli("check", "--config", str(path), "--emulate") == 0
+    out = capsys.readouterr().out
+    assert 'leader: no link (port = "none")' in out and "follower_1: link a" in out
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(st.text(max_size=8), st.floats().map(repr), st.integers().map(str)))
+def test_command_line_numbers_are_finite_in_range_or_refused(text):
+    import argparse
+
+    from formation_env.hardware.cli import NON_NEGATIVE, POSITIVE, _number
+
+    for parse, low, strict in ((POSITIVE, 0.0, True), (NON_NEGATIVE, 0.0, False),
+                               (_number(minimum=0.0, maximum=7000.0), 0.0, False)):
+        try:
+            value = parse(text)
+        except argparse.ArgumentTypeError as err:
+            assert str(err)
+            continue
+        assert math.isfinite(value) and (value > low if strict else value >= low)
 
 
 def test_port_none_declares_a_robot_the_bridge_does_not_drive():
