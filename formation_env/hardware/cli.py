@@ -73,7 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--emulate", action="store_true", help="emulated robots and a simulated camera")
         p.add_argument("--formation", default="triangle", choices=sorted(PRESETS))
         p.add_argument("--leader", default="stop", choices=sorted(PROGRAMS))
-        p.add_argument("--max-cycles", type=_number(integer=True, minimum=1), default=600, help="steps of the episode (default 600 = 30 s)")
+        p.add_argument("--max-cycles", type=_number(integer=True, minimum=1), default=600,
+                       help="steps of the episode (default 600 = 30 s)")
         p.add_argument("--dt", type=POSITIVE, default=0.05, help="control period (s)")
         p.add_argument("--arena", type=POSITIVE, default=None, help="arena half-width (m)")
         p.add_argument("--v-max", type=POSITIVE, default=None,
