@@ -75,6 +75,14 @@ def test_liveness_queries_are_logged_as_nothing_but_cost_one_reply_per_robot(tmp
             assert queries == 20 + 1, emu.name  # one per step, one at reset
 
 
+@pytest.mark.parametrize(("kwargs", "match"), [({"timeout": math.nan}, "timeout"), ({"timeout": 0}, "timeout"),
+                                               ({"timeout": -1}, "timeout"), ({"retries": -1}, "retries"),
+                                               ({"retries": 1.5}, "retries")])
+def test_link_settings_are_checked(kwargs, match):
+    with pytest.raises(ValueError, match=f"link 'r'.*{match}"):
+        Link("loop://", "r", **kwargs)
+
+
 # --- plausible replies ----------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def robot():

@@ -144,8 +144,11 @@ class Link:
         retries: int = 2,
         port: Any = None,
     ) -> None:
-        if timeout <= 0:
-            raise ValueError(f"timeout must be > 0 s, got {timeout!r}")
+        from formation_env.validation import number
+
+        number(f"link {name or url!r}: timeout (s)", timeout, positive=True)
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise ValueError(f"link {name or url!r}: retries must be an integer ≥ 0, got {retries!r}")
         self.url = url
         self.name = name or url
         self.baudrate = baudrate
