@@ -408,6 +408,12 @@ def test_robots_check_reports_a_bad_config_without_traceback(tmp_path, capsys, t
     assert __import__("re").search(match, err), err
 
 
+@pytest.mark.parametrize("text", ["20,abc", "20", "20,20", "0,40", "20,200", ""])
+def test_calibrate_bytes_are_checked_by_name(capsys, text):
+    assert cli("calibrate", "--emulate", "--bytes", text) == 2
+    assert "--bytes" in capsys.readouterr().err
+
+
 def test_robots_run_refuses_a_config_whose_robot_has_no_port(tmp_path, capsys):
     path = tmp_path / "robots.toml"
     path.write_text("[[robots]]\nname = 'leader'\nport = '/dev/null'\n[[robots]]\nname = 'follower_1'\n"

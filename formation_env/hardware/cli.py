@@ -203,9 +203,13 @@ def _real_camera(args: argparse.Namespace, config: Any):
     H = load_homography(args.homography)
     source = int(args.camera) if args.camera.isdigit() else args.camera
     robots = config.robots
-    if any(r.marker_id is None for r in robots):
-        raise ValueError("every robot in the config needs a marker_id")
-    return ArucoCamera([r.marker_id for r in robots], H, capture=cv2.VideoCapture(source),
+    missing = [r.name for r in robots if r.marker_id is None]
+    if missing:
+        raise ValueError(f"every robot in the config needs a marker_id; missing for {missing}")
+    capture = cv2.VideoCapture(source)
+    if hasattr(capture, "isOpened") and not capture.isOpened():
+        raise ValueError(f"--camera {args.camera!r}: cannot open this camera (an index such as 0, or a URL)")
+    return ArucoCamera([r.marker_id for r in robots], H, capture=capture,
                        dictionary=args.dictionary,
                        heading_offsets=[r.calibration.marker_heading_offset for r in robots])
 
@@ -428,6 +432,17 @@ def _calibration_rig(args: argparse.Namespace):
     return links, camera, FleetClock(clock, fleet), [0], [truth], fleet.close
 
 
+def _speed_bytes(text: str) -> list[int]:
+    """``--bytes``: at least two distinct motor speed bytes 1–127, comma-separated."""
+    try:
+        values = [int(b) for b in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--bytes must be comma-separated integers 1–127, got {text!r}") from None
+    if any(not 1 <= b <= 127 for b in values) or len(set(values)) < 2:
+        raise ValueError(f"--bytes needs at least two distinct speed bytes in 1–127 to fit a line, got {text!r}")
+    return values
+
+
 def _calibrate(args: argparse.Namespace) -> int:
     """Drive each robot straight and spinning at ``--bytes`` and fit, from the camera's poses, the
     speed per byte, the dead-band offset ``b0`` and the wheel base (robots need room to move)."""
@@ -437,9 +452,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     from formation_env.hardware.link import Link
     from formation_env.hardware.wheels import FleetConfig, RobotConfig, WheelCalibration, save_config
 
-    test_bytes = [int(b) for b in args.bytes.split(",")]
-    if len(test_bytes) < 2:
-        raise ValueError("--bytes needs at least two speed bytes to fit a line")
+    test_bytes = _speed_bytes(args.bytes)
     links, camera, clock, indices, truths, close = _calibration_rig(args)
     fitted = []
     try:
