@@ -414,6 +414,17 @@ def test_calibrate_bytes_are_checked_by_name(capsys, text):
     assert "--bytes" in capsys.readouterr().err
 
 
+def test_a_camera_that_cannot_be_opened_is_named_and_leaves_no_log(tmp_path, capsys):
+    pytest.importorskip("cv2")
+    logs = tmp_path / "logs"
+    assert cli("run", "--config", str(REPO / "examples" / "robots.toml"), "--homography",
+               str(REPO / "examples" / "homography.json"), "--camera", str(tmp_path / "none.avi"),
+               "--log-dir", str(logs)) == 2
+    err = capsys.readouterr().err
+    assert "--camera" in err and "Traceback" not in err
+    assert not logs.exists() or not any(logs.iterdir())
+
+
 def test_robots_run_refuses_a_config_whose_robot_has_no_port(tmp_path, capsys):
     path = tmp_path / "robots.toml"
     path.write_text("[[robots]]\nname = 'leader'\nport = '/dev/null'\n[[robots]]\nname = 'follower_1'\n"
