@@ -8,8 +8,8 @@ module               what
 ``wheels``           ``(v, ω)`` → motor bytes, per-robot calibration files
 ``camera``           :class:`ArucoCamera`, :class:`SimulatedCamera`, :class:`ReplaySource`
 ``env``              :class:`RealFormationEnv` (the sim env with a :class:`RobotWorld`)
-``safety``           stopping every robot: limits, stale poses, watchdog, …
-``log``              the JSON-lines run log, flushed line by line
+``safety``           stopping every robot: limits, stale poses, liveness, watchdog, …
+``log``              the JSON-lines run log, written ahead, fsync-ed off the control thread
 ``emulator``         an emulated 3pi on a pty or TCP socket, with faults
 ``harness``          the whole stack against emulated robots (:func:`emulated_run`)
 ``clock``            real and simulated clocks for pacing
@@ -25,11 +25,11 @@ from formation_env.hardware.clock import RealClock, SimulatedClock
 from formation_env.hardware.env import LeaderInput, RealFormationEnv, RobotWorld
 from formation_env.hardware.link import Link, LinkError, LinkTimeout
 from formation_env.hardware.log import RunLog, read_log
-from formation_env.hardware.safety import SafetyLimits, SafetyStop
+from formation_env.hardware.safety import SafetyLimits, SafetyStop, Terminated
 from formation_env.hardware.wheels import WheelCalibration, WheelMapper, load_config
 
 __all__ = [
     "ArucoCamera", "Link", "LinkError", "LinkTimeout", "LeaderInput", "PoseFrame", "RealClock",
     "RealFormationEnv", "ReplaySource", "RobotWorld", "RunLog", "SafetyLimits", "SafetyStop",
-    "SimulatedCamera", "SimulatedClock", "WheelCalibration", "WheelMapper", "load_config", "read_log",
+    "SimulatedCamera", "Terminated", "SimulatedClock", "WheelCalibration", "WheelMapper", "load_config", "read_log",
 ]

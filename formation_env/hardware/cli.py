@@ -15,6 +15,12 @@ imports pyserial and OpenCV only inside the commands.
 * ``calibrate``: drive each robot straight and spinning at a few bytes, measure
   with the pose source and fit ``speed_per_byte``, ``b0`` and ``wheel_base``.
 
+Every number on the command line and in the config is checked (finite, in range, of the
+right type); a bad one exits 2 with a message naming it. Exit statuses: 0 done, 1 a check
+failed or a safety stop, 2 bad input, 130 Ctrl-C, 143 SIGTERM, 129 SIGHUP — in every case
+after every reachable robot was stopped. ``run`` needs pyserial (the ``hardware`` extra),
+also with ``--emulate``; without it, it says so before writing anything.
+
 Units: metres, seconds, radians, millivolts.
 """
 
