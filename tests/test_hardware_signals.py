@@ -159,11 +159,12 @@ def test_sigkill_loses_no_logged_record_and_the_robots_keep_driving(tmp_path):
     assert all("wall" in r for r in recs)
     last = last_motors(tmp_path)
     assert all(b != (0, 0) for b in last.values())  # nobody could stop them
-    # write-ahead: what each robot last got is the last logged command, or the one before it
-    # (killed between the log write and that robot's bytes)
+    # write-ahead: what each motor last got is in the last logged command, or the one before it
+    # (killed between the log write and that robot's bytes; or between its two motor commands)
     for name, k in zip(ROBOTS, range(3)):
-        logged = [tuple(c["robots"][k]["bytes"]) for c in commands[-2:]]
-        assert last[name] in logged, (name, last[name], logged)
+        logged = [c["robots"][k]["bytes"] for c in commands[-2:]]
+        for side in (0, 1):
+            assert last[name][side] in [b[side] for b in logged], (name, last[name], logged)
 
 
 SCRIPT = textwrap.dedent("""
