@@ -138,7 +138,7 @@ from formation_env.leaders import External, LeaderProgram, make_leader
 from formation_env.observation import ObservationModel
 from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
-from formation_env.starts import InitFn, check_init_name, make_start
+from formation_env.starts import InitFn, check_init_name, check_random_start, make_start
 from formation_env.validation import number
 from formation_env.worlds import KinematicWorld, PymunkWorld
 
@@ -147,6 +147,18 @@ DYNAMICS = ("pymunk", "kinematic")
 #: with substeps of 0.1 s some head-on pairs pass through each other (tests/test_stress_physics.py)
 MAX_SUBSTEP = 0.05
 RENDER_MODES = ("human", "rgb_array")
+#: allowed control period ``dt`` (s): 0.1 ms to 1 s
+DT_RANGE = (1e-4, 1.0)
+#: most pymunk substeps per control step
+MAX_SUBSTEPS = 1000
+#: largest arena half-width (m)
+MAX_ARENA = 1e4
+#: largest pose noise (m, standard deviation): far past any camera, still finite in float32
+MAX_POSE_NOISE = 10.0
+#: largest heading noise (rad, standard deviation): past 2π a heading is uniform anyway
+MAX_HEADING_NOISE = 2.0 * math.pi
+#: longest observation latency (control steps); the env keeps that many measurements
+MAX_LATENCY = 1000
 
 
 @dataclass(frozen=True)
@@ -173,9 +185,11 @@ class LeaderFollowerSpec:
         return self.formation.agents
 
 
-def _integer(name: str, value: Any, minimum: int) -> int:
+def _integer(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name} must be an integer ≥ {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be an integer ≤ {maximum}, got {value!r}")
     return int(value)
 
 
@@ -233,24 +247,26 @@ class LeaderFollowerEnv(ParallelEnv):
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {list(RENDER_MODES)}, got {render_mode!r}")
         max_cycles = _integer("max_cycles", max_cycles, 1)
-        dt = number("dt", dt, positive=True)
-        physics_substeps = _integer("physics_substeps", physics_substeps, 1)
+        dt = number("dt", dt, minimum=DT_RANGE[0], maximum=DT_RANGE[1], unit=" s")
+        physics_substeps = _integer("physics_substeps", physics_substeps, 1, MAX_SUBSTEPS)
         if dynamics == "pymunk" and dt / physics_substeps > MAX_SUBSTEP * (1.0 + 1e-12):
             raise ValueError(
                 f"dt / physics_substeps = {dt / physics_substeps:.3f} s: pymunk substeps longer than {MAX_SUBSTEP} s "
                 f"let robots pass through each other; use physics_substeps ≥ {math.ceil(dt / MAX_SUBSTEP - 1e-9)}"
             )
         if arena is not None:
-            arena = number("arena", arena, positive=True)
+            arena = number("arena", arena, positive=True, maximum=MAX_ARENA, unit=" m")
         walls = _flag("walls", walls)
         if walls and arena is None:
             raise ValueError("walls=True needs an arena half-width, got arena=None")
-        pose_noise = number("pose_noise", pose_noise, minimum=0.0)
-        heading_noise = number("heading_noise", heading_noise, minimum=0.0)
-        latency = _integer("latency", latency, 0)
+        pose_noise = number("pose_noise", pose_noise, minimum=0.0, maximum=MAX_POSE_NOISE, unit=" m")
+        heading_noise = number("heading_noise", heading_noise, minimum=0.0, maximum=MAX_HEADING_NOISE, unit=" rad")
+        latency = _integer("latency", latency, 0, MAX_LATENCY)
         weights = RewardWeights(error_scale, effort_weight, collision_penalty)
         terminate_on_collision = _flag("terminate_on_collision", terminate_on_collision)
         check_init_name(init, formation)
+        if isinstance(leader, LeaderProgram):  # the env drives its own copy: programs keep state
+            leader = copy.deepcopy(leader)
         program = make_leader(leader, robot.v_max, robot.omega_max)
         if arena is not None:
             extent = max(math.hypot(cx, cy) for cx, cy in formation.desired_centres(robot.d)) + robot.body_radius
@@ -258,6 +274,8 @@ class LeaderFollowerEnv(ParallelEnv):
                 raise ValueError(
                     f"the formation ({extent:.3f} m from the leader) does not fit the arena (half-width {arena} m)"
                 )
+        if init == "random":
+            check_random_start(formation, robot, arena)
 
         self.spec = LeaderFollowerSpec(
             formation=formation,
@@ -299,7 +317,9 @@ class LeaderFollowerEnv(ParallelEnv):
         self._v_lim = float(self._action_space.high[0])
         self._w_lim = float(self._action_space.high[1])
         w_body = 2.0 * robot.wheel_speed_max / robot.wheel_base
-        pos = math.inf if arena is None else arena + 1.0
+        # a robot stops being simulated in the step it leaves the arena, having moved at most about
+        # √2 wheel_speed_max dt (see formation_env.worlds.physics) past the boundary in that step
+        pos = math.inf if arena is None else arena + max(1.0, 2.0 * robot.wheel_speed_max * dt)
         high = np.tile(np.array([pos, pos, 1.0, 1.0, robot.wheel_speed_max, w_body], dtype=np.float32), self._n)
         self.state_space = spaces.Box(low=-high, high=high, dtype=np.float32)
 
@@ -309,9 +329,13 @@ class LeaderFollowerEnv(ParallelEnv):
         #: observations come from noisy or delayed measurements rather than the true poses
         self._measured = pose_noise > 0 or heading_noise > 0 or latency > 0
 
-        self._rng = np.random.default_rng()
-        self._noise_rng = np.random.default_rng()
+        #: the env's stream: drawn from entropy at the first ``reset(seed=None)``, so that copies of an
+        #: env made before its first reset do not share one stream
+        self._rng: np.random.Generator | None = None
+        self._noise_rng = np.random.default_rng(0)
         self._renderer = None
+        self._frame: Frame | None = None  # None: no episode (before the first reset, after close)
+        self._closed = False
         self._reset_state()
 
     # --- PettingZoo API --------------------------------------------------------------
@@ -344,7 +368,12 @@ class LeaderFollowerEnv(ParallelEnv):
         if unknown:  # other envs' options are ignored (as Gymnasium does), but not silently
             warnings.warn(f"reset ignores unknown options {sorted(unknown)}; it knows 'init' and 'poses'", stacklevel=2)
         # draw from a copy: the env's own stream moves on only once the start is known to be good
-        rng = np.random.default_rng(seed) if seed is not None else copy.deepcopy(self._rng)
+        if seed is not None:
+            rng = np.random.default_rng(seed)
+        elif self._rng is None:  # the first reset without a seed: from entropy (as Gymnasium)
+            rng = np.random.default_rng()
+        else:
+            rng = copy.deepcopy(self._rng)
         start_rng, leader_rng, noise_rng = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 3))
         if "poses" in options:
             poses = options["poses"]
@@ -352,7 +381,9 @@ class LeaderFollowerEnv(ParallelEnv):
         else:
             init = options.get("init", self.init)
             check_init_name(init, self.spec.formation)
-        poses = make_start(init, start_rng, self.spec.formation, self.spec.robot)
+        if init == "random":
+            check_random_start(self.spec.formation, self.spec.robot, self.spec.arena)
+        poses = make_start(init, start_rng, self.spec.formation, self.spec.robot, self.spec.arena)
         arena = self.spec.arena
         if arena is not None:
             for i, (x, y, _) in enumerate(poses):
@@ -364,6 +395,7 @@ class LeaderFollowerEnv(ParallelEnv):
         self.leader.reset(leader_rng)
         self._noise_rng = noise_rng
         self._world.reset(poses)
+        self._closed = False
         self._reset_state()
         self.agents = self.possible_agents[:]
         self._live = frozenset(self.agents)
@@ -377,6 +409,7 @@ class LeaderFollowerEnv(ParallelEnv):
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
+            self._require_episode("step()")
             raise RuntimeError("step() called on a finished episode: call reset() first")
         v_cmd, w_cmd = self._parse_actions(actions)  # leader first: its slot is filled here
         u0 = self._leader_input(self._cycle * self._dt)
@@ -410,7 +443,9 @@ class LeaderFollowerEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """Global state for central critics: per robot (leader first) ``x, y, cos θ, sin θ, v, ω``
-        (m, m/s, rad/s; ``v, ω`` the actual body velocity after the drive model)."""
+        (m, m/s, rad/s; ``v, ω`` the actual body velocity after the drive model).
+        ``RuntimeError`` before the first ``reset()`` and after ``close()``."""
+        self._require_episode("state()")
         w = self._world
         _, _, c, s = self._frame.refs
         flat = []
@@ -423,6 +458,7 @@ class LeaderFollowerEnv(ParallelEnv):
             return None
         from formation_env.render import Renderer, Scene
 
+        self._require_episode("render()")
         if self._renderer is None:
             self._renderer = Renderer(self.render_mode, fps=self.metadata["render_fps"])
         w = self._world
@@ -443,11 +479,17 @@ class LeaderFollowerEnv(ParallelEnv):
         return self._renderer.render(scene)
 
     def close(self) -> None:
-        """Close the window (if any) and the world; a later ``reset`` builds the world again."""
+        """Close the window (if any) and the world, ending the episode; a later ``reset`` builds
+        the world again. Until then ``step``, ``state``, ``poses`` and ``desired_points`` raise
+        ``RuntimeError``."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
         self._world.close()
+        self.agents = []
+        self._live = frozenset()
+        self._frame = None
+        self._closed = True
 
     # --- extra public API ------------------------------------------------------------
     def set_leader_input(self, v: float, omega: float) -> None:
@@ -469,11 +511,13 @@ class LeaderFollowerEnv(ParallelEnv):
 
     def poses(self) -> list[tuple[float, float, float]]:
         """True pose ``(x, y, θ)`` of every robot, leader first (m, rad)."""
+        self._require_episode("poses()")
         w = self._world
         return list(zip(w.x, w.y, w.theta))
 
     def desired_points(self) -> list[tuple[float, float]]:
         """Leader-anchored desired output point of every follower, world frame (m)."""
+        self._require_episode("desired_points()")
         return list(self._frame.desired)
 
     @property
@@ -496,6 +540,19 @@ class LeaderFollowerEnv(ParallelEnv):
         if spec.dynamics == "pymunk":
             return PymunkWorld(spec.robot, self._n, spec.dt, spec.physics_substeps, spec.arena, spec.walls)
         return KinematicWorld(self._n, spec.dt)
+
+    def _require_episode(self, what: str) -> None:
+        """``RuntimeError`` saying what to call when there are no poses to read."""
+        if self._frame is None:
+            when = "after close()" if self._closed else "before the first reset()"
+            raise RuntimeError(f"{what} called {when}: call reset() first")
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickling and ``copy.deepcopy``: everything but the render window (a copy opens its own);
+        the pymunk world rebuilds its space from its state (bit-exact continuation)."""
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
 
     def _check_agent(self, agent: str) -> None:
         if agent not in self._agent_set:

@@ -179,7 +179,9 @@ class Waypoints(LeaderProgram):
     """Pure pursuit through ``points`` (m) at speed ``v``; turn rate clipped to ``omega_max``.
 
     A waypoint counts as reached within ``tolerance`` (m). With ``loop`` the
-    list repeats, otherwise the leader stops at the last point.
+    list repeats, otherwise the leader stops at the last point. A call passes at most one lap
+    of waypoints: when every waypoint is within ``tolerance`` of the leader (one point with
+    ``loop``, say) it holds still, ``(0, 0)``, until one is not.
     """
 
     name = "waypoints"
@@ -207,7 +209,7 @@ class Waypoints(LeaderProgram):
 
     def __call__(self, t, pose):
         x, y, theta = pose
-        while True:
+        for _ in range(len(self.points) + 1):  # at most one lap (a loop of reached points spun forever)
             if self._target >= len(self.points):
                 return 0.0, 0.0
             tx, ty = self.points[self._target]
@@ -216,6 +218,8 @@ class Waypoints(LeaderProgram):
             self._target += 1
             if self.loop and self._target == len(self.points):
                 self._target = 0
+        else:  # every waypoint is reached: hold still
+            return 0.0, 0.0
         alpha = math.remainder(math.atan2(ty - y, tx - x) - theta, 2.0 * math.pi)
         omega = 2.0 * self.v * math.sin(alpha) / max(math.hypot(tx - x, ty - y), self.tolerance)
         omega = min(self.omega_bound, max(-self.omega_bound, omega))
@@ -235,8 +239,12 @@ class FromCallable(LeaderProgram):
         self.omega_bound = _non_negative("omega_bound", omega_bound)
 
     def __call__(self, t, pose):
-        v, w = self.fn(t)
-        return float(v), float(w)
+        out = self.fn(t)
+        try:
+            v, w = out
+            return float(v), float(w)
+        except (TypeError, ValueError):
+            raise ValueError(f"leader callable {self.fn!r} must return two real numbers (v0, ω0), got {out!r}") from None
 
 
 class External(LeaderProgram):

@@ -36,18 +36,28 @@ from dataclasses import dataclass
 from formation_env.validation import number
 
 
+#: allowed ``error_scale`` (m): from a micrometre (below any measurement) to a kilometre. With the
+#: errors an env can produce (< 1e5 m) and ``dt ≤ 1`` s, ``(e / error_scale)² dt < 1e22``: finite
+ERROR_SCALE_RANGE = (1e-6, 1e3)
+#: largest ``effort_weight`` and ``collision_penalty``: the effort term is at most ``2 w dt`` (the
+#: commands are clipped to the action box), so every reward stays finite
+MAX_WEIGHT = 1e9
+
+
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights of the reward (see the module docstring)."""
+    """Weights of the reward (see the module docstring); ``ValueError`` outside
+    :data:`ERROR_SCALE_RANGE` and ``[0, MAX_WEIGHT]``."""
 
     error_scale: float = 0.1  #: m; an error of this size costs 1 per second
     effort_weight: float = 0.01  #: cost per second of full-scale commands
     collision_penalty: float = 10.0  #: one-off cost of a step in contact
 
     def __post_init__(self) -> None:
-        number("error_scale", self.error_scale, positive=True)
-        number("effort_weight", self.effort_weight, minimum=0.0)
-        number("collision_penalty", self.collision_penalty, minimum=0.0)
+        lo, hi = ERROR_SCALE_RANGE
+        number("error_scale", self.error_scale, minimum=lo, maximum=hi, unit=" m")
+        number("effort_weight", self.effort_weight, minimum=0.0, maximum=MAX_WEIGHT)
+        number("collision_penalty", self.collision_penalty, minimum=0.0, maximum=MAX_WEIGHT)
 
 
 def separations(x: Sequence[float], y: Sequence[float], two_h: float) -> tuple[list[float], bool]:

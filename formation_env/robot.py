@@ -24,6 +24,24 @@ from dataclasses import asdict, dataclass, fields, replace
 from formation_env.validation import number
 
 
+#: largest value (and its unit) each :class:`RobotParams` field may take: far beyond any wheeled
+#: robot, yet small enough that every product the env forms (speeds times periods, squared
+#: commands in the reward, float32 observations) stays finite
+PHYSICAL_MAXIMA: dict[str, tuple[float, str]] = {
+    "body_radius": (10.0, " m"),
+    "d": (10.0, " m"),
+    "wheel_base": (10.0, " m"),
+    "wheel_radius": (10.0, " m"),
+    "wheel_speed_max": (100.0, " m/s"),
+    "v_max": (100.0, " m/s"),
+    "omega_max": (1000.0, " rad/s"),
+    "mass": (1e4, " kg"),
+    "traction_force": (1e6, " N"),
+    "motor_lag": (100.0, " s"),
+    "dead_band": (100.0, " m/s"),
+}
+
+
 @dataclass(frozen=True)
 class RobotParams:
     """Physical parameters of one differential-drive robot (SI units).
@@ -42,6 +60,9 @@ class RobotParams:
         motor_lag: time constant of the wheels' first-order lag (s) (*estimate*); 0 = none.
         dead_band: wheel speed below which a commanded wheel does not move (m/s),
             from static friction (*estimate*); 0 = none.
+
+    Every field must be finite, positive (``motor_lag`` and ``dead_band`` may be 0) and at
+    most its :data:`PHYSICAL_MAXIMA` entry; otherwise ``ValueError`` names the field.
     """
 
     body_radius: float = 0.0475
@@ -59,9 +80,10 @@ class RobotParams:
     def __post_init__(self) -> None:
         for f in fields(self):
             may_be_zero = f.name in ("motor_lag", "dead_band")
+            upper, unit = PHYSICAL_MAXIMA[f.name]
             value = number(
                 f"RobotParams.{f.name}", getattr(self, f.name), positive=not may_be_zero,
-                minimum=0.0 if may_be_zero else None,
+                minimum=0.0 if may_be_zero else None, maximum=upper, unit=unit,
             )
             object.__setattr__(self, f.name, value)
         if self.dead_band >= self.wheel_speed_max:

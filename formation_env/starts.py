@@ -33,30 +33,72 @@ INITS: tuple[str, ...] = ("formation", "random", "paper_outside", "paper_inside"
 
 #: extra gap (m) between bodies in a random start
 RANDOM_MARGIN = 0.02
+#: draws per follower, and whole placements, before a random start gives up
+RANDOM_DRAWS = 1000
+RANDOM_PLACEMENTS = 20
 
 
 def formation_start(formation: FormationSpec, robot: RobotParams) -> list[Pose]:
     return [(cx, cy, 0.0) for cx, cy in formation.desired_centres(robot.d)]
 
 
-def random_start(
-    rng: np.random.Generator, formation: FormationSpec, robot: RobotParams, spread: float = 0.5
-) -> list[Pose]:
-    """Followers' centres uniform in a disc of radius ``spread`` about their goals."""
+def check_random_start(formation: FormationSpec, robot: RobotParams, arena: float | None) -> None:
+    """``ValueError`` if ``init="random"`` cannot hold: the goals themselves must be a random start
+    (bodies ``2h + RANDOM_MARGIN`` apart, wholly inside the arena), so that every draw of
+    :func:`random_start` has room about them."""
     min_gap = 2.0 * robot.body_radius + RANDOM_MARGIN
+    centres = formation.desired_centres(robot.d)
+    for i, (x, y) in enumerate(centres):
+        if arena is not None and max(abs(x), abs(y)) > arena - robot.body_radius:
+            raise ValueError(
+                f"init='random': robot {i}'s goal ({x:.3f}, {y:.3f}) m leaves no room for its body "
+                f"(radius {robot.body_radius} m) in the arena (half-width {arena} m); use a larger arena"
+            )
+        for j in range(i):
+            gap = math.hypot(x - centres[j][0], y - centres[j][1])
+            if gap < min_gap:
+                raise ValueError(
+                    f"init='random': the goals of robots {j} and {i} are {gap:.3f} m apart, closer than "
+                    f"2h + {RANDOM_MARGIN} = {min_gap:.3f} m; random starts need bodies apart"
+                )
+
+
+def random_start(
+    rng: np.random.Generator,
+    formation: FormationSpec,
+    robot: RobotParams,
+    spread: float = 0.5,
+    arena: float | None = None,
+) -> list[Pose]:
+    """Followers' centres uniform in a disc of radius ``spread`` (m) about their goals, bodies
+    ``2h + RANDOM_MARGIN`` apart and, with an ``arena`` half-width (m), wholly inside it.
+
+    Rejection sampling: up to ``RANDOM_DRAWS`` draws per follower, and ``RANDOM_PLACEMENTS``
+    placements of all followers, then ``ValueError``. With an arena far larger than the
+    formation no draw is rejected for the arena, so such starts do not depend on ``arena``."""
+    min_gap = 2.0 * robot.body_radius + RANDOM_MARGIN
+    room = math.inf if arena is None else arena - robot.body_radius
     goals = formation.desired_centres(robot.d)
-    poses: list[Pose] = [(0.0, 0.0, 0.0)]
-    for gx, gy in goals[1:]:
-        for _ in range(10_000):
-            r = spread * math.sqrt(rng.random())
-            a = rng.uniform(-math.pi, math.pi)
-            x, y = gx + r * math.cos(a), gy + r * math.sin(a)
-            if all(math.hypot(x - px, y - py) >= min_gap for px, py, _ in poses):
-                poses.append((x, y, float(rng.uniform(-math.pi, math.pi))))
+    for _ in range(RANDOM_PLACEMENTS):
+        poses: list[Pose] = [(0.0, 0.0, 0.0)]
+        for gx, gy in goals[1:]:
+            for _ in range(RANDOM_DRAWS):
+                r = spread * math.sqrt(rng.random())
+                a = rng.uniform(-math.pi, math.pi)
+                x, y = gx + r * math.cos(a), gy + r * math.sin(a)
+                if abs(x) <= room and abs(y) <= room and all(
+                    math.hypot(x - px, y - py) >= min_gap for px, py, _ in poses
+                ):
+                    poses.append((x, y, float(rng.uniform(-math.pi, math.pi))))
+                    break
+            else:  # this follower found no room: place all of them again
                 break
-        else:  # pragma: no cover - needs an absurdly dense formation
-            raise ValueError("could not place robots without overlap: increase the formation's size")
-    return poses
+        else:
+            return poses
+    raise ValueError(
+        f"init='random': found no start with bodies {min_gap:.3f} m apart inside the arena "
+        f"(half-width {arena} m) in {RANDOM_PLACEMENTS} placements; use a larger arena or init='formation'"
+    )
 
 
 def _paper_formation_check(formation: FormationSpec, init: str) -> None:
@@ -82,6 +124,18 @@ def paper_inside_start(formation: FormationSpec, robot: RobotParams) -> list[Pos
     return [(0.0, 0.0, 0.0), (c1[0], c1[1], 0.0), (c2[0], c2[1], 0.0)]
 
 
+def _real_array(poses: object, n: int) -> np.ndarray:
+    """``poses`` as a float array, or ``ValueError`` for entries that are not real numbers."""
+    expected = f"{n} poses (x, y, θ) of real numbers (m, rad), leader first"
+    try:
+        raw = np.asarray(poses)
+    except (TypeError, ValueError) as err:  # ragged nesting
+        raise ValueError(f"start poses must be {expected}; got {poses!r} ({err})") from None
+    if raw.dtype.kind not in "fiu":  # bool, complex, str, object (dicts, None, …)
+        raise ValueError(f"start poses must be {expected}; got {poses!r} (dtype {raw.dtype})")
+    return raw.astype(float)
+
+
 def check_init_name(init: str | InitFn, formation: FormationSpec) -> None:
     """Raise ``ValueError`` for an unknown name or a paper start on the wrong formation."""
     if callable(init):
@@ -93,18 +147,23 @@ def check_init_name(init: str | InitFn, formation: FormationSpec) -> None:
 
 
 def make_start(
-    init: str | InitFn, rng: np.random.Generator, formation: FormationSpec, robot: RobotParams
+    init: str | InitFn,
+    rng: np.random.Generator,
+    formation: FormationSpec,
+    robot: RobotParams,
+    arena: float | None = None,
 ) -> list[Pose]:
-    """Poses of every robot for ``init``; a callable's result is validated (shape, finite, no overlap)."""
+    """Poses of every robot for ``init``; a callable's result is validated (real numbers, shape,
+    finite, no overlap), with ``ValueError`` for anything else."""
     if init == "formation":
         return formation_start(formation, robot)
     if init == "random":
-        return random_start(rng, formation, robot)
+        return random_start(rng, formation, robot, arena=arena)
     if init == "paper_outside":
         return paper_outside_start(formation, robot)
     if init == "paper_inside":
         return paper_inside_start(formation, robot)
-    poses = np.asarray(init(rng, formation, robot), dtype=float)
+    poses = _real_array(init(rng, formation, robot), formation.n_robots)
     if poses.shape != (formation.n_robots, 3):
         raise ValueError(
             f"init callable must return {formation.n_robots} poses (x, y, θ), leader first; "
