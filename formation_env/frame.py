@@ -27,6 +27,11 @@ from formation_env.observation import HEADING, LAST_ACTION, REF, ObservationMode
 from formation_env.reward import RewardWeights
 from formation_env.robot import RobotParams
 
+#: ``parent_mask`` of the infos: which rows of ``parent_velocities`` are parents (the same shape
+#: for every follower, so that stacking consumers such as TorchRL can stack them)
+ONE_PARENT = (True, False)
+TWO_PARENTS = (True, True)
+
 #: reference points and heading cosines/sines of every robot: ``(rx, ry, c, s)``
 Refs = tuple[list[float], list[float], list[float], list[float]]
 
@@ -173,7 +178,8 @@ class FrameKernel:
                 cj, sj, bx, by = c[j], s[j], rx[j], ry[j]
                 goal_x, goal_y = bx + cj * ox - sj * oy, by + sj * ox + cj * oy
                 base_angle = theta[j]
-                parent_velocities = ((v_body[j], w_body[j]),)
+                parent_velocities = ((v_body[j], w_body[j]), (0.0, 0.0))  # padded to two parents
+                parent_mask = ONE_PARENT
             else:  # desired_two_parents, chart_two_parents
                 a, b = parents
                 (oax, oay), (obx, oby) = offsets
@@ -185,6 +191,7 @@ class FrameKernel:
                 goal_x, goal_y = bx + cr * obx - sr * oby, by + sr * obx + cr * oby
                 base_angle = atan2(uy, ux)
                 parent_velocities = ((v_body[a], w_body[a]), (v_body[b], w_body[b]))
+                parent_mask = TWO_PARENTS
             ex, ey = px - bx, py - by
             error = hypot(px - goal_x, py - goal_y)
             psi_error = remainder(atan2(ey, ex) - base_angle - psi_des, two_pi)
@@ -205,6 +212,7 @@ class FrameKernel:
                 "saturated": saturated[k],
                 "leader_input": u0,
                 "parent_velocities": parent_velocities,
+                "parent_mask": parent_mask,
                 "time": t,
             }
         return Frame(observations, rewards, infos, contact, outside, local, desired, refs)

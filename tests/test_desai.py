@@ -111,7 +111,8 @@ def test_parent_velocities_in_infos_are_the_parents_actual_motion():
     env.reset(seed=0)
     *_, infos = env.step({a: np.array([0.1, 0.3], np.float32) for a in env.agents})
     state = env.state().reshape(4, 6)
-    assert np.array(infos["follower_1"]["parent_velocities"]) == pytest.approx(np.array([[0.1, 0.1]]))
+    assert np.array(infos["follower_1"]["parent_velocities"]) == pytest.approx(np.array([[0.1, 0.1], [0.0, 0.0]]))
+    assert infos["follower_1"]["parent_mask"] == (True, False) and infos["follower_3"]["parent_mask"] == (True, True)
     expected = np.array([[state[1, 4], state[1, 5]], [state[2, 4], state[2, 5]]])
     assert np.array(infos["follower_3"]["parent_velocities"]) == pytest.approx(expected, rel=1e-6)
 

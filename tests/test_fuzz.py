@@ -201,16 +201,16 @@ BAD_KWARGS = {
     "robot": ["3pi", 1.0],
     "dynamics": ["mujoco", None, 1],
     "max_cycles": [0, -5, 2.5, math.nan, "10", True, 10**30 + 0.5],
-    "dt": [0.0, -0.1, math.nan, math.inf, "0.05", None, True],
-    "physics_substeps": [0, -1, 1.5, "5", None, False],
-    "arena": [0.0, -1.0, math.nan, math.inf, "8", 0.3],
+    "dt": [0.0, -0.1, math.nan, math.inf, "0.05", None, True, 30.0, 1e-9],
+    "physics_substeps": [0, -1, 1.5, "5", None, False, 10**9],
+    "arena": [0.0, -1.0, math.nan, math.inf, "8", 0.3, 1e300],
     "walls": ["yes", 1, None],
-    "pose_noise": [-0.1, math.nan, math.inf, "0", None],
-    "heading_noise": [-1e-9, math.inf, [0.1]],
-    "latency": [-1, 0.5, "2", None, True],
-    "error_scale": [0.0, -1.0, math.nan, None],
-    "effort_weight": [-1.0, math.inf, "x"],
-    "collision_penalty": [-1.0, math.nan, math.inf],
+    "pose_noise": [-0.1, math.nan, math.inf, "0", None, 1e308],
+    "heading_noise": [-1e-9, math.inf, [0.1], 1e308],
+    "latency": [-1, 0.5, "2", None, True, 10**12],
+    "error_scale": [0.0, -1.0, math.nan, None, 1e-160, 1e-200, 1e300],
+    "effort_weight": [-1.0, math.inf, "x", 1e308],
+    "collision_penalty": [-1.0, math.nan, math.inf, 1e308],
     "terminate_on_collision": [1, "no", None],
     "render_mode": ["ascii", 3],
 }
@@ -247,10 +247,17 @@ BAD_POSES = [
     None,
     [(0.0, 0.0, 0.0), ("a", 0.0, 0.0), (0.0, 1.0, 0.0)],
     [(0.0, 0.0, 0.0), (20.0, 0.0, 0.0), (0.0, 1.0, 0.0)],  # outside the arena
+    {"a": 1},
+    object(),
+    [(0.0, 0.0, 0.0), (1.0 + 2j, 0.0, 0.0), (0.0, 1.0, 0.0)],
+    np.array([(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0)], dtype=complex),
+    [(0.0, 0.0, 0.0), (1.0, None, 0.0), (0.0, 1.0, 0.0)],
+    [(0.0, 0.0, 0.0), {"x": 1.0}, (0.0, 1.0, 0.0)],
+    [(False, False, False), (True, False, False), (False, True, False)],
 ]
 
 
-@pytest.mark.parametrize("poses", BAD_POSES)
+@pytest.mark.parametrize("poses", BAD_POSES, ids=range(len(BAD_POSES)))
 def test_bad_reset_poses_are_value_errors_and_the_episode_goes_on_untouched(poses):
     env, twin = _twins(init="random")
     good = {agent: np.array([0.2, -1.0], dtype=np.float32) for agent in env.agents}
@@ -395,3 +402,77 @@ def test_policies_that_read_observations_reject_bad_ones_naming_the_follower(nam
         policy({**obs, agent: o}, infos)
     actions = policy(obs, infos)  # still usable, and its commands are finite
     assert all(np.all(np.isfinite(a)) for a in actions.values())
+
+
+#: numbers from the tiny to the huge, for parameters a user may set to anything
+def _magnitudes(low: float, high: float) -> st.SearchStrategy[float]:
+    """Floats in ``[low, high]`` (the allowed range), its ends and powers of ten inside it;
+    values outside are refused, as ``BAD_KWARGS`` and ``tests/test_robot.py`` test."""
+    extremes = [v for v in (1e-300, 1e-160, 1e-9, 1e-6, 1e-3, 1e3, 1e6, 1e9, 1e100, 1e300) if low <= v <= high]
+    return st.one_of(st.floats(low, high), st.sampled_from([low, high, *extremes]))
+
+
+@st.composite
+def extreme_configs(draw) -> dict:
+    """Configurations far outside the usual ones: small arenas (< 3 m), tiny and huge reward
+    weights, noise, latency, periods and robot parameters. The env must refuse them up front or
+    run them cleanly; it may not crash later, hang or yield a NaN or an infinity."""
+    config = draw(valid_configs())
+    config["init"] = draw(st.sampled_from(("formation", "random", "random", config["init"])))
+    config["arena"] = draw(st.one_of(st.none(), st.floats(0.2, 3.0), _magnitudes(0.2, 50.0)))
+    config["walls"] = config["arena"] is not None and config["dynamics"] == "pymunk" and draw(st.booleans())
+    config["dt"] = draw(_magnitudes(1e-4, 1.0))
+    config["physics_substeps"] = draw(st.integers(1, 30))
+    config["max_cycles"] = draw(st.integers(1, 15))
+    config["pose_noise"] = draw(st.one_of(st.just(0.0), _magnitudes(0.0, 10.0)))
+    config["heading_noise"] = draw(st.one_of(st.just(0.0), _magnitudes(0.0, 7.0)))
+    config["latency"] = draw(st.one_of(st.integers(0, 5), st.just(1000)))
+    config["error_scale"] = draw(_magnitudes(1e-6, 1e3))
+    config["effort_weight"] = draw(st.one_of(st.just(0.0), _magnitudes(0.0, 1e9)))
+    config["collision_penalty"] = draw(st.one_of(st.just(0.0), _magnitudes(0.0, 1e9)))
+    config["robot"] = {
+        "v_max": draw(_magnitudes(0.01, 100.0)),
+        "omega_max": draw(_magnitudes(0.01, 1000.0)),
+        "wheel_speed_max": draw(st.one_of(st.just(0.5), _magnitudes(0.05, 100.0))),
+        "motor_lag": draw(st.one_of(st.just(0.05), _magnitudes(0.0, 100.0))),
+    }
+    if config["leader"] in ("circle", "figure8", "stop_and_go", "random", "waypoints", "external"):
+        config["leader"] = "straight"  # their default speeds may exceed a tiny v_max: a ValueError, tested above
+    return config
+
+
+@FUZZ
+@given(config=extreme_configs(), seeds=st.lists(st.integers(0, 2**32 - 1), min_size=1, max_size=4), data=st.data())
+def test_an_extreme_configuration_is_refused_up_front_or_runs_cleanly(config, seeds, data):
+    try:
+        config["robot"] = RobotParams(**config["robot"])
+        env = leader_follower_v0.parallel_env(**config)
+    except ValueError as err:  # refused up front, saying why
+        named = [*config, "RobotParams", "physics_substeps", "leader program"]
+        assert any(name in str(err) for name in named), err
+        event("refused")
+        return
+    event("accepted")
+    extreme = st.one_of(valid_actions, st.sampled_from(((1e300, -1e300), (-1e300, 1e300))))
+    for seed in seeds:  # every reset of an accepted configuration works: auto-resets cannot crash
+        obs, infos = env.reset(seed=seed)
+        _assert_sane(env, obs, infos=infos)
+        while env.agents:
+            obs, rewards, _, _, infos = env.step({agent: data.draw(extreme) for agent in env.agents})
+            _assert_sane(env, obs, rewards, infos)
+    env.close()
+
+
+@FUZZ
+@given(config=valid_configs(), seed=st.integers(0, 2**32 - 1))
+def test_every_follower_has_infos_of_one_shape_and_dtype(config, seed):
+    env = leader_follower_v0.parallel_env(**config)
+    _, infos = env.reset(seed=seed)
+    *_, infos2 = env.step({a: env.action_space(a).sample() for a in env.agents})
+    for batch in (infos, infos2):
+        arrays = {agent: {key: np.asarray(value) for key, value in info.items()} for agent, info in batch.items()}
+        first = next(iter(arrays.values()))
+        for agent, info in arrays.items():
+            assert info.keys() == first.keys()
+            for key, value in info.items():
+                assert (value.shape, value.dtype) == (first[key].shape, first[key].dtype), (agent, key)

@@ -76,10 +76,37 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from typing import Any
+
 import pymunk
-from pymunk._chipmunk_cffi import lib as _chipmunk
 
 from formation_env.robot import RobotParams
+
+#: pymunk releases this world is tested on: it calls pymunk's private CFFI layer
+#: (``pymunk._chipmunk_cffi``, ``Body._body``, ``Space._space``), which may change in any other
+PYMUNK_RANGE = ((7, 0), (8, 0))
+
+
+def pymunk_problem(version: str) -> str | None:
+    """Why pymunk ``version`` cannot run this world, or ``None`` if it can."""
+    try:
+        release = tuple(int(part) for part in version.split(".")[:2])
+    except ValueError:
+        release = ()
+    low, high = PYMUNK_RANGE
+    if len(release) == 2 and low <= release < high:
+        return None
+    return (
+        f"formation_env's pymunk world needs pymunk >= {low[0]}.{low[1]}, < {high[0]}.{high[1]} "
+        f"(it calls pymunk's private CFFI layer); found pymunk {version}: "
+        f"pip install 'pymunk>={low[0]}.{low[1]},<{high[0]}.{high[1]}', or use dynamics='kinematic'"
+    )
+
+
+try:
+    from pymunk._chipmunk_cffi import lib as _chipmunk
+except ImportError:  # pragma: no cover - another pymunk: PymunkWorld() says so
+    _chipmunk = None
 
 #: Chipmunk's defaults assume pixels; in metres the allowed overlap must be tiny.
 COLLISION_SLOP = 2e-4  # m
@@ -108,6 +135,11 @@ class PymunkWorld:
         arena: float | None = None,
         walls: bool = False,
     ) -> None:
+        problem = pymunk_problem(pymunk.version)
+        if problem is None and _chipmunk is None:  # pragma: no cover
+            problem = pymunk_problem("unknown (no pymunk._chipmunk_cffi)")
+        if problem is not None:
+            raise RuntimeError(problem)
         self.robot = robot
         self.n = n
         self.dt = dt
@@ -210,6 +242,19 @@ class PymunkWorld:
 
     def close(self) -> None:
         self._release()
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickling and ``copy.deepcopy``: pymunk pickles the space (bodies, constraints and the
+        cached contact impulses); the raw handles are taken again from the copy."""
+        state = self.__dict__.copy()
+        state["_pointers"], state["_space_handle"] = [], None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if self.space is not None:
+            self._pointers = [(b._body, c._body) for b, c in zip(self.bodies, self.controls)]
+            self._space_handle = self.space._space
 
     def _release(self) -> None:
         """Drop the space, the raw handles first (see the module docstring)."""
