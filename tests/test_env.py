@@ -230,3 +230,127 @@ def test_spec_exposes_what_a_policy_needs():
     spec = env.unwrapped.spec
     assert spec.formation.n_followers == 4 and spec.robot.d == 0.04 and spec.dt == 0.05
     assert spec.agents == tuple(env.possible_agents)
+
+
+@pytest.mark.parametrize("arena", [0.8, 0.6])
+def test_random_starts_in_a_small_arena_always_fit(arena):
+    """arena=0.8 used to be accepted, then 15 of 60 random starts put a robot outside it."""
+    env = leader_follower_v0.parallel_env(arena=arena, init="random", walls=True)
+    room = arena - env.unwrapped.spec.robot.body_radius
+    for seed in range(60):
+        env.reset(seed=seed)
+        assert all(abs(x) <= room and abs(y) <= room for x, y, _ in env.unwrapped.poses())
+
+
+def test_random_starts_in_a_large_arena_are_those_of_no_arena():
+    """The arena only rejects draws that leave it: starts far from the walls do not change."""
+    for seed in range(5):
+        a = leader_follower_v0.parallel_env(arena=8.0, init="random")
+        b = leader_follower_v0.parallel_env(arena=None, init="random")
+        a.reset(seed=seed)
+        b.reset(seed=seed)
+        assert a.poses() == b.poses()
+
+
+def test_a_formation_too_tight_for_random_starts_is_refused_up_front():
+    """Goals closer than ``2h + RANDOM_MARGIN``: the formation start is fine, random ones are not."""
+    from formation_env.formation import FormationSpec
+
+    # two followers 0.1 m apart: they do not touch (2h = 0.095 m), but leave no margin
+    tight = FormationSpec((((0,), (-0.3, 0.05)), ((0,), (-0.3, -0.05))))
+    env = leader_follower_v0.parallel_env(formation=tight, leader="stop")
+    with pytest.raises(ValueError, match="init='random': the goals of robots 1 and 2 are 0.100 m apart"):
+        leader_follower_v0.parallel_env(formation=tight, leader="stop", init="random")
+    env.reset(seed=0)
+    before = env.poses()
+    with pytest.raises(ValueError, match="init='random'"):
+        env.reset(seed=0, options={"init": "random"})
+    assert env.poses() == before
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"dt": 30.0, "dynamics": "kinematic"}, "dt must be ≤ 1 s"),
+        ({"dt": 1e-9}, "dt must be ≥ 0.0001 s"),
+        ({"latency": 10**12}, "latency must be an integer ≤ 1000"),
+        ({"pose_noise": 1e308, "arena": None}, "pose_noise must be ≤ 10 m"),
+        ({"heading_noise": 1e308}, "heading_noise must be ≤ 6.28319 rad"),
+        ({"physics_substeps": 10**9}, "physics_substeps must be an integer ≤ 1000"),
+        ({"arena": 1e300}, "arena must be ≤ 10000 m"),
+        ({"error_scale": 1e-160}, "error_scale must be ≥ 1e-06 m"),
+        ({"error_scale": 1e-200}, "error_scale"),
+        ({"effort_weight": 1e308}, "effort_weight must be ≤ 1e\\+09"),
+        ({"collision_penalty": 1e308}, "collision_penalty must be ≤ 1e\\+09"),
+    ],
+)
+def test_unphysical_parameters_are_refused_with_their_bound(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        leader_follower_v0.parallel_env(**kwargs)
+
+
+def test_extreme_but_allowed_weights_give_finite_rewards():
+    robot = RobotParams(v_max=0.01, omega_max=0.01)
+    env = leader_follower_v0.parallel_env(
+        error_scale=1e-6, effort_weight=1e9, collision_penalty=1e9, robot=robot, leader="stop", init="random"
+    )
+    env.reset(seed=0)
+    for _ in range(5):
+        _, rewards, *_ = env.step({a: np.array([1e30, -1e30]) for a in env.agents})
+        assert all(math.isfinite(r) and r < 0 for r in rewards.values())
+
+
+def test_a_long_period_keeps_the_state_in_the_state_space():
+    env = leader_follower_v0.parallel_env(dynamics="kinematic", dt=1.0, arena=3.0, leader="stop", max_cycles=50)
+    env.reset(seed=0)
+    while env.agents:
+        env.step({a: np.array([0.5, 0.0], np.float32) for a in env.agents})
+        assert env.state_space.contains(env.state())
+
+
+@pytest.mark.parametrize("method", ["state", "desired_points", "poses"])
+def test_reading_before_the_first_reset_or_after_close_says_what_to_call(method):
+    env = leader_follower_v0.parallel_env()
+    with pytest.raises(RuntimeError, match=rf"{method}\(\) called before the first reset\(\): call reset\(\)"):
+        getattr(env, method)()
+    env.reset(seed=0)
+    getattr(env, method)()
+    env.close()
+    with pytest.raises(RuntimeError, match=rf"{method}\(\) called after close\(\): call reset\(\)"):
+        getattr(env, method)()
+    env.reset(seed=0)  # a reset after close builds the world again
+    assert len(getattr(env, method)()) > 0
+
+
+@pytest.mark.parametrize("dynamics", ["pymunk", "kinematic"])
+def test_step_before_reset_after_close_and_after_the_end_say_what_to_call(dynamics):
+    env = leader_follower_v0.parallel_env(dynamics=dynamics, max_cycles=1)
+    with pytest.raises(RuntimeError, match="before the first reset"):
+        env.step({})
+    env.reset(seed=0)
+    env.step(zeros(env))
+    with pytest.raises(RuntimeError, match="finished episode"):
+        env.step({})
+    env.reset(seed=0)
+    env.close()
+    assert env.agents == []
+    with pytest.raises(RuntimeError, match=r"after close\(\): call reset"):
+        env.step({a: ZERO for a in env.possible_agents})
+    env.reset(seed=0)
+    env.step(zeros(env))
+
+
+@pytest.mark.parametrize("formation", ["triangle", "line", "column", "wedge", "diamond"])
+def test_parent_velocities_are_padded_to_two_rows_with_a_mask(formation):
+    env = leader_follower_v0.parallel_env(formation=formation, robot=RobotParams.ideal())
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: np.array([0.2, 0.5], np.float32) for a in env.agents})
+    spec = env.unwrapped.spec.formation
+    state = env.state().reshape(-1, 6)
+    for k, agent in enumerate(env.possible_agents, start=1):
+        parents = spec.parents(k)
+        velocities, mask = np.asarray(infos[agent]["parent_velocities"]), infos[agent]["parent_mask"]
+        assert velocities.shape == (2, 2) and mask == tuple(i < len(parents) for i in range(2))
+        for row, j in enumerate(parents):
+            assert velocities[row] == pytest.approx(state[j, 4:6], rel=1e-6)
+        assert np.all(velocities[len(parents):] == 0.0)

@@ -115,3 +115,52 @@ def test_callable_leader():
         *_, infos = env.step({a: np.zeros(2, np.float32) for a in env.agents})
     assert infos["follower_1"]["leader_input"] == (0.1, 0.2)
     assert isinstance(External().reset(None), type(None))
+
+
+@pytest.mark.parametrize("loop", [True, False])
+@pytest.mark.parametrize("points", [[(0.0, 0.0)], [(0.0, 0.0), (0.05, 0.0)], [(0.02, 0.0), (0.0, 0.03), (0.0, 0.0)]])
+def test_waypoints_all_within_tolerance_hold_the_leader_still(points, loop):
+    """One waypoint on a loop (or all within tolerance of the leader) used to spin forever."""
+    program = Waypoints(points=points, loop=loop)
+    assert program(0.0, (0.0, 0.0, 0.0)) == (0.0, 0.0)
+    env = leader_follower_v0.parallel_env(leader=Waypoints(points=points, loop=loop), max_cycles=5)
+    env.reset(seed=0)
+    while env.agents:
+        *_, infos = env.step({a: np.zeros(2, np.float32) for a in env.agents})
+        assert infos["follower_1"]["leader_input"] == (0.0, 0.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    points=st.lists(st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)), min_size=1, max_size=5),
+    pose=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-math.pi, math.pi)),
+    tolerance=st.floats(0.01, 1.0),
+    loop=st.booleans(),
+)
+def test_waypoints_answer_at_once_and_within_bounds_anywhere(points, pose, tolerance, loop):
+    program = Waypoints(points=points, tolerance=tolerance, loop=loop)
+    for t in range(3):
+        v, w = program(float(t), pose)
+        assert abs(v) <= program.v_bound and abs(w) <= program.omega_bound
+
+
+def test_one_program_object_in_two_envs_drives_each_env_on_its_own():
+    program = Waypoints()
+    a = leader_follower_v0.parallel_env(leader=program, max_cycles=400)
+    b = leader_follower_v0.parallel_env(leader=program, max_cycles=400)
+    assert a.unwrapped.leader is not program and a.unwrapped.leader is not b.unwrapped.leader
+    a.reset(seed=0)
+    b.reset(seed=0)
+    zero = np.zeros(2, np.float32)
+    while a.agents:
+        a.step({k: zero for k in a.agents})
+        b.step({k: zero for k in b.agents})
+        assert a.poses()[0] == b.poses()[0]  # the same program, run twice, not once shared
+    assert math.hypot(*a.poses()[0][:2]) > 1.0  # the leader did leave the origin
+
+
+def test_a_callable_leader_returning_junk_is_a_value_error():
+    env = leader_follower_v0.parallel_env(leader=lambda t: ("fast", None))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="two real numbers"):
+        env.step({a: np.zeros(2, np.float32) for a in env.agents})

@@ -128,3 +128,44 @@ def test_reward_weights_are_validated():
         RewardWeights(error_scale=-1.0)
     with pytest.raises(ValueError, match="effort_weight"):
         RewardWeights(effort_weight=math.nan)
+
+
+@pytest.mark.parametrize(("weights", "message"), [
+    ({"error_scale": 1e-160}, "error_scale must be ≥ 1e-06 m"),
+    ({"error_scale": 1e-200}, "error_scale must be ≥ 1e-06 m"),  # was a ZeroDivisionError
+    ({"error_scale": 1e300}, "error_scale must be ≤ 1000 m"),
+    ({"effort_weight": 1e308}, "effort_weight must be ≤ 1e\\+09"),
+    ({"collision_penalty": 1e308}, "collision_penalty must be ≤ 1e\\+09"),
+])
+def test_reward_weights_outside_their_range_are_refused(weights, message):
+    with pytest.raises(ValueError, match=message):
+        RewardWeights(**weights)
+
+
+def _weight(low: float, high: float):
+    return st.one_of(st.floats(low, high), st.sampled_from((low, high)))
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    formation=st.sampled_from(PRESETS),
+    error_scale=_weight(1e-6, 1e3),
+    effort_weight=_weight(0.0, 1e9),
+    penalty=_weight(0.0, 1e9),
+    spread=st.sampled_from((0.0, 1e-3, 1.0, 1e4)),
+    data=st.data(),
+)
+def test_every_allowed_weight_gives_finite_rewards(formation, error_scale, effort_weight, penalty, spread, data):
+    """Errors from 0 to 10 km, commands at the action box's corners, contacts: never NaN or ±inf."""
+    spec = preset(formation)
+    kernel = kernel_for(spec, RewardWeights(error_scale, effort_weight, penalty))
+    n = spec.n_robots
+    coords = st.floats(-spread, spread) if spread else st.just(0.0)
+    x = [data.draw(coords) for _ in range(n)]
+    y = [data.draw(coords) for _ in range(n)]
+    theta = [data.draw(st.floats(-math.pi, math.pi)) for _ in range(n)]
+    v = [data.draw(st.sampled_from((0.0, ROBOT.v_max, -ROBOT.v_max))) for _ in range(n)]
+    w = [data.draw(st.sampled_from((0.0, ROBOT.omega_max, -ROBOT.omega_max))) for _ in range(n)]
+    zero = [0.0] * n
+    frame = kernel(x, y, theta, v, w, [False] * n, zero, zero, (0.0, 0.0), 0.0)
+    assert all(math.isfinite(r) for r in frame.rewards.values())

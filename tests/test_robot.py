@@ -6,7 +6,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from formation_env.robot import DriveModel, RobotParams, body_velocity, saturate_common, wheel_speeds
+from formation_env.robot import (
+    PHYSICAL_MAXIMA,
+    DriveModel,
+    RobotParams,
+    body_velocity,
+    saturate_common,
+    wheel_speeds,
+)
 
 
 @given(st.floats(-2, 2), st.floats(-30, 30), st.floats(0.05, 0.2))
@@ -91,3 +98,19 @@ def test_the_fused_drive_equals_the_reference_functions(commands, repeats, lag, 
             wheels[i] = (r0 + alpha * (r - r0), l0 + alpha * (l - l0))
             expected = body_velocity(*wheels[i], robot.wheel_base)
             assert (got_v[i], got_w[i]) == pytest.approx(expected, abs=1e-12)
+
+
+@pytest.mark.parametrize(("field", "value", "bound"), [
+    ("omega_max", 1e300, "≤ 1000 rad/s"), ("v_max", 1e6, "≤ 100 m/s"), ("body_radius", 50.0, "≤ 10 m"),
+    ("wheel_speed_max", 1e308, "≤ 100 m/s"), ("mass", 1e9, "≤ 10000 kg"), ("motor_lag", 1e5, "≤ 100 s"),
+])
+def test_unphysical_robot_parameters_are_refused_with_their_bound(field, value, bound):
+    with pytest.raises(ValueError, match=f"RobotParams.{field} must be {bound}"):
+        RobotParams(**{field: value})
+
+
+@given(field=st.sampled_from(sorted(PHYSICAL_MAXIMA)), scale=st.floats(1.001, 1e300))
+def test_every_robot_field_has_a_finite_upper_bound(field, scale):
+    upper, _ = PHYSICAL_MAXIMA[field]
+    with pytest.raises(ValueError, match=f"RobotParams.{field}"):
+        RobotParams(**{field: upper * scale})
