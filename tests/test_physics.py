@@ -208,3 +208,25 @@ def test_batched_world_step_equals_the_attribute_version_bit_for_bit(substeps):
         attribute_reference_step(slow, v, w)
         for i, body in enumerate(slow.bodies):
             assert (fast.x[i], fast.y[i], fast.theta[i]) == (body.position.x, body.position.y, body.angle)
+
+
+@pytest.mark.parametrize("version", ["6.9.0", "8.0.0", "8.1.2", "7", "dev", ""])
+def test_a_pymunk_outside_the_tested_range_is_refused_with_a_clear_message(version, monkeypatch):
+    import pymunk
+
+    from formation_env.worlds import physics
+
+    assert physics.pymunk_problem(pymunk.version) is None  # the installed one is in range
+    monkeypatch.setattr(pymunk, "version", version)
+    problem = physics.pymunk_problem(version)
+    assert problem is not None and f"found pymunk {version}" in problem and "<8.0" in problem
+    with pytest.raises(RuntimeError, match="pymunk world needs pymunk >= 7.0, < 8.0"):
+        leader_follower_v0.parallel_env(dynamics="pymunk")
+    leader_follower_v0.parallel_env(dynamics="kinematic").reset(seed=0)  # needs no private pymunk
+
+
+@pytest.mark.parametrize("version", ["7.0.0", "7.4.0", "7.10.1"])
+def test_every_pymunk_7_is_accepted(version):
+    from formation_env.worlds import physics
+
+    assert physics.pymunk_problem(version) is None

@@ -153,12 +153,17 @@ class PymunkWorld:
         self._spin = [0.0] * n  # angular velocities, read with the poses
         self._pointers: list = []
         self._space_handle = None
+        #: the poses of the last reset and the body velocities of every step since (for copies)
+        self._start: list[tuple[float, float, float]] | None = None
+        self._inputs: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
         self.space: pymunk.Space | None = None
         self.bodies: list[pymunk.Body] = []
         self.controls: list[pymunk.Body] = []
 
     def reset(self, poses: Sequence[tuple[float, float, float]]) -> None:
         self._release()
+        self._start = [(float(x), float(y), float(theta)) for x, y, theta in poses]
+        self._inputs = []
         robot = self.robot
         space = pymunk.Space()
         space.collision_slop = COLLISION_SLOP
@@ -200,6 +205,7 @@ class PymunkWorld:
         self._read()
 
     def step(self, v: Sequence[float], omega: Sequence[float]) -> None:
+        self._inputs.append((tuple(v), tuple(omega)))
         h = self.h
         half_h = 0.5 * h
         space, space_step = self._space_handle, _chipmunk.cpSpaceStep
@@ -244,17 +250,22 @@ class PymunkWorld:
         self._release()
 
     def __getstate__(self) -> dict[str, Any]:
-        """Pickling and ``copy.deepcopy``: pymunk pickles the space (bodies, constraints and the
-        cached contact impulses); the raw handles are taken again from the copy."""
+        """Pickling and ``copy.deepcopy``: the start poses and the body velocities of every step
+        since, not the space. Pymunk's own pickle of a space loses the constraints' accumulated
+        impulses, with which Chipmunk warm-starts its solver, so a copy would drift from the
+        original in the last bits; :meth:`__setstate__` rebuilds the space by replaying the steps
+        instead, which is bit-exact (the world is deterministic)."""
         state = self.__dict__.copy()
-        state["_pointers"], state["_space_handle"] = [], None
+        state.update(_pointers=[], _space_handle=None, space=None, bodies=[], controls=[])
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        if self.space is not None:
-            self._pointers = [(b._body, c._body) for b, c in zip(self.bodies, self.controls)]
-            self._space_handle = self.space._space
+        start, inputs = self._start, self._inputs
+        if start is not None:
+            self.reset(start)
+            for v, omega in inputs:
+                self.step(v, omega)
 
     def _release(self) -> None:
         """Drop the space, the raw handles first (see the module docstring)."""
@@ -262,3 +273,4 @@ class PymunkWorld:
         self._space_handle = None
         self.bodies, self.controls = [], []
         self.space = None
+        self._start, self._inputs = None, []
