@@ -85,12 +85,22 @@ Episode end
 
 infos
 -----
-Per follower: ``local_error`` (m), ``global_error`` (m), ``chart_error``
-``(l̃ m, ψ̃ rad)``, ``min_center_distance`` (m, to any other robot),
-``collision`` (bool), ``saturated`` (bool: the wheels hit their limit),
-``leader_input`` ``(v0, ω0)``, ``parent_velocities`` (each parent's actual
-``(v, ω)`` over the step: *privileged* information a follower cannot observe,
-for feed-forward baselines), ``time`` (s).
+Per follower, the same keys, shapes and types for every follower: ``local_error``
+(m), ``global_error`` (m), ``chart_error`` ``(l̃ m, ψ̃ rad)``,
+``min_center_distance`` (m, to any other robot), ``collision`` (bool),
+``saturated`` (bool: the wheels hit their limit), ``leader_input`` ``(v0, ω0)``,
+``parent_velocities`` (2 × 2: each parent's actual ``(v, ω)`` over the step,
+*privileged* information a follower cannot observe, for feed-forward baselines;
+the second row is zeros for a one-parent follower), ``parent_mask`` (2 bools:
+which rows are parents), ``time`` (s).
+
+Lifecycle and copies
+--------------------
+Before the first ``reset()`` and after ``close()``, ``step``, ``state``, ``poses``
+and ``desired_points`` raise ``RuntimeError``. The first ``reset(seed=None)``
+seeds from entropy. A :class:`~formation_env.leaders.LeaderProgram` passed as
+``leader`` is copied. The env pickles and deep-copies; a copy continues bit for
+bit.
 
 Arguments
 ---------
