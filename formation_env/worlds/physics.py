@@ -74,6 +74,7 @@ aborted the process.
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Sequence
 
 from typing import Any
@@ -153,9 +154,10 @@ class PymunkWorld:
         self._spin = [0.0] * n  # angular velocities, read with the poses
         self._pointers: list = []
         self._space_handle = None
-        #: the poses of the last reset and the body velocities of every step since (for copies)
+        #: the poses of the last reset and the body velocities of every step since, ``v`` then ``ω``
+        #: of every robot (``2 n`` doubles a step), from which a copy rebuilds the space
         self._start: list[tuple[float, float, float]] | None = None
-        self._inputs: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
+        self._inputs = array("d")
         self.space: pymunk.Space | None = None
         self.bodies: list[pymunk.Body] = []
         self.controls: list[pymunk.Body] = []
@@ -163,7 +165,7 @@ class PymunkWorld:
     def reset(self, poses: Sequence[tuple[float, float, float]]) -> None:
         self._release()
         self._start = [(float(x), float(y), float(theta)) for x, y, theta in poses]
-        self._inputs = []
+        self._inputs = array("d")
         robot = self.robot
         space = pymunk.Space()
         space.collision_slop = COLLISION_SLOP
@@ -205,7 +207,9 @@ class PymunkWorld:
         self._read()
 
     def step(self, v: Sequence[float], omega: Sequence[float]) -> None:
-        self._inputs.append((tuple(v), tuple(omega)))
+        inputs = self._inputs
+        inputs.extend(v)
+        inputs.extend(omega)
         h = self.h
         half_h = 0.5 * h
         space, space_step = self._space_handle, _chipmunk.cpSpaceStep
@@ -254,18 +258,19 @@ class PymunkWorld:
         since, not the space. Pymunk's own pickle of a space loses the constraints' accumulated
         impulses, with which Chipmunk warm-starts its solver, so a copy would drift from the
         original in the last bits; :meth:`__setstate__` rebuilds the space by replaying the steps
-        instead, which is bit-exact (the world is deterministic)."""
+        instead, which is bit-exact (the world is deterministic). The record costs ``16 n`` bytes
+        per step of the episode, and a copy the time to replay it."""
         state = self.__dict__.copy()
         state.update(_pointers=[], _space_handle=None, space=None, bodies=[], controls=[])
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        start, inputs = self._start, self._inputs
+        start, inputs, n = self._start, self._inputs, self.n
         if start is not None:
             self.reset(start)
-            for v, omega in inputs:
-                self.step(v, omega)
+            for k in range(0, len(inputs), 2 * n):
+                self.step(inputs[k : k + n], inputs[k + n : k + 2 * n])
 
     def _release(self) -> None:
         """Drop the space, the raw handles first (see the module docstring)."""
@@ -273,4 +278,4 @@ class PymunkWorld:
         self._space_handle = None
         self.bodies, self.controls = [], []
         self.space = None
-        self._start, self._inputs = None, []
+        self._start, self._inputs = None, array("d")
