@@ -476,3 +476,25 @@ def test_every_follower_has_infos_of_one_shape_and_dtype(config, seed):
             assert info.keys() == first.keys()
             for key, value in info.items():
                 assert (value.shape, value.dtype) == (first[key].shape, first[key].dtype), (agent, key)
+
+
+#: anything a caller may pass as start poses: nested lists of numbers and non-numbers
+junk_leaf = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**30, 10**30), st.complex_numbers(),
+    st.none(), st.text(max_size=3), st.booleans(), st.just(object()), st.dictionaries(st.text(max_size=2), st.integers()),
+)
+junk_poses = st.recursive(junk_leaf, lambda inner: st.lists(inner, max_size=4), max_leaves=14)
+
+
+@FUZZ
+@given(poses=junk_poses)
+def test_any_malformed_start_poses_are_a_value_error_never_another_error(poses):
+    env = leader_follower_v0.parallel_env(formation="line", arena=None)
+    env.reset(seed=1)
+    before = env.poses()
+    try:
+        env.reset(options={"poses": poses})
+    except ValueError:
+        assert env.poses() == before
+    else:  # only a valid start is taken
+        assert len(env.poses()) == 3 and all(math.isfinite(v) for p in env.poses() for v in p)
