@@ -520,8 +520,11 @@ class LeaderFollowerEnv(ParallelEnv):
         return vs[k], ws[k]
 
     def poses(self) -> list[tuple[float, float, float]]:
-        """True pose ``(x, y, θ)`` of every robot, leader first (m, rad)."""
-        self._require_episode("poses()")
+        """True pose ``(x, y, θ)`` of every robot, leader first (m, rad). A simulated world has
+        none before the first ``reset()`` or after ``close()``: ``RuntimeError`` (real robots
+        stand somewhere, so a world of them answers at any time)."""
+        if isinstance(self._world, (KinematicWorld, PymunkWorld)):
+            self._require_episode("poses()")
         w = self._world
         return list(zip(w.x, w.y, w.theta))
 
