@@ -244,7 +244,9 @@ class FromCallable(LeaderProgram):
             v, w = out
             return float(v), float(w)
         except (TypeError, ValueError):
-            raise ValueError(f"leader callable {self.fn!r} must return two real numbers (v0, ω0), got {out!r}") from None
+            raise ValueError(
+                f"leader callable {self.fn!r} must return two real numbers (v0, ω0), got {out!r}"
+            ) from None
 
 
 class External(LeaderProgram):

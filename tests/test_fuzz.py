@@ -481,7 +481,8 @@ def test_every_follower_has_infos_of_one_shape_and_dtype(config, seed):
 #: anything a caller may pass as start poses: nested lists of numbers and non-numbers
 junk_leaf = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**30, 10**30), st.complex_numbers(),
-    st.none(), st.text(max_size=3), st.booleans(), st.just(object()), st.dictionaries(st.text(max_size=2), st.integers()),
+    st.none(), st.text(max_size=3), st.booleans(), st.just(object()),
+    st.dictionaries(st.text(max_size=2), st.integers()),
 )
 junk_poses = st.recursive(junk_leaf, lambda inner: st.lists(inner, max_size=4), max_leaves=14)
 
