@@ -74,12 +74,40 @@ aborted the process.
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Sequence
 
+from typing import Any
+
 import pymunk
-from pymunk._chipmunk_cffi import lib as _chipmunk
 
 from formation_env.robot import RobotParams
+
+#: pymunk releases this world is tested on: it calls pymunk's private CFFI layer
+#: (``pymunk._chipmunk_cffi``, ``Body._body``, ``Space._space``), which may change in any other
+PYMUNK_RANGE = ((7, 0), (8, 0))
+
+
+def pymunk_problem(version: str) -> str | None:
+    """Why pymunk ``version`` cannot run this world, or ``None`` if it can."""
+    try:
+        release = tuple(int(part) for part in version.split(".")[:2])
+    except ValueError:
+        release = ()
+    low, high = PYMUNK_RANGE
+    if len(release) == 2 and low <= release < high:
+        return None
+    return (
+        f"formation_env's pymunk world needs pymunk >= {low[0]}.{low[1]}, < {high[0]}.{high[1]} "
+        f"(it calls pymunk's private CFFI layer); found pymunk {version}: "
+        f"pip install 'pymunk>={low[0]}.{low[1]},<{high[0]}.{high[1]}', or use dynamics='kinematic'"
+    )
+
+
+try:
+    from pymunk._chipmunk_cffi import lib as _chipmunk
+except ImportError:  # pragma: no cover - another pymunk: PymunkWorld() says so
+    _chipmunk = None
 
 #: Chipmunk's defaults assume pixels; in metres the allowed overlap must be tiny.
 COLLISION_SLOP = 2e-4  # m
@@ -108,6 +136,11 @@ class PymunkWorld:
         arena: float | None = None,
         walls: bool = False,
     ) -> None:
+        problem = pymunk_problem(pymunk.version)
+        if problem is None and _chipmunk is None:  # pragma: no cover
+            problem = pymunk_problem("unknown (no pymunk._chipmunk_cffi)")
+        if problem is not None:
+            raise RuntimeError(problem)
         self.robot = robot
         self.n = n
         self.dt = dt
@@ -121,12 +154,18 @@ class PymunkWorld:
         self._spin = [0.0] * n  # angular velocities, read with the poses
         self._pointers: list = []
         self._space_handle = None
+        #: the poses of the last reset and the body velocities of every step since, ``v`` then ``ω``
+        #: of every robot (``2 n`` doubles a step), from which a copy rebuilds the space
+        self._start: list[tuple[float, float, float]] | None = None
+        self._inputs = array("d")
         self.space: pymunk.Space | None = None
         self.bodies: list[pymunk.Body] = []
         self.controls: list[pymunk.Body] = []
 
     def reset(self, poses: Sequence[tuple[float, float, float]]) -> None:
         self._release()
+        self._start = [(float(x), float(y), float(theta)) for x, y, theta in poses]
+        self._inputs = array("d")
         robot = self.robot
         space = pymunk.Space()
         space.collision_slop = COLLISION_SLOP
@@ -168,6 +207,9 @@ class PymunkWorld:
         self._read()
 
     def step(self, v: Sequence[float], omega: Sequence[float]) -> None:
+        inputs = self._inputs
+        inputs.extend(v)
+        inputs.extend(omega)
         h = self.h
         half_h = 0.5 * h
         space, space_step = self._space_handle, _chipmunk.cpSpaceStep
@@ -211,9 +253,29 @@ class PymunkWorld:
     def close(self) -> None:
         self._release()
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickling and ``copy.deepcopy``: the start poses and the body velocities of every step
+        since, not the space. Pymunk's own pickle of a space loses the constraints' accumulated
+        impulses, with which Chipmunk warm-starts its solver, so a copy would drift from the
+        original in the last bits; :meth:`__setstate__` rebuilds the space by replaying the steps
+        instead, which is bit-exact (the world is deterministic). The record costs ``16 n`` bytes
+        per step of the episode, and a copy the time to replay it."""
+        state = self.__dict__.copy()
+        state.update(_pointers=[], _space_handle=None, space=None, bodies=[], controls=[])
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        start, inputs, n = self._start, self._inputs, self.n
+        if start is not None:
+            self.reset(start)
+            for k in range(0, len(inputs), 2 * n):
+                self.step(inputs[k : k + n], inputs[k + n : k + 2 * n])
+
     def _release(self) -> None:
         """Drop the space, the raw handles first (see the module docstring)."""
         self._pointers = []
         self._space_handle = None
         self.bodies, self.controls = [], []
         self.space = None
+        self._start, self._inputs = None, array("d")
