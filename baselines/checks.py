@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from formation_env.observation import HEADING, MASK, REF, SLOT_SIZE, check_observation
+from formation_env.observation import HEADING, MASK, MAX_PARENTS, REF, SLOT_SIZE, check_observation
 from formation_env.validation import number
 
 #: a parent as the follower sees it: reference point (m) and heading cosine/sine, follower frame
@@ -63,7 +63,10 @@ def observed_parents(agent: str, obs: Any, n_parents: int) -> list[Parent]:
 
 def parent_velocities(agent: str, infos: Any, n_parents: int) -> tuple[tuple[float, float], ...]:
     """``infos[agent]["parent_velocities"]``: one finite ``(v m/s, ω rad/s)`` per parent, or
-    ``ValueError`` naming ``agent`` and what is missing or wrong."""
+    ``ValueError`` naming ``agent`` and what is missing or wrong.
+
+    The env pads the entry to two rows for every follower (a one-parent follower's second row
+    is zero, and ``parent_mask`` says so); a user's infos may also give one row per parent."""
     if not isinstance(infos, Mapping):
         raise ValueError(f"infos must be the env's dict of per-follower infos, got {type(infos).__name__}")
     if agent not in infos:
@@ -74,9 +77,10 @@ def parent_velocities(agent: str, infos: Any, n_parents: int) -> tuple[tuple[flo
         raise ValueError(f"infos[{agent!r}] has no 'parent_velocities' (privileged feed-forward needs them)")
     raw = info["parent_velocities"]
     pairs = list(raw) if isinstance(raw, Iterable) and not isinstance(raw, (str, bytes)) else None
-    if pairs is None or len(pairs) != n_parents:
+    if pairs is None or len(pairs) not in (n_parents, MAX_PARENTS):
         raise ValueError(
-            f"infos[{agent!r}]['parent_velocities'] must hold {n_parents} (v, ω) pair(s), one per parent, got {raw!r}"
+            f"infos[{agent!r}]['parent_velocities'] must hold {n_parents} (v, ω) pair(s), one per parent "
+            f"(or {MAX_PARENTS}, padded with zero rows), got {raw!r}"
         )
     out = []
     for i, pair in enumerate(pairs):
@@ -85,4 +89,4 @@ def parent_velocities(agent: str, infos: Any, n_parents: int) -> tuple[tuple[flo
             raise ValueError(f"infos[{agent!r}]['parent_velocities'][{i}] must be (v m/s, ω rad/s), got {pair!r}")
         name = f"infos[{agent!r}]['parent_velocities'][{i}]"
         out.append((number(f"{name} v (m/s)", arr[0]), number(f"{name} ω (rad/s)", arr[1])))
-    return tuple(out)
+    return tuple(out[:n_parents])

@@ -38,10 +38,12 @@ from formation_env.formation import FormationSpec
 from formation_env.robot import RobotParams
 
 SLOT_SIZE = 7
-OBS_SIZE = 2 * SLOT_SIZE + 2
+#: parent slots of the observation (and rows of the infos' ``parent_velocities``): at most two parents
+MAX_PARENTS = 2
+OBS_SIZE = MAX_PARENTS * SLOT_SIZE + 2
 #: index of each field's first entry
 MASK, REF, HEADING, GOAL = 0, 1, 3, 5
-LAST_ACTION = 2 * SLOT_SIZE
+LAST_ACTION = MAX_PARENTS * SLOT_SIZE
 
 
 def check_observation(agent: str, obs: Any) -> list[float]:
