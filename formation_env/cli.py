@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from formation_env.formation import PRESETS
@@ -15,16 +16,83 @@ from formation_env.leaders import PROGRAMS
 from formation_env.starts import INITS
 
 
+# --- argument types (argparse turns their ArgumentTypeError into a usage message and exit 2) --------
+def int_option(minimum: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer ≥ ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer ≥ {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be ≥ {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"integer ≥ {minimum}"
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """An argparse ``type``: a finite number > 0 (checked by :func:`formation_env.validation.number`)."""
+    from formation_env.validation import number
+
+    try:
+        return number("the value", float(text), positive=True)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}") from err
+
+
+#: files ``demo`` writes: the animation (``--out``) and the plot (``--plot``)
+ANIMATION_SUFFIXES = (".gif", ".png")
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def has_display() -> bool:
+    """Whether a window can be opened: SDL is not told to draw off screen, and on Linux/BSD an X11
+    or Wayland display is set."""
+    import os
+
+    if os.environ.get("SDL_VIDEODRIVER", "").lower() in ("dummy", "offscreen"):
+        return False
+    if sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
+
+
+def _demo_outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
+    """The animation and plot paths of ``demo``, checked before the episode runs (``ValueError``)."""
+    from formation_env.rollout import check_output_file
+
+    animation = None if args.show or not args.out else check_output_file(args.out, ANIMATION_SUFFIXES, "--out")
+    if args.plot:
+        plot = check_output_file(args.plot, PLOT_SUFFIXES, "--plot")
+    elif args.out and not args.show:
+        plot = Path(args.out).with_suffix(".png")
+        if plot == Path(args.out):
+            plot = plot.with_name(plot.stem + "_plot.png")
+        check_output_file(plot, PLOT_SUFFIXES, "--out (its plot)")
+    else:
+        plot = None  # a window was asked for, or no files
+    if animation is not None and plot is not None and animation.resolve() == plot.resolve():
+        raise ValueError(f"--plot {plot}: the same file as --out; give another name")
+    return animation, plot
+
+
 def _demo(args: argparse.Namespace) -> int:
-    from baselines import POLICIES, make_policy
     from formation_env import leader_follower_v0
+    from formation_env.compare import load_policy, policy_spec
     from formation_env.plotting import plot_episode, save_animation
     from formation_env.rollout import run_episode
 
-    if args.policy not in POLICIES:
-        print(f"unknown policy {args.policy!r}; choose from {sorted(POLICIES)}", file=sys.stderr)
-        return 2
-    render_mode = "human" if args.show else ("rgb_array" if args.out else None)
+    if args.show and not has_display():
+        raise ValueError("--show needs a display (no DISPLAY or WAYLAND_DISPLAY, or SDL_VIDEODRIVER is "
+                         "dummy/offscreen); write files instead with --out demo.gif")
+    animation, plot_path = _demo_outputs(args)
+    spec, warning = policy_spec(args.policy)
+    if spec is None:
+        raise ValueError(f"--policy {args.policy}: {str(warning).split(': ', 2)[-1]}")
+    render_mode = "human" if args.show else ("rgb_array" if animation is not None else None)
     env = leader_follower_v0.parallel_env(
         formation=args.formation,
         leader=args.leader,
@@ -33,25 +101,25 @@ def _demo(args: argparse.Namespace) -> int:
         max_cycles=args.max_cycles,
         render_mode=render_mode,
     )
-    policy = make_policy(args.policy, env, seed=args.seed)
-    result = run_episode(env, policy, seed=args.seed, render=render_mode is not None, progress=not args.quiet)
-    env.close()
+    try:
+        policy = load_policy(spec, env, seed=args.seed, name=args.policy)
+        result = run_episode(env, policy, seed=args.seed, render=render_mode is not None, progress=not args.quiet)
+    finally:
+        env.close()
     record = result.record
     print(
         f"{args.formation} / {args.leader} / policy {args.policy}: {result.steps} steps "
-        f"({result.steps * env.unwrapped.spec.dt:.1f} s), final local error "
-        f"{record.local_error[-1].max():.4f} m, mean {record.local_error.mean():.4f} m"
+        f"({result.steps * env.unwrapped.spec.dt:.1f} s), final error local "
+        f"{record.local_error[-1].max():.4f} m, global {record.global_error[-1].max():.4f} m; mean local "
+        f"{record.local_error.mean():.4f} m, global {record.global_error.mean():.4f} m"
         + (", collision" if result.collided else "")
     )
+    print("local: each follower from the point its parents' actual poses ask of it; "
+          "global: from its slot in the formation anchored at the leader's actual pose")
     outputs = []
-    if args.out and not args.show:
-        outputs.append(save_animation(result.frames, args.out, fps=env.metadata["render_fps"]))
-    plot_path = Path(args.plot) if args.plot else (Path(args.out).with_suffix(".png") if args.out else None)
-    if args.show and not args.plot:
-        plot_path = None  # a window was asked for, not files
+    if animation is not None:
+        outputs.append(save_animation(result.frames, animation, fps=env.metadata["render_fps"]))
     if plot_path is not None:
-        if args.out and plot_path == Path(args.out):
-            plot_path = plot_path.with_name(plot_path.stem + "_plot.png")
         title = f"{args.formation}, leader {args.leader}, policy {args.policy}, {args.dynamics}"
         plot_episode(record, plot_path, title=title)
         outputs.append(plot_path)
@@ -90,19 +158,23 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="run one episode, write an animation and a plot")
     demo.add_argument(
-        "--policy", default="nf", help="policy for every follower: nf (navigation functions), ll, lpsi, zero, random"
+        "--policy", default="nf", metavar="NAME_OR_PATH",
+        help="policy for every follower: nf (navigation functions), ll, lpsi, ll+ff, zero, random, learned "
+             "(the shipped one) or a .npz file; the same as compare's",
     )
     demo.add_argument("--formation", default="triangle", choices=PRESETS)
     demo.add_argument("--leader", default="circle", choices=sorted(PROGRAMS))
     demo.add_argument("--init", default="random", choices=INITS, help="starting state (default: random)")
     demo.add_argument("--dynamics", default="pymunk", choices=("pymunk", "kinematic"))
-    demo.add_argument("--max-cycles", type=int, default=600, help="steps of 0.05 s (default 600 = 30 s)")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--max-cycles", type=int_option(1), default=600, help="steps of 0.05 s (default 600 = 30 s)")
+    demo.add_argument("--seed", type=int_option(0), default=0, help="seed of the start and the policy (≥ 0)")
     demo.add_argument(
         "--out", default="demo.gif", help="animation file (.gif, or .png for the last frame); '' for none"
     )
-    demo.add_argument("--plot", default=None, help="trajectory/error plot (default: beside --out, .png)")
-    demo.add_argument("--show", action="store_true", help="open a window instead of writing an animation")
+    demo.add_argument("--plot", default=None,
+                      help="trajectory/error plot, .png, .pdf or .svg (default: beside --out, .png)")
+    demo.add_argument("--show", action="store_true",
+                      help="open a window instead of writing an animation (needs a display: exit 2 without)")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
     from formation_env.paper import add_arguments as add_paper_arguments
@@ -137,7 +209,8 @@ def _add_compare_laws(sub) -> None:
     laws.add_argument("--policy", action="append", choices=sorted(POLICIES),
                       help="policy to compare (repeatable; default: nf, ll, ll+ff)")
     laws.add_argument("--dynamics", default="both", choices=("kinematic", "pymunk", "both"))
-    laws.add_argument("--steps", type=int, default=None, help="steps per run (default: the scenario's length)")
+    laws.add_argument("--steps", type=int_option(1), default=None,
+                      help="steps per run, ≥ 1 (default: the scenario's length)")
     laws.add_argument("--quiet", action="store_true", help="no progress bar")
     laws.set_defaults(func=_compare_laws)
 
@@ -155,8 +228,15 @@ def _add_lazy(sub, name: str, module: str, help_text: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    """Run the command line; exit status 0, or 2 with a one-line message for a bad argument (argparse
+    prints usage and exits 2 itself for a malformed one)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as err:  # bad input found by the command (policy files, outputs, values)
+        print(f"{parser.prog} {args.command}: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

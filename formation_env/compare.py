@@ -58,6 +58,7 @@ import argparse
 import csv
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -70,7 +71,7 @@ import numpy as np
 from formation_env.leaders import Circle, FigureEight, LeaderProgram, RandomSmooth, Stop, StopAndGo, Straight
 from formation_env.metrics import METRICS, episode_metrics, error_norm
 from formation_env.robot import RobotParams
-from formation_env.rollout import ProgressBar, run_episode
+from formation_env.rollout import ProgressBar, check_output_dir, clear_owned, run_episode
 
 #: leader programs by name: a factory (a fresh program per episode) and a description
 LEADERS: dict[str, tuple[Callable[[], LeaderProgram], str]] = {
@@ -86,7 +87,22 @@ LEADERS: dict[str, tuple[Callable[[], LeaderProgram], str]] = {
 STARTS: tuple[str, ...] = ("formation", "paper_outside", "paper_inside", "random")
 DEFAULT_POLICIES: tuple[str, ...] = ("nf", "ll", "ll+ff", "learned", "zero", "random")
 DEFAULT_OUT = "compare_results"
-DEFAULT_WORKERS = 2
+
+
+def default_workers() -> int:
+    """The default number of worker processes: the cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+DEFAULT_WORKERS = default_workers()
+#: the files a comparison writes into its folder (globs): cleared before a rerun writes there
+OWNED_FILES: tuple[str, ...] = (
+    "compare_table.md", "compare_episodes.csv", "compare_policies.csv", "compare_policy_leader.csv",
+    "compare_results.json", "gamma_hat.png", "errors_*.png", "trajectories_*.png",
+)
 
 
 @dataclass(frozen=True)
@@ -114,6 +130,8 @@ TABLE_COLUMNS: tuple[tuple[str, str, str, str], ...] = (
     ("mean_error", "mean error (m)", "mean", ".4f"),
     ("peak_error", "peak error (m)", "mean", ".4f"),
     ("steady_error", "steady error (m)", "mean", ".4f"),
+    ("global_mean_error", "mean global error (m)", "mean", ".4f"),
+    ("global_steady_error", "steady global error (m)", "mean", ".4f"),
     ("settling_time", "settling time (s) [settled]", "settled", ".2f"),
     ("gamma_hat", "γ̂ (median)", "median", ".3g"),
     ("decay_rate", "decay rate (1/s) [fitted]", "fitted", ".2f"),
@@ -122,8 +140,16 @@ TABLE_COLUMNS: tuple[tuple[str, str, str, str], ...] = (
     ("effort", "effort", "mean", ".3f"),
     ("time_saturated", "time saturated", "percent", ".1f"),
 )
-_NUMERIC = tuple(key for key, _, _ in METRICS if key != "collided") + ("duration", "steady_start")
-_UNITS = {key: unit for key, unit, _ in METRICS} | {"duration": "s", "steady_start": "s"}
+#: the leader-frame (global) error metrics beside the local ones: (key, unit, description)
+GLOBAL_METRICS: tuple[tuple[str, str, str], ...] = (
+    ("global_mean_error", "m", "time average of ‖x̃_g‖, the error to the leader-anchored formation"),
+    ("global_peak_error", "m", "largest ‖x̃_g‖"),
+    ("global_steady_error", "m", "time average of ‖x̃_g‖ over the final window"),
+)
+_NUMERIC = (tuple(key for key, _, _ in METRICS if key != "collided") + tuple(k for k, _, _ in GLOBAL_METRICS)
+            + ("duration", "steady_start"))
+_UNITS = ({key: unit for key, unit, _ in METRICS} | {key: unit for key, unit, _ in GLOBAL_METRICS}
+          | {"duration": "s", "steady_start": "s"})
 
 
 # --- jobs ------------------------------------------------------------------------------------------
@@ -191,14 +217,31 @@ def run_job(job: Job) -> Episode:
     result = run_episode(env, policy, seed=job.seed)
     env.close()
     trace = result.trace
+    metrics = episode_metrics(trace)
+    metrics.update(global_metrics(trace))
     return Episode(
         job.policy, job.privileged, job.leader, job.start, job.seed, job.dynamics, result.steps, result.terminated,
-        episode_metrics(trace), trace.t, error_norm(trace.local_error), result.record if job.keep_record else None,
+        metrics, trace.t, error_norm(trace.local_error), result.record if job.keep_record else None,
     )
 
 
-def _run_all(jobs: Sequence[Job], workers: int, progress: bool) -> list[Episode]:
-    bar = ProgressBar(len(jobs), "compare", enabled=progress)
+def global_metrics(trace: Any) -> dict[str, float]:
+    """The metrics of :data:`GLOBAL_METRICS` (m): mean, peak and steady-state error of the trace's
+    ``global_error`` (each follower's distance from its slot in the formation anchored at the
+    leader's actual pose), by the same rules as the local ones in :mod:`formation_env.metrics`."""
+    from types import SimpleNamespace
+
+    values = episode_metrics(SimpleNamespace(t=trace.t, local_error=trace.global_error))
+    return {"global_mean_error": values["mean_error"], "global_peak_error": values["peak_error"],
+            "global_steady_error": values["steady_error"]}
+
+
+def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar) -> list[Episode]:
+    """Run ``jobs`` serially (``workers == 1``) or in a pool of ``workers`` processes; the episodes come
+    back in the order of ``jobs`` and are the same either way (each job seeds its own env and policy).
+    ``progress`` is a flag, or a bar to update and leave open for the phases that follow."""
+    own_bar = not isinstance(progress, ProgressBar)
+    bar = ProgressBar(len(jobs), "compare", enabled=bool(progress)) if own_bar else progress
     episodes: list[Episode] = []
     if workers == 1 or len(jobs) <= 1:
         for job in jobs:
@@ -215,40 +258,115 @@ def _run_all(jobs: Sequence[Job], workers: int, progress: bool) -> list[Episode]
             for episode in pool.map(run_job, jobs, chunksize=chunk):
                 episodes.append(episode)
                 bar.update(len(episodes))
-    bar.close(len(episodes))
+    if own_bar:
+        bar.close(len(episodes))
     return episodes
 
 
 # --- policies --------------------------------------------------------------------------------------
-def resolve_policies(
-    names: Sequence[str], suite: Suite, dynamics: str
-) -> tuple[list[tuple[str, str, bool]], dict[str, str]]:
-    """``(label, make_policy spec, privileged)`` of every policy that can run, and a warning line for
-    each policy skipped (by name). ``ValueError`` for an unknown policy or a policy file that cannot
-    be loaded."""
+_LABEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_+-.")
+
+
+@dataclass(frozen=True)
+class PolicyChoice:
+    """One ``--policy`` argument: ``spec`` (a ``baselines.make_policy`` name, ``learned`` or a ``.npz``
+    path) and the ``label`` given to it with ``LABEL=SPEC`` (``None``: chosen by :func:`resolve_policies`)."""
+
+    spec: str
+    label: str | None = None
+
+
+def parse_policy(text: str) -> PolicyChoice:
+    """``NAME_OR_PATH`` or ``LABEL=NAME_OR_PATH`` as a :class:`PolicyChoice`; ``ValueError`` for an empty
+    label or spec. A ``=`` belongs to the label only if what precedes it is a plain label (letters,
+    digits, ``_+-.``) and not itself a ``.npz`` path."""
+    text = str(text)
+    head, sep, tail = text.partition("=")
+    if sep and head and set(head) <= _LABEL_CHARS and not head.endswith(".npz"):
+        if not tail:
+            raise ValueError(f"--policy {text!r}: nothing after '='; give LABEL=NAME_OR_PATH")
+        return PolicyChoice(tail, head)
+    if sep and not head:
+        raise ValueError(f"--policy {text!r}: empty label before '='; give LABEL=NAME_OR_PATH")
+    if not text:
+        raise ValueError("--policy '': give a policy name, 'learned' or a .npz path")
+    return PolicyChoice(text)
+
+
+def policy_spec(spec: str) -> tuple[str | None, str | None]:
+    """``(make_policy spec, warning)``: ``learned`` becomes the path of ``baselines.SHIPPED_POLICY``;
+    ``(None, warning)`` if that file does not exist."""
     import baselines
 
+    if spec != "learned":
+        return spec, None
+    path = Path(baselines.SHIPPED_POLICY)
+    if not path.exists():
+        return None, (f"warning: skipping policy 'learned': no shipped learned policy at {path} "
+                      "(baselines.SHIPPED_POLICY)")
+    return str(path), None
+
+
+def load_policy(spec: str, env: Any, seed: int | None = 0, name: str | None = None) -> Any:
+    """``baselines.make_policy(spec, env, seed)`` with every loading failure as a ``ValueError``
+    naming the policy ``name`` (default ``spec``): unknown names, missing, unreadable or corrupt
+    files, a missing extra. The one policy lookup of ``compare`` and ``demo``."""
+    import baselines
+
+    name = spec if name is None else name
+    try:
+        return baselines.make_policy(spec, env, seed=seed)
+    except ValueError as err:
+        raise ValueError(str(err) if name == spec else f"policy {name!r}: {err}") from None
+    except (ImportError, OSError) as err:
+        raise ValueError(f"policy {name!r} cannot be loaded: {err}") from None
+
+
+def _default_labels(choices: Sequence[PolicyChoice]) -> list[str]:
+    """Labels for the choices: the given one, else the name, else a ``.npz`` file's stem, or its
+    folder's name (the run folder) where stems clash."""
+    stems = [Path(c.spec).stem if c.spec.endswith(".npz") else None for c in choices]
+    labels = []
+    for choice, stem in zip(choices, stems):
+        if choice.label is not None:
+            labels.append(choice.label)
+        elif stem is None:
+            labels.append(choice.spec)
+        elif stems.count(stem) > 1 and Path(choice.spec).parent.name:
+            labels.append(Path(choice.spec).parent.name)
+        else:
+            labels.append(stem)
+    return labels
+
+
+def resolve_policies(
+    names: Sequence[str | PolicyChoice], suite: Suite, dynamics: str
+) -> tuple[list[tuple[str, str, bool]], dict[str, str]]:
+    """``(label, make_policy spec, privileged)`` of every policy that can run, and a warning line for
+    each policy skipped (by name). Each name is ``NAME_OR_PATH`` or ``LABEL=NAME_OR_PATH``; a ``.npz``
+    file is labelled by its stem, or by its folder when stems clash. ``ValueError`` for an unknown
+    policy, a policy file that cannot be loaded or two policies with one label."""
+    choices = [n if isinstance(n, PolicyChoice) else parse_policy(n) for n in names]
+    labels = _default_labels(choices)
+    seen: dict[str, str] = {}
+    for choice, label in zip(choices, labels):
+        if label in seen:
+            raise ValueError(f"two policies are labelled {label!r} ({seen[label]!r} and {choice.spec!r}); "
+                             "name them with --policy LABEL=NAME_OR_PATH")
+        seen[label] = choice.spec
     resolved: list[tuple[str, str, bool]] = []
     skipped: dict[str, str] = {}
     env = make_env(suite.leaders[0], suite.starts[0], 1, dynamics)
-    for name in names:
-        spec = str(name)
-        if spec == "learned":
-            path = Path(baselines.SHIPPED_POLICY)
-            if not path.exists():
-                skipped[spec] = (f"warning: skipping policy 'learned': no shipped learned policy at {path} "
-                                 "(baselines.SHIPPED_POLICY)")
+    try:
+        for choice, label in zip(choices, labels):
+            spec, warning = policy_spec(choice.spec)
+            if spec is None:
+                skipped[label] = str(warning)
                 continue
-            spec = str(path)
-        try:
-            policy = baselines.make_policy(spec, env, seed=0)
-        except ImportError as err:
-            raise ValueError(f"policy {name!r} cannot be loaded: {err}") from None
-        label = Path(spec).stem if spec.endswith(".npz") and name != "learned" else str(name)
-        if any(label == other for other, _, _ in resolved):
-            raise ValueError(f"policy {name!r} is given twice")
-        resolved.append((label, spec, bool(getattr(policy, "privileged", False))))
-    env.close()
+            policy = load_policy(spec, env, seed=0, name=label)
+            resolved.append((label, spec, bool(getattr(policy, "privileged", False))))
+    finally:
+        env.close()
     if not resolved:
         raise ValueError("no policy left to compare" + (f" ({'; '.join(skipped.values())})" if skipped else ""))
     return resolved, skipped
@@ -522,6 +640,10 @@ class CompareReport:
     files: list[Path] = field(default_factory=list)
     elapsed: float = 0.0
     settings: dict[str, Any] = field(default_factory=dict)
+    #: files of an earlier comparison deleted from the output folder before this one wrote there
+    cleared: list[Path] = field(default_factory=list)
+    #: where the episodes ran (``compare_ray.describe``); local runs keep it out of the written settings
+    executor: dict[str, Any] = field(default_factory=dict)
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:
@@ -537,7 +659,7 @@ def run_compare(
     max_cycles: int | None = None,
     dynamics: str = "pymunk",
     out_dir: str | Path | None = DEFAULT_OUT,
-    workers: int = DEFAULT_WORKERS,
+    workers: int | None = None,
     progress: bool = True,
     plots: bool = True,
     ray: bool | str = False,
@@ -546,8 +668,13 @@ def run_compare(
 
     ``seeds`` (episodes per leader program × start, seeds ``0 … seeds − 1``) and
     ``max_cycles`` (steps of 0.05 s) override the suite's. ``out_dir=None``
-    writes nothing. ``ValueError`` for an unknown policy, suite, dynamics or a
-    bad number; a missing shipped learned policy is skipped with a warning.
+    writes nothing; ``out_dir`` is checked before the first episode, and the
+    files an earlier comparison wrote there (:data:`OWNED_FILES`) are deleted
+    before this one writes (listed in ``report.cleared``), so the folder holds
+    one run's results only. ``workers`` (default: the cores) processes run the
+    episodes; the results do not depend on it. ``ValueError`` for an unknown
+    policy, suite, dynamics, an unusable ``out_dir`` or a bad number; a missing
+    shipped learned policy is skipped with a warning.
     """
     started = time.perf_counter()
     if isinstance(suite, str):
@@ -558,7 +685,8 @@ def run_compare(
         raise ValueError(f"dynamics must be 'pymunk' or 'kinematic', got {dynamics!r}")
     n_seeds = suite.seeds if seeds is None else _check_int("seeds", seeds, 1)
     steps = suite.max_cycles if max_cycles is None else _check_int("max_cycles", max_cycles, 1)
-    workers = _check_int("workers", workers, 1)
+    workers = default_workers() if workers is None else _check_int("workers", workers, 1)
+    out = None if out_dir is None else check_output_dir(out_dir)
     names = list(DEFAULT_POLICIES if policies is None else policies)
     if not names:
         raise ValueError("give at least one policy")
@@ -579,23 +707,32 @@ def run_compare(
         for start in suite.starts
         for seed in range(n_seeds)
     ]
+    phases = 1 + (out is not None) + (out is not None and plots)
+    label = "compare" if ray is False else "compare (ray)"
+    bar = ProgressBar(len(jobs), label, enabled=progress, phases=phases)
     if ray is False:
-        report.episodes = _run_all(jobs, workers, progress)
+        report.episodes = _run_all(jobs, workers, bar)
+        report.executor = {"backend": "local", "workers": min(workers, len(jobs))}
     else:  # extra 'ray': the same jobs as Ray tasks (formation_env/compare_ray.py)
         from formation_env.compare_ray import run_jobs
 
         address = None if ray is True else str(ray)
-        report.episodes, report.settings["executor"] = run_jobs(jobs, address, progress=progress)
+        report.episodes, report.executor = run_jobs(jobs, address, progress=progress, bar=bar)
+        report.settings["executor"] = report.executor
+    bar.phase("aggregating")
     report.by_policy = aggregate(report.episodes, ("policy",))
     report.by_policy_leader = aggregate(report.episodes, ("policy", "leader"))
     report.table = markdown_table(report.by_policy)
     report.gamma = gamma_table(report.by_policy_leader, labels, suite.leaders)
-    if out_dir is not None:
-        out = Path(out_dir)
+    if out is not None:
+        bar.phase(f"writing tables to {out}")
         out.mkdir(parents=True, exist_ok=True)
+        report.cleared = clear_owned(out, OWNED_FILES)
         report.files += _write_outputs(report, out)
         if plots:
+            bar.phase("plotting")
             report.files += _write_plots(report, out)
+    bar.close()
     report.elapsed = time.perf_counter() - started
     return report
 
@@ -629,7 +766,7 @@ def _write_outputs(report: CompareReport, out: Path) -> list[Path]:
         "settings": s,
         "warnings": report.warnings,
         "skipped": report.skipped,
-        "metrics": {key: {"unit": unit, "description": desc} for key, unit, desc in METRICS},
+        "metrics": {key: {"unit": unit, "description": desc} for key, unit, desc in (*METRICS, *GLOBAL_METRICS)},
         "episodes": [ep.row() for ep in report.episodes],
         "aggregate": {"policy": report.by_policy, "policy_leader": report.by_policy_leader},
     }
@@ -657,21 +794,28 @@ def _write_plots(report: CompareReport, out: Path) -> list[Path]:
 # --- command line -----------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The options of ``formation-env compare``."""
-    parser.add_argument("--policy", action="append", metavar="NAME_OR_PATH",
+    from formation_env.cli import int_option, positive_float
+
+    parser.add_argument("--policy", action="append", metavar="[LABEL=]NAME_OR_PATH",
                         help="policy to evaluate (repeatable, replaces the default set "
-                             f"{', '.join(DEFAULT_POLICIES)}): a baselines name, 'learned' or a .npz file")
+                             f"{', '.join(DEFAULT_POLICIES)}): a baselines name, 'learned' or a .npz file, "
+                             "optionally labelled (ppo=runs/a/policy.npz); a file's default label is its "
+                             "stem, or its folder when stems clash")
     parser.add_argument("--suite", default="default", choices=list(SUITES),
                         help="leader programs × starts (default: all; quick: a tiny suite for tests)")
-    parser.add_argument("--seeds", type=int, default=None,
+    parser.add_argument("--seeds", type=int_option(1), default=None,
                         help="seeds per leader program and start (default: 2, quick suite 1)")
     length = parser.add_mutually_exclusive_group()
-    length.add_argument("--max-cycles", type=int, default=None,
+    length.add_argument("--max-cycles", type=int_option(1), default=None,
                         help="steps of 0.05 s per episode (default 1200 = 60 s, quick suite 240)")
-    length.add_argument("--seconds", type=float, default=None, help="episode length in seconds instead")
+    length.add_argument("--seconds", type=positive_float, default=None, help="episode length in seconds instead")
     parser.add_argument("--dynamics", default="pymunk", choices=("pymunk", "kinematic"))
-    parser.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
-    parser.add_argument("--workers", type=int, default=DEFAULT_WORKERS,
-                        help=f"worker processes (default {DEFAULT_WORKERS}; results do not depend on it)")
+    parser.add_argument("--out", default=DEFAULT_OUT,
+                        help=f"output folder (default: {DEFAULT_OUT}); the files of an earlier comparison "
+                             "there are replaced, nothing else is touched")
+    parser.add_argument("--workers", type=int_option(1), default=None,
+                        help=f"worker processes (default: the cores, here {DEFAULT_WORKERS}; results do not "
+                             "depend on it)")
     parser.add_argument("--ray", nargs="?", const=True, default=False, metavar="ADDRESS",
                         help="run the episodes as Ray tasks (extra 'ray'): on ADDRESS (auto, host:port, "
                              "ray://host:10001, local), or with no ADDRESS Ray's default (RAY_ADDRESS, else a "
@@ -686,9 +830,6 @@ def run_from_args(args: argparse.Namespace) -> int:
     or 2 with a message for bad options."""
     max_cycles = args.max_cycles
     if args.seconds is not None:
-        if not (math.isfinite(args.seconds) and args.seconds > 0):
-            print(f"error: --seconds must be > 0, got {args.seconds}", file=sys.stderr)
-            return 2
         max_cycles = max(1, round(args.seconds / 0.05))
     try:
         report = run_compare(
@@ -697,7 +838,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             plots=not args.no_plots, ray=args.ray,
         )
     except (ValueError, ImportError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"formation-env compare: error: {err}", file=sys.stderr)
         return 2
     for line in report.warnings:
         print(line)
@@ -713,10 +854,12 @@ def run_from_args(args: argparse.Namespace) -> int:
     print("γ̂ per leader program (median):")
     print(report.gamma)
     print()
+    if report.cleared:
+        print(f"cleared {len(report.cleared)} file(s) of an earlier comparison from {Path(args.out)}")
     for path in report.files:
         print(f"wrote {path}")
     from formation_env.compare_ray import describe
 
-    print(describe(s.get("executor", {"backend": "local", "workers": min(args.workers, len(report.episodes))})))
+    print(describe(report.executor))
     print(f"done in {report.elapsed:.1f} s")
     return 0

@@ -137,12 +137,14 @@ def run_jobs(
     batch: int | None = None,
     progress: bool = False,
     label: str = "compare (ray)",
+    bar: Any = None,
     **init_kwargs: Any,
 ) -> tuple[list[Any], dict[str, Any]]:
     """Run every :class:`~formation_env.compare.Job` of ``jobs`` as Ray tasks, ``batch`` episodes
     per task (default :func:`batch_size`); return the :class:`~formation_env.compare.Episode` list,
     in the order of ``jobs``, and where it ran (:func:`cluster_info` plus the batching and the
-    wall time in s). ``address`` and ``init_kwargs`` go to ``ray.init`` if Ray is not initialised
+    wall time in s). ``bar`` (a :class:`~formation_env.rollout.ProgressBar`) is updated instead of a
+    bar of its own, and left open for the phases that follow. ``address`` and ``init_kwargs`` go to ``ray.init`` if Ray is not initialised
     yet (see the module docstring)."""
     from formation_env.rollout import ProgressBar
 
@@ -154,7 +156,9 @@ def run_jobs(
         size = batch_size(len(jobs), info["cpus"]) if batch is None else int(batch)
         groups = batches(jobs, size)
         task = ray.remote(num_cpus=1, max_retries=2)(_run_batch)
-        bar = ProgressBar(len(jobs), label, enabled=progress)
+        own_bar = bar is None
+        if own_bar:
+            bar = ProgressBar(len(jobs), label, enabled=progress)
         refs = [task.remote(group) for group in groups]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list[list[Any] | None] = [None] * len(refs)
@@ -166,7 +170,8 @@ def run_jobs(
                 results[i] = ray.get(ref)
                 done += len(groups[i])
             bar.update(done)
-        bar.close(done)
+        if own_bar:
+            bar.close(done)
         episodes = [ep for group in results for ep in group]  # type: ignore[union-attr]
         info.update(batch=size, tasks=len(groups), seconds=time.perf_counter() - started)
         return episodes, info

@@ -438,7 +438,8 @@ class LeaderFollowerEnv(ParallelEnv):
             arena=self.spec.arena,
             walls=self.spec.walls,
             time=self._cycle * self.spec.dt,
-            caption=f"t = {self._cycle * self.spec.dt:.1f} s   max error {max(frame.local_errors):.3f} m",
+            caption=(f"t = {self._cycle * self.spec.dt:.1f} s   max error: local {max(frame.local_errors):.3f} m, "
+                     f"global {max(info['global_error'] for info in frame.infos.values()):.3f} m"),
         )
         return self._renderer.render(scene)
 

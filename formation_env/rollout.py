@@ -8,10 +8,12 @@ commands sent, the leader's input, separations, contact and saturation flags).
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -138,30 +140,129 @@ class EpisodeResult:
 
 
 class ProgressBar:
-    """A one-line text progress bar on stderr (silent when ``enabled`` is false)."""
+    """A one-line text progress bar on stderr (silent when ``enabled`` is false).
 
-    def __init__(self, total: int, label: str = "", enabled: bool = True, width: int = 30) -> None:
-        self.total, self.label, self.enabled, self.width = max(1, total), label, enabled, width
+    ``total`` counts the work units (episodes, steps) and ``phases`` the named
+    phases that follow them (writing tables, plotting): the bar reaches 100 %
+    only when the last phase has finished (:meth:`close`), and the phase under
+    way is shown beside the bar (:meth:`phase`).
+    """
+
+    def __init__(self, total: int, label: str = "", enabled: bool = True, width: int = 30,
+                 phases: int = 0) -> None:
+        self.units, self.phases = max(1, total), max(0, int(phases))
+        self.total = self.units + self.phases
+        self.label, self.enabled, self.width = label, enabled, width
         self.start = time.perf_counter()
         self._last = -1
+        self._done = 0
+        self._phases_done = 0
+        self._note = ""
+        self._in_phase = False
+        self._shown = 0
 
-    def update(self, done: int) -> None:
+    def _draw(self, force: bool = False) -> None:
         if not self.enabled:
             return
-        filled = int(self.width * min(done, self.total) / self.total)
-        if filled == self._last and done < self.total:
+        done = min(self._done, self.total)
+        filled = int(self.width * done / self.total)
+        if filled == self._last and done < self.total and not force:
             return
         self._last = filled
         elapsed = time.perf_counter() - self.start
         bar = "#" * filled + "-" * (self.width - filled)
-        sys.stderr.write(f"\r{self.label} [{bar}] {done}/{self.total} {elapsed:5.1f} s")
+        units = min(self._done, self.units) if not self.phases else min(self._done - self._phases_done, self.units)
+        text = f"{self.label} [{bar}] {units}/{self.units} {elapsed:5.1f} s"
+        if self._note:
+            text += f"  {self._note}"
+        pad = " " * max(0, self._shown - len(text))
+        self._shown = len(text)
+        sys.stderr.write(f"\r{text}{pad}")
         if done >= self.total:
             sys.stderr.write("\n")
         sys.stderr.flush()
 
-    def close(self, done: int) -> None:
-        if self.enabled and done < self.total:
-            self.update(self.total)
+    def update(self, done: int) -> None:
+        """``done`` work units (of ``total``) are finished."""
+        self._done = min(int(done), self.units) + self._phases_done
+        self._draw()
+
+    def phase(self, note: str) -> None:
+        """A named phase begins (the previous one, if any, is finished); shown beside the bar."""
+        if self._in_phase and self._phases_done < self.phases:
+            self._phases_done += 1
+            self._done += 1
+        self._in_phase = True
+        self._note = note + " …"
+        self._draw(force=True)
+
+    def close(self, done: int | None = None) -> None:
+        """Everything is finished: draw the full bar (once)."""
+        if not self.enabled or self._done >= self.total:
+            self._done = self.total
+            return
+        self._phases_done = self.phases
+        self._done = self.total
+        self._note = "done" if self.phases else ""
+        self._draw(force=True)
+
+
+# --- outputs ---------------------------------------------------------------------------------------
+def _writable_dir(path: Path, what: str) -> None:
+    """``ValueError`` unless ``path`` (a folder to be created or written into) can be: its nearest
+    existing ancestor must be a writable folder."""
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise ValueError(f"{what}: {probe} exists and is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ValueError(f"{what}: folder {probe} is not writable")
+
+
+def check_output_dir(path: str | Path, flag: str = "--out") -> Path:
+    """The output folder ``path`` as a :class:`~pathlib.Path`, checked before any work is done:
+    ``ValueError`` naming ``flag`` if it is empty, exists and is not a folder, or cannot be created
+    or written into."""
+    if str(path) == "":
+        raise ValueError(f"{flag} must name a folder, got ''")
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{flag} {out}: exists and is not a folder")
+    _writable_dir(out, f"{flag} {out}")
+    return out
+
+
+def check_output_file(path: str | Path, suffixes: tuple[str, ...], flag: str = "--out") -> Path:
+    """The output file ``path``, checked before any work is done: ``ValueError`` naming ``flag`` if
+    its suffix is not one of ``suffixes`` (lower case, with the dot), it is an existing folder, or
+    its folder cannot be created or written into."""
+    out = Path(path)
+    if out.suffix.lower() not in suffixes:
+        raise ValueError(f"{flag} {str(path)!r}: the file must end in {' or '.join(suffixes)}")
+    if out.is_dir():
+        raise ValueError(f"{flag} {out}: is a folder, not a file")
+    if out.exists() and not os.access(out, os.W_OK):
+        raise ValueError(f"{flag} {out}: the file is not writable")
+    _writable_dir(out.parent, f"{flag} {out}")
+    return out
+
+
+def clear_owned(out: Path, patterns: tuple[str, ...]) -> list[Path]:
+    """Delete the files in folder ``out`` a run writes (glob ``patterns``), left by an earlier run,
+    so that the folder holds only this run's results; return what was deleted. Nothing else in
+    ``out`` is touched."""
+    removed: list[Path] = []
+    if not out.is_dir():
+        return removed
+    for pattern in patterns:
+        for path in sorted(out.glob(pattern)):
+            if path.is_file():
+                path.unlink()
+                removed.append(path)
+    return removed
 
 
 def run_episode(
