@@ -148,6 +148,8 @@ def _compare_laws(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     print(markdown_table(report.rows))
+    if report.cleared:
+        print(f"cleared {len(report.cleared)} file(s) of an earlier run from {args.out}")
     for path in [report.table, *report.figures]:
         print(f"wrote {path}")
     return 0

@@ -184,6 +184,8 @@ class Episode:
     t: np.ndarray
     error: np.ndarray
     record: Any = None
+    #: ``‖x̃_g(t)‖`` (m), the leader-frame (global) error norm at the times ``t``
+    global_error: np.ndarray | None = None
 
     def row(self) -> dict[str, Any]:
         """The CSV/JSON row: identification, then every metric."""
@@ -222,6 +224,7 @@ def run_job(job: Job) -> Episode:
     return Episode(
         job.policy, job.privileged, job.leader, job.start, job.seed, job.dynamics, result.steps, result.terminated,
         metrics, trace.t, error_norm(trace.local_error), result.record if job.keep_record else None,
+        error_norm(trace.global_error),
     )
 
 
@@ -448,7 +451,10 @@ def gamma_table(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders
 
 
 TABLE_NOTES = (
-    "Errors are ‖x̃‖, the Euclidean norm over the followers of their local errors (m). Mean, peak, steady "
+    "Errors are ‖x̃‖, the Euclidean norm over the followers of their local errors (m): each follower's "
+    "distance from the point its parents' actual poses ask of it. Global errors are ‖x̃_g‖, the same norm of "
+    "each follower's distance from its slot in the formation anchored at the leader's actual pose: the shape "
+    "error an observer sees, which accumulates the local errors down the tree. Mean, peak, steady "
     "error, effort and time saturated: mean over episodes. Settling time: mean over the episodes that "
     "settle [settled/episodes]. γ̂ = sup_{t ≥ T_s} ‖x̃‖ / sup ‖u0‖ (T_s = max(settling time, 10 s)): median "
     "over the episodes with a moving leader. Decay rate: median over the episodes where it could be "
@@ -562,7 +568,8 @@ def plot_gamma(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders:
 
 def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: Sequence[str], start: str,
                 seed: int, path: Path, privileged: Sequence[str] = ()) -> Path:
-    """``‖x̃‖`` against time for every policy, one panel per leader program (one start and seed)."""
+    """``‖x̃‖`` (local, solid) and ``‖x̃_g‖`` (leader frame, dashed) against time for every policy, one
+    panel per leader program (one start and seed)."""
     from formation_env.plotting import new_figure
 
     chosen = {(ep.policy, ep.leader): ep for ep in episodes if ep.start == start and ep.seed == seed}
@@ -579,6 +586,8 @@ def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: S
             if ep is not None:
                 ax.plot(ep.t, np.maximum(ep.error, 1e-5), color=colours[policy], lw=1.2,
                         label=_names(policies, privileged)[policy])
+                if ep.global_error is not None:
+                    ax.plot(ep.t, np.maximum(ep.global_error, 1e-5), color=colours[policy], lw=0.9, ls="--")
         ax.set_yscale("log")
         ax.set_title(LEADERS[lead][1] if lead in LEADERS else lead, fontsize=9)
         ax.grid(True, which="major", color="0.9", lw=0.6)
@@ -589,7 +598,8 @@ def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: S
     axes[0].set_ylim(1e-4, None)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=len(policies), fontsize=9)
-    fig.suptitle(f"formation error against time, start {start}, seed {seed} (log scale, floor 1e-4 m)", fontsize=10)
+    fig.suptitle(f"formation error against time, start {start}, seed {seed}: local ‖x̃‖ solid, leader-frame "
+                 "(global) ‖x̃_g‖ dashed (log scale, floor 1e-4 m)", fontsize=10)
     fig.savefig(path, dpi=110)
     return path
 
@@ -608,7 +618,9 @@ def plot_paths(episodes: Sequence[Episode], policies: Sequence[str], leader: str
         ax = fig.add_subplot(rows, cols, n + 1)
         plot_trajectories(ep.record, ax=ax, snapshots=3)
         steady = _num(ep.metrics["steady_error"], ".4f")
-        ax.set_title(f"{_names(policies, privileged)[ep.policy]}: steady error {steady} m", fontsize=9)
+        steady_global = _num(ep.metrics.get("global_steady_error"), ".4f")
+        ax.set_title(f"{_names(policies, privileged)[ep.policy]}: steady error {steady} m local, "
+                     f"{steady_global} m global", fontsize=9)
         ax.tick_params(labelsize=8)
         legend = ax.get_legend()
         if legend is not None and n:

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from formation_env.rollout import EpisodeResult, ProgressBar, run_episode
+from formation_env.rollout import EpisodeResult, ProgressBar, check_output_dir, clear_owned, run_episode
 from formation_env.scenarios import SINGULAR_SCENARIOS, scenario
 
 #: policies compared by default: (name for make_policy, label in the table)
@@ -48,6 +48,12 @@ class LawsReport:
     rows: list[LawRow] = field(default_factory=list)
     figures: list[Path] = field(default_factory=list)
     table: Path | None = None
+    #: files of an earlier run deleted from the output folder before this one wrote there
+    cleared: list[Path] = field(default_factory=list)
+
+
+#: the files ``compare-laws`` writes into its folder (globs): cleared before a rerun writes there
+OWNED_FILES: tuple[str, ...] = ("laws_table.md", "laws_table.csv", "laws_*_*.png")
 
 
 class _PeakTracker:
@@ -77,21 +83,27 @@ def run_laws(
     progress: bool = True,
     plots: bool = True,
 ) -> LawsReport:
-    """Run the comparison, write ``laws_table.md``, ``laws_table.csv`` and the figures to ``out_dir``."""
+    """Run the comparison, write ``laws_table.md``, ``laws_table.csv`` and the figures to ``out_dir``.
+
+    ``out_dir`` is checked before the first run and the files an earlier run wrote there
+    (:data:`OWNED_FILES`) are deleted before this one writes (``report.cleared``). ``steps`` (per
+    run, default the scenario's length) must be an integer ≥ 1: ``ValueError`` otherwise.
+    """
     from baselines import make_policy
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+        raise ValueError(f"steps must be an integer ≥ 1 (or None for the scenario's length), got {steps!r}")
+    out = check_output_dir(out_dir)
     report = LawsReport()
     runs: dict[tuple[str, str, str], EpisodeResult] = {}
     total = len(scenarios) * len(policies) * len(dynamics)
-    bar = ProgressBar(total, "compare-laws", enabled=progress)
+    bar = ProgressBar(total, "compare-laws", enabled=progress, phases=1 + bool(plots))
     done = 0
     for name in scenarios:
         sc = scenario(name)
         for dyn in dynamics:
             for policy_name in policies:
-                env = sc.make_env(dynamics=dyn, **({"max_cycles": steps} if steps else {}))
+                env = sc.make_env(dynamics=dyn, **({"max_cycles": steps} if steps is not None else {}))
                 policy = make_policy(policy_name, env)
                 tracker = _PeakTracker(policy)
                 result = run_episode(env, tracker, seed=0)
@@ -104,12 +116,17 @@ def run_laws(
                 )
                 done += 1
                 bar.update(done)
+    bar.phase(f"writing the table to {out}")
+    out.mkdir(parents=True, exist_ok=True)
+    report.cleared = clear_owned(out, OWNED_FILES)
     report.table = write_table(report.rows, out)
     if plots:
+        bar.phase("plotting")
         for name in scenarios:
             for dyn in dynamics:
                 results = {p: runs[(name, dyn, p)] for p in policies}
                 report.figures.append(plot_scenario(name, dyn, results, out / f"laws_{name}_{dyn}.png"))
+    bar.close()
     return report
 
 

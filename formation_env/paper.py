@@ -51,6 +51,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -835,6 +836,8 @@ class PaperReport:
     runs: dict[tuple[str, str], PaperRun] = field(repr=False)
     steps: int
     elapsed: float
+    #: files of an earlier run deleted from the output folder before this one wrote there
+    cleared: list[Path] = field(default_factory=list)
 
     @property
     def all_passed(self) -> bool:
@@ -854,7 +857,7 @@ def run_paper(
 ) -> PaperReport:
     """Run every scenario in every ``dynamics`` for ``steps`` steps of 0.05 s, write the figures
     and ``paper_table.md`` / ``paper_table.csv`` to ``out_dir`` (created), and return the report."""
-    from formation_env.rollout import ProgressBar
+    from formation_env.rollout import ProgressBar, check_output_dir, clear_owned
 
     if isinstance(dynamics, str):
         dynamics = (dynamics,)
@@ -864,11 +867,10 @@ def run_paper(
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be an integer ≥ 1, got {steps!r}")
     start = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(out_dir)
     equilibrium = paper_equilibrium()
     plan = [(scenario, dyn) for dyn in dynamics for scenario in scenarios]
-    bar = ProgressBar(len(plan) * steps, "paper", enabled=progress)
+    bar = ProgressBar(len(plan) * steps, "paper", enabled=progress, phases=3)
     done = 0
 
     def tick() -> None:
@@ -879,24 +881,43 @@ def run_paper(
     runs: dict[tuple[str, str], PaperRun] = {}
     for scenario, dyn in plan:
         runs[scenario.name, dyn] = run_scenario(scenario, dyn, steps, on_step=tick)
-    bar.close(done)
+    bar.phase("checking")
     rows = [row for run in runs.values() for row in rows_of(run)]
     checks = evaluate_checks(runs, equilibrium)
+    bar.phase(f"plotting into {out}")
+    out.mkdir(parents=True, exist_ok=True)
+    cleared = clear_owned(out, OWNED_FILES)
     figures = make_figures(runs, out, equilibrium)
+    bar.phase("writing tables")
     table_md = out / "paper_table.md"
     table_md.write_text(table_markdown(rows, checks, equilibrium, steps), encoding="utf-8")
     table_csv = write_csv(rows, out / "paper_table.csv")
+    bar.close()
     return PaperReport(
-        rows, checks, figures, table_md, table_csv, equilibrium, runs, steps, time.perf_counter() - start
+        rows, checks, figures, table_md, table_csv, equilibrium, runs, steps, time.perf_counter() - start,
+        cleared,
     )
 
 
 # --- command line --------------------------------------------------------------------------
+#: the files the reproduction writes into its folder (globs): cleared before a rerun writes there
+OWNED_FILES: tuple[str, ...] = (
+    "paper_table.md", "paper_table.csv", "fig12_outside_*.png", "fig13_inside_*.png", "fig14_errors_*.png",
+    "leader_stopped_V_*.png",
+)
+
+
+def _steps_option(text: str) -> int:
+    from formation_env.cli import int_option
+
+    return int_option(1)(text)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The options of the reproduction: ``--out``, ``--steps``, ``--dynamics``, ``--quiet``."""
     parser.add_argument("--out", default="paper_results", help="output directory (default: paper_results)")
     parser.add_argument(
-        "--steps", type=int, default=DEFAULT_STEPS,
+        "--steps", type=_steps_option, default=DEFAULT_STEPS,
         help=f"steps of {PAPER_DT} s per run (default {DEFAULT_STEPS} = {DEFAULT_STEPS * PAPER_DT:g} s)",
     )
     parser.add_argument("--dynamics", default="both", choices=("kinematic", "pymunk", "both"))
@@ -907,16 +928,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the reproduction for parsed ``args``, print the table, checks and files; exit code 0."""
     if args.steps < 1:
-        print(f"--steps must be ≥ 1, got {args.steps}")
+        print(f"reproduce-paper: error: --steps must be ≥ 1, got {args.steps}", file=sys.stderr)
         return 2
     dynamics = DYNAMICS if args.dynamics == "both" else (args.dynamics,)
-    report = run_paper(args.out, dynamics=dynamics, steps=args.steps, progress=not args.quiet)
+    try:
+        report = run_paper(args.out, dynamics=dynamics, steps=args.steps, progress=not args.quiet)
+    except ValueError as err:
+        print(f"reproduce-paper: error: {err}", file=sys.stderr)
+        return 2
     print(rows_markdown(report.rows, report.equilibrium, report.steps))
     print()
     print("checks (navigation-function.md §10):")
     for check in report.checks:
         print("  " + check.line())
     print(summary_line(report.checks))
+    if report.cleared:
+        print(f"cleared {len(report.cleared)} file(s) of an earlier run from {args.out}")
     for path in [*report.figures, report.table_md, report.table_csv]:
         print(f"wrote {path}")
     print(f"{len(report.runs)} runs of {args.steps} steps in {report.elapsed:.1f} s")
