@@ -3,6 +3,8 @@
 import csv
 import json
 import math
+import os
+import shutil
 
 import numpy as np
 import pytest
@@ -133,3 +135,115 @@ def test_the_cli_runs_the_quick_suite(tmp_path, capsys):
     assert "episodes of 11 s" in text and f"wrote {tmp_path / 'gamma_hat.png'}" in text
     episodes = list(csv.DictReader(open(tmp_path / "compare_episodes.csv")))
     assert {int(r["steps"]) for r in episodes} == {220}
+
+
+# --- labels, reruns, progress, the global error, workers ------------------------------------------
+def _two_runs(tmp_path):
+    paths = []
+    for run in ("a", "b"):
+        (tmp_path / "runs" / run).mkdir(parents=True)
+        paths.append(str(tmp_path / "runs" / run / "policy.npz"))
+        shutil.copy(baselines.SHIPPED_POLICY, paths[-1])
+    return paths
+
+
+def test_policy_files_with_one_stem_are_labelled_by_their_run_folder(tmp_path):
+    a, b = _two_runs(tmp_path)
+    quick = compare.SUITES["quick"]
+    resolved, _ = compare.resolve_policies([a, b, "nf"], quick, "pymunk")
+    assert [(label, spec) for label, spec, _ in resolved] == [("a", a), ("b", b), ("nf", "nf")]
+    resolved, _ = compare.resolve_policies([f"ppo={a}", f"ppo2={b}"], quick, "pymunk")
+    assert [label for label, _, _ in resolved] == ["ppo", "ppo2"]
+    resolved, _ = compare.resolve_policies([a], quick, "pymunk")
+    assert [label for label, _, _ in resolved] == ["policy"]  # no clash: the stem
+    with pytest.raises(ValueError, match="two policies are labelled 'x'.*LABEL=NAME_OR_PATH"):
+        compare.resolve_policies([f"x={a}", "x=nf"], quick, "pymunk")
+    with pytest.raises(ValueError, match="two policies are labelled 'nf'"):
+        compare.resolve_policies(["nf", "nf"], quick, "pymunk")
+
+
+def test_the_cli_labels_policies(tmp_path, capsys):
+    a, b = _two_runs(tmp_path)
+    args = ["compare", "--suite", "quick", "--policy", a, "--policy", f"mine={b}", "--max-cycles", "10",
+            "--out", str(tmp_path / "out"), "--quiet", "--no-plots", "--workers", "1"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "| a |" in text and "| mine |" in text
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("nf", compare.PolicyChoice("nf")),
+    ("ppo=runs/a/policy.npz", compare.PolicyChoice("runs/a/policy.npz", "ppo")),
+    ("runs/a=b/policy.npz", compare.PolicyChoice("runs/a=b/policy.npz")),  # '=' in a folder name
+    ("x.npz=y.npz", compare.PolicyChoice("x.npz=y.npz")),
+])
+def test_parse_policy(text, expected):
+    assert compare.parse_policy(text) == expected
+
+
+@pytest.mark.parametrize("text", ["", "=nf", "ppo="])
+def test_parse_policy_refuses_empty_parts(text):
+    with pytest.raises(ValueError, match="--policy"):
+        compare.parse_policy(text)
+
+
+def test_a_rerun_clears_the_earlier_results_and_nothing_else(tmp_path, capsys):
+    base = ["compare", "--suite", "quick", "--policy", "zero", "--max-cycles", "10", "--out", str(tmp_path),
+            "--quiet", "--workers", "1"]
+    (tmp_path / "notes.md").write_text("mine")
+    assert main(base) == 0
+    first = capsys.readouterr().out
+    assert "cleared" not in first and (tmp_path / "gamma_hat.png").exists()
+    assert main([*base, "--no-plots"]) == 0
+    second = capsys.readouterr().out
+    assert f"cleared 8 file(s) of an earlier comparison from {tmp_path}" in second
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["notes.md", "compare_table.md", "compare_episodes.csv", "compare_policies.csv",
+         "compare_policy_leader.csv", "compare_results.json"])
+
+
+def test_the_progress_bar_covers_the_phases_after_the_episodes(tmp_path, capsys):
+    compare.run_compare(["zero"], suite="quick", max_cycles=10, out_dir=tmp_path, workers=1, progress=True)
+    err = capsys.readouterr().err
+    frames = err.replace("\n", "\r").split("\r")
+    frames = [f for f in frames if f.strip()]
+    full = "[" + "#" * 30 + "]"
+    first_full = next(i for i, f in enumerate(frames) if full in f)
+    assert first_full == len(frames) - 1 and "done" in frames[-1]  # 100 % only once all is written
+    notes = [f for f in frames if "…" in f]
+    assert [n.rstrip().split("  ")[-1] for n in notes] == ["aggregating …", f"writing tables to {tmp_path} …", "plotting …"]
+    assert "4/4" in notes[0]  # the episodes are done when the phases start
+
+
+def test_progress_bar_unit():
+    from formation_env.rollout import ProgressBar
+
+    bar = ProgressBar(4, "x", enabled=True, phases=2)
+    bar.update(4)
+    assert bar._done == 4 < bar.total == 6
+    bar.phase("a")
+    bar.phase("b")
+    assert bar._done == 5
+    bar.close()
+    assert bar._done == 6
+
+
+def test_the_table_and_files_carry_the_global_error(report):
+    report, out = report
+    header = report.table.splitlines()[0]
+    assert "mean global error (m)" in header and "steady global error (m)" in header
+    episodes = list(csv.DictReader(open(out / "compare_episodes.csv")))
+    assert {"global_mean_error", "global_peak_error", "global_steady_error"} <= set(episodes[0])
+    for ep in report.episodes:
+        assert ep.global_error is not None and ep.global_error.shape == ep.error.shape
+        assert ep.metrics["global_peak_error"] == pytest.approx(float(ep.global_error.max()))
+    # follower 1's parent is the leader (its two errors agree), follower 2 inherits follower 1's error
+    zero = [ep for ep in report.episodes if ep.policy == "zero" and ep.start == "paper_outside"]
+    assert all(ep.metrics["global_mean_error"] != ep.metrics["mean_error"] for ep in zero)
+    assert "Global errors are ‖x̃_g‖" in compare.TABLE_NOTES
+
+
+def test_workers_default_to_the_cores(tmp_path):
+    report = compare.run_compare(["zero"], suite="quick", max_cycles=5, out_dir=None, progress=False)
+    assert report.executor == {"backend": "local", "workers": min(compare.default_workers(), 4)}
+    assert compare.default_workers() == len(os.sched_getaffinity(0))
