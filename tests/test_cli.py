@@ -242,3 +242,13 @@ def test_demo_runs_the_baselines(tmp_path, capsys, policy):
     text = capsys.readouterr().out
     final = float(text.split("final error local ")[1].split(" m")[0])
     assert final < 0.1 and "collision" not in text  # the baselines form the triangle
+
+
+def test_compare_laws_bar_ends_after_the_figures(tmp_path, capsys):
+    args = ["compare-laws", "--out", str(tmp_path), "--scenario", "mirror", "--policy", "nf", "--dynamics",
+            "kinematic", "--steps", "5"]
+    assert main(args) == 0
+    frames = [f.rstrip() for f in capsys.readouterr().err.replace("\n", "\r").split("\r") if f.strip()]
+    full = "[" + "#" * 30 + "]"
+    assert [i for i, f in enumerate(frames) if full in f] == [len(frames) - 1]
+    assert [f.split("  ")[-1] for f in frames if "…" in f] == [f"writing the table to {tmp_path} …", "plotting …"]

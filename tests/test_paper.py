@@ -203,6 +203,21 @@ def test_cli_reproduce_paper(tmp_path, capsys):
     assert len(list(out.glob("*.png"))) == 4
 
 
+def test_a_rerun_clears_the_earlier_figures_and_the_bar_ends_last(tmp_path, capsys):
+    args = ["reproduce-paper", "--out", str(tmp_path), "--steps", "10", "--dynamics", "kinematic"]
+    (tmp_path / "fig12_outside_pymunk.png").write_bytes(b"an earlier run's figure")
+    (tmp_path / "mine.txt").write_text("kept")
+    assert cli_main(args) == 0
+    captured = capsys.readouterr()
+    assert f"cleared 1 file(s) of an earlier run from {tmp_path}" in captured.out
+    assert not (tmp_path / "fig12_outside_pymunk.png").exists() and (tmp_path / "mine.txt").exists()
+    frames = [f.rstrip() for f in captured.err.replace("\n", "\r").split("\r") if f.strip()]
+    full = "[" + "#" * 30 + "]"
+    assert [i for i, f in enumerate(frames) if full in f] == [len(frames) - 1]  # 100 % only at the end
+    notes = [f.split("  ")[-1] for f in frames if "…" in f]
+    assert notes == ["checking …", f"plotting into {tmp_path} …", "writing tables …"]
+
+
 def test_benchmark_script_wraps_the_library(tmp_path, capsys):
     spec = importlib.util.spec_from_file_location("reproduce_paper", ROOT / "benchmarks" / "reproduce_paper.py")
     module = importlib.util.module_from_spec(spec)
