@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -220,6 +221,12 @@ def _writable_dir(path: Path, what: str) -> None:
         raise ValueError(f"{what}: {probe} exists and is not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise ValueError(f"{what}: folder {probe} is not writable")
+    try:  # the permission bits do not tell everything (root, read-only or virtual file systems)
+        fd, name = tempfile.mkstemp(dir=probe, prefix=".write-probe-")
+    except OSError as err:
+        raise ValueError(f"{what}: cannot write into folder {probe} ({err.strerror or err})") from None
+    os.close(fd)
+    os.unlink(name)
 
 
 def check_output_dir(path: str | Path, flag: str = "--out") -> Path:
