@@ -1,0 +1,108 @@
+"""Wall time of ``formation-env compare``: the episodes in one process against a pool of workers.
+
+Runs :func:`formation_env.compare.run_compare` twice in one process on the same
+suite (default: the ``default`` suite the command runs, its six default
+policies, 2 seeds, 60 s episodes), first with ``workers=1`` (serial), then with
+``--workers`` processes (default: the cores), writing the tables (no plots) to a
+scratch folder; checks that both runs give byte-identical episode tables, and
+reports the two wall times (s) and their ratio, with the machine's load average
+before the runs (other jobs on the machine slow both runs down).
+
+Run from the repository root::
+
+    python benchmarks/compare_time.py                    # full suite, writes benchmarks/RESULTS.md
+    python benchmarks/compare_time.py --quick            # the quick suite, prints only
+
+The results go into this script's section of ``benchmarks/RESULTS.md``
+(between the ``compare_time`` markers); other sections are kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _common import RESULTS, machine_facts, markers, section_head, write_section
+
+from formation_env import compare
+
+END_MARK = markers("compare_time")[1]
+
+
+def timed_run(workers: int, out: Path, suite: str, seeds: int | None, max_cycles: int | None) -> tuple[float, bytes]:
+    """Wall time (s) of one comparison with ``workers`` processes, and its episode table (bytes)."""
+    started = time.perf_counter()
+    compare.run_compare(suite=suite, seeds=seeds, max_cycles=max_cycles, out_dir=out, workers=workers,
+                        progress=False, plots=False)
+    elapsed = time.perf_counter() - started
+    return elapsed, (out / "compare_episodes.csv").read_bytes()
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--suite", default=None, choices=list(compare.SUITES), help="default: default (quick: quick)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per leader program and start (default: the suite's)")
+    p.add_argument("--max-cycles", type=int, default=None, help="steps per episode (default: the suite's)")
+    p.add_argument("--workers", type=int, default=compare.default_workers(),
+                   help=f"processes of the parallel run (default: the cores, here {compare.default_workers()})")
+    p.add_argument("--quick", action="store_true", help="the quick suite, short episodes; does not write RESULTS.md")
+    p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
+    args = p.parse_args(argv)
+    suite = args.suite or ("quick" if args.quick else "default")
+    max_cycles = args.max_cycles if args.max_cycles is not None else (40 if args.quick else None)
+    if args.workers < 2:
+        p.error("--workers must be ≥ 2 (the parallel run is compared with the serial one)")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    with tempfile.TemporaryDirectory() as scratch:
+        serial, serial_table = timed_run(1, Path(scratch) / "serial", suite, args.seeds, max_cycles)
+        parallel, parallel_table = timed_run(args.workers, Path(scratch) / "parallel", suite, args.seeds, max_cycles)
+    identical = serial_table == parallel_table
+    episodes = serial_table.count(b"\n") - 1
+    ratio = serial / parallel
+    command = " ".join(["python benchmarks/compare_time.py", *map(shlex.quote, argv)])
+    rows = [
+        ("serial (workers=1)", f"{serial:.1f}"),
+        (f"parallel (workers={args.workers})", f"{parallel:.1f}"),
+        ("speed-up serial / parallel", f"{ratio:.2f}×"),
+        ("episode tables identical", "yes" if identical else "NO"),
+    ]
+    lines = [
+        f"suite {suite}, {episodes} episodes, tables only (no plots); load average before: "
+        f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}",
+        "",
+        "| run | wall time (s) |",
+        "|---|---:|",
+        *[f"| {name} | {value} |" for name, value in rows],
+    ]
+    print("\n".join(lines))
+    if not (args.quick or args.no_write):
+        section = "\n".join([
+            *section_head("compare_time", "Comparison wall time (`benchmarks/compare_time.py`)",
+                          machine_facts("numpy", "pymunk")),
+            "",
+            "Method: `run_compare` twice in one process, serial then parallel, same suite and seeds, tables "
+            "written to a scratch folder, plots off; wall time by `time.perf_counter`.",
+            "",
+            *lines,
+            "",
+            "Reproduce (from the repository root):",
+            "",
+            "```",
+            command,
+            "```",
+            END_MARK,
+            "",
+        ])
+        write_section("compare_time", section)
+        print(f"wrote {RESULTS}")
+    return 0 if identical else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
