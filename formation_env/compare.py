@@ -31,7 +31,16 @@ Policies (default :data:`DEFAULT_POLICIES`): ``nf`` (navigation functions),
 ``ll``, ``ll+ff`` (l–l with *privileged* feed-forward of the parents' velocities,
 which followers cannot observe), ``learned`` (``baselines.SHIPPED_POLICY``;
 skipped with a warning if it does not exist), ``zero`` and ``random``; any
-``baselines.make_policy`` name or ``.npz`` path can be given instead.
+``baselines.make_policy`` name or ``.npz`` path can be given instead, as
+``LABEL=NAME_OR_PATH`` to choose its label in the tables (a ``.npz`` file's
+default label is its stem, or its folder when two stems clash). Policies are
+loaded by :func:`load_policy`, the one lookup ``formation-env demo`` uses too.
+
+Errors: the metrics are of the *local* error (each follower's distance from the
+point its parents' actual poses ask of it); :data:`GLOBAL_METRICS` add the mean,
+peak and steady-state *global* error (distance from the slot in the formation
+anchored at the leader's actual pose), which accumulates the local errors down
+the tree of parents.
 
 Aggregation per policy (the printed table): mean over episodes of the mean,
 peak and steady-state error, effort and time saturated; settling time: mean over
@@ -47,9 +56,11 @@ it), ``gamma_hat.png`` (γ̂ per policy and leader program), ``errors_<start>.pn
 (``‖x̃‖`` against time, one panel per leader program) and
 ``trajectories_<leader>_<start>.png`` (paths of a few representative episodes).
 
-Episodes run in a pool of ``workers`` processes; each builds its own env and
-policy from the job's names and seeds, so results do not depend on the number
-of workers and are the same for the same seeds.
+Episodes run in a pool of ``workers`` processes (default: the cores); each
+builds its own env and policy from the job's names and seeds, so results do not
+depend on the number of workers and are the same for the same seeds. The output
+folder is checked before the first episode, and a rerun deletes the files an
+earlier comparison wrote there (:data:`OWNED_FILES`) before writing its own.
 """
 
 from __future__ import annotations
