@@ -247,3 +247,19 @@ def test_workers_default_to_the_cores(tmp_path):
     report = compare.run_compare(["zero"], suite="quick", max_cycles=5, out_dir=None, progress=False)
     assert report.executor == {"backend": "local", "workers": min(compare.default_workers(), 4)}
     assert compare.default_workers() == len(os.sched_getaffinity(0))
+
+
+def test_the_timing_benchmark_runs_serial_and_parallel_alike(capsys, monkeypatch):
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "benchmarks"
+    monkeypatch.syspath_prepend(str(root))
+    spec = importlib.util.spec_from_file_location("compare_time", root / "compare_time.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--quick", "--workers", "2", "--max-cycles", "10"]) == 0
+    text = capsys.readouterr().out
+    assert "| episode tables identical | yes |" in text and "speed-up serial / parallel" in text
+    with pytest.raises(SystemExit):
+        module.main(["--quick", "--workers", "1"])
