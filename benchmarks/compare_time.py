@@ -20,6 +20,7 @@ The results go into this script's section of ``benchmarks/RESULTS.md``
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shlex
 import sys
@@ -80,6 +81,11 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---:|",
         *[f"| {name} | {value} |" for name, value in rows],
     ]
+    cores = compare.default_workers()
+    if math.isfinite(load[0]) and load[0] > 0.5:
+        lines += ["", f"Note: the machine was busy before the runs (load average {load[0]:.2f} on {cores} cores): "
+                      "the pool gets only the share of the cores the other jobs leave, so its speed-up is below "
+                      "what an idle machine gives."]
     print("\n".join(lines))
     if not (args.quick or args.no_write):
         section = "\n".join([
