@@ -2,6 +2,11 @@
 
 ``formation-env demo`` runs one episode and writes an animation and the
 trajectory/error plot (the paper's Figs. 12–14), or opens a window.
+
+Exit status: 0 when a command has done what it says; 2 with a one-line
+``error:`` message on stderr for a bad argument, an unusable output path (all
+checked before any episode runs), a policy that cannot be loaded, or ``demo
+--show`` without a display. No command shows a traceback for bad input.
 """
 
 from __future__ import annotations

@@ -144,8 +144,8 @@ def run_jobs(
     per task (default :func:`batch_size`); return the :class:`~formation_env.compare.Episode` list,
     in the order of ``jobs``, and where it ran (:func:`cluster_info` plus the batching and the
     wall time in s). ``bar`` (a :class:`~formation_env.rollout.ProgressBar`) is updated instead of a
-    bar of its own, and left open for the phases that follow. ``address`` and ``init_kwargs`` go to ``ray.init`` if Ray is not initialised
-    yet (see the module docstring)."""
+    bar of its own, and left open for the phases that follow. ``address`` and ``init_kwargs`` go to
+    ``ray.init`` if Ray is not initialised yet (see the module docstring)."""
     from formation_env.rollout import ProgressBar
 
     ray = require_ray("compare --ray")

@@ -252,3 +252,24 @@ def test_compare_laws_bar_ends_after_the_figures(tmp_path, capsys):
     full = "[" + "#" * 30 + "]"
     assert [i for i, f in enumerate(frames) if full in f] == [len(frames) - 1]
     assert [f.split("  ")[-1] for f in frames if "…" in f] == [f"writing the table to {tmp_path} …", "plotting …"]
+
+
+def test_output_checks_name_the_option_and_the_problem(tmp_path):
+    from formation_env.laws import run_laws
+    from formation_env.rollout import check_output_dir, check_output_file
+
+    (tmp_path / "f").write_text("")
+    with pytest.raises(ValueError, match=r"--out .*f/sub: .*f exists and is not a folder"):
+        check_output_dir(tmp_path / "f" / "sub")
+    with pytest.raises(ValueError, match="cannot write into folder /proc"):
+        check_output_dir("/proc/results")  # permission bits say yes to root; writing says no
+    with pytest.raises(ValueError, match="must name a folder"):
+        check_output_dir("")
+    with pytest.raises(ValueError, match=r"--plot 'p.jpg': the file must end in .png or .pdf"):
+        check_output_file("p.jpg", (".png", ".pdf"), "--plot")
+    assert check_output_file(tmp_path / "new" / "deep" / "a.GIF", (".gif",)) == tmp_path / "new" / "deep" / "a.GIF"
+    assert not (tmp_path / "new").exists()  # checking creates nothing
+    for steps in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="steps must be an integer ≥ 1"):
+            run_laws(tmp_path / "laws", steps=steps, progress=False)
+    assert not (tmp_path / "laws").exists()

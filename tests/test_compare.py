@@ -211,7 +211,8 @@ def test_the_progress_bar_covers_the_phases_after_the_episodes(tmp_path, capsys)
     first_full = next(i for i, f in enumerate(frames) if full in f)
     assert first_full == len(frames) - 1 and "done" in frames[-1]  # 100 % only once all is written
     notes = [f for f in frames if "…" in f]
-    assert [n.rstrip().split("  ")[-1] for n in notes] == ["aggregating …", f"writing tables to {tmp_path} …", "plotting …"]
+    phases = ["aggregating …", f"writing tables to {tmp_path} …", "plotting …"]
+    assert [n.rstrip().split("  ")[-1] for n in notes] == phases
     assert "4/4" in notes[0]  # the episodes are done when the phases start
 
 
