@@ -83,8 +83,6 @@ def test_demo_runs_the_learned_policies_compare_runs(tmp_path, capsys, policy):
 
 
 def test_demo_and_compare_share_one_policy_lookup(tmp_path, capsys):
-    broken = tmp_path / "broken.npz"
-    broken.write_bytes(b"not a zip file")
     missing = tmp_path / "missing.npz"
     for name in ("telepathy", str(missing)):
         assert main(["demo", "--policy", name, "--max-cycles", "5", "--out", "", "--quiet"]) == 2
