@@ -1,6 +1,6 @@
 """Wall time of ``formation-env compare``: the episodes in one process against a pool of workers.
 
-Runs :func:`formation_env.compare.run_compare` twice in one process on the same
+Runs :func:`formation_env.apps.compare.run_compare` twice in one process on the same
 suite (default: the ``default`` suite the command runs, its six default
 policies, 2 seeds, 60 s episodes), first with ``workers=1`` (serial), then with
 ``--workers`` processes (default: the cores), writing the tables (no plots) to a
@@ -30,7 +30,7 @@ from pathlib import Path
 
 from _common import RESULTS, machine_facts, markers, section_head, write_section
 
-from formation_env import compare
+from formation_env.apps import compare
 
 END_MARK = markers("compare_time")[1]
 

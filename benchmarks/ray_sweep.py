@@ -1,7 +1,7 @@
 """Benchmark-sweep throughput: episodes per second of ``formation-env compare``'s episodes,
 run locally (one process, the local process pool) and as Ray tasks on a local 2-CPU Ray.
 
-The jobs are those ``formation_env.compare.run_compare`` builds: every policy of
+The jobs are those ``formation_env.apps.compare.run_compare`` builds: every policy of
 ``--policy`` (default ``nf``, ``ll``, ``zero``) × every leader program × start ×
 seed of the ``default`` suite, in the default pymunk env. Two workloads:
 
@@ -16,7 +16,7 @@ Systems, each given the same job list and checked to return the same episodes:
 * ``local pool, 2 processes``: ``compare._run_all(jobs, workers=2)``, what
   ``formation-env compare`` does (a fresh forkserver pool per call: its start-up
   is counted, as every ``compare`` run pays it);
-* ``Ray, 2 CPUs, batched``: ``formation_env.compare_ray.run_jobs(jobs)`` on a
+* ``Ray, 2 CPUs, batched``: ``formation_env.apps.compare_ray.run_jobs(jobs)`` on a
   local ``ray.init(num_cpus=2)`` (default batching: about 4 tasks per CPU, at
   most 32 episodes per task);
 * ``Ray, 2 CPUs, 1 episode per task``: the same with ``batch=1``, to show what
@@ -51,7 +51,7 @@ from collections.abc import Callable
 import numpy as np
 from _common import RESULTS, machine_facts, markers, section_head, write_section
 
-from formation_env import compare, compare_ray
+from formation_env.apps import compare, compare_ray
 
 END_MARK = markers("ray_sweep")[1]
 RAY_CPUS = 2
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         f"suite (8 leader programs × 4 starts × {seeds} seed(s)), pymunk dynamics, as 60 s episodes (1200 steps) "
         "and cut to 5 s (100 steps). Systems: `compare._run_all(jobs, workers=1)` (one process), "
         f"`compare._run_all(jobs, workers={POOL_WORKERS})` (the local forkserver pool, a fresh one per call, its "
-        f"start-up counted), and `formation_env.compare_ray.run_jobs(jobs)` on a local `ray.init(num_cpus="
+        f"start-up counted), and `formation_env.apps.compare_ray.run_jobs(jobs)` on a local `ray.init(num_cpus="
         f"{RAY_CPUS})`, batched (default) and one episode per task.",
         "",
         f"Method: {rounds} round(s), every system once per round in an order rotated each round; median (and "

@@ -1,6 +1,6 @@
 """Reproduce the paper's simulations (Figs. 12–14) and check them against ``docs/navigation-function.md`` §10.
 
-A thin wrapper around :mod:`formation_env.paper` (also ``formation-env reproduce-paper``):
+A thin wrapper around :mod:`formation_env.apps.paper` (also ``formation-env reproduce-paper``):
 runs the Fig. 12 and Fig. 13 starts with the leader on the circle (R = 1 m, 0.1 m/s)
 and stopped, in the kinematic and pymunk dynamics, with the navigation-function
 controller at the paper's gains; writes the figures (PNG) and ``paper_table.md`` /
@@ -18,7 +18,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from formation_env import paper
+from formation_env.apps import paper
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -80,7 +80,7 @@ import numpy as np
 from _common import RESULTS, machine_facts, markers, section_head, write_section
 
 from formation_env import leader_follower_v0
-from formation_env.rollout import ProgressBar
+from formation_env.apps.rollout import ProgressBar
 
 END_MARK = markers("soak")[1]
 PLOT = RESULTS.parent / "soak.png"
@@ -478,7 +478,7 @@ def edge_ratio(rows: list[dict], key: str, clock: str) -> float:
 
 
 def plot(rows: list[dict], keys: list[str], path: Path) -> None:
-    from formation_env.plotting import new_figure
+    from formation_env.apps.plotting import new_figure
 
     fig = new_figure((8.0, 6.0))
     top, bottom = fig.subplots(2, 1, sharex=True)

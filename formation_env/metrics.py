@@ -371,13 +371,13 @@ def episode_metrics(
 ) -> dict[str, Any]:
     """Every metric of the module docstring for one recorded episode, keyed as in :data:`METRICS`.
 
-    ``record`` is a :class:`formation_env.rollout.EpisodeTrace`, an
-    :class:`~formation_env.rollout.EpisodeResult` (its ``trace``) or any object with
+    ``record`` is a :class:`formation_env.apps.rollout.EpisodeTrace`, an
+    :class:`~formation_env.apps.rollout.EpisodeResult` (its ``trace``) or any object with
     ``t`` (T,) s and ``local_error`` (T, F) m, and optionally ``leader_input``
     (T, 2), ``min_center_distance`` (T, F) m, ``collision`` (T, F),
     ``actions`` (T − 1, F, 2) with ``v_max``, ``omega_max``, and ``saturated``
     (T, F), sample 0 being the start. Metrics whose data are missing are ``nan``
-    (``collided``: ``None``); e.g. a plain :class:`~formation_env.plotting.EpisodeRecord`
+    (``collided``: ``None``); e.g. a plain :class:`~formation_env.apps.plotting.EpisodeRecord`
     gives the error metrics only. The decay rate is fitted only if the error
     settles (the transient ends at the settling time at the latest), against the
     steady-state error as ``offset``. Also returned: ``duration`` (s) and the

@@ -12,8 +12,8 @@ import pytest
 from PIL import Image
 
 import baselines
-from formation_env import cli
-from formation_env.cli import main
+from formation_env.apps import cli
+from formation_env.apps.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -109,7 +109,7 @@ def test_demo_checks_its_outputs_before_the_episode(tmp_path, monkeypatch, capsy
     (tmp_path / "dir.gif").mkdir()
     out = "dir.gif" if out == "dir" else out
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr("formation_env.rollout.run_episode", _never_run)
+    monkeypatch.setattr("formation_env.apps.rollout.run_episode", _never_run)
     assert main(["demo", "--out", out, "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "--out" in err and out in err and "Traceback" not in err
@@ -117,7 +117,7 @@ def test_demo_checks_its_outputs_before_the_episode(tmp_path, monkeypatch, capsy
 
 
 def test_demo_checks_the_plot_path_too(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("formation_env.rollout.run_episode", _never_run)
+    monkeypatch.setattr("formation_env.apps.rollout.run_episode", _never_run)
     assert main(["demo", "--out", "", "--plot", str(tmp_path / "p.txt"), "--quiet"]) == 2
     assert "--plot" in capsys.readouterr().err
     assert main(["demo", "--out", str(tmp_path / "a.png"), "--plot", str(tmp_path / "a.png"), "--quiet"]) == 2
@@ -154,7 +154,7 @@ def test_the_console_script_prints_no_traceback(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     for argv in (["demo", "--seed", "-1"], ["demo", "--out", "x.txt"], ["compare", "--out", "f/res", "--quiet"],
                  ["compare-laws", "--steps", "0"]):
-        proc = subprocess.run([sys.executable, "-m", "formation_env.cli", *argv], cwd=tmp_path, env=env,
+        proc = subprocess.run([sys.executable, "-m", "formation_env.apps.cli", *argv], cwd=tmp_path, env=env,
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2, (argv, proc.stderr)
         assert "Traceback" not in proc.stderr and "error:" in proc.stderr
@@ -163,7 +163,7 @@ def test_the_console_script_prints_no_traceback(tmp_path):
 
 def test_compare_checks_its_folder_before_the_first_episode(tmp_path, monkeypatch, capsys):
     (tmp_path / "f").write_text("")
-    monkeypatch.setattr("formation_env.compare.run_job", _never_run)
+    monkeypatch.setattr("formation_env.apps.compare.run_job", _never_run)
     assert main(["compare", "--suite", "quick", "--policy", "zero", "--out", str(tmp_path / "f" / "res"),
                  "--quiet", "--workers", "1"]) == 2
     err = capsys.readouterr().err
@@ -175,8 +175,8 @@ def test_compare_checks_its_folder_before_the_first_episode(tmp_path, monkeypatc
 @pytest.mark.parametrize("command", ["compare-laws", "reproduce-paper"])
 def test_laws_and_paper_check_their_folder_first(tmp_path, monkeypatch, capsys, command):
     (tmp_path / "f").write_text("")
-    monkeypatch.setattr("formation_env.laws.run_episode", _never_run)
-    monkeypatch.setattr("formation_env.paper.run_scenario", _never_run)
+    monkeypatch.setattr("formation_env.apps.laws.run_episode", _never_run)
+    monkeypatch.setattr("formation_env.apps.paper.run_scenario", _never_run)
     assert main([command, "--out", str(tmp_path / "f" / "res"), "--quiet", "--steps", "5"]) == 2
     err = capsys.readouterr().err
     assert "--out" in err and "not a folder" in err and "Traceback" not in err
@@ -253,8 +253,8 @@ def test_compare_laws_bar_ends_after_the_figures(tmp_path, capsys):
 
 
 def test_output_checks_name_the_option_and_the_problem(tmp_path):
-    from formation_env.laws import run_laws
-    from formation_env.rollout import check_output_dir, check_output_file
+    from formation_env.apps.laws import run_laws
+    from formation_env.apps.rollout import check_output_dir, check_output_file
 
     (tmp_path / "f").write_text("")
     with pytest.raises(ValueError, match=r"--out .*f/sub: .*f exists and is not a folder"):

@@ -18,7 +18,7 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from formation_env.cli import main
+from formation_env.apps.cli import main
 
 #: examples per subcommand: bounded in CI; ``FUZZ_EXAMPLES=500 pytest tests/test_cli_fuzz.py`` digs deeper
 _SCALE = int(os.environ.get("FUZZ_EXAMPLES", "60")) / 60

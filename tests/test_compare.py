@@ -11,8 +11,8 @@ import pytest
 from PIL import Image
 
 import baselines
-from formation_env import compare
-from formation_env.cli import main
+from formation_env.apps import compare
+from formation_env.apps.cli import main
 from formation_env.metrics import METRICS
 
 POLICIES = ["nf", "ll+ff", "zero", "random"]
@@ -217,7 +217,7 @@ def test_the_progress_bar_covers_the_phases_after_the_episodes(tmp_path, capsys)
 
 
 def test_progress_bar_unit():
-    from formation_env.rollout import ProgressBar
+    from formation_env.apps.rollout import ProgressBar
 
     bar = ProgressBar(4, "x", enabled=True, phases=2)
     bar.update(4)

@@ -11,9 +11,9 @@ from baselines import SeparationBearingPolicy, SeparationSeparationPolicy, make_
 from baselines.desai import ll_determinant, reference_velocity, separation_separation
 from formation_env import PRESETS, RobotParams, leader_follower_v0
 from formation_env.geometry import output_point, unicycle_arc
-from formation_env.laws import run_laws
-from formation_env.rollout import run_episode
-from formation_env.scenarios import SCENARIOS, scenario
+from formation_env.apps.laws import run_laws
+from formation_env.apps.rollout import run_episode
+from formation_env.apps.scenarios import SCENARIOS, scenario
 
 IDEAL = RobotParams.ideal()
 coord = st.floats(-2, 2)

@@ -14,7 +14,7 @@ import baselines.navigation as navigation
 import baselines.nf_policy as nf_policy
 import formation_env.barriers as barriers
 import formation_env.geometry as geometry
-import formation_env.paper as paper
+import formation_env.apps.paper as paper
 from baselines import NavigationFunctionPolicy
 from baselines.nf_policy import FollowerController
 from formation_env import FormationSpec

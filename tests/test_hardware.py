@@ -385,7 +385,7 @@ def test_read_log_skips_a_cut_line(tmp_path):
 
 # --- the command line and imports ----------------------------------------------------------------
 def test_cli_run_emulate(tmp_path, capsys):
-    from formation_env.hardware.cli import main
+    from formation_env.apps.robots import main
 
     assert main(["run", "--emulate", "--max-cycles", "200", "--log-dir", str(tmp_path)]) == 0
     out = capsys.readouterr().out
@@ -395,7 +395,7 @@ def test_cli_run_emulate(tmp_path, capsys):
 
 
 def test_cli_check(capsys):
-    from formation_env.hardware.cli import main
+    from formation_env.apps.robots import main
 
     assert main(["check", "--emulate", "--leader", "stop", "--arena", "2"]) == 0
     assert main(["check", "--emulate", "--leader", "circle", "--arena", "1.0"]) == 1
@@ -403,14 +403,14 @@ def test_cli_check(capsys):
 
 
 def test_importing_formation_env_does_not_import_serial_or_cv2():
-    code = ("import sys, formation_env, formation_env.hardware, formation_env.hardware.cli;"
+    code = ("import sys, formation_env, formation_env.hardware, formation_env.apps.robots;"
             "print('serial' in sys.modules, 'cv2' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
 
 
 def test_calibrating_real_robots_needs_the_camera_and_names_what_is_missing(tmp_path, capsys):
-    from formation_env.hardware.cli import main as robots_main
+    from formation_env.apps.robots import main as robots_main
 
     config = tmp_path / "robots.toml"
     config.write_text('[[robots]]\nname = "f1"\nport = "socket://127.0.0.1:9"\nmarker_id = 4\n')
@@ -421,7 +421,7 @@ def test_calibrating_real_robots_needs_the_camera_and_names_what_is_missing(tmp_
 
 
 def test_calibration_recovers_the_emulated_motors(capsys):
-    from formation_env.hardware.cli import main as robots_main
+    from formation_env.apps.robots import main as robots_main
 
     assert robots_main(["calibrate", "--emulate"]) == 0
     line = capsys.readouterr().out

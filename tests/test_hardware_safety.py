@@ -284,7 +284,7 @@ def test_bad_configs_are_refused_naming_the_key(change, match):
 def test_the_limits_table_reaches_the_run(tmp_path):
     import argparse
 
-    from formation_env.hardware.cli import _limits
+    from formation_env.apps.robots import _limits
 
     path = tmp_path / "robots.toml"
     path.write_text("[limits]\npose_timeout = 0.2\nv_max = 0.2\n[[robots]]\nport = 'x'\n")
@@ -309,7 +309,7 @@ def test_robots_check_says_which_robot_is_not_driven(tmp_path, capsys):
 def test_command_line_numbers_are_finite_in_range_or_refused(text):
     import argparse
 
-    from formation_env.hardware.cli import NON_NEGATIVE, POSITIVE, _number
+    from formation_env.apps.robots import NON_NEGATIVE, POSITIVE, _number
 
     for parse, low, strict in ((POSITIVE, 0.0, True), (NON_NEGATIVE, 0.0, False),
                                (_number(minimum=0.0, maximum=7000.0), 0.0, False)):
@@ -362,7 +362,7 @@ def test_any_value_anywhere_in_a_config_parses_cleanly_or_is_a_value_error(where
 
 # --- the command line --------------------------------------------------------------------------------------------
 def cli(*argv):
-    from formation_env.cli import main
+    from formation_env.apps.cli import main
 
     return main(["robots", *argv])
 

@@ -33,7 +33,7 @@ def _env() -> dict[str, str]:
 
 def start_run(tmp_path: Path, *extra: str) -> subprocess.Popen:
     """A real-time emulated run long enough to be signalled (its leader drives a circle)."""
-    cmd = [sys.executable, "-m", "formation_env.cli", "robots", "run", "--emulate", "--real-time",
+    cmd = [sys.executable, "-m", "formation_env.apps.cli", "robots", "run", "--emulate", "--real-time",
            "--leader", "circle", "--max-cycles", "100000", "--log-dir", str(tmp_path),
            "--motor-report", str(tmp_path / "motors.jsonl"), *extra]
     return subprocess.Popen(cmd, cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -218,7 +218,7 @@ BLOCK_SERIAL = textwrap.dedent("""
 
 def test_emulate_without_the_hardware_extra_says_which_to_install(tmp_path):
     code = BLOCK_SERIAL + textwrap.dedent("""
-        from formation_env.cli import main
+        from formation_env.apps.cli import main
         sys.exit(main(["robots", "run", "--emulate", "--log-dir", sys.argv[1]]))
     """)
     logs = tmp_path / "logs"

@@ -190,7 +190,7 @@ def test_episode_metrics_of_a_bare_record_gives_error_metrics_only():
 def test_episode_metrics_of_a_real_episode():
     from baselines import make_policy
     from formation_env import leader_follower_v0
-    from formation_env.rollout import run_episode
+    from formation_env.apps.rollout import run_episode
 
     env = leader_follower_v0.parallel_env(leader="circle", init="paper_outside", max_cycles=400)
     result = run_episode(env, make_policy("nf", env), seed=0)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from formation_env import paper
-from formation_env.cli import main as cli_main
-from formation_env.plotting import EpisodeRecord
+from formation_env.apps import paper
+from formation_env.apps.cli import main as cli_main
+from formation_env.apps.plotting import EpisodeRecord
 
 ROOT = Path(__file__).resolve().parents[1]
 AGENTS = ("follower_1", "follower_2")

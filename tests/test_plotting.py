@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from formation_env.plotting import (
+from formation_env.apps.plotting import (
     MAX_GIF_FRAMES,
     EpisodeRecord,
     EpisodeRecorder,

@@ -288,7 +288,7 @@ def test_compare_with_a_bad_policy_file_prints_the_message_and_exits_non_zero(tm
     path = tmp_path / "t.npz"
     path.write_bytes(content)
     run = subprocess.run(
-        [sys.executable, "-m", "formation_env.cli", "compare", "--policy", str(path), "--seeds", "1",
+        [sys.executable, "-m", "formation_env.apps.cli", "compare", "--policy", str(path), "--seeds", "1",
          "--no-plots", "--quiet", "--out", str(tmp_path / "out")],
         capture_output=True, text=True, env={**os.environ, "MPLBACKEND": "Agg"},
     )
@@ -297,8 +297,8 @@ def test_compare_with_a_bad_policy_file_prints_the_message_and_exits_non_zero(tm
 
 
 def test_a_policy_file_error_reaching_main_is_a_message(tmp_path, capsys, monkeypatch):
-    """``formation_env.cli.main`` turns any PolicyFileError of a subcommand into a message."""
-    import formation_env.cli as cli
+    """``formation_env.apps.cli.main`` turns any PolicyFileError of a subcommand into a message."""
+    import formation_env.apps.cli as cli
 
     def bad(args):
         raise PolicyFileError(f"{tmp_path / 'x.npz'}: key 'W0' is missing")

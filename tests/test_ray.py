@@ -18,8 +18,8 @@ pytest.importorskip("ray.rllib")
 from baselines.learned import NumpyMLPPolicy  # noqa: E402
 from baselines.rl import rllib_train  # noqa: E402
 from baselines.rl.tasks import Task  # noqa: E402
-from formation_env import compare, compare_ray  # noqa: E402
-from formation_env.cli import main  # noqa: E402
+from formation_env.apps import compare, compare_ray  # noqa: E402
+from formation_env.apps.cli import main  # noqa: E402
 
 pytestmark = pytest.mark.ray
 

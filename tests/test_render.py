@@ -227,7 +227,7 @@ def test_world_to_pixel_before_rendering_raises(renderer):
 def test_importing_the_package_does_not_import_pygame_or_matplotlib():
     root = str(Path(next(iter(formation_env.__path__))).resolve().parent)
     code = (
-        "import sys, formation_env, formation_env.render, formation_env.plotting; "
+        "import sys, formation_env, formation_env.render, formation_env.apps.plotting; "
         "bad = [m for m in ('pygame', 'matplotlib') if m in sys.modules]; "
         "assert not bad, bad"
     )

@@ -15,7 +15,7 @@ from baselines.rl.history import ObservationHistory  # noqa: E402
 from baselines.rl.tasks import DEFAULT_TASK, MixedLeader, Task, mixed_leader  # noqa: E402
 from baselines.rl.vec_env import FollowerVecEnv, to_normalised_action, to_robot_action  # noqa: E402
 from formation_env import leader_follower_v0  # noqa: E402
-from formation_env.cli import main  # noqa: E402
+from formation_env.apps.cli import main  # noqa: E402
 from formation_env.observation import LAST_ACTION, OBS_SIZE  # noqa: E402
 
 SMALL = ["--n-envs", "2", "--n-steps", "64", "--batch-size", "64", "--n-epochs", "2", "--eval-episodes", "0"]

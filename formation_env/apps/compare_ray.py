@@ -1,9 +1,9 @@
 """Run the episodes of ``formation-env compare`` as Ray tasks (extra ``ray``).
 
-:func:`run_jobs` takes the list of :class:`formation_env.compare.Job` the local
+:func:`run_jobs` takes the list of :class:`formation_env.apps.compare.Job` the local
 process pool gets and returns the same list of
-:class:`formation_env.compare.Episode`, in the same order. Every job builds its
-own env and policy from its names and seeds (:func:`formation_env.compare.run_job`),
+:class:`formation_env.apps.compare.Episode`, in the same order. Every job builds its
+own env and policy from its names and seeds (:func:`formation_env.apps.compare.run_job`),
 so the results are the same as a local run with the same seeds, whatever the
 cluster and however the jobs are batched.
 
@@ -27,7 +27,7 @@ same ``formation-env`` installed and, for ``.npz`` policies, the files at the
 same paths.
 
 This module imports Ray only inside its functions: without the extra,
-``formation_env.compare`` works as before and asking for Ray raises
+``formation_env.apps.compare`` works as before and asking for Ray raises
 :class:`RayNotInstalled`, whose message says what to install.
 """
 
@@ -125,7 +125,7 @@ def batches(jobs: Sequence[Any], size: int) -> list[list[Any]]:
 
 
 def _run_batch(jobs: list[Any]) -> list[Any]:
-    from formation_env.compare import run_job
+    from formation_env.apps.compare import run_job
 
     return [run_job(job) for job in jobs]
 
@@ -140,13 +140,13 @@ def run_jobs(
     bar: Any = None,
     **init_kwargs: Any,
 ) -> tuple[list[Any], dict[str, Any]]:
-    """Run every :class:`~formation_env.compare.Job` of ``jobs`` as Ray tasks, ``batch`` episodes
-    per task (default :func:`batch_size`); return the :class:`~formation_env.compare.Episode` list,
+    """Run every :class:`~formation_env.apps.compare.Job` of ``jobs`` as Ray tasks, ``batch`` episodes
+    per task (default :func:`batch_size`); return the :class:`~formation_env.apps.compare.Episode` list,
     in the order of ``jobs``, and where it ran (:func:`cluster_info` plus the batching and the
-    wall time in s). ``bar`` (a :class:`~formation_env.rollout.ProgressBar`) is updated instead of a
+    wall time in s). ``bar`` (a :class:`~formation_env.apps.rollout.ProgressBar`) is updated instead of a
     bar of its own, and left open for the phases that follow. ``address`` and ``init_kwargs`` go to
     ``ray.init`` if Ray is not initialised yet (see the module docstring)."""
-    from formation_env.rollout import ProgressBar
+    from formation_env.apps.rollout import ProgressBar
 
     ray = require_ray("compare --ray")
     started = time.perf_counter()

@@ -1,5 +1,5 @@
 """Where the laws differ: the navigation function against Desai's l–l (and l–ψ) on the
-scenarios of :data:`formation_env.scenarios.SINGULAR_SCENARIOS`.
+scenarios of :data:`formation_env.apps.scenarios.SINGULAR_SCENARIOS`.
 
 ``formation-env compare-laws`` runs every scenario × policy × dynamics, writes a
 table (markdown and CSV) of final error, peak commanded turn rate (before
@@ -15,8 +15,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from formation_env.rollout import EpisodeResult, ProgressBar, check_output_dir, clear_owned, run_episode
-from formation_env.scenarios import SINGULAR_SCENARIOS, scenario
+from formation_env.apps.rollout import EpisodeResult, ProgressBar, check_output_dir, clear_owned, run_episode
+from formation_env.apps.scenarios import SINGULAR_SCENARIOS, scenario
 
 #: policies compared by default: (name for make_policy, label in the table)
 DEFAULT_POLICIES: tuple[str, ...] = ("nf", "ll", "ll+ff")
@@ -162,7 +162,7 @@ def write_table(rows: Sequence[LawRow], out: Path) -> Path:
 
 def plot_scenario(name: str, dynamics: str, results: dict[str, EpisodeResult], path: Path) -> Path:
     """Paths under each policy side by side, and the worst follower's error against time."""
-    from formation_env.plotting import new_figure, plot_trajectories
+    from formation_env.apps.plotting import new_figure, plot_trajectories
 
     n = len(results)
     fig = new_figure((4.2 * n + 4.5, 4.4))

@@ -1,7 +1,7 @@
 """Run a policy in an env for one episode and record what happened (SI units).
 
 :func:`run_episode` returns an :class:`EpisodeResult`: the
-:class:`~formation_env.plotting.EpisodeRecord` (poses, desired points, errors)
+:class:`~formation_env.apps.plotting.EpisodeRecord` (poses, desired points, errors)
 and an :class:`EpisodeTrace` of what :mod:`formation_env.metrics` needs (the
 commands sent, the leader's input, separations, contact and saturation flags).
 """
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from formation_env.plotting import EpisodeRecord, EpisodeRecorder
+from formation_env.apps.plotting import EpisodeRecord, EpisodeRecorder
 
 #: ``policy(observations, infos) -> actions``; only privileged baselines read the infos
 Policy = Callable[[dict[str, np.ndarray], dict[str, Any]], dict[str, Any]]

@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from formation_env.plotting import EpisodeRecord, EpisodeRecorder, new_figure
+from formation_env.apps.plotting import EpisodeRecord, EpisodeRecorder, new_figure
 from formation_env.render import robot_colour
 from formation_env.robot import RobotParams
 
@@ -153,7 +153,7 @@ def make_paper_env(scenario: PaperScenario, dynamics: str, steps: int) -> Any:
 class PaperRun:
     """One recorded run; ``T`` samples (the start and after every step), ``n`` followers.
 
-    * ``record`` — poses, desired points and errors (:class:`~formation_env.plotting.EpisodeRecord`, SI);
+    * ``record`` — poses, desired points and errors (:class:`~formation_env.apps.plotting.EpisodeRecord`, SI);
     * ``min_distance`` — ``(T, n)`` each follower's smallest centre distance to any robot (m);
     * ``V`` — ``(T, n)`` value of the active function (NaN while recovering);
     * ``V_functions`` — per follower, every function's value by name, each ``(T,)`` (inf off its domain);
@@ -696,7 +696,7 @@ _START_TEXT = {
 
 def plot_start(run: PaperRun, path: Path) -> Path:
     """Trajectories of one run (Fig. 12 or 13): the transient on the left, the whole run on the right."""
-    from formation_env.plotting import plot_trajectories
+    from formation_env.apps.plotting import plot_trajectories
 
     figure = new_figure((13.0, 6.2))
     record = run.record
@@ -718,7 +718,7 @@ def plot_start(run: PaperRun, path: Path) -> Path:
 
 def plot_error_figure(runs: Sequence[PaperRun], path: Path, equilibrium: Equilibrium, dynamics: str) -> Path:
     """Fig. 14: local formation error against time for both followers, one panel per start."""
-    from formation_env.plotting import plot_errors
+    from formation_env.apps.plotting import plot_errors
 
     figure = new_figure((12.0, 7.0))
     axes = figure.subplots(2, len(runs), sharex=True, squeeze=False)
@@ -857,7 +857,7 @@ def run_paper(
 ) -> PaperReport:
     """Run every scenario in every ``dynamics`` for ``steps`` steps of 0.05 s, write the figures
     and ``paper_table.md`` / ``paper_table.csv`` to ``out_dir`` (created), and return the report."""
-    from formation_env.rollout import ProgressBar, check_output_dir, clear_owned
+    from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
 
     if isinstance(dynamics, str):
         dynamics = (dynamics,)
@@ -908,7 +908,7 @@ OWNED_FILES: tuple[str, ...] = (
 
 
 def _steps_option(text: str) -> int:
-    from formation_env.cli import int_option
+    from formation_env.apps.cli import int_option
 
     return int_option(1)(text)
 

@@ -67,7 +67,7 @@ def has_display() -> bool:
 
 def _demo_outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
     """The animation and plot paths of ``demo``, checked before the episode runs (``ValueError``)."""
-    from formation_env.rollout import check_output_file
+    from formation_env.apps.rollout import check_output_file
 
     animation = None if args.show or not args.out else check_output_file(args.out, ANIMATION_SUFFIXES, "--out")
     if args.plot:
@@ -86,9 +86,9 @@ def _demo_outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
 
 def _demo(args: argparse.Namespace) -> int:
     from formation_env import leader_follower_v0
-    from formation_env.compare import load_policy, policy_spec
-    from formation_env.plotting import plot_episode, save_animation
-    from formation_env.rollout import run_episode
+    from formation_env.apps.compare import load_policy, policy_spec
+    from formation_env.apps.plotting import plot_episode, save_animation
+    from formation_env.apps.rollout import run_episode
 
     if args.show and not has_display():
         raise ValueError("--show needs a display (no DISPLAY or WAYLAND_DISPLAY, or SDL_VIDEODRIVER is "
@@ -134,14 +134,14 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _reproduce_paper(args: argparse.Namespace) -> int:
-    from formation_env.paper import run_from_args
+    from formation_env.apps.paper import run_from_args
 
     return run_from_args(args)
 
 
 def _compare_laws(args: argparse.Namespace) -> int:
-    from formation_env.laws import DEFAULT_POLICIES, markdown_table, run_laws
-    from formation_env.scenarios import SINGULAR_SCENARIOS
+    from formation_env.apps.laws import DEFAULT_POLICIES, markdown_table, run_laws
+    from formation_env.apps.scenarios import SINGULAR_SCENARIOS
 
     dynamics = ("kinematic", "pymunk") if args.dynamics == "both" else (args.dynamics,)
     report = run_laws(
@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="open a window instead of writing an animation (needs a display: exit 2 without)")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
-    from formation_env.paper import add_arguments as add_paper_arguments
+    from formation_env.apps.paper import add_arguments as add_paper_arguments
 
     paper = sub.add_parser(
         "reproduce-paper",
@@ -193,18 +193,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_paper_arguments(paper)
     paper.set_defaults(func=_reproduce_paper)
     _add_compare_laws(sub)
-    _add_lazy(sub, "compare", "formation_env.compare",
+    _add_lazy(sub, "compare", "formation_env.apps.compare",
               "evaluate the baselines and the learned policy on the benchmark suite: tables, metrics, plots")
     _add_lazy(sub, "train", "baselines.rl.train", "train a follower policy with stable-baselines3 (extra 'rl')")
     _add_lazy(
-        sub, "robots", "formation_env.hardware.cli", "real 3pi robots (extra 'hardware'): calibrate | check | run"
+        sub, "robots", "formation_env.apps.robots", "real 3pi robots (extra 'hardware'): calibrate | check | run"
     )
     return parser
 
 
 def _add_compare_laws(sub) -> None:
     from baselines import POLICIES
-    from formation_env.scenarios import SCENARIOS
+    from formation_env.apps.scenarios import SCENARIOS
 
     laws = sub.add_parser(
         "compare-laws",

@@ -1,6 +1,6 @@
 """``formation-env robots calibrate | check | run``: the real-robot bridge from the command line.
 
-Wire it into the main CLI with ``_add_lazy(sub, "robots", "formation_env.hardware.cli", ...)``:
+Wire it into the main CLI with ``_add_lazy(sub, "robots", "formation_env.apps.robots", ...)``:
 this module exposes ``add_arguments(parser)`` and ``run_from_args(args) -> int`` and
 imports pyserial and OpenCV only inside the commands.
 
@@ -508,7 +508,7 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m formation_env.hardware.cli run --emulate`` without the main CLI."""
+    """``python -m formation_env.apps.robots run --emulate`` without the main CLI."""
     parser = argparse.ArgumentParser(prog="formation-env robots")
     add_arguments(parser)
     args = parser.parse_args(argv)

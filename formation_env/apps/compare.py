@@ -82,7 +82,7 @@ import numpy as np
 from formation_env.leaders import Circle, FigureEight, LeaderProgram, RandomSmooth, Stop, StopAndGo, Straight
 from formation_env.metrics import METRICS, episode_metrics, error_norm
 from formation_env.robot import RobotParams
-from formation_env.rollout import ProgressBar, check_output_dir, clear_owned, run_episode
+from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned, run_episode
 
 #: leader programs by name: a factory (a fresh program per episode) and a description
 LEADERS: dict[str, tuple[Callable[[], LeaderProgram], str]] = {
@@ -528,7 +528,7 @@ def plot_gamma(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders:
                privileged: Sequence[str] = ()) -> Path:
     """Grouped bars: median γ̂ per leader program (groups) and policy (bars), min–max whiskers, log
     axis; each bar is labelled with its value (values below the axis floor show as ``<`` it)."""
-    from formation_env.plotting import new_figure
+    from formation_env.apps.plotting import new_figure
 
     floor = 1e-4
     cells = {(r["policy"], r["leader"]): r for r in rows}
@@ -581,7 +581,7 @@ def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: S
                 seed: int, path: Path, privileged: Sequence[str] = ()) -> Path:
     """``‖x̃‖`` (local, solid) and ``‖x̃_g‖`` (leader frame, dashed) against time for every policy, one
     panel per leader program (one start and seed)."""
-    from formation_env.plotting import new_figure
+    from formation_env.apps.plotting import new_figure
 
     chosen = {(ep.policy, ep.leader): ep for ep in episodes if ep.start == start and ep.seed == seed}
     cols = min(4, len(leaders))
@@ -618,7 +618,7 @@ def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: S
 def plot_paths(episodes: Sequence[Episode], policies: Sequence[str], leader: str, start: str, path: Path,
                privileged: Sequence[str] = ()) -> Path:
     """Trajectories of one (leader program, start, first seed) episode per policy, side by side."""
-    from formation_env.plotting import new_figure, plot_trajectories
+    from formation_env.apps.plotting import new_figure, plot_trajectories
 
     chosen = [ep for p in policies for ep in episodes
               if ep.policy == p and ep.leader == leader and ep.start == start and ep.record is not None][:8]
@@ -736,8 +736,8 @@ def run_compare(
     if ray is False:
         report.episodes = _run_all(jobs, workers, bar)
         report.executor = {"backend": "local", "workers": min(workers, len(jobs))}
-    else:  # extra 'ray': the same jobs as Ray tasks (formation_env/compare_ray.py)
-        from formation_env.compare_ray import run_jobs
+    else:  # extra 'ray': the same jobs as Ray tasks (formation_env/apps/compare_ray.py)
+        from formation_env.apps.compare_ray import run_jobs
 
         address = None if ray is True else str(ray)
         report.episodes, report.executor = run_jobs(jobs, address, progress=progress, bar=bar)
@@ -817,7 +817,7 @@ def _write_plots(report: CompareReport, out: Path) -> list[Path]:
 # --- command line -----------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The options of ``formation-env compare``."""
-    from formation_env.cli import int_option, positive_float
+    from formation_env.apps.cli import int_option, positive_float
 
     parser.add_argument("--policy", action="append", metavar="[LABEL=]NAME_OR_PATH",
                         help="policy to evaluate (repeatable, replaces the default set "
@@ -881,7 +881,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(f"cleared {len(report.cleared)} file(s) of an earlier comparison from {Path(args.out)}")
     for path in report.files:
         print(f"wrote {path}")
-    from formation_env.compare_ray import describe
+    from formation_env.apps.compare_ray import describe
 
     print(describe(report.executor))
     print(f"done in {report.elapsed:.1f} s")
