@@ -10,7 +10,8 @@ import pytest
 
 from baselines import SHIPPED_POLICY, make_policy
 from baselines.learned import OtherFormationWarning
-from formation_env import FormationSpec, compare, leader_follower_v0, preset
+from formation_env import FormationSpec, leader_follower_v0, preset
+from formation_env.apps import compare
 from formation_env.formation import PRESETS
 
 
