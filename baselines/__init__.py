@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from baselines.desai import SeparationBearingPolicy, SeparationSeparationPolicy
+from baselines.learned import NumpyMLPPolicy
 from baselines.nf_policy import NavigationFunctionPolicy
 from baselines.policy_file import PolicyFileError
 from baselines.simple import RandomPolicy, ZeroPolicy
@@ -41,7 +42,6 @@ def make_policy(name: str, env: Any, seed: int | None = None, *, allow_other_for
         path = SHIPPED_POLICY if name == "learned" else Path(name)
         if not path.is_file():
             raise PolicyFileError(f"no learned policy at {path}")
-        from baselines.learned import NumpyMLPPolicy
 
         return NumpyMLPPolicy.load(path).for_env(env, allow_other_formation=allow_other_formation)
     if name not in POLICIES:

@@ -146,6 +146,7 @@ from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.frame import Frame, FrameKernel, true_refs
 from formation_env.leaders import External, LeaderProgram, make_leader
 from formation_env.observation import ObservationModel
+from formation_env.render import Renderer, Scene
 from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
 from formation_env.starts import InitFn, check_init_name, check_random_start, make_start
@@ -466,7 +467,6 @@ class LeaderFollowerEnv(ParallelEnv):
     def render(self):
         if self.render_mode is None:
             return None
-        from formation_env.render import Renderer, Scene
 
         self._require_episode("render()")
         if self._renderer is None:

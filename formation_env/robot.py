@@ -23,7 +23,6 @@ from dataclasses import asdict, dataclass, fields, replace
 
 from formation_env.validation import number
 
-
 #: largest value (and its unit) each :class:`RobotParams` field may take: far beyond any wheeled
 #: robot, yet small enough that every product the env forms (speeds times periods, squared
 #: commands in the reward, float32 observations) stays finite

@@ -13,7 +13,7 @@ leader, start, dynamics, episode length, reward weights), one
 Steps count follower-steps, as in the SB3 backend (``count_steps_by="agent_steps"``):
 one update uses ``n_steps × n_envs × followers`` of them (8192 by default, the same
 rollout size as the SB3 backend's PPO) and ``--timesteps`` is reached in whole
-updates. Hyperparameters map from :data:`baselines.rl.train.PPO_DEFAULTS` (and the
+updates. Hyperparameters map from :data:`baselines.rl.runs.PPO_DEFAULTS` (and the
 same options) to RLlib's names (:data:`RLLIB_NAMES`); the value loss is not clipped
 (``vf_clip_param = inf``), as in SB3. Rewards and observations are not normalised
 (RLlib has no VecNormalize); ``--history`` > 1, ``--norm-obs`` and SAC are refused.
@@ -50,13 +50,18 @@ from typing import Any
 
 import numpy as np
 
+from baselines.learned import NumpyMLPPolicy
+from baselines.rl.export import FORMAT, FORMAT_VERSION, write_policy_npz
+from baselines.rl.runs import PPO_DEFAULTS, evaluate_run, hyperparameters, task_from_args, versions
+from baselines.rl.tasks import Task
+
 #: the one RLModule every follower maps to
 MODULE_ID = "follower"
 #: registered env name
 ENV_NAME = "formation_env_leader_follower_v0"
 #: default number of EnvRunner actors
 DEFAULT_ENV_RUNNERS = 2
-#: SB3 PPO names of :data:`baselines.rl.train.PPO_DEFAULTS` -> ``PPOConfig.training`` keywords
+#: SB3 PPO names of :data:`baselines.rl.runs.PPO_DEFAULTS` -> ``PPOConfig.training`` keywords
 RLLIB_NAMES = {
     "learning_rate": "lr",
     "batch_size": "minibatch_size",
@@ -104,8 +109,6 @@ def make_rllib_env(env_config: dict[str, Any]):
     """RLlib's env creator: ``env_config["task"]`` (the fields of a :class:`~baselines.rl.tasks.Task`)
     as a ``ParallelPettingZooEnv``."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
-
-    from baselines.rl.tasks import Task
 
     return ParallelPettingZooEnv(Task(**dict(env_config["task"])).make_env())
 
@@ -252,7 +255,6 @@ def export_rllib_policy(module: Any, path: str | Path, *, action_low: np.ndarray
                         metadata: dict[str, Any] | None = None) -> Path:
     """Write the shared module's deterministic actor to ``path`` (``.npz``, the format of
     :mod:`baselines.rl.export`, read by :class:`baselines.learned.NumpyMLPPolicy`)."""
-    from baselines.rl.export import FORMAT, FORMAT_VERSION, write_policy_npz
 
     arrays = actor_arrays(module, len(np.atleast_1d(action_low)))
     if arrays["W0"].shape[1] != obs_size:
@@ -281,8 +283,6 @@ def export_error(module: Any, npz: str | Path, obs_size: int, samples: int = 64,
     """Largest difference between the module's clipped deterministic action (normalised) and the
     exported policy's on ``samples`` random observations: the export is exact to float32 rounding."""
     import torch
-
-    from baselines.learned import NumpyMLPPolicy
 
     policy = NumpyMLPPolicy.load(npz)
     obs = np.random.default_rng(seed).normal(0.0, 0.5, size=(samples, obs_size)).astype(np.float32)
@@ -317,12 +317,10 @@ def train_rllib(
     ``timesteps``, ``learn_seconds``, ``timesteps_per_second``, ``episode_return_mean`` and
     ``follower_return_mean`` of the last iteration, ``history`` (one row per iteration), where it
     ran, and the paths written. ``params``: SB3-named PPO hyperparameters (default
-    :data:`baselines.rl.train.PPO_DEFAULTS`); ``n_steps × n_envs × followers`` follower-steps per
+    :data:`baselines.rl.runs.PPO_DEFAULTS`); ``n_steps × n_envs × followers`` follower-steps per
     update. ``ray_init``: extra ``ray.init`` keywords if Ray is started here."""
     ray = _require_ray()
     import torch
-
-    from baselines.rl.train import PPO_DEFAULTS, versions
 
     for name, value, minimum in (("timesteps", timesteps, 1), ("num_env_runners", num_env_runners, 0),
                                  ("n_envs", n_envs, 1)):
@@ -408,7 +406,6 @@ def train_rllib(
             results["policy"] = str(npz)
             results["export_max_error"] = export_error(learner_module(algo), npz, obs_size)
             if eval_episodes:
-                from baselines.rl.train import evaluate_run
 
                 results["evaluation"] = evaluate_run(npz, task, eval_episodes)
                 (out_dir / "evaluation.json").write_text(json.dumps(results["evaluation"], indent=2) + "\n",
@@ -435,7 +432,6 @@ def _write_progress(path: Path, rows: list[dict[str, Any]]) -> None:
 def train_rllib_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """:func:`train_rllib` for the parsed options of ``formation-env train`` (with
     :func:`add_rllib_arguments`'s); ``ValueError`` for an option the backend does not support."""
-    from baselines.rl.train import hyperparameters, task_from_args
 
     if getattr(args, "algo", "ppo") != "ppo":
         raise ValueError("the rllib backend trains PPO only (--algo ppo)")

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from formation_env import leader_follower_v0
 from formation_env.formation import FormationSpec, preset
 from formation_env.leaders import (
     PROGRAMS,
@@ -218,7 +219,6 @@ class Task:
 
     def make_env(self, **overrides: Any):
         """One ``leader_follower_v0`` parallel env of this task; ``overrides`` go to the env."""
-        from formation_env import leader_follower_v0
 
         return leader_follower_v0.parallel_env(**{**self.env_kwargs(), **overrides})
 

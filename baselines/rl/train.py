@@ -37,62 +37,29 @@ command line builds its parser from :func:`add_arguments`.
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import json
-import platform
 import shlex
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from baselines.rl.export import export_policy
+from baselines.rl.rllib_train import add_rllib_arguments, run_rllib_from_args
+from baselines.rl.runs import (
+    ALGOS,
+    HYPER_ARGS,
+    REWARD_CLIP,
+    evaluate_run,
+    hyperparameters,
+    task_from_args,
+    versions,
+)
 from baselines.rl.tasks import DEFAULT_DYNAMICS, EVALUATION_DYNAMICS
 from formation_env.formation import PRESETS
+from formation_env.leader_follower_v0 import LeaderFollowerEnv
 from formation_env.leaders import PROGRAMS
 from formation_env.starts import INITS
-
-ALGOS = ("ppo", "sac")
-
-#: PPO hyperparameters of the default task (per sub-environment: n_steps)
-PPO_DEFAULTS: dict[str, Any] = {
-    "learning_rate": 3e-4,
-    "n_steps": 512,
-    "batch_size": 256,
-    "n_epochs": 10,
-    "gamma": 0.98,
-    "gae_lambda": 0.95,
-    "clip_range": 0.2,
-    "ent_coef": 0.0,
-    "vf_coef": 0.5,
-    "max_grad_norm": 0.5,
-}
-#: SAC hyperparameters of the default task
-SAC_DEFAULTS: dict[str, Any] = {
-    "learning_rate": 3e-4,
-    "buffer_size": 300_000,
-    "learning_starts": 5_000,
-    "batch_size": 256,
-    "tau": 0.005,
-    "gamma": 0.99,
-    "train_freq": 1,
-    "gradient_steps": 2,
-}
-#: VecNormalize's clip of the normalised reward (SB3's default is 10)
-REWARD_CLIP = 100.0
-
-#: arguments that override a hyperparameter of the algorithm (argparse dest -> SB3 keyword)
-HYPER_ARGS = {
-    "lr": "learning_rate",
-    "n_steps": "n_steps",
-    "batch_size": "batch_size",
-    "n_epochs": "n_epochs",
-    "gamma": "gamma",
-    "gae_lambda": "gae_lambda",
-    "ent_coef": "ent_coef",
-    "clip_range": "clip_range",
-    "target_kl": "target_kl",
-}
-PPO_ONLY = {"n_steps", "n_epochs", "gae_lambda", "clip_range", "target_kl"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -147,56 +114,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--eval-episodes", type=int, default=5,
                    help="episodes to evaluate the learned policy and the NF baseline on at the end (default 5)")
     g.add_argument("--quiet", action="store_true", help="no progress bar, no log table on stdout")
-    from baselines.rl.rllib_train import add_rllib_arguments
 
     add_rllib_arguments(parser)
-
-
-def task_from_args(args: argparse.Namespace):
-    """The :class:`~baselines.rl.tasks.Task` the arguments describe (unset reward weights: those of
-    :data:`~baselines.rl.tasks.DEFAULT_TASK`)."""
-    from baselines.rl.tasks import DEFAULT_TASK
-
-    reward = {
-        name: getattr(args, name)
-        for name in ("error_scale", "effort_weight", "collision_penalty")
-        if getattr(args, name, None) is not None
-    }
-    return DEFAULT_TASK.replace(
-        formation=args.formation,
-        leader=args.leader,
-        init=args.init,
-        dynamics=args.dynamics,
-        max_cycles=args.max_cycles,
-        **reward,
-    )
-
-
-def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
-    """SB3 keyword arguments of the algorithm (defaults, then the options given)."""
-    params = dict(PPO_DEFAULTS if args.algo == "ppo" else SAC_DEFAULTS)
-    for dest, key in HYPER_ARGS.items():
-        value = getattr(args, dest, None)
-        if value is None:
-            continue
-        if args.algo != "ppo" and dest in PPO_ONLY:
-            raise ValueError(f"--{dest.replace('_', '-')} is a PPO option")
-        params[key] = value
-    net = [int(x) for x in str(args.net).split(",") if x.strip()]
-    if not net or min(net) < 1:
-        raise ValueError(f"--net must list positive layer sizes, got {args.net!r}")
-    if args.algo == "ppo":
-        params["policy_kwargs"] = {"net_arch": {"pi": net, "vf": net}, "log_std_init": args.log_std_init}
-    else:
-        params["policy_kwargs"] = {"net_arch": net}
-    return params
 
 
 def reward_changes(task) -> dict[str, dict[str, float]]:
     """The reward weights of ``task`` that differ from the env's defaults (``{name: {task, env}}``)."""
     import inspect
-
-    from formation_env.leader_follower_v0 import LeaderFollowerEnv
 
     defaults = inspect.signature(LeaderFollowerEnv.__init__).parameters
     out = {}
@@ -204,16 +128,6 @@ def reward_changes(task) -> dict[str, dict[str, float]]:
         env_default = defaults[name].default
         if getattr(task, name) != env_default:
             out[name] = {"task": getattr(task, name), "env_default": env_default}
-    return out
-
-
-def versions() -> dict[str, str]:
-    out = {"python": platform.python_version(), "platform": platform.platform()}
-    for dist in ("formation-env", "torch", "stable-baselines3", "numpy", "gymnasium", "pettingzoo", "pymunk"):
-        try:
-            out[dist] = importlib.metadata.version(dist)
-        except importlib.metadata.PackageNotFoundError:
-            out[dist] = "not installed"
     return out
 
 
@@ -289,8 +203,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.logger import configure
 
-    from baselines.rl.export import export_policy
-
     out = Path(args.out or f"runs/{args.algo}_{args.formation}_{args.seed}")
     out.mkdir(parents=True, exist_ok=True)
     model, venv, wrapped, task, params = build(args)
@@ -353,38 +265,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     return {"out": str(out), "model": str(out / "model.zip"), "policy": str(npz), **results}
 
 
-def evaluate_run(npz: str | Path, task, episodes: int, seed: int = 10_000) -> dict[str, Any]:
-    """Mean local error (m), final error and collisions of the exported policy, the
-    navigation-function baseline and the zero policy on the same ``episodes`` episodes of
-    ``task`` in the pymunk world (:data:`~baselines.rl.tasks.EVALUATION_DYNAMICS`), whatever
-    world it was trained in."""
-    from baselines import NavigationFunctionPolicy, ZeroPolicy
-    from baselines.learned import NumpyMLPPolicy
-    from baselines.rl.tasks import EVALUATION_DYNAMICS, evaluate
-
-    task = task.replace(dynamics=EVALUATION_DYNAMICS)
-    env = task.make_env()
-    out = {}
-    for name, policy in (
-        ("learned", NumpyMLPPolicy.load(npz).for_env(env)),
-        ("nf", NavigationFunctionPolicy.for_env(env)),
-        ("zero", ZeroPolicy.for_env(env)),
-    ):
-        ev = evaluate(policy, task, episodes, seed=seed, env=env)
-        out[name] = {
-            "mean_local_error": ev.mean_local_error,
-            "final_local_error": ev.final_local_error,
-            "collisions": ev.collisions,
-            "mean_return": ev.mean_return,
-            "episodes": ev.per_episode,
-        }
-    env.close()
-    return out
-
-
 def run_from_args(args: argparse.Namespace) -> int:
     if getattr(args, "backend", "sb3") == "rllib":
-        from baselines.rl.rllib_train import run_rllib_from_args
 
         return run_rllib_from_args(args)
     try:

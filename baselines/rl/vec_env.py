@@ -44,6 +44,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import tile_images
 
 from baselines.rl.history import ObservationHistory, stacked_space
+from formation_env import leader_follower_v0
 
 #: the learner's action space: (v, ω) normalised to [−1, 1]
 NORMALISED_ACTIONS = spaces.Box(low=-1.0, high=1.0, shape=(2,), dtype=np.float32)
@@ -92,7 +93,6 @@ class FollowerVecEnv(VecEnv):
         if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
             raise ValueError(f"n_envs must be an integer ≥ 1, got {n_envs!r}")
         if make_env is None:
-            from formation_env import leader_follower_v0
 
             kwargs = dict(env_kwargs or {})
 

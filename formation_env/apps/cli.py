@@ -13,40 +13,21 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
+from baselines import POLICIES
+from formation_env import leader_follower_v0
+from formation_env.apps.compare import load_policy, policy_spec
+from formation_env.apps.laws import DEFAULT_POLICIES, markdown_table, run_laws
+from formation_env.apps.options import int_option
+from formation_env.apps.paper import add_arguments as add_paper_arguments
+from formation_env.apps.paper import run_from_args
+from formation_env.apps.plotting import plot_episode, save_animation
+from formation_env.apps.rollout import check_output_file, run_episode
+from formation_env.apps.scenarios import SCENARIOS, SINGULAR_SCENARIOS
 from formation_env.formation import PRESETS
 from formation_env.leaders import PROGRAMS
 from formation_env.starts import INITS
-
-
-# --- argument types (argparse turns their ArgumentTypeError into a usage message and exit 2) --------
-def int_option(minimum: int) -> Callable[[str], int]:
-    """An argparse ``type``: an integer ≥ ``minimum``."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer ≥ {minimum}, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be ≥ {minimum}, got {value}")
-        return value
-
-    parse.__name__ = f"integer ≥ {minimum}"
-    return parse
-
-
-def positive_float(text: str) -> float:
-    """An argparse ``type``: a finite number > 0 (checked by :func:`formation_env.validation.number`)."""
-    from formation_env.validation import number
-
-    try:
-        return number("the value", float(text), positive=True)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}") from err
-
 
 #: files ``demo`` writes: the animation (``--out``) and the plot (``--plot``)
 ANIMATION_SUFFIXES = (".gif", ".png")
@@ -67,7 +48,6 @@ def has_display() -> bool:
 
 def _demo_outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
     """The animation and plot paths of ``demo``, checked before the episode runs (``ValueError``)."""
-    from formation_env.apps.rollout import check_output_file
 
     animation = None if args.show or not args.out else check_output_file(args.out, ANIMATION_SUFFIXES, "--out")
     if args.plot:
@@ -85,10 +65,6 @@ def _demo_outputs(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from formation_env import leader_follower_v0
-    from formation_env.apps.compare import load_policy, policy_spec
-    from formation_env.apps.plotting import plot_episode, save_animation
-    from formation_env.apps.rollout import run_episode
 
     if args.show and not has_display():
         raise ValueError("--show needs a display (no DISPLAY or WAYLAND_DISPLAY, or SDL_VIDEODRIVER is "
@@ -134,14 +110,11 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _reproduce_paper(args: argparse.Namespace) -> int:
-    from formation_env.apps.paper import run_from_args
 
     return run_from_args(args)
 
 
 def _compare_laws(args: argparse.Namespace) -> int:
-    from formation_env.apps.laws import DEFAULT_POLICIES, markdown_table, run_laws
-    from formation_env.apps.scenarios import SINGULAR_SCENARIOS
 
     dynamics = ("kinematic", "pymunk") if args.dynamics == "both" else (args.dynamics,)
     report = run_laws(
@@ -184,7 +157,6 @@ def build_parser() -> argparse.ArgumentParser:
                       help="open a window instead of writing an animation (needs a display: exit 2 without)")
     demo.add_argument("--quiet", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
-    from formation_env.apps.paper import add_arguments as add_paper_arguments
 
     paper = sub.add_parser(
         "reproduce-paper",
@@ -203,8 +175,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_compare_laws(sub) -> None:
-    from baselines import POLICIES
-    from formation_env.apps.scenarios import SCENARIOS
 
     laws = sub.add_parser(
         "compare-laws",

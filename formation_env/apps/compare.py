@@ -72,29 +72,22 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from formation_env.leaders import Circle, FigureEight, LeaderProgram, RandomSmooth, Stop, StopAndGo, Straight
-from formation_env.metrics import METRICS, episode_metrics, error_norm
+import baselines
+from formation_env.apps.compare_ray import describe, run_jobs
+from formation_env.apps.jobs import GLOBAL_METRICS, LEADERS, Episode, Job, make_env, run_job
+from formation_env.apps.options import int_option, positive_float
+from formation_env.apps.plotting import new_figure, plot_trajectories
+from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
+from formation_env.metrics import METRICS
 from formation_env.robot import RobotParams
-from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned, run_episode
 
-#: leader programs by name: a factory (a fresh program per episode) and a description
-LEADERS: dict[str, tuple[Callable[[], LeaderProgram], str]] = {
-    "stop": (Stop, "stopped"),
-    "straight": (lambda: Straight(v=0.1), "straight, 0.1 m/s"),
-    "circle_0.05": (lambda: Circle(v=0.05, radius=1.0), "circle r = 1 m, 0.05 m/s"),
-    "circle_0.1": (lambda: Circle(v=0.1, radius=1.0), "circle r = 1 m, 0.1 m/s"),
-    "circle_0.2": (lambda: Circle(v=0.2, radius=1.0), "circle r = 1 m, 0.2 m/s"),
-    "figure8": (lambda: FigureEight(v=0.1, radius=0.45), "figure eight, 0.1 m/s"),
-    "random": (RandomSmooth, "smooth random input"),
-    "stop_and_go": (lambda: StopAndGo(v=0.1, radius=1.0, go=8.0, stop=4.0), "stop and go, 0.1 m/s"),
-}
 STARTS: tuple[str, ...] = ("formation", "paper_outside", "paper_inside", "random")
 DEFAULT_POLICIES: tuple[str, ...] = ("nf", "ll", "ll+ff", "learned", "zero", "random")
 DEFAULT_OUT = "compare_results"
@@ -151,103 +144,10 @@ TABLE_COLUMNS: tuple[tuple[str, str, str, str], ...] = (
     ("effort", "effort", "mean", ".3f"),
     ("time_saturated", "time saturated", "percent", ".1f"),
 )
-#: the leader-frame (global) error metrics beside the local ones: (key, unit, description)
-GLOBAL_METRICS: tuple[tuple[str, str, str], ...] = (
-    ("global_mean_error", "m", "time average of ‖x̃_g‖, the error to the leader-anchored formation"),
-    ("global_peak_error", "m", "largest ‖x̃_g‖"),
-    ("global_steady_error", "m", "time average of ‖x̃_g‖ over the final window"),
-)
 _NUMERIC = (tuple(key for key, _, _ in METRICS if key != "collided") + tuple(k for k, _, _ in GLOBAL_METRICS)
             + ("duration", "steady_start"))
 _UNITS = ({key: unit for key, unit, _ in METRICS} | {key: unit for key, unit, _ in GLOBAL_METRICS}
           | {"duration": "s", "steady_start": "s"})
-
-
-# --- jobs ------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Job:
-    """One episode to run: everything a worker process needs, by name."""
-
-    policy: str  #: label in the tables
-    spec: str  #: name or path for ``baselines.make_policy``
-    privileged: bool
-    leader: str
-    start: str
-    seed: int
-    max_cycles: int
-    dynamics: str
-    keep_record: bool
-
-
-@dataclass
-class Episode:
-    """One episode's metrics (see :mod:`formation_env.metrics`), its ``‖x̃‖`` series and maybe its record."""
-
-    policy: str
-    privileged: bool
-    leader: str
-    start: str
-    seed: int
-    dynamics: str
-    steps: int
-    terminated: bool
-    metrics: dict[str, Any]
-    t: np.ndarray
-    error: np.ndarray
-    record: Any = None
-    #: ``‖x̃_g(t)‖`` (m), the leader-frame (global) error norm at the times ``t``
-    global_error: np.ndarray | None = None
-
-    def row(self) -> dict[str, Any]:
-        """The CSV/JSON row: identification, then every metric."""
-        out = {
-            "policy": self.policy, "privileged": self.privileged, "leader": self.leader, "start": self.start,
-            "seed": self.seed, "dynamics": self.dynamics, "steps": self.steps, "terminated": self.terminated,
-        }
-        out.update(self.metrics)
-        return out
-
-
-def make_env(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk"):
-    """The comparison's env: the default ``leader_follower_v0`` with this leader program and start,
-    contacts not ending the episode."""
-    from formation_env import leader_follower_v0
-
-    if leader not in LEADERS:
-        raise ValueError(f"unknown leader program {leader!r}; known: {list(LEADERS)}")
-    return leader_follower_v0.parallel_env(
-        leader=LEADERS[leader][0](), init=start, max_cycles=max_cycles, dynamics=dynamics,
-        terminate_on_collision=False,
-    )
-
-
-def run_job(job: Job) -> Episode:
-    """Run one episode in a fresh env with a fresh policy; return its metrics."""
-    from baselines import make_policy
-
-    env = make_env(job.leader, job.start, job.max_cycles, job.dynamics)
-    policy = make_policy(job.spec, env, seed=job.seed)
-    result = run_episode(env, policy, seed=job.seed)
-    env.close()
-    trace = result.trace
-    metrics = episode_metrics(trace)
-    metrics.update(global_metrics(trace))
-    return Episode(
-        job.policy, job.privileged, job.leader, job.start, job.seed, job.dynamics, result.steps, result.terminated,
-        metrics, trace.t, error_norm(trace.local_error), result.record if job.keep_record else None,
-        error_norm(trace.global_error),
-    )
-
-
-def global_metrics(trace: Any) -> dict[str, float]:
-    """The metrics of :data:`GLOBAL_METRICS` (m): mean, peak and steady-state error of the trace's
-    ``global_error`` (each follower's distance from its slot in the formation anchored at the
-    leader's actual pose), by the same rules as the local ones in :mod:`formation_env.metrics`."""
-    from types import SimpleNamespace
-
-    values = episode_metrics(SimpleNamespace(t=trace.t, local_error=trace.global_error))
-    return {"global_mean_error": values["mean_error"], "global_peak_error": values["peak_error"],
-            "global_steady_error": values["steady_error"]}
 
 
 def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar) -> list[Episode]:
@@ -310,7 +210,6 @@ def parse_policy(text: str) -> PolicyChoice:
 def policy_spec(spec: str) -> tuple[str | None, str | None]:
     """``(make_policy spec, warning)``: ``learned`` becomes the path of ``baselines.SHIPPED_POLICY``;
     ``(None, warning)`` if that file does not exist."""
-    import baselines
 
     if spec != "learned":
         return spec, None
@@ -325,7 +224,6 @@ def load_policy(spec: str, env: Any, seed: int | None = 0, name: str | None = No
     """``baselines.make_policy(spec, env, seed)`` with every loading failure as a ``ValueError``
     naming the policy ``name`` (default ``spec``): unknown names, missing, unreadable or corrupt
     files, a missing extra. The one policy lookup of ``compare`` and ``demo``."""
-    import baselines
 
     name = spec if name is None else name
     try:
@@ -528,7 +426,6 @@ def plot_gamma(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders:
                privileged: Sequence[str] = ()) -> Path:
     """Grouped bars: median γ̂ per leader program (groups) and policy (bars), min–max whiskers, log
     axis; each bar is labelled with its value (values below the axis floor show as ``<`` it)."""
-    from formation_env.apps.plotting import new_figure
 
     floor = 1e-4
     cells = {(r["policy"], r["leader"]): r for r in rows}
@@ -581,7 +478,6 @@ def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: S
                 seed: int, path: Path, privileged: Sequence[str] = ()) -> Path:
     """``‖x̃‖`` (local, solid) and ``‖x̃_g‖`` (leader frame, dashed) against time for every policy, one
     panel per leader program (one start and seed)."""
-    from formation_env.apps.plotting import new_figure
 
     chosen = {(ep.policy, ep.leader): ep for ep in episodes if ep.start == start and ep.seed == seed}
     cols = min(4, len(leaders))
@@ -618,7 +514,6 @@ def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: S
 def plot_paths(episodes: Sequence[Episode], policies: Sequence[str], leader: str, start: str, path: Path,
                privileged: Sequence[str] = ()) -> Path:
     """Trajectories of one (leader program, start, first seed) episode per policy, side by side."""
-    from formation_env.apps.plotting import new_figure, plot_trajectories
 
     chosen = [ep for p in policies for ep in episodes
               if ep.policy == p and ep.leader == leader and ep.start == start and ep.record is not None][:8]
@@ -737,7 +632,6 @@ def run_compare(
         report.episodes = _run_all(jobs, workers, bar)
         report.executor = {"backend": "local", "workers": min(workers, len(jobs))}
     else:  # extra 'ray': the same jobs as Ray tasks (formation_env/apps/compare_ray.py)
-        from formation_env.apps.compare_ray import run_jobs
 
         address = None if ray is True else str(ray)
         report.episodes, report.executor = run_jobs(jobs, address, progress=progress, bar=bar)
@@ -817,7 +711,6 @@ def _write_plots(report: CompareReport, out: Path) -> list[Path]:
 # --- command line -----------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The options of ``formation-env compare``."""
-    from formation_env.apps.cli import int_option, positive_float
 
     parser.add_argument("--policy", action="append", metavar="[LABEL=]NAME_OR_PATH",
                         help="policy to evaluate (repeatable, replaces the default set "
@@ -881,7 +774,6 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(f"cleared {len(report.cleared)} file(s) of an earlier comparison from {Path(args.out)}")
     for path in report.files:
         print(f"wrote {path}")
-    from formation_env.apps.compare_ray import describe
 
     print(describe(report.executor))
     print(f"done in {report.elapsed:.1f} s")

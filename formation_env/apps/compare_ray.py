@@ -38,6 +38,9 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+from formation_env.apps.jobs import run_job
+from formation_env.apps.rollout import ProgressBar
+
 #: what to install for the Ray features
 INSTALL_HINT = "pip install 'formation-env[ray]'"
 #: the most episodes one Ray task runs
@@ -125,7 +128,6 @@ def batches(jobs: Sequence[Any], size: int) -> list[list[Any]]:
 
 
 def _run_batch(jobs: list[Any]) -> list[Any]:
-    from formation_env.apps.compare import run_job
 
     return [run_job(job) for job in jobs]
 
@@ -146,7 +148,6 @@ def run_jobs(
     wall time in s). ``bar`` (a :class:`~formation_env.apps.rollout.ProgressBar`) is updated instead of a
     bar of its own, and left open for the phases that follow. ``address`` and ``init_kwargs`` go to
     ``ray.init`` if Ray is not initialised yet (see the module docstring)."""
-    from formation_env.apps.rollout import ProgressBar
 
     ray = require_ray("compare --ray")
     started = time.perf_counter()

@@ -15,6 +15,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from baselines import make_policy
+from formation_env.apps.plotting import new_figure, plot_trajectories
 from formation_env.apps.rollout import EpisodeResult, ProgressBar, check_output_dir, clear_owned, run_episode
 from formation_env.apps.scenarios import SINGULAR_SCENARIOS, scenario
 
@@ -89,7 +91,6 @@ def run_laws(
     (:data:`OWNED_FILES`) are deleted before this one writes (``report.cleared``). ``steps`` (per
     run, default the scenario's length) must be an integer ≥ 1: ``ValueError`` otherwise.
     """
-    from baselines import make_policy
 
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
         raise ValueError(f"steps must be an integer ≥ 1 (or None for the scenario's length), got {steps!r}")
@@ -162,7 +163,6 @@ def write_table(rows: Sequence[LawRow], out: Path) -> Path:
 
 def plot_scenario(name: str, dynamics: str, results: dict[str, EpisodeResult], path: Path) -> Path:
     """Paths under each policy side by side, and the worst follower's error against time."""
-    from formation_env.apps.plotting import new_figure, plot_trajectories
 
     n = len(results)
     fig = new_figure((4.2 * n + 4.5, 4.4))

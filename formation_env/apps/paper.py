@@ -60,7 +60,14 @@ from typing import Any
 
 import numpy as np
 
-from formation_env.apps.plotting import EpisodeRecord, EpisodeRecorder, new_figure
+from baselines import NavigationFunctionPolicy
+from baselines.nf_policy import NFOptions, follower_geometry
+from formation_env import leader_follower_v0
+from formation_env.apps.options import int_option
+from formation_env.apps.plotting import EpisodeRecord, EpisodeRecorder, new_figure, plot_errors, plot_trajectories
+from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
+from formation_env.formation import preset
+from formation_env.leaders import Circle, Stop
 from formation_env.render import robot_colour
 from formation_env.robot import RobotParams
 
@@ -123,7 +130,6 @@ def paper_robot() -> RobotParams:
 
 def paper_leader(kind: str) -> Any:
     """The leader program of a scenario: ``"circle"`` (R = 1 m at 0.1 m/s) or ``"stop"``."""
-    from formation_env.leaders import Circle, Stop
 
     if kind == "circle":
         return Circle(v=PAPER_LEADER_SPEED, radius=PAPER_LEADER_RADIUS)
@@ -134,7 +140,6 @@ def paper_leader(kind: str) -> Any:
 
 def make_paper_env(scenario: PaperScenario, dynamics: str, steps: int) -> Any:
     """The ``leader_follower_v0`` parallel env of ``scenario`` in ``dynamics``, ``steps`` long."""
-    from formation_env import leader_follower_v0
 
     return leader_follower_v0.parallel_env(
         formation="triangle",
@@ -243,7 +248,6 @@ def run_scenario(
 ) -> PaperRun:
     """Run ``scenario`` in ``dynamics`` for ``steps`` steps with the default navigation-function
     policy, recording every step; ``on_step`` is called after each step (progress)."""
-    from baselines import NavigationFunctionPolicy
 
     env = make_paper_env(scenario, dynamics, steps)
     base = env.unwrapped
@@ -397,8 +401,6 @@ def lfs_equilibrium(
 
 def paper_equilibrium() -> Equilibrium:
     """Follower 1's equilibrium for the paper's numbers, constants taken from the controller."""
-    from baselines.nf_policy import NFOptions, follower_geometry
-    from formation_env.formation import preset
 
     options = NFOptions()
     geometry = follower_geometry(preset("triangle"), 1, paper_robot(), options)
@@ -696,7 +698,6 @@ _START_TEXT = {
 
 def plot_start(run: PaperRun, path: Path) -> Path:
     """Trajectories of one run (Fig. 12 or 13): the transient on the left, the whole run on the right."""
-    from formation_env.apps.plotting import plot_trajectories
 
     figure = new_figure((13.0, 6.2))
     record = run.record
@@ -718,7 +719,6 @@ def plot_start(run: PaperRun, path: Path) -> Path:
 
 def plot_error_figure(runs: Sequence[PaperRun], path: Path, equilibrium: Equilibrium, dynamics: str) -> Path:
     """Fig. 14: local formation error against time for both followers, one panel per start."""
-    from formation_env.apps.plotting import plot_errors
 
     figure = new_figure((12.0, 7.0))
     axes = figure.subplots(2, len(runs), sharex=True, squeeze=False)
@@ -857,7 +857,6 @@ def run_paper(
 ) -> PaperReport:
     """Run every scenario in every ``dynamics`` for ``steps`` steps of 0.05 s, write the figures
     and ``paper_table.md`` / ``paper_table.csv`` to ``out_dir`` (created), and return the report."""
-    from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
 
     if isinstance(dynamics, str):
         dynamics = (dynamics,)
@@ -908,7 +907,6 @@ OWNED_FILES: tuple[str, ...] = (
 
 
 def _steps_option(text: str) -> int:
-    from formation_env.apps.cli import int_option
 
     return int_option(1)(text)
 

@@ -33,16 +33,35 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from formation_env.formation import PRESETS
-from formation_env.leaders import PROGRAMS
+from baselines import NavigationFunctionPolicy
+from formation_env.formation import PRESETS, preset
+from formation_env.geometry import unicycle_arc, wrap_angle
+from formation_env.hardware.camera import ArucoCamera, SimulatedCamera
+from formation_env.hardware.clock import RealClock, SimulatedClock
+from formation_env.hardware.emulator import Emulated3pi, EmulatedFleet, FleetClock
+from formation_env.hardware.env import KeyboardInput, RealFormationEnv, describe_end
+from formation_env.hardware.harness import emulated_run
+from formation_env.hardware.link import Link, LinkError
+from formation_env.hardware.log import RunLog
+from formation_env.hardware.safety import SafetyLimits, SafetyStop, Terminated
+from formation_env.hardware.wheels import (
+    FleetConfig,
+    RobotConfig,
+    WheelCalibration,
+    ideal_robot,
+    load_config,
+    save_config,
+)
+from formation_env.leaders import PROGRAMS, make_leader
+from formation_env.robot import wheel_speeds
 from formation_env.starts import INITS
+from formation_env.validation import number
 
 
 def _number(*, positive: bool = False, minimum: float | None = None, maximum: float | None = None,
             integer: bool = False):
     """An argparse ``type`` checking a number with :func:`formation_env.validation.number`:
     argparse then names the option and exits 2 with the reason (no traceback)."""
-    from formation_env.validation import number
 
     def parse(text: str) -> float | int:
         try:
@@ -123,7 +142,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run a ``robots`` command; exit status 0 ok, 1 failed check / safety stop, 2 bad input,
     130 Ctrl-C, 128 + n for a termination signal n (SIGTERM 143, SIGHUP 129)."""
-    from formation_env.hardware.safety import Terminated
 
     handlers = {"run": _run, "check": _check, "calibrate": _calibrate}
     try:
@@ -156,8 +174,6 @@ def load_homography(path: str | Path) -> list[list[float]]:
     invertible); ``ValueError`` naming the file otherwise."""
     import numpy as np
 
-    from formation_env.validation import number
-
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -174,7 +190,6 @@ def load_homography(path: str | Path) -> list[list[float]]:
 # --- helpers ------------------------------------------------------------------------------------
 def _limits(args: argparse.Namespace, config: Any = None):
     """The run's :class:`SafetyLimits`: the command line over the config's ``[limits]`` table."""
-    from formation_env.hardware.safety import SafetyLimits
 
     arena = args.arena if args.arena is not None else (config.arena if config is not None else None)
     if arena is None and args.emulate:
@@ -189,7 +204,6 @@ def _limits(args: argparse.Namespace, config: Any = None):
 
 
 def _config(args: argparse.Namespace):
-    from formation_env.hardware.wheels import load_config
 
     if args.config is None:
         if not args.emulate:
@@ -201,8 +215,6 @@ def _config(args: argparse.Namespace):
 def _real_camera(args: argparse.Namespace, config: Any):
     """The ceiling camera of a real fleet (ArUco markers, homography from ``--homography``)."""
     import cv2
-
-    from formation_env.hardware.camera import ArucoCamera
 
     if args.homography is None:
         raise ValueError("real robots need --homography H.json (3x3 image-to-floor matrix)")
@@ -221,8 +233,6 @@ def _real_camera(args: argparse.Namespace, config: Any):
 
 
 def _real_env(args: argparse.Namespace, config: Any, limits: Any, log: Any):
-    from formation_env.hardware.env import KeyboardInput, RealFormationEnv
-    from formation_env.hardware.link import Link
 
     camera = _real_camera(args, config)
     robots = config.robots
@@ -236,7 +246,6 @@ def _real_env(args: argparse.Namespace, config: Any, limits: Any, log: Any):
 
 def _check_links(config: Any, formation: str) -> None:
     """A real run drives every robot the config names; their number must fit the formation."""
-    from formation_env.formation import preset
 
     need = preset(formation).n_robots
     if len(config.robots) != need:
@@ -247,13 +256,7 @@ def _check_links(config: Any, formation: str) -> None:
 
 # --- run ----------------------------------------------------------------------------------------
 def _run(args: argparse.Namespace) -> int:
-    from baselines import NavigationFunctionPolicy
-    from formation_env.hardware.clock import RealClock
-    from formation_env.hardware.harness import emulated_run
-    from formation_env.hardware.log import RunLog
-    from formation_env.hardware.safety import SafetyStop
 
-    from formation_env.hardware.env import describe_end
 
     config = _config(args)
     limits = _limits(args, config)
@@ -321,12 +324,6 @@ def _run(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from formation_env.formation import preset
-    from formation_env.geometry import unicycle_arc
-    from formation_env.hardware.wheels import WheelCalibration, ideal_robot
-    from formation_env.leaders import make_leader
-    from formation_env.robot import wheel_speeds
-
     config = _config(args)
     limits = _limits(args, config)
     cals = [r.calibration for r in config.robots] if config is not None else [WheelCalibration()] * 3
@@ -378,7 +375,6 @@ def _check(args: argparse.Namespace) -> int:
         results.append((True, "arena: none given (no arena check)"))
     # battery
     if config is not None and not args.emulate:
-        from formation_env.hardware.link import Link, LinkError
 
         for r in config.robots:
             if r.port is None:
@@ -407,11 +403,9 @@ def _calibration_rig(args: argparse.Namespace):
     """``(links, camera, clock, names, truths, close)`` for calibration: the robots of ``--config``
     with the ceiling camera, or (``--emulate``) one emulated robot whose true motors differ from
     the defaults, with a simulated camera. ``truths`` are the emulated robots' true calibrations."""
-    from formation_env.hardware.link import Link
 
     config = _config(args)  # validates --config / --emulate
     if not args.emulate:
-        from formation_env.hardware.clock import RealClock
 
         robots = [r for r in config.robots if r.port is not None and (not args.robot or r.name in args.robot)]
         if not robots:
@@ -420,11 +414,6 @@ def _calibration_rig(args: argparse.Namespace):
         index = {r.name: i for i, r in enumerate(config.robots)}
         links = [Link(r.port, r.name) for r in robots]
         return links, camera, RealClock(), [index[r.name] for r in robots], [None] * len(robots), lambda: None
-
-    from formation_env.hardware.camera import SimulatedCamera
-    from formation_env.hardware.clock import SimulatedClock
-    from formation_env.hardware.emulator import Emulated3pi, EmulatedFleet, FleetClock
-    from formation_env.hardware.wheels import WheelCalibration
 
     clock = SimulatedClock()
     truth = WheelCalibration(speed_per_byte=0.0072, b0=9.0, wheel_base=0.083)
@@ -453,10 +442,6 @@ def _calibrate(args: argparse.Namespace) -> int:
     """Drive each robot straight and spinning at ``--bytes`` and fit, from the camera's poses, the
     speed per byte, the dead-band offset ``b0`` and the wheel base (robots need room to move)."""
     import numpy as np
-
-    from formation_env.geometry import wrap_angle
-    from formation_env.hardware.link import Link
-    from formation_env.hardware.wheels import FleetConfig, RobotConfig, WheelCalibration, save_config
 
     test_bytes = _speed_bytes(args.bytes)
     links, camera, clock, indices, truths, close = _calibration_rig(args)

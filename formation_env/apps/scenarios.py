@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from formation_env import leader_follower_v0
 from formation_env.formation import FollowerSpec, FormationSpec
 from formation_env.geometry import centre_from_output_point
 from formation_env.robot import RobotParams
@@ -91,7 +92,6 @@ class Scenario:
 
     def make_env(self, **overrides: Any):
         """The ``leader_follower_v0`` parallel env of this scenario; keywords override its settings."""
-        from formation_env import leader_follower_v0
 
         kwargs = {
             "formation": self.formation,

@@ -32,6 +32,7 @@ import numpy as np
 
 from formation_env.geometry import wrap_angle
 from formation_env.hardware.clock import RealClock
+from formation_env.hardware.log import read_log
 
 Pose = tuple[float, float, float]
 
@@ -364,7 +365,6 @@ class ReplaySource:
     """
 
     def __init__(self, log: Any, clock: Any = None) -> None:
-        from formation_env.hardware.log import read_log
 
         records = read_log(log) if not isinstance(log, list) else log
         self.frames = [r for r in records if r.get("kind") == "poses"]

@@ -83,7 +83,6 @@ from formation_env.hardware.safety import Safety, SafetyLimits, SafetyStop, Term
 from formation_env.hardware.wheels import WheelCalibration, WheelMapper, ideal_robot
 from formation_env.leader_follower_v0 import DYNAMICS, LeaderFollowerEnv
 
-
 #: signals that end a run; SIGTERM and SIGHUP get a handler raising :class:`Terminated`
 END_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _LIVE: weakref.WeakSet = weakref.WeakSet()  # envs not yet closed (for the excepthook)

@@ -56,6 +56,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from formation_env.validation import number
+
 #: command bytes (Pololu 3pi serial slave)
 SIGNATURE = 0x81
 RAW_SENSORS = 0x86
@@ -144,7 +146,6 @@ class Link:
         retries: int = 2,
         port: Any = None,
     ) -> None:
-        from formation_env.validation import number
 
         number(f"link {name or url!r}: timeout (s)", timeout, positive=True)
         if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:

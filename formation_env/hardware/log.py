@@ -37,6 +37,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from formation_env.validation import number
+
 
 def _clean(value: Any) -> Any:
     if isinstance(value, float):
@@ -63,7 +65,6 @@ class RunLog:
     """
 
     def __init__(self, path: str | Path, *, fsync: bool = True, fsync_interval: float = 0.25) -> None:
-        from formation_env.validation import number
 
         self.fsync_interval = number("fsync_interval", fsync_interval, positive=True)
         self.path = Path(path)

@@ -55,6 +55,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from formation_env.hardware.safety import SafetyLimits
 from formation_env.robot import RobotParams, saturate_common, wheel_speeds
 from formation_env.validation import number
 
@@ -301,7 +302,6 @@ def parse_config(data: Any) -> FleetConfig:
     unknown = set(limits) - set(LIMIT_KEYS)
     if unknown:
         raise ValueError(f"limits: unknown keys {sorted(unknown)}; known: {list(LIMIT_KEYS)}")
-    from formation_env.hardware.safety import SafetyLimits  # checks every value, naming the field
 
     try:
         SafetyLimits(arena=arena, battery_min_mv=battery, **limits)

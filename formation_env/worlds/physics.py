@@ -76,7 +76,6 @@ from __future__ import annotations
 import math
 from array import array
 from collections.abc import Sequence
-
 from typing import Any
 
 import pymunk

@@ -1,0 +1,133 @@
+"""What a training run is made of, for both backends (SB3 and RLlib): the algorithms'
+hyperparameters, the task the command line describes, the versions recorded beside the model,
+and the end-of-run evaluation in the pymunk world."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import platform
+from pathlib import Path
+from typing import Any
+
+from baselines import NavigationFunctionPolicy, ZeroPolicy
+from baselines.learned import NumpyMLPPolicy
+from baselines.rl.tasks import DEFAULT_TASK, EVALUATION_DYNAMICS, evaluate
+
+ALGOS = ("ppo", "sac")
+
+#: PPO hyperparameters of the default task (per sub-environment: n_steps)
+PPO_DEFAULTS: dict[str, Any] = {
+    "learning_rate": 3e-4,
+    "n_steps": 512,
+    "batch_size": 256,
+    "n_epochs": 10,
+    "gamma": 0.98,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.0,
+    "vf_coef": 0.5,
+    "max_grad_norm": 0.5,
+}
+#: SAC hyperparameters of the default task
+SAC_DEFAULTS: dict[str, Any] = {
+    "learning_rate": 3e-4,
+    "buffer_size": 300_000,
+    "learning_starts": 5_000,
+    "batch_size": 256,
+    "tau": 0.005,
+    "gamma": 0.99,
+    "train_freq": 1,
+    "gradient_steps": 2,
+}
+#: VecNormalize's clip of the normalised reward (SB3's default is 10)
+REWARD_CLIP = 100.0
+
+#: arguments that override a hyperparameter of the algorithm (argparse dest -> SB3 keyword)
+HYPER_ARGS = {
+    "lr": "learning_rate",
+    "n_steps": "n_steps",
+    "batch_size": "batch_size",
+    "n_epochs": "n_epochs",
+    "gamma": "gamma",
+    "gae_lambda": "gae_lambda",
+    "ent_coef": "ent_coef",
+    "clip_range": "clip_range",
+    "target_kl": "target_kl",
+}
+PPO_ONLY = {"n_steps", "n_epochs", "gae_lambda", "clip_range", "target_kl"}
+
+
+def task_from_args(args: argparse.Namespace):
+    """The :class:`~baselines.rl.tasks.Task` the arguments describe (unset reward weights: those of
+    :data:`~baselines.rl.tasks.DEFAULT_TASK`)."""
+
+    reward = {
+        name: getattr(args, name)
+        for name in ("error_scale", "effort_weight", "collision_penalty")
+        if getattr(args, name, None) is not None
+    }
+    return DEFAULT_TASK.replace(
+        formation=args.formation,
+        leader=args.leader,
+        init=args.init,
+        dynamics=args.dynamics,
+        max_cycles=args.max_cycles,
+        **reward,
+    )
+
+
+def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
+    """SB3 keyword arguments of the algorithm (defaults, then the options given)."""
+    params = dict(PPO_DEFAULTS if args.algo == "ppo" else SAC_DEFAULTS)
+    for dest, key in HYPER_ARGS.items():
+        value = getattr(args, dest, None)
+        if value is None:
+            continue
+        if args.algo != "ppo" and dest in PPO_ONLY:
+            raise ValueError(f"--{dest.replace('_', '-')} is a PPO option")
+        params[key] = value
+    net = [int(x) for x in str(args.net).split(",") if x.strip()]
+    if not net or min(net) < 1:
+        raise ValueError(f"--net must list positive layer sizes, got {args.net!r}")
+    if args.algo == "ppo":
+        params["policy_kwargs"] = {"net_arch": {"pi": net, "vf": net}, "log_std_init": args.log_std_init}
+    else:
+        params["policy_kwargs"] = {"net_arch": net}
+    return params
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for dist in ("formation-env", "torch", "stable-baselines3", "numpy", "gymnasium", "pettingzoo", "pymunk"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def evaluate_run(npz: str | Path, task, episodes: int, seed: int = 10_000) -> dict[str, Any]:
+    """Mean local error (m), final error and collisions of the exported policy, the
+    navigation-function baseline and the zero policy on the same ``episodes`` episodes of
+    ``task`` in the pymunk world (:data:`~baselines.rl.tasks.EVALUATION_DYNAMICS`), whatever
+    world it was trained in."""
+
+    task = task.replace(dynamics=EVALUATION_DYNAMICS)
+    env = task.make_env()
+    out = {}
+    for name, policy in (
+        ("learned", NumpyMLPPolicy.load(npz).for_env(env)),
+        ("nf", NavigationFunctionPolicy.for_env(env)),
+        ("zero", ZeroPolicy.for_env(env)),
+    ):
+        ev = evaluate(policy, task, episodes, seed=seed, env=env)
+        out[name] = {
+            "mean_local_error": ev.mean_local_error,
+            "final_local_error": ev.final_local_error,
+            "collisions": ev.collisions,
+            "mean_return": ev.mean_return,
+            "episodes": ev.per_episode,
+        }
+    env.close()
+    return out
