@@ -1,62 +1,78 @@
 """Policies that act on ``leader_follower_v0`` observations: ``policy(obs, infos=None) -> actions``.
 
-Every policy is built from an env with ``Policy.for_env(env)`` and may keep
-state per follower; ``reset(seed)`` starts a new episode. Only baselines with
-privileged feed-forward read ``infos`` (and say so in their ``label``).
+Every policy has one shape, :class:`baselines.policy.Policy`: built from an env with the
+classmethod ``for_env(env, **options)``, ``reset(seed)`` with every episode, then
+``policy(obs, infos)``. Only baselines with privileged feed-forward read ``infos`` (and say so
+in their ``label``). :data:`POLICIES` is the catalogue by name, which the command line and
+every application read; :func:`make_policy` builds one from it.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
 from baselines.desai import SeparationBearingPolicy, SeparationSeparationPolicy
+from baselines.learned import NumpyMLPPolicy
 from baselines.nf_policy import NavigationFunctionPolicy
+from baselines.policy import Policy, PolicyFactory, factory
 from baselines.policy_file import PolicyFileError
 from baselines.simple import RandomPolicy, ZeroPolicy
-
-#: policies by the name the command line uses; "+ff" marks privileged feed-forward
-POLICIES: dict[str, type] = {
-    "nf": NavigationFunctionPolicy,
-    "ll": SeparationSeparationPolicy,
-    "ll+ff": SeparationSeparationPolicy,
-    "lpsi": SeparationBearingPolicy,
-    "lpsi+ff": SeparationBearingPolicy,
-    "zero": ZeroPolicy,
-    "random": RandomPolicy,
-}
-
+from formation_env.registry import Registry
 
 #: the learned policy the project ships (numpy weights; see baselines/trained/README.md)
 SHIPPED_POLICY = Path(__file__).resolve().parent / "trained" / "ppo_triangle.npz"
 
 
-def make_policy(name: str, env: Any, seed: int | None = None, *, allow_other_formation: bool = False) -> Any:
-    """A policy for ``env`` by name (see :data:`POLICIES`), ``"learned"`` for the shipped learned
-    policy, or the path of an exported ``.npz`` policy; ``ValueError`` for anything else
-    (:class:`~baselines.policy_file.PolicyFileError`, a ``ValueError``, for a missing or bad
-    policy file, and for a learned policy trained on another formation than ``env``'s unless
-    ``allow_other_formation``: :meth:`baselines.learned.NumpyMLPPolicy.check_formation`)."""
-    if name == "learned" or str(name).endswith(".npz"):
-        path = SHIPPED_POLICY if name == "learned" else Path(name)
-        if not path.is_file():
-            raise PolicyFileError(f"no learned policy at {path}")
-        from baselines.learned import NumpyMLPPolicy
+def learned_file(path: str | os.PathLike[str]) -> Path:
+    """``path`` as the path of an exported policy file; :class:`PolicyFileError` if there is none."""
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyFileError(f"no learned policy at {path}")
+    return path
 
-        return NumpyMLPPolicy.load(path).for_env(env, allow_other_formation=allow_other_formation)
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}, 'learned' or a .npz path")
-    cls = POLICIES[name]
-    if cls is RandomPolicy:
-        return cls.for_env(env, seed=seed)
-    if name.endswith("+ff"):
-        return cls.for_env(env, feedforward="privileged")
-    return cls.for_env(env)
+
+def make_learned(env: Any, seed: int | None = None, *, allow_other_formation: bool = False) -> NumpyMLPPolicy:
+    """The shipped learned policy (:data:`SHIPPED_POLICY`, read when called) for ``env``."""
+    return NumpyMLPPolicy.for_env(env, learned_file(SHIPPED_POLICY), allow_other_formation=allow_other_formation)
+
+
+#: policies by the name the command line uses, each a factory ``f(env, seed=None, **options)``;
+#: "+ff" marks privileged feed-forward. Register your own with one line (README, "Extending").
+POLICIES: Registry[PolicyFactory] = Registry("policy")
+POLICIES.register("nf", factory(NavigationFunctionPolicy), summary="navigation functions (the paper's law)")
+POLICIES.register("ll", factory(SeparationSeparationPolicy), summary="separation-separation (l-l), no feed-forward")
+POLICIES.register("ll+ff", factory(SeparationSeparationPolicy, feedforward="privileged"),
+                  summary="l-l with privileged feed-forward of the parents' velocities")
+POLICIES.register("lpsi", factory(SeparationBearingPolicy), summary="separation-bearing (l-psi), no feed-forward")
+POLICIES.register("lpsi+ff", factory(SeparationBearingPolicy, feedforward="privileged"),
+                  summary="l-psi with privileged feed-forward of the parents' velocities")
+POLICIES.register("zero", factory(ZeroPolicy), summary="standing still")
+POLICIES.register("random", factory(RandomPolicy), summary="uniform random commands, seeded")
+POLICIES.register("learned", make_learned, summary="the shipped learned policy (triangle)")
+
+
+def make_policy(name: str | os.PathLike[str], env: Any, seed: int | None = None, **options: Any) -> Policy:
+    """The policy registered as ``name`` in :data:`POLICIES` for ``env`` (``seed`` seeds a random
+    one; ``options`` go to its factory), or the policy of an exported ``.npz`` file at the path
+    ``name``. ``ValueError`` for anything else: an unknown name lists the known ones;
+    :class:`~baselines.policy_file.PolicyFileError` (a ``ValueError``) for a missing or bad policy
+    file, and for a learned policy trained on another formation than ``env``'s unless
+    ``allow_other_formation=True`` (:meth:`baselines.learned.NumpyMLPPolicy.check_formation`)."""
+    if name in POLICIES:
+        return POLICIES[name](env, seed=seed, **options)
+    if isinstance(name, (str, os.PathLike)) and str(name).endswith(".npz"):
+        return NumpyMLPPolicy.for_env(env, learned_file(name), **options)
+    raise ValueError(f"unknown policy {name!r}; choose one of {list(POLICIES)} or a .npz path")
 
 
 __all__ = [
     "POLICIES",
+    "SHIPPED_POLICY",
     "NavigationFunctionPolicy",
+    "NumpyMLPPolicy",
+    "Policy",
     "PolicyFileError",
     "RandomPolicy",
     "SeparationBearingPolicy",

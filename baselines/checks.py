@@ -1,9 +1,10 @@
 """Checks every policy applies to what it is given, so that bad input is a ``ValueError`` naming
 the follower, never an ``IndexError``, a ``KeyError`` or a NaN command.
 
-A policy serves the followers it was built for; an observation inside the observation space
-can still contradict the formation (a mask entry of 0 where the follower has a parent), and
-the privileged ``infos`` can lack a follower. These functions say so.
+A policy serves the followers it was built for, and the privileged ``infos`` can lack a
+follower: these functions say so. An observation that contradicts the formation (a mask entry
+of 0 where the follower has a parent) is refused by the decoder,
+:func:`baselines.observations.observed_parents`.
 """
 
 from __future__ import annotations
@@ -13,15 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from formation_env.observation import HEADING, MASK, MAX_PARENTS, REF, SLOT_SIZE, check_observation
+from formation_env.observation import MAX_PARENTS
 from formation_env.validation import number
-
-#: a parent as the follower sees it: reference point (m) and heading cosine/sine, follower frame
-Parent = tuple[float, float, float, float]
-
-#: a mask entry above this marks its slot as a parent (the env writes exactly 0 or 1)
-MASK_THRESHOLD = 0.5
-
 
 def check_agents(known: Sequence[str], observations: Mapping[str, Any], policy: str = "the policy") -> None:
     """``ValueError`` naming every agent of ``observations`` that is not among ``known`` (the
@@ -34,31 +28,6 @@ def check_agents(known: Sequence[str], observations: Mapping[str, Any], policy: 
     unknown = sorted(str(a) for a in observations if a not in known)
     if unknown:
         raise ValueError(f"{policy} serves the followers {list(known)}; got observations for {unknown}")
-
-
-def observed_parents(agent: str, obs: Any, n_parents: int) -> list[Parent]:
-    """The ``n_parents`` parents follower ``agent`` sees in its observation ``obs``.
-
-    ``ValueError`` naming ``agent`` unless ``obs`` is 16 finite numbers
-    (:func:`formation_env.observation.check_observation`) whose mask entries say what the
-    formation says: slot ``i`` marked (mask > 0.5) exactly when ``i < n_parents``.
-    """
-    values = check_observation(agent, obs)
-    masks = [values[base + MASK] for base in (0, SLOT_SIZE)]
-    marked = [m > MASK_THRESHOLD for m in masks]
-    expected = [slot < n_parents for slot in range(2)]
-    if marked != expected:
-        needed = " and ".join(
-            f"mask_{slot + 1} {'>' if e else '≤'} {MASK_THRESHOLD}" for slot, e in enumerate(expected)
-        )
-        raise ValueError(
-            f"observation of {agent} has mask entries {masks} (indices {MASK} and {SLOT_SIZE + MASK}), "
-            f"but {agent} has {n_parents} parent(s) in this formation, so it needs {needed}"
-        )
-    return [
-        (values[base + REF], values[base + REF + 1], values[base + HEADING], values[base + HEADING + 1])
-        for base in (0, SLOT_SIZE)[:n_parents]
-    ]
 
 
 def parent_velocities(agent: str, infos: Any, n_parents: int) -> tuple[tuple[float, float], ...]:

@@ -28,8 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from baselines.checks import Parent, check_agents, observed_parents, parent_velocities
+from baselines.checks import check_agents, parent_velocities
 from baselines.navigation import one_parent_chart, saturate, solve_output
+from baselines.observations import Parent, observed_parents
 from formation_env.formation import LEADER, FormationSpec
 from formation_env.geometry import wrap_angle
 from formation_env.robot import RobotParams
@@ -175,7 +176,8 @@ class ConventionalPolicy:
         self, observations: dict[str, np.ndarray], infos: dict | None
     ) -> dict[str, tuple[list[Parent], tuple[tuple[float, float], ...] | None]]:
         """Every observed follower's parents and (privileged) parent velocities, all checked
-        before any state changes: ``ValueError`` naming the follower (:mod:`baselines.checks`)."""
+        before any state changes: ``ValueError`` naming the follower (:mod:`baselines.observations`,
+        :mod:`baselines.checks`)."""
         check_agents(self.agents, observations, f"the {self.label} policy")
         if self.privileged and infos is None:
             raise ValueError("feedforward='privileged' needs the env's infos: call policy(obs, infos)")

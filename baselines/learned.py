@@ -1,10 +1,11 @@
 """A learned follower policy, run with numpy alone (no torch).
 
-``NumpyMLPPolicy.load(path)`` reads a ``.npz`` written by
+``NumpyMLPPolicy.for_env(env, path=...)`` reads a ``.npz`` written by
 :func:`baselines.rl.export.export_policy` (the deterministic actor of an SB3
-PPO or SAC ``MlpPolicy``); ``for_env(env)`` checks that the env's
-observations fit it; ``policy(obs) -> {agent: (v m/s, ω rad/s)}`` evaluates
-all followers in one batch:
+PPO or SAC ``MlpPolicy``) and checks that the env's observations fit it, as
+every policy is built (:class:`baselines.policy.Policy`); in two steps,
+``NumpyMLPPolicy.load(path).bind_env(env)``. ``policy(obs) -> {agent: (v m/s,
+ω rad/s)}`` evaluates all followers in one batch:
 
 1. stack each follower's last ``history`` observations, oldest first (the
    first observation of an episode repeated for the missing past;
@@ -20,7 +21,7 @@ all followers in one batch:
 ``reset()`` clears the history; call it at the start of every episode.
 
 A policy is trained on one formation, which its file records (``env_json``); ``for_env``
-refuses an env of another formation with a ``ValueError`` unless
+(and ``bind_env``) refuses an env of another formation with a ``ValueError`` unless
 ``allow_other_formation=True``, which warns with :class:`OtherFormationWarning` instead (as
 does a file that records no formation). Files are checked on load
 (:mod:`baselines.policy_file`).
@@ -102,13 +103,14 @@ class NumpyMLPPolicy:
         self.metadata: dict[str, Any] = spec["metadata"]
         self.source = source
         self.agents: list[str] = []
+        self.diagnostics: dict[str, Any] = {}  #: nothing to report
         self._rows: dict[str, int] = {}
         self._history: ObservationHistory | None = None
         self._started = np.zeros(0, dtype=bool)  #: per follower: its stack holds this episode's observations
 
     # --- construction -------------------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path) -> "NumpyMLPPolicy":
+    def load(cls, path: str | Path) -> NumpyMLPPolicy:
         """Read an exported ``.npz`` (no pickle) and check every array:
         :class:`~baselines.policy_file.PolicyFileError` (a ``ValueError``) naming the file, and
         the key, for a missing, truncated, empty or non-zip file, a missing key or a wrong array."""
@@ -153,7 +155,13 @@ class NumpyMLPPolicy:
             raise ValueError(message + " (pass allow_other_formation=True to use it anyway, with a warning)")
         warnings.warn(message, OtherFormationWarning, stacklevel=3)
 
-    def for_env(self, env: Any, *, allow_other_formation: bool = False) -> "NumpyMLPPolicy":
+    @classmethod
+    def for_env(cls, env: Any, path: str | Path, *, allow_other_formation: bool = False) -> NumpyMLPPolicy:
+        """The policy of the exported file at ``path``, bound to ``env``'s followers:
+        :meth:`load` then :meth:`bind_env` (every error of both)."""
+        return cls.load(path).bind_env(env, allow_other_formation=allow_other_formation)
+
+    def bind_env(self, env: Any, *, allow_other_formation: bool = False) -> NumpyMLPPolicy:
         """Bind to ``env``'s followers; ``ValueError`` if its observations or actions do not fit,
         or if its formation is not the one the policy was trained on and not
         ``allow_other_formation`` (:meth:`check_formation`). Returns ``self``."""
@@ -174,7 +182,7 @@ class NumpyMLPPolicy:
         self.bind(agents)
         return self
 
-    def bind(self, agents: list[str]) -> "NumpyMLPPolicy":
+    def bind(self, agents: list[str]) -> NumpyMLPPolicy:
         """Serve the followers ``agents`` (one row of the batch each); clears the history."""
         self.agents = list(agents)
         self._rows = {a: i for i, a in enumerate(self.agents)}

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from baselines.checks import Parent, check_agents, observed_parents
+from baselines.checks import check_agents
 from baselines.navigation import (
     Evaluation,
     Gains,
@@ -44,9 +44,9 @@ from baselines.navigation import (
     recovery_direction,
     saturate,
 )
+from baselines.observations import Parent, observed_parents, parents_from_poses
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.observation import HEADING, MASK, REF, SLOT_SIZE, check_observation
 from formation_env.robot import RobotParams
 from formation_env.validation import number
 
@@ -197,43 +197,10 @@ def follower_geometry(
         raise ValueError(f"navigation functions for follower_{k}: {err}") from None
 
 
-def parents_from_observation(obs: np.ndarray, agent: str = "the follower") -> list[Parent]:
-    """The parents a follower sees, read from its observation vector (``ValueError`` naming
-    ``agent`` unless it is 16 finite numbers: :func:`formation_env.observation.check_observation`)."""
-    values = check_observation(agent, obs)
-    out = []
-    for base in (0, SLOT_SIZE):
-        if values[base + MASK] > 0.5:
-            out.append(
-                (values[base + REF], values[base + REF + 1], values[base + HEADING], values[base + HEADING + 1])
-            )
-    return out
-
-
-def parents_from_poses(
-    poses: Sequence[tuple[float, float, float]], formation: FormationSpec, d: float, k: int
-) -> list[Parent]:
-    """The parents follower ``k`` sees, computed directly from every robot's true pose
-    ``(x, y, θ)`` (leader first; m, rad): the check on :func:`parents_from_observation`."""
-
-    def reference(j: int) -> tuple[float, float]:
-        x, y, th = poses[j]
-        return (x, y) if j == LEADER else (x + d * math.cos(th), y + d * math.sin(th))
-
-    px, py = reference(k)
-    th = poses[k][2]
-    c, s = math.cos(th), math.sin(th)
-    out = []
-    for j in formation.parents(k):
-        rx, ry = reference(j)
-        dx, dy = rx - px, ry - py
-        rel = poses[j][2] - th
-        out.append((c * dx + s * dy, -s * dx + c * dy, math.cos(rel), math.sin(rel)))
-    return out
-
-
 class NavigationFunctionPolicy:
     """The paper's controller for every follower: ``policy(obs) -> actions`` (see module docstring)."""
+
+    label = "nf"
 
     def __init__(self, formation: FormationSpec, robot: RobotParams, **options: Any) -> None:
         gains = {name: options.pop(name) for name in ("k1", "k2", "ka", "kb") if name in options}
@@ -271,7 +238,7 @@ class NavigationFunctionPolicy:
 
         ``ValueError`` naming the follower for an agent the formation does not have, or an
         observation that is not 16 finite numbers or whose mask entries contradict the formation
-        (:func:`baselines.checks.observed_parents`); nothing is changed then."""
+        (:func:`baselines.observations.observed_parents`); nothing is changed then."""
         check_agents(self.agents, observations, "the navigation-function policy")
         seen = {agent: observed_parents(agent, obs, self._n_parents[agent]) for agent, obs in observations.items()}
         actions = {}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from baselines.checks import check_agents
@@ -10,11 +12,15 @@ from baselines.checks import check_agents
 class ZeroPolicy:
     """Commands ``(v, ω) = (0, 0)`` for every follower."""
 
+    label = "zero"
+
     def __init__(self, agents, action_space=None) -> None:
         self.agents = list(agents)
+        self.diagnostics: dict[str, Any] = {}  #: nothing to report
 
     @classmethod
-    def for_env(cls, env) -> "ZeroPolicy":
+    def for_env(cls, env: Any) -> ZeroPolicy:
+        """Standing still for ``env``'s followers (no options)."""
         return cls(env.possible_agents)
 
     def reset(self, seed: int | None = None) -> None:
@@ -30,14 +36,18 @@ class ZeroPolicy:
 class RandomPolicy:
     """Uniform random ``(v, ω)`` within the action space, from its own seeded generator."""
 
+    label = "random"
+
     def __init__(self, agents, action_space, seed: int | None = None) -> None:
         self.agents = list(agents)
+        self.diagnostics: dict[str, Any] = {}  #: nothing to report
         self.low = np.asarray(action_space.low, dtype=np.float32)
         self.high = np.asarray(action_space.high, dtype=np.float32)
         self.rng = np.random.default_rng(seed)
 
     @classmethod
-    def for_env(cls, env, seed: int | None = None) -> "RandomPolicy":
+    def for_env(cls, env: Any, seed: int | None = None) -> RandomPolicy:
+        """Uniform commands in ``env``'s action space from a generator seeded with ``seed``."""
         agent = env.possible_agents[0]
         return cls(env.possible_agents, env.action_space(agent), seed)
 

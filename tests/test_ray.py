@@ -69,7 +69,7 @@ def test_rllib_trains_a_shared_policy_and_exports_it(ray_session, tmp_path):
     run = tmp_path / "run"
     assert {"config.json", "progress.csv", "policy.npz", "checkpoint", "checkpoints"} <= {p.name for p in run.iterdir()}
     env = task.make_env()
-    policy = NumpyMLPPolicy.load(run / "policy.npz").for_env(env)
+    policy = NumpyMLPPolicy.for_env(env, run / "policy.npz")
     obs, _ = env.reset(seed=0)
     actions = policy(obs)
     assert set(actions) == set(env.possible_agents)

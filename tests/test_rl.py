@@ -263,7 +263,7 @@ def test_numpy_inference_equals_sb3_predict(tmp_path, algo, history, norm_obs):
 
     # the dict interface, over an episode, in SI units and with the history stacked as in training
     env = task.make_env()
-    policy.for_env(env)
+    policy.bind_env(env)
     policy.reset()
     o, _ = env.reset(seed=4)
     stack = ObservationHistory(2, OBS_SIZE, history)
@@ -298,11 +298,11 @@ def test_learned_policy_refuses_an_env_it_does_not_fit(tmp_path):
             return spaces.Box(-1, 1, (12,))
 
     with pytest.raises(ValueError, match="16"):
-        policy.for_env(Fake())
+        policy.bind_env(Fake())
     from baselines.learned import OtherFormationWarning
 
     with pytest.warns(OtherFormationWarning, match="records no training formation"):  # exported without a task
-        assert policy.for_env(leader_follower_v0.parallel_env()) is policy
+        assert policy.bind_env(leader_follower_v0.parallel_env()) is policy
 
 
 def test_importing_the_learned_policy_does_not_import_torch():

@@ -76,7 +76,7 @@ def test_it_performs_alike_in_the_kinematic_training_world_and_in_pymunk():
         task = DEFAULT_TASK.replace(dynamics=dynamics, max_cycles=300)
         env = task.make_env()
         assert env.unwrapped.spec.dynamics == dynamics
-        ev = evaluate(NumpyMLPPolicy.load(SHIPPED_POLICY).for_env(env), task, 6, seed=10_000, env=env)
+        ev = evaluate(NumpyMLPPolicy.for_env(env, SHIPPED_POLICY), task, 6, seed=10_000, env=env)
         assert ev.collisions == 0
         errors[dynamics] = ev.mean_local_error
     assert errors["pymunk"] == pytest.approx(errors["kinematic"], rel=0.1), errors
@@ -142,4 +142,4 @@ def test_a_file_that_records_no_known_formation_warns_that_it_cannot_be_checked(
     path = tmp_path / "p.npz"
     np.savez(path, **arrays)
     with pytest.warns(OtherFormationWarning, match="records no training formation"):
-        NumpyMLPPolicy.load(path).for_env(leader_follower_v0.parallel_env(formation="line"))
+        NumpyMLPPolicy.load(path).bind_env(leader_follower_v0.parallel_env(formation="line"))

@@ -366,7 +366,7 @@ def evaluate_run(npz: str | Path, task, episodes: int, seed: int = 10_000) -> di
     env = task.make_env()
     out = {}
     for name, policy in (
-        ("learned", NumpyMLPPolicy.load(npz).for_env(env)),
+        ("learned", NumpyMLPPolicy.for_env(env, npz)),
         ("nf", NavigationFunctionPolicy.for_env(env)),
         ("zero", ZeroPolicy.for_env(env)),
     ):

@@ -1,0 +1,144 @@
+"""The one decoder of ``leader_follower_v0`` observations into what a follower sees of its parents.
+
+Every policy that reads observations (navigation functions, the conventional laws) and every
+check of what a policy is given decode through here, so that an observation that is not 16
+finite numbers, or whose mask entries contradict the formation, is the same ``ValueError``
+naming the follower everywhere (never an ``IndexError`` or a NaN command).
+
+The layout is :mod:`formation_env.observation`'s: per parent slot ``i`` (0, 1), at offset
+``7 i``, the mask, the parent's reference point ``(x, y)`` (m, follower frame, origin at the
+follower's output point), the cosine and sine of its heading relative to the follower's, and
+the goal (the desired offset from that parent, m, leader frame); then the last command
+``(v m/s, ω rad/s)``.
+
+* :func:`observed_parents` — the parents only, checked against the formation's count (the fast
+  path every policy call takes);
+* :func:`decode_observation` — every field, as an :class:`Observation` record;
+* :func:`parents_from_poses` — the same :class:`Parent` records from true poses (the check on the
+  decoder, and what the real robots feed the law).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+from formation_env.formation import LEADER, FormationSpec
+from formation_env.observation import GOAL, HEADING, LAST_ACTION, MASK, MAX_PARENTS, REF, SLOT_SIZE, check_observation
+
+#: a mask entry above this marks its slot as a parent (the env writes exactly 0 or 1)
+MASK_THRESHOLD = 0.5
+#: the first index of each parent slot
+SLOTS = tuple(slot * SLOT_SIZE for slot in range(MAX_PARENTS))
+
+
+class Parent(NamedTuple):
+    """A parent as the follower sees it, in the follower's frame (origin at its output point):
+    the parent's reference point ``(x, y)`` (m) and ``(cos, sin)`` of its heading minus the
+    follower's. A tuple, so ``x, y, c, s = parent`` works."""
+
+    x: float
+    y: float
+    cos: float
+    sin: float
+
+
+class Observation(NamedTuple):
+    """One follower's observation, decoded: its parents (as many as marked), every slot's mask
+    entry, the goals (desired offsets ``p_des − r_des`` from each parent, m, leader frame) and
+    the command ``(v m/s, ω rad/s)`` it gave at the previous step."""
+
+    parents: tuple[Parent, ...]
+    masks: tuple[float, ...]
+    goals: tuple[tuple[float, float], ...]
+    last_action: tuple[float, float]
+
+
+def _parent(values: Sequence[float], base: int) -> Parent:
+    return Parent(values[base + REF], values[base + REF + 1], values[base + HEADING], values[base + HEADING + 1])
+
+
+def _check_masks(agent: str, masks: Sequence[float], n_parents: int) -> None:
+    """``ValueError`` naming ``agent`` unless slot ``i`` is marked exactly when ``i < n_parents``."""
+    marked = [m > MASK_THRESHOLD for m in masks]
+    expected = [slot < n_parents for slot in range(MAX_PARENTS)]
+    if marked != expected:
+        needed = " and ".join(
+            f"mask_{slot + 1} {'>' if e else '≤'} {MASK_THRESHOLD}" for slot, e in enumerate(expected)
+        )
+        raise ValueError(
+            f"observation of {agent} has mask entries {list(masks)} (indices {MASK} and {SLOT_SIZE + MASK}), "
+            f"but {agent} has {n_parents} parent(s) in this formation, so it needs {needed}"
+        )
+
+
+def _check_count(agent: str, n_parents: Any) -> None:
+    if type(n_parents) is not int or not 1 <= n_parents <= MAX_PARENTS:
+        raise ValueError(f"{agent} must have 1 to {MAX_PARENTS} parents (an integer), got {n_parents!r}")
+
+
+def observed_parents(agent: str, obs: Any, n_parents: int) -> list[Parent]:
+    """The ``n_parents`` parents follower ``agent`` sees in its observation ``obs``.
+
+    ``ValueError`` naming ``agent`` unless ``obs`` is 16 finite numbers
+    (:func:`formation_env.observation.check_observation`) whose mask entries say what the
+    formation says: slot ``i`` marked (mask > 0.5) exactly when ``i < n_parents``.
+    """
+    values = check_observation(agent, obs)
+    _check_count(agent, n_parents)
+    _check_masks(agent, [values[base + MASK] for base in SLOTS], n_parents)
+    return [_parent(values, base) for base in SLOTS[:n_parents]]
+
+
+def decode_observation(agent: str, obs: Any, n_parents: int | None = None) -> Observation:
+    """Every field of follower ``agent``'s observation ``obs``.
+
+    With ``n_parents`` (the formation's count), the masks are checked as in
+    :func:`observed_parents`; without it, the parents are the marked slots, of which slot 1
+    must be one (every follower has a parent) and slot 2 only with slot 1. ``ValueError``
+    naming ``agent`` otherwise, or unless ``obs`` is 16 finite numbers."""
+    values = check_observation(agent, obs)
+    masks = tuple(values[base + MASK] for base in SLOTS)
+    if n_parents is None:
+        n_parents = sum(m > MASK_THRESHOLD for m in masks)
+        if n_parents == 0 or masks[0] <= MASK_THRESHOLD:
+            raise ValueError(
+                f"observation of {agent} has mask entries {list(masks)} (indices {MASK} and {SLOT_SIZE + MASK}): "
+                f"mask_1 must be > {MASK_THRESHOLD} (every follower has a first parent)"
+            )
+    else:
+        _check_count(agent, n_parents)
+        _check_masks(agent, masks, n_parents)
+    return Observation(
+        parents=tuple(_parent(values, base) for base in SLOTS[:n_parents]),
+        masks=masks,
+        goals=tuple((values[base + GOAL], values[base + GOAL + 1]) for base in SLOTS[:n_parents]),
+        last_action=(values[LAST_ACTION], values[LAST_ACTION + 1]),
+    )
+
+
+def parents_from_poses(
+    poses: Sequence[tuple[float, float, float]], formation: FormationSpec, d: float, k: int
+) -> list[Parent]:
+    """The parents follower ``k`` sees, computed directly from every robot's true pose
+    ``(x, y, θ)`` (leader first; m, rad) and the output-point distance ``d`` (m): what
+    :func:`observed_parents` decodes from a noise-free observation.
+
+    A reference point is the leader's centre or a follower's output point ``(x + d cos θ,
+    y + d sin θ)``; it is rotated into follower ``k``'s frame by ``R(−θ_k)``."""
+
+    def reference(j: int) -> tuple[float, float]:
+        x, y, th = poses[j]
+        return (x, y) if j == LEADER else (x + d * math.cos(th), y + d * math.sin(th))
+
+    px, py = reference(k)
+    th = poses[k][2]
+    c, s = math.cos(th), math.sin(th)
+    out = []
+    for j in formation.parents(k):
+        rx, ry = reference(j)
+        dx, dy = rx - px, ry - py
+        rel = poses[j][2] - th
+        out.append(Parent(c * dx + s * dy, -s * dx + c * dy, math.cos(rel), math.sin(rel)))
+    return out
