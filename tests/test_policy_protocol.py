@@ -263,3 +263,13 @@ def test_parents_from_poses_is_the_decoders_noise_free_twin_on_a_hand_worked_pos
     poses = [(0.0, 0.0, 0.0), (-0.5, 0.0, math.pi / 2), (-0.5, 0.5, 0.0)]
     (parent,) = parents_from_poses(poses, preset("triangle"), d, 1)
     assert parent == pytest.approx((-d, -0.5, 0.0, -1.0), abs=1e-12)
+
+
+def test_the_command_line_reads_the_policy_names_from_the_registry(creep, capsys):
+    from formation_env.apps.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["compare-laws", "--policy", "creep"]).policy == ["creep"]
+    with pytest.raises(SystemExit):
+        parser.parse_args(["demo", "--help"])
+    assert "creep" in capsys.readouterr().out

@@ -161,13 +161,15 @@ def _compare_laws(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from baselines import POLICIES
+
     parser = argparse.ArgumentParser(prog="formation-env", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="run one episode, write an animation and a plot")
     demo.add_argument(
         "--policy", default="nf", metavar="NAME_OR_PATH",
-        help="policy for every follower: nf (navigation functions), ll, lpsi, ll+ff, zero, random, learned "
-             "(the shipped one) or a .npz file; the same as compare's",
+        help=f"policy for every follower: {', '.join(POLICIES)} (baselines.POLICIES) or a .npz file; "
+             "the same as compare's",
     )
     demo.add_argument("--formation", default="triangle", choices=PRESETS)
     demo.add_argument("--leader", default="circle", choices=sorted(PROGRAMS))
