@@ -17,6 +17,7 @@ import numpy as np
 from formation_env.observation import MAX_PARENTS
 from formation_env.validation import number
 
+
 def check_agents(known: Sequence[str], observations: Mapping[str, Any], policy: str = "the policy") -> None:
     """``ValueError`` naming every agent of ``observations`` that is not among ``known`` (the
     followers ``policy`` was built for), and the ones allowed; ``ValueError`` too if

@@ -9,8 +9,8 @@ from baselines import NavigationFunctionPolicy
 from baselines.nf_policy import FollowerController, NFOptions, follower_geometry
 from baselines.observations import parents_from_poses
 from formation_env import FollowerSpec, FormationSpec, RobotParams, leader_follower_v0, preset
-from formation_env.geometry import centre_from_output_point, output_point
 from formation_env.apps.paper import equilibrium_residuals, paper_equilibrium
+from formation_env.geometry import centre_from_output_point, output_point
 
 PAPER = RobotParams.ideal(body_radius=0.05)
 
