@@ -9,6 +9,7 @@ every application read; :func:`make_policy` builds one from it.
 
 from __future__ import annotations
 
+import inspect
 import os
 from pathlib import Path
 from typing import Any
@@ -61,10 +62,25 @@ def make_policy(name: str | os.PathLike[str], env: Any, seed: int | None = None,
     file, and for a learned policy trained on another formation than ``env``'s unless
     ``allow_other_formation=True`` (:meth:`baselines.learned.NumpyMLPPolicy.check_formation`)."""
     if name in POLICIES:
-        return POLICIES[name](env, seed=seed, **options)
+        make = POLICIES[name]
+        _check_options(f"policy {name!r}", make, options, skip=("env", "seed"))
+        return make(env, seed=seed, **options)
     if isinstance(name, (str, os.PathLike)) and str(name).endswith(".npz"):
+        _check_options(f"policy {str(name)!r}", NumpyMLPPolicy.for_env, options, skip=("env", "path"))
         return NumpyMLPPolicy.for_env(env, learned_file(name), **options)
     raise ValueError(f"unknown policy {name!r}; choose one of {list(POLICIES)} or a .npz path")
+
+
+def _check_options(what: str, function: Any, options: dict[str, Any], skip: tuple[str, ...]) -> None:
+    """``TypeError`` naming ``what`` and the options ``function`` takes, for one it does not
+    (a function with ``**options`` checks its own)."""
+    parameters = inspect.signature(function).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return
+    allowed = [n for n in parameters if n not in skip]
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise TypeError(f"{what} takes the options {allowed}, got {unknown}")
 
 
 __all__ = [

@@ -56,10 +56,20 @@ PolicyFactory = Callable[..., Policy]
 
 def factory(cls: type, **fixed: Any) -> PolicyFactory:
     """The registry entry of a policy class: ``cls.for_env(env, **fixed, **options)``, the
-    ``seed`` passed on only to a class whose ``for_env`` takes one (a random policy)."""
-    takes_seed = "seed" in inspect.signature(cls.for_env).parameters
+    ``seed`` passed on only to a class whose ``for_env`` takes one (a random policy).
+
+    An option ``for_env`` does not take is a ``TypeError`` naming the class and the options it
+    takes (a ``for_env`` with ``**options`` checks its own)."""
+    parameters = inspect.signature(cls.for_env).parameters
+    takes_seed = "seed" in parameters
+    open_ended = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    named = [n for n, p in parameters.items() if p.kind is not inspect.Parameter.VAR_KEYWORD][1:]  # after env
+    allowed = [n for n in named if n not in fixed and n != "seed"]
 
     def make(env: Any, seed: int | None = None, **options: Any) -> Policy:
+        unknown = sorted(set(options) - set(allowed))
+        if unknown and not open_ended:
+            raise TypeError(f"{cls.__name__}.for_env takes the options {allowed}, got {unknown}")
         if takes_seed:
             options["seed"] = seed
         return cls.for_env(env, **fixed, **options)

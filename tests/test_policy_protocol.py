@@ -273,3 +273,18 @@ def test_the_command_line_reads_the_policy_names_from_the_registry(creep, capsys
     with pytest.raises(SystemExit):
         parser.parse_args(["demo", "--help"])
     assert "creep" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name, option", [("zero", "speed"), ("random", "feedforward"), ("creep", "seed_")])
+def test_an_option_a_policy_does_not_take_is_a_type_error_naming_the_policy_and_its_options(creep, name, option):
+    with pytest.raises(TypeError, match=r"\.for_env takes the options \[.*\], got \['" + option):
+        make_policy(name, triangle_env(), **{option: 1})
+
+
+def test_an_option_of_an_open_ended_for_env_is_checked_by_the_policy():
+    with pytest.raises(TypeError, match="NavigationFunctionPolicy"):
+        make_policy("nf", triangle_env(), allow_other_formation=True)
+    for name in ("learned", str(SHIPPED_POLICY)):  # the registered factory, and a file's path
+        expected = r"policy .* takes the options \['allow_other_formation'\], got \['speed'\]"
+        with pytest.raises(TypeError, match=expected):
+            make_policy(name, triangle_env(), speed=1)
