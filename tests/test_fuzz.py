@@ -16,6 +16,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
+from baselines import POLICIES
 from formation_env import RobotParams, leader_follower_v0
 from formation_env.formation import PRESETS, preset
 from formation_env.starts import check_init_name
@@ -376,7 +377,8 @@ def test_a_random_formation_is_either_rejected_with_a_value_error_or_runs_cleanl
         _assert_sane(env, obs, rewards, infos)
 
 
-READING_POLICIES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "learned")
+#: every registered policy that reads its observations (zero and random do not)
+READING_POLICIES = tuple(name for name in POLICIES if name not in ("zero", "random"))
 bad_observations = st.one_of(
     st.tuples(st.integers(0, 15), bad_number),
     st.sampled_from(("short", "long", "matrix", "strings", "complex")),

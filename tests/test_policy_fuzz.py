@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from baselines import make_policy
+from baselines import POLICIES, make_policy
 from baselines.desai import separation_separation
 from formation_env import leader_follower_v0
 from formation_env.formation import PRESETS
@@ -28,8 +28,8 @@ FUZZ = settings(
     max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 
-#: every policy the command line knows ("learned" is the shipped one: triangle only)
-ANALYTIC = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random")
+#: every registered policy but the shipped learned one (triangle only), which is tested on its own
+ANALYTIC = tuple(name for name in POLICIES if name != "learned")
 
 
 @lru_cache(maxsize=None)

@@ -288,3 +288,28 @@ def test_an_option_of_an_open_ended_for_env_is_checked_by_the_policy():
         expected = r"policy .* takes the options \['allow_other_formation'\], got \['speed'\]"
         with pytest.raises(TypeError, match=expected):
             make_policy(name, triangle_env(), speed=1)
+
+
+@FUZZ
+@given(name=st.sampled_from(list(POLICIES)), formation=st.sampled_from(PRESETS), seed=st.integers(0, 10_000),
+       dynamics=st.sampled_from(("kinematic", "pymunk")))
+def test_every_registered_policy_on_every_formation_is_a_deterministic_policy_or_refuses_by_name(
+    name, formation, seed, dynamics
+):
+    env = leader_follower_v0.parallel_env(formation=formation, dynamics=dynamics, init="random", max_cycles=6)
+    try:
+        one, two = (make_policy(name, env, seed=seed) for _ in range(2))
+    except ValueError as err:  # only the shipped learned policy refuses a formation: it serves the triangle
+        assert name == "learned" and formation != "triangle" and repr(formation) in str(err), err
+        return
+    assert isinstance(one, Policy) and isinstance(inspect.getattr_static(type(one), "for_env"), classmethod)
+    obs, infos = env.reset(seed=seed)
+    one.reset(seed=seed)
+    two.reset(seed=seed)
+    while env.agents:
+        a, b = one(obs, infos), two(obs, infos)
+        assert set(a) == set(env.agents) == set(b)
+        for agent in a:  # same seed, same commands, bit for bit; finite and inside the action space
+            assert a[agent].tobytes() == b[agent].tobytes()
+            assert env.action_space(agent).contains(a[agent]), (agent, a[agent])
+        obs, _, _, _, infos = env.step(a)
