@@ -143,3 +143,11 @@ def test_a_file_that_records_no_known_formation_warns_that_it_cannot_be_checked(
     np.savez(path, **arrays)
     with pytest.warns(OtherFormationWarning, match="records no training formation"):
         NumpyMLPPolicy.load(path).bind_env(leader_follower_v0.parallel_env(formation="line"))
+
+
+def test_the_shipped_files_record_the_command_by_name_not_by_a_path_of_the_training_machine():
+    """The recorded ``argv[0]`` is the bare command, so the files say nothing of the machine they came from."""
+    config = json.loads((SHIPPED_POLICY.with_name("ppo_triangle.config.json")).read_text())
+    assert config["argv"][0] == "formation-env"
+    meta = json.loads(str(np.load(SHIPPED_POLICY)["meta_json"]))
+    assert "/venv/" not in json.dumps(meta) and "/venv/" not in json.dumps(config)
