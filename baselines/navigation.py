@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
-from formation_env.barriers import OneParentGeometry, TwoParentGeometry
+from baselines.barriers import OneParentGeometry, TwoParentGeometry
 from formation_env.geometry import wrap_angle
 from formation_env.validation import number
 

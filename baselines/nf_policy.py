@@ -44,7 +44,7 @@ from baselines.navigation import (
     recovery_direction,
     saturate,
 )
-from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
+from baselines.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env.formation import LEADER, FormationSpec
 from formation_env.observation import HEADING, MASK, REF, SLOT_SIZE, check_observation
 from formation_env.robot import RobotParams

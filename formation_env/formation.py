@@ -26,8 +26,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
-from formation_env.geometry import overlapping_pair
+from formation_env.geometry import chart_goal_one_parent, chart_goal_two_parents, overlapping_pair
 
 if TYPE_CHECKING:
     from formation_env.robot import RobotParams
@@ -56,7 +55,7 @@ class FormationSpec:
     ``followers[k - 1]`` describes ``follower_k``. Construction checks the graph:
     1 or 2 distinct parents per follower, no cycles, every parent of higher rank
     (a smaller index), every follower reachable from the leader, distinct desired
-    points. :meth:`check_robot` checks the geometry against a robot's size.
+    points. :meth:`check_robot` checks that bodies of a robot's size do not overlap in formation.
     """
 
     followers: tuple[FollowerSpec, ...]
@@ -105,30 +104,17 @@ class FormationSpec:
         """Body centres of every robot (leader first) in formation, leader frame (m)."""
         return [(0.0, 0.0)] + [(f.desired[0] - d, f.desired[1]) for f in self.followers]
 
-    def chart_geometry(self, robot: RobotParams) -> tuple[OneParentGeometry | TwoParentGeometry, ...]:
-        """Chart constants of every follower for ``robot`` (paper clearances, docs §2–§3)."""
-        out = []
-        for k in range(1, self.n_robots):
-            offsets = self.desired_offsets(k)
-            parents = self.parents(k)
-            try:
-                if len(parents) == 1:
-                    out.append(
-                        one_parent_geometry(offsets[0], robot.body_radius, robot.d, parents[0] == LEADER)
-                    )
-                else:
-                    out.append(
-                        two_parent_geometry(
-                            offsets[0], offsets[1], robot.body_radius, robot.d, parents[0] == LEADER
-                        )
-                    )
-            except ValueError as err:
-                raise ValueError(f"formation {self.name!r}, follower_{k}: {err}") from None
-        return tuple(out)
+    def chart_goal(self, k: int) -> tuple[float, float]:
+        """Desired chart of follower ``k`` (m, rad): ``(l_des, ψ_des)`` for one parent (eq. (3)),
+        ``(l21des, ψ21des)`` for two (eq. (6)), from its desired offsets (docs §2–§3)."""
+        offsets = self.desired_offsets(k)
+        return chart_goal_one_parent(offsets[0]) if len(offsets) == 1 else chart_goal_two_parents(*offsets)
 
     def check_robot(self, robot: RobotParams) -> None:
-        """Raise ``ValueError`` if robots of this size overlap in formation or if the
-        navigation-function baseline cannot serve the geometry."""
+        """Raise ``ValueError`` if robots of this size overlap in formation.
+
+        Geometry only: whether a controller can serve the formation is that controller's
+        business (the navigation-function baseline raises at construction)."""
         two_h = 2.0 * robot.body_radius
         pair = overlapping_pair(self.desired_centres(robot.d), two_h)
         if pair is not None:
@@ -137,7 +123,6 @@ class FormationSpec:
                 f"formation {self.name!r}: robots {i} and {j} overlap in formation "
                 f"(centre distance {gap:.4f} m < 2h = {two_h:.4f} m)"
             )
-        self.chart_geometry(robot)
 
 
 def _validate_graph(followers: tuple[FollowerSpec, ...]) -> None:

@@ -21,7 +21,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from formation_env.barriers import OneParentGeometry
 from formation_env.formation import FormationSpec
 from formation_env.observation import HEADING, LAST_ACTION, REF, ObservationModel, reference_points
 from formation_env.reward import RewardWeights
@@ -82,10 +81,8 @@ class FrameKernel:
         self._k_w = dt * weights.effort_weight / (robot.omega_max * robot.omega_max)
         self._penalty = weights.collision_penalty
         self._bound = observation.bound
-        geometry = formation.chart_geometry(robot)
         self._plan = []
-        for (k, template, slots), g, agent in zip(observation.plan, geometry, self.agents):
-            chart_goal = (g.l_des, g.psi_des) if isinstance(g, OneParentGeometry) else (g.l21des, g.psi21des)
+        for (k, template, slots), agent in zip(observation.plan, self.agents):
             self._plan.append(
                 (
                     k,
@@ -95,7 +92,7 @@ class FrameKernel:
                     formation.parents(k),
                     formation.desired_offsets(k),
                     formation.followers[k - 1].desired,
-                    chart_goal,
+                    formation.chart_goal(k),
                 )
             )
 

@@ -1,8 +1,9 @@
 """Planar geometry of unicycle robots: frames, output points, charts.
 
 Pure functions on Python floats (scalars are several times faster than small
-numpy arrays on the hot path). Every length is in metres, every angle in
-radians. Notation follows ``docs/navigation-function.md`` §1 and the paper:
+numpy arrays on the hot path), and at the end their batched numpy forms, which
+take arrays with any leading batch dimensions (``poses[..., n, 3]``). Every length
+is in metres, every angle in radians. Notation follows ``docs/navigation-function.md`` §1 and the paper:
 
 * robot *i* has centre ``c_i = (X_i, Y_i)`` (wheel-axle centre) and heading ``θ_i``;
 * its output point is ``p_i = c_i + d (cos θ_i, sin θ_i)``;
@@ -16,6 +17,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+
+import numpy as np
 
 TWO_PI = 2.0 * math.pi
 
@@ -135,6 +138,26 @@ def desired_two_parents(
     return bx + dx, by + dy
 
 
+def chart_goal_one_parent(offset: tuple[float, float]) -> tuple[float, float]:
+    """Desired chart ``(l_des, ψ_des) = (|o|, arg o)`` of a follower with one parent, eq. (3), for
+    its desired offset ``o = p_des − r_des`` (m, leader frame): §2 of ``docs/navigation-function.md``."""
+    return math.hypot(offset[0], offset[1]), math.atan2(offset[1], offset[0])
+
+
+def chart_goal_two_parents(
+    offset_a: tuple[float, float], offset_b: tuple[float, float]
+) -> tuple[float, float]:
+    """Desired shared chart ``(l21des, ψ21des)`` of a follower with parents ``a`` and ``b``, eq. (6).
+
+    ``o_a = p_des − r_a,des`` and ``o_b = p_des − r_b,des`` (m, leader frame); §3:
+    ``l21des = |o_b|``, ``ψ21des = wrap(arg(o_b) − arg(o_a − o_b))``.
+    """
+    base_x, base_y = offset_a[0] - offset_b[0], offset_a[1] - offset_b[1]  # r_b,des − r_a,des
+    return math.hypot(offset_b[0], offset_b[1]), wrap_angle(
+        math.atan2(offset_b[1], offset_b[0]) - math.atan2(base_y, base_x)
+    )
+
+
 def overlapping_pair(
     points: Sequence[Sequence[float]], min_distance: float
 ) -> tuple[int, int, float] | None:
@@ -146,3 +169,50 @@ def overlapping_pair(
             if gap < min_distance:
                 return i, j, gap
     return None
+
+
+# --- batched forms: numpy arrays with any leading batch dimensions --------------------
+
+
+def wrap_angles(angle: np.ndarray) -> np.ndarray:
+    """:func:`wrap_angle` of every entry, bit for bit: ``fmod`` is exact, and so is the one
+    correction by ``2π`` (Sterbenz), so the result is the unique exact remainder in ``(−π, π]``."""
+    wrapped = np.fmod(angle, TWO_PI)  # in (−2π, 2π), exact
+    wrapped = np.where(wrapped > math.pi, wrapped - TWO_PI, wrapped)
+    return np.where(wrapped <= -math.pi, wrapped + TWO_PI, wrapped)
+
+
+def headings(theta: np.ndarray) -> np.ndarray:
+    """Unit vectors ``(cos θ, sin θ)`` of headings ``theta[...]``: shape ``(..., 2)``."""
+    return np.stack((np.cos(theta), np.sin(theta)), axis=-1)
+
+
+def reference_points(poses: np.ndarray, d: float) -> np.ndarray:
+    """Reference points of robots at ``poses[..., n, 3] = (X, Y, θ)``, leader first (§1): the
+    leader's centre ``c0`` and every follower's output point ``p_i = c_i + d (cos θ_i, sin θ_i)``."""
+    points = poses[..., :2] + d * headings(poses[..., 2])
+    points[..., 0, :] = poses[..., 0, :2]
+    return points
+
+
+def into_frame(vector: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """World vectors ``vector[..., 2]`` in the frame of heading ``theta[...]``: ``R(θ)ᵀ v``."""
+    c, s = np.cos(theta), np.sin(theta)
+    x, y = vector[..., 0], vector[..., 1]
+    return np.stack((c * x + s * y, c * y - s * x), axis=-1)
+
+
+def rotated(vector: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Vectors ``vector[..., 2]`` rotated by the angles of cosines ``c`` and sines ``s``: ``R v``."""
+    x, y = vector[..., 0], vector[..., 1]
+    return np.stack((c * x - s * y, s * x + c * y), axis=-1)
+
+
+def bearing(vector: np.ndarray) -> np.ndarray:
+    """``arg v`` of vectors ``vector[..., 2]`` (rad, in ``[−π, π]``)."""
+    return np.arctan2(vector[..., 1], vector[..., 0])
+
+
+def norm(vector: np.ndarray) -> np.ndarray:
+    """``|v|`` of vectors ``vector[..., 2]`` (m)."""
+    return np.hypot(vector[..., 0], vector[..., 1])

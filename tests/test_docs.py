@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
+import baselines.barriers as barriers
 import baselines.desai as desai
 import baselines.navigation as navigation
 import baselines.nf_policy as nf_policy
-import formation_env.barriers as barriers
 import formation_env.geometry as geometry
 import formation_env.apps.paper as paper
 from baselines import NavigationFunctionPolicy

@@ -6,8 +6,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from baselines import NavigationFunctionPolicy
+from baselines.barriers import OneParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env import PRESETS, FollowerSpec, FormationSpec, RobotParams, preset
-from formation_env.barriers import one_parent_geometry, two_parent_geometry
+from formation_env.leader_follower_v0 import parallel_env
 from formation_env.formation import LEADER
 
 PAPER_ROBOT = RobotParams(body_radius=0.05, d=0.04)
@@ -20,7 +22,11 @@ def test_presets_are_valid_and_served(name, robots):
     assert spec.agents == tuple(f"follower_{k}" for k in range(1, robots))
     spec.check_robot(RobotParams())
     spec.check_robot(PAPER_ROBOT)
-    assert len(spec.chart_geometry(RobotParams())) == robots - 1
+    policy = NavigationFunctionPolicy(spec, RobotParams())  # the baseline serves every preset
+    for k, agent in enumerate(spec.agents, start=1):
+        g = policy.controllers[agent].geometry
+        goal = (g.l_des, g.psi_des) if isinstance(g, OneParentGeometry) else (g.l21des, g.psi21des)
+        assert spec.chart_goal(k) == goal  # the library's chart goals are the controller's, bit for bit
     assert set(PRESETS) == {"triangle", "line", "column", "wedge", "diamond"}
 
 
@@ -56,16 +62,57 @@ def test_bad_graphs_are_refused_with_the_reason(followers, message):
         FormationSpec(followers)
 
 
-def test_geometry_the_baseline_cannot_serve_is_refused():
-    robot = RobotParams()
-    with pytest.raises(ValueError, match=r"inside function infeasible.*short by"):
-        preset("triangle", side=0.2).check_robot(robot)  # needs h < 0.2 L
-    with pytest.raises(ValueError, match=r"a1 = .* must be below"):
-        FormationSpec([FollowerSpec((0,), (-0.12, 0.0))]).check_robot(robot)
+# formations whose geometry is valid but which the navigation functions cannot serve
+UNSERVED = [
+    (preset("triangle", side=0.2), r"follower_2.*inside function infeasible.*short by"),  # needs h < 0.2 L
+    (FormationSpec([FollowerSpec((0,), (-0.12, 0.0))]), r"follower_1.*a1 = .* must be below.*short by"),
     # follower 2 almost on the segment between its parents: outside function impossible
-    squashed = FormationSpec([FollowerSpec((0,), (-1.0, 0.0)), FollowerSpec((0, 1), (-0.5, 0.11))])
-    with pytest.raises(ValueError, match="outside function infeasible"):
-        squashed.check_robot(robot)
+    (
+        FormationSpec([FollowerSpec((0,), (-1.0, 0.0)), FollowerSpec((0, 1), (-0.5, 0.11))]),
+        r"follower_2.*outside function infeasible.*short by",
+    ),
+]
+
+
+@pytest.mark.parametrize("spec, message", UNSERVED)
+def test_the_env_accepts_geometry_the_baseline_cannot_serve_and_the_baseline_refuses_it(spec, message):
+    """Validity is geometry only; the controller refuses at construction, naming follower and shortfall."""
+    robot = RobotParams()
+    spec.check_robot(robot)
+    env = parallel_env(formation=spec, robot=robot)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        NavigationFunctionPolicy(spec, robot)
+    with pytest.raises(ValueError, match=message):
+        NavigationFunctionPolicy.for_env(env)
+
+
+def test_overlapping_bodies_in_formation_are_refused():
+    robot = RobotParams()
+    with pytest.raises(ValueError, match=r"robots 0 and 1 overlap in formation .* < 2h"):
+        FormationSpec([FollowerSpec((0,), (-0.05, 0.0))]).check_robot(robot)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.tuples(st.floats(-2, 2), st.floats(-2, 2)).filter(lambda o: math.hypot(*o) > 1e-3),
+    st.tuples(st.floats(-2, 2), st.floats(-2, 2)).filter(lambda o: math.hypot(*o) > 1e-3),
+)
+def test_chart_goals_are_the_charts_at_the_desired_points(offset_a, offset_b):
+    """chart_goal_* are the charts (3) and (6) evaluated at the desired shape (leader frame)."""
+    from formation_env.geometry import (
+        chart_goal_one_parent, chart_goal_two_parents, chart_one_parent, chart_two_parents,
+    )
+
+    l, psi = chart_one_parent(offset_a[0], offset_a[1], 0.0, 0.0, 0.0)
+    l_des, psi_des = chart_goal_one_parent(offset_a)
+    assert l_des == l and math.remainder(psi_des - psi, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+    # parent a at the origin, parent b at o_a − o_b, the follower at o_a
+    base = (offset_a[0] - offset_b[0], offset_a[1] - offset_b[1])
+    if math.hypot(*base) > 1e-3:
+        assert chart_goal_two_parents(offset_a, offset_b) == pytest.approx(
+            chart_two_parents(offset_a[0], offset_a[1], 0.0, 0.0, base[0], base[1]), abs=1e-12
+        )
 
 
 def test_paper_constants_of_the_triangle():

@@ -7,7 +7,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from baselines import navigation as N
-from formation_env.barriers import one_parent_geometry, two_parent_geometry
+from baselines.barriers import one_parent_geometry, two_parent_geometry
 from formation_env.geometry import chart_one_parent, chart_two_parents, output_point, unicycle_arc
 
 GAINS = N.Gains()

@@ -49,7 +49,7 @@ def test_unknown_keyword_is_a_type_error_naming_it():
         ({"collision_penalty": -1.0}, "collision_penalty"),
         ({"terminate_on_collision": 1}, "True or False"),
         ({"render_mode": "ascii"}, "rgb_array"),
-        ({"robot": RobotParams(body_radius=0.12)}, "infeasible"),
+        ({"robot": RobotParams(body_radius=0.3)}, "overlap in formation"),
     ],
 )
 def test_bad_values_are_value_errors_saying_what_is_allowed(kwargs, message):

@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from formation_env.geometry import wrap_angle
+from formation_env.geometry import chart_goal_one_parent, chart_goal_two_parents
 
 Clearance = Literal["paper", "safe"]
 AInMode = Literal["paper", "uniform"]
@@ -74,7 +74,7 @@ def one_parent_geometry(
     reference) and ``2h + 2d`` for a follower parent: the smallest barrier that
     keeps the body discs apart. Raises ``ValueError`` if ``0 < a1 < l_des`` fails.
     """
-    l_des = math.hypot(offset[0], offset[1])
+    l_des, psi_des = chart_goal_one_parent(offset)
     a = (2.0 * h + (d if parent_is_leader else 2.0 * d)) if a1 is None else float(a1)
     if not a > 0.0:
         raise ValueError(f"the barrier a1 must be positive, got {a:.6g} m")
@@ -83,7 +83,7 @@ def one_parent_geometry(
             f"one-parent chart infeasible: a1 = {a:.4f} m must be below the desired distance "
             f"l_des = {l_des:.4f} m (short by {a - l_des:.4f} m)"
         )
-    return OneParentGeometry(l_des=l_des, psi_des=math.atan2(offset[1], offset[0]), a=a)
+    return OneParentGeometry(l_des=l_des, psi_des=psi_des, a=a)
 
 
 def two_parent_geometry(
@@ -105,9 +105,8 @@ def two_parent_geometry(
     l10des = math.hypot(bax, bay)
     if l10des <= 0.0:
         raise ValueError("the two parents' desired reference points coincide")
-    l21des = math.hypot(offset_b[0], offset_b[1])
+    l21des, psi21des = chart_goal_two_parents(offset_a, offset_b)
     l20des = math.hypot(offset_a[0], offset_a[1])
-    psi21des = wrap_angle(math.atan2(offset_b[1], offset_b[0]) - math.atan2(bay, bax))
 
     delta_a = clearances(h, d, a_is_leader, clearance)
     delta_b = clearances(h, d, False, clearance)
