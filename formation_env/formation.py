@@ -24,7 +24,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from functools import lru_cache
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
 
 from formation_env.geometry import chart_goal_one_parent, chart_goal_two_parents, overlapping_pair
 
@@ -123,6 +126,37 @@ class FormationSpec:
                 f"formation {self.name!r}: robots {i} and {j} overlap in formation "
                 f"(centre distance {gap:.4f} m < 2h = {two_h:.4f} m)"
             )
+
+
+class ParentTable(NamedTuple):
+    """A formation's parents as arrays over followers ``k = 1..n`` (row ``k − 1``) and parent slots,
+    for batched code. A follower with one parent repeats it in slot 2, masked out."""
+
+    parents: np.ndarray  #: ``(n, 2)`` int: robot index of each slot's parent
+    mask: np.ndarray  #: ``(n, 2)`` bool: the slot holds a parent
+    offsets: np.ndarray  #: ``(n, 2, 2)`` desired offsets ``p_des − r_des`` (m, leader frame), zero if masked
+    desired: np.ndarray  #: ``(n, 2)`` desired output points ``p_des`` (m, leader frame)
+    chart_goals: np.ndarray  #: ``(n, 2)`` :meth:`FormationSpec.chart_goal` (m, rad)
+
+
+@lru_cache(maxsize=64)
+def parent_table(formation: FormationSpec) -> ParentTable:
+    """The :class:`ParentTable` of ``formation`` (read-only arrays, cached per formation)."""
+    m = formation.n_followers
+    parents = np.zeros((m, 2), dtype=np.intp)
+    mask = np.zeros((m, 2), dtype=bool)
+    offsets = np.zeros((m, 2, 2))
+    for k in range(1, m + 1):
+        ks = formation.parents(k)
+        parents[k - 1] = (ks[0], ks[-1])
+        mask[k - 1, : len(ks)] = True
+        offsets[k - 1, : len(ks)] = formation.desired_offsets(k)
+    desired = np.array([f.desired for f in formation.followers], dtype=float)
+    goals = np.array([formation.chart_goal(k) for k in range(1, m + 1)], dtype=float)
+    table = ParentTable(parents, mask, offsets, desired, goals)
+    for array in table:
+        array.flags.writeable = False
+    return table
 
 
 def _validate_graph(followers: tuple[FollowerSpec, ...]) -> None:

@@ -23,6 +23,11 @@ An analytic controller can compute its command from this vector alone: the
 charts of ``docs/navigation-function.md`` §2–§3 need only the parents' reference
 points relative to ``p`` (rotation invariance gives the rest), the parent's
 relative heading for one parent, and the desired offsets.
+
+:func:`observe` is the reference: the observation of every follower written as the
+math reads, on numpy arrays with any leading batch dimensions.
+:class:`formation_env.frame.FrameKernel` is its fast scalar twin on the env's hot
+path, held equal to it by ``tests/test_frame.py``.
 """
 
 from __future__ import annotations
@@ -34,7 +39,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from formation_env.formation import FormationSpec
+from formation_env.formation import FormationSpec, parent_table
+from formation_env.geometry import headings, into_frame, reference_points as reference_points_of
 from formation_env.robot import RobotParams
 
 SLOT_SIZE = 7
@@ -73,6 +79,41 @@ def reference_points(
     rx = [x[0]] + [x[i] + d * c[i] for i in range(1, len(x))]
     ry = [y[0]] + [y[i] + d * s[i] for i in range(1, len(y))]
     return rx, ry
+
+
+def observe(
+    formation: FormationSpec, poses: np.ndarray, last_action: np.ndarray, d: float, bound: float
+) -> np.ndarray:
+    """The observation of every follower (reference; the table of the module docstring).
+
+    ``poses[..., n, 3]`` are the robots' measured poses ``(X, Y, θ)`` (m, rad; noisy or
+    delayed ones if the env measures so), leader first; ``last_action[..., n, 2]`` the
+    commands ``(v, ω)`` (m/s, rad/s) of the step just taken, leader first; ``d`` the
+    output-point distance (m); ``bound`` (m) clips the relative positions. Returns
+    ``[..., n − 1, OBS_SIZE]`` float64, row ``k − 1`` for ``follower_k``.
+    """
+    table = parent_table(formation)
+    points = reference_points_of(poses, d)  # r_i: leader centre c0, followers' output points p_i (§1)
+    theta = poses[..., 2]
+    p = points[..., 1:, None, :]  # the follower's output point, one row per parent slot
+    theta_k = theta[..., 1:, None]
+    r = points[..., table.parents, :]  # each slot's parent reference point r_j
+    theta_j = theta[..., table.parents]
+    ref = np.clip(into_frame(r - p, theta_k), -bound, bound)  # R(θ_k)ᵀ (r_j − p_k), §1 follower frame
+    heading = headings(theta_j - theta_k)  # (cos, sin)(θ_j − θ_k)
+    goal = np.broadcast_to(table.offsets, ref.shape)  # o = p_des − r_j,des, a constant (§1 desired shape)
+    present = np.broadcast_to(table.mask[..., None], ref.shape[:-1] + (1,))
+    slots = np.concatenate((present.astype(float), ref, heading, goal), axis=-1)
+    slots = np.where(present, slots, 0.0)  # a missing second parent: all zero
+    return np.concatenate((slots.reshape(slots.shape[:-2] + (MAX_PARENTS * SLOT_SIZE,)), last_action[..., 1:, :]), -1)
+
+
+def parent_velocities(formation: FormationSpec, body_velocities: np.ndarray) -> np.ndarray:
+    """The infos' ``parent_velocities``: each parent's body velocity ``(v, ω)`` (m/s, rad/s) from
+    ``body_velocities[..., n, 2]`` (leader first), ``[..., n − 1, MAX_PARENTS, 2]``, zero for a
+    missing second parent (rows marked by the infos' ``parent_mask``)."""
+    table = parent_table(formation)
+    return np.where(table.mask[..., None], body_velocities[..., table.parents, :], 0.0)
 
 
 class ObservationModel:

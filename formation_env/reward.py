@@ -1,23 +1,19 @@
 """Formation errors and the LFS-style reward (from true poses, never from noisy ones).
 
-They are computed every step by :class:`formation_env.frame.FrameKernel`.
+The functions here are the reference, written as the math reads on numpy arrays
+with any leading batch dimensions (``poses[..., n, 3]``, leader first);
+:class:`formation_env.frame.FrameKernel` is their fast scalar twin on the env's hot
+path, held equal to them by ``tests/test_frame.py``. Errors of follower ``k`` (m):
 
-Errors of follower ``k`` (metres):
-
-* **local** — distance of its output point from the point its parents' *actual*
-  poses ask for: one parent carries the desired offset in its own frame
-  (chart (3)); two parents carry the desired triangle on their actual base
-  (chart (6)). This is what the follower's own controller can correct.
-* **global** — distance from the leader-anchored formation ``c0 + R(θ0) p_des``.
-* **chart** — ``(l̃, ψ̃) = (l − l_des, wrap(ψ − ψ_des))`` in the chart of ``docs/navigation-function.md`` §2
+* :func:`local_error` — distance of its output point from the point its parents'
+  *actual* poses ask for (:func:`local_goal`: chart (3) for one parent, chart (6)
+  for two). This is what the follower's own controller can correct.
+* :func:`global_error` — distance from the leader-anchored formation ``c0 + R(θ0) p_des``.
+* :func:`chart_error` — ``(l̃, ψ̃)`` in the chart of ``docs/navigation-function.md`` §2
   (one parent) or of ``(l21, ψ21)`` (two parents); metres and radians.
 
-Reward of follower ``k`` for one control step of ``dt`` seconds::
-
-    r_k = −[ (e_k / error_scale)² + effort_weight ((v/v_max)² + (ω/ω_max)²) ] · dt
-          − collision_penalty · [follower k touches another robot]
-
-Relation to Leader-to-Formation Stability. LFS asks
+:func:`reward` is minus their cost per control step. Relation to
+Leader-to-Formation Stability: LFS asks
 ``‖x̃(t)‖ ≤ β(‖x̃(0)‖, t) + γ sup_τ ‖u0(τ)‖``: the formation error decays from
 its start (the ``β`` term) and then stays within a gain ``γ`` of the leader's
 input. The return is minus the integral of ``(e/error_scale)²``, an L2 measure
@@ -33,6 +29,11 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
+from formation_env.formation import FormationSpec, parent_table
+from formation_env.geometry import bearing, norm, reference_points, rotated, wrap_angles
+from formation_env.robot import RobotParams
 from formation_env.validation import number
 
 
@@ -46,7 +47,7 @@ MAX_WEIGHT = 1e9
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights of the reward (see the module docstring); ``ValueError`` outside
+    """Weights of :func:`reward`; ``ValueError`` outside
     :data:`ERROR_SCALE_RANGE` and ``[0, MAX_WEIGHT]``."""
 
     error_scale: float = 0.1  #: m; an error of this size costs 1 per second
@@ -74,3 +75,107 @@ def separations(x: Sequence[float], y: Sequence[float], two_h: float) -> tuple[l
             if dist < nearest[j]:
                 nearest[j] = dist
     return nearest, min(nearest) < two_h
+
+
+# --- the reference: errors, separations and the reward on batched arrays ---------------
+
+
+def _base_turn(formation: FormationSpec, points: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Per follower, the angle that carries the leader frame onto its parents' actual frame:
+    the parent's heading ``θ_j`` for one parent (§2), for two the turn of the desired base
+    ``o_a − o_b`` onto the actual one ``r_b − r_a`` (§3; none if the parents coincide)."""
+    table = parent_table(formation)
+    a, b = table.parents[:, 0], table.parents[:, 1]
+    actual_base = points[..., b, :] - points[..., a, :]
+    desired_base = table.offsets[:, 0] - table.offsets[:, 1]
+    turn = np.where(norm(actual_base) > 0.0, bearing(actual_base) - bearing(desired_base), 0.0)
+    return np.where(table.mask[:, 1], turn, theta[..., a])
+
+
+def local_goal(formation: FormationSpec, poses: np.ndarray, d: float) -> np.ndarray:
+    """Desired output point ``[..., n − 1, 2]`` (m, world) of every follower from its parents'
+    actual poses: the desired offset from its last parent ``b``, turned onto the parents' frame
+    and attached at ``r_b`` (goals of charts (3) and (6); ``geometry.desired_one_parent``,
+    ``geometry.desired_two_parents``)."""
+    table = parent_table(formation)
+    points = reference_points(poses, d)
+    turn = _base_turn(formation, points, poses[..., 2])
+    offset_b = np.where(table.mask[:, 1, None], table.offsets[:, 1], table.offsets[:, 0])  # o_b, or o
+    return points[..., table.parents[:, 1], :] + rotated(offset_b, np.cos(turn), np.sin(turn))
+
+
+def local_error(formation: FormationSpec, poses: np.ndarray, d: float) -> np.ndarray:
+    """``e_k = |p_k − local goal|`` (m) of every follower: ``[..., n − 1]``."""
+    return norm(reference_points(poses, d)[..., 1:, :] - local_goal(formation, poses, d))
+
+
+def global_goal(formation: FormationSpec, poses: np.ndarray) -> np.ndarray:
+    """The leader-anchored formation ``c0 + R(θ0) p_des`` (m, world): ``[..., n − 1, 2]``."""
+    table = parent_table(formation)
+    theta0 = poses[..., 0, 2, None]
+    return poses[..., 0, None, :2] + rotated(table.desired, np.cos(theta0), np.sin(theta0))
+
+
+def global_error(formation: FormationSpec, poses: np.ndarray, d: float) -> np.ndarray:
+    """``|p_k − (c0 + R(θ0) p_des)|`` (m) of every follower: ``[..., n − 1]``."""
+    return norm(reference_points(poses, d)[..., 1:, :] - global_goal(formation, poses))
+
+
+def chart_error(formation: FormationSpec, poses: np.ndarray, d: float) -> np.ndarray:
+    """``(l − l_des, wrap(ψ − ψ_des))`` (m, rad) of every follower: ``[..., n − 1, 2]``.
+
+    One parent, eq. (3): ``l = |p − r|``, ``ψ = arg(p − r) − θ_r``. Two parents, eq. (6):
+    ``l21 = |p − r_b|``, ``ψ21 = arg(p − r_b) − arg(r_b − r_a)``; wrap into ``(−π, π]`` (§5).
+    """
+    table = parent_table(formation)
+    points = reference_points(poses, d)
+    a, b = table.parents[:, 0], table.parents[:, 1]
+    from_b = points[..., 1:, :] - points[..., b, :]
+    base = np.where(table.mask[:, 1], bearing(points[..., b, :] - points[..., a, :]), poses[..., a, 2])
+    l_des, psi_des = table.chart_goals[:, 0], table.chart_goals[:, 1]
+    return np.stack((norm(from_b) - l_des, wrap_angles(bearing(from_b) - base - psi_des)), axis=-1)
+
+
+def nearest_distances(poses: np.ndarray) -> np.ndarray:
+    """Every robot's smallest centre distance to another robot (m): ``[..., n]``."""
+    centres = poses[..., :2]
+    gaps = norm(centres[..., :, None, :] - centres[..., None, :, :])
+    n = poses.shape[-2]
+    gaps[..., np.arange(n), np.arange(n)] = np.inf  # a robot is not its own neighbour
+    return gaps.min(axis=-1)
+
+
+def in_contact(poses: np.ndarray, robot: RobotParams) -> np.ndarray:
+    """Whether any two robots touch (centre distance below ``2h``): ``[...]`` bool."""
+    return nearest_distances(poses).min(axis=-1) < 2.0 * robot.body_radius
+
+
+def outside(poses: np.ndarray, arena: float | None) -> np.ndarray:
+    """Whether any robot's centre is outside the square ``[−arena, arena]²`` (m): ``[...]`` bool."""
+    if arena is None:
+        return np.zeros(poses.shape[:-2], dtype=bool)
+    return (np.abs(poses[..., :2]) > arena).any(axis=(-2, -1))
+
+
+def reward(
+    formation: FormationSpec,
+    poses: np.ndarray,
+    action: np.ndarray,
+    robot: RobotParams,
+    weights: RewardWeights,
+    dt: float,
+) -> np.ndarray:
+    """Reward ``[..., n − 1]`` of every follower for one control step of ``dt`` seconds.
+
+    ``poses[..., n, 3]`` are the true poses after the step, ``action[..., n, 2]`` the
+    commands ``(v, ω)`` of the step, both leader first::
+
+        r_k = −[ (e_k / error_scale)² + effort_weight ((v_k/v_max)² + (ω_k/ω_max)²) ] · dt
+              − collision_penalty · [follower k touches another robot]
+    """
+    e = local_error(formation, poses, robot.d)
+    v, w = action[..., 1:, 0], action[..., 1:, 1]
+    effort = (v / robot.v_max) ** 2 + (w / robot.omega_max) ** 2
+    cost = ((e / weights.error_scale) ** 2 + weights.effort_weight * effort) * dt
+    touching = nearest_distances(poses)[..., 1:] < 2.0 * robot.body_radius
+    return -cost - weights.collision_penalty * touching
