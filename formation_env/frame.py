@@ -1,16 +1,18 @@
 """One pass per step from poses to what a PettingZoo step returns.
 
 :class:`FrameKernel` turns the poses of every robot into the followers'
-observations (:mod:`formation_env.observation`), their formation errors,
-rewards and infos (:mod:`formation_env.reward`), and the contacts between
-robots. The simulated env and the real-robot env call it alike.
+observations, their formation errors, rewards and infos, and the contacts
+between robots. The simulated env and the real-robot env call it alike.
 
-It is the env's hot path, so it walks the followers once and writes the
-geometry out inline; ``tests/test_frame.py`` holds it equal to the readable
-functions of :mod:`formation_env.geometry` (``desired_one_parent``,
-``desired_two_parents``, ``chart_one_parent``, ``chart_two_parents``,
-``rotate``, ``wrap_angle``), to :func:`formation_env.reward.separations` and
-to the reward formula of :mod:`formation_env.reward`. Units: metres, seconds, radians.
+It is the fast scalar twin of the readable reference: :func:`formation_env.observation.observe`
+(observations), :func:`formation_env.reward.reward`, ``local_error``,
+``global_error``, ``chart_error``, ``nearest_distances``, ``in_contact`` and
+``outside`` of :mod:`formation_env.reward` (errors, rewards, flags) and
+:func:`formation_env.observation.parent_velocities` (infos). The reference is
+the definition; the kernel is the env's hot path, so it walks the followers once
+on Python floats and writes the same geometry out inline. ``tests/test_frame.py``
+holds the two equal over random formations, states and rollouts in both worlds
+(flags exactly, floats within 1e-12). Units: metres, seconds, radians.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ class FrameKernel:
         self.two_h = 2.0 * robot.body_radius
         self.agents = list(formation.agents)
         self._pairs = [(i, j) for i in range(self.n) for j in range(i + 1, self.n)]
-        # reward: −[(e/σ)² + w_e((v/v_max)² + (ω/ω_max)²)]·dt − penalty·contact
+        # reward.reward with dt / σ² etc. folded into constants
         self._k_error = dt / (weights.error_scale * weights.error_scale)
         self._k_v = dt * weights.effort_weight / (robot.v_max * robot.v_max)
         self._k_w = dt * weights.effort_weight / (robot.omega_max * robot.omega_max)
@@ -129,7 +131,7 @@ class FrameKernel:
         rx[0], ry[0] = x[0], y[0]  # the leader is referenced by its centre
         refs = (rx, ry, c, s)
         orx, ory, oc, os_ = refs if observed is None else observed
-        nearest = [math.inf] * self.n  # reward.separations
+        nearest = [math.inf] * self.n  # reward.nearest_distances
         for i, j in self._pairs:
             dist = hypot(x[j] - x[i], y[j] - y[i])
             if dist < nearest[i]:
@@ -149,7 +151,7 @@ class FrameKernel:
         local: list[float] = []
         desired: list[tuple[float, float]] = []
         for k, agent, template, slots, parents, offsets, (gx, gy), (l_des, psi_des) in self._plan:
-            # observation (formation_env.observation), in the follower's frame about its output point
+            # observation.observe: R(θ_k)ᵀ (r_j − p_k), (cos, sin)(θ_j − θ_k), in the follower's frame (§1)
             ck, sk, px, py = oc[k], os_[k], orx[k], ory[k]
             row = template[:]
             for i, j in slots:
@@ -167,7 +169,7 @@ class FrameKernel:
             row[LAST_ACTION + 1] = wk
             observations[agent] = array(row, dtype=float32)
 
-            # local goal from the parents' actual poses, and the chart (l, ψ) (true poses)
+            # reward.local_goal and reward.chart_error from the true poses: charts (3) and (6)
             px, py = rx[k], ry[k]
             if len(parents) == 1:  # desired_one_parent, chart_one_parent
                 j = parents[0]
@@ -192,7 +194,7 @@ class FrameKernel:
             ex, ey = px - bx, py - by
             error = hypot(px - goal_x, py - goal_y)
             psi_error = remainder(atan2(ey, ex) - base_angle - psi_des, two_pi)
-            # the leader-anchored goal c0 + R(θ0) p_des
+            # reward.global_goal: c0 + R(θ0) p_des
             goal_x, goal_y = x0 + c0 * gx - s0 * gy, y0 + s0 * gx + c0 * gy
             local.append(error)
             desired.append((goal_x, goal_y))
