@@ -40,7 +40,8 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_env.formation import FormationSpec, parent_table
-from formation_env.geometry import headings, into_frame, reference_points as reference_points_of
+from formation_env.geometry import headings, into_frame
+from formation_env.geometry import reference_points as reference_points_of
 from formation_env.robot import RobotParams
 
 SLOT_SIZE = 7

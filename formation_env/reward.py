@@ -36,7 +36,6 @@ from formation_env.geometry import bearing, norm, reference_points, rotated, wra
 from formation_env.robot import RobotParams
 from formation_env.validation import number
 
-
 #: allowed ``error_scale`` (m): from a micrometre (below any measurement) to a kilometre. With the
 #: errors an env can produce (< 1e5 m) and ``dt ≤ 1`` s, ``(e / error_scale)² dt < 1e22``: finite
 ERROR_SCALE_RANGE = (1e-6, 1e3)

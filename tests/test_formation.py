@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 from baselines import NavigationFunctionPolicy
 from baselines.barriers import OneParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env import PRESETS, FollowerSpec, FormationSpec, RobotParams, preset
-from formation_env.leader_follower_v0 import parallel_env
 from formation_env.formation import LEADER
+from formation_env.leader_follower_v0 import parallel_env
 
 PAPER_ROBOT = RobotParams(body_radius=0.05, d=0.04)
 
@@ -101,7 +101,10 @@ def test_overlapping_bodies_in_formation_are_refused():
 def test_chart_goals_are_the_charts_at_the_desired_points(offset_a, offset_b):
     """chart_goal_* are the charts (3) and (6) evaluated at the desired shape (leader frame)."""
     from formation_env.geometry import (
-        chart_goal_one_parent, chart_goal_two_parents, chart_one_parent, chart_two_parents,
+        chart_goal_one_parent,
+        chart_goal_two_parents,
+        chart_one_parent,
+        chart_two_parents,
     )
 
     l, psi = chart_one_parent(offset_a[0], offset_a[1], 0.0, 0.0, 0.0)

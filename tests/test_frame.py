@@ -15,7 +15,6 @@ threshold (where a few ulps may honestly flip it).
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 import pytest
@@ -251,9 +250,12 @@ def test_the_reference_reward_is_the_formula():
     assert reward(spec, poses, action, robot, weights, 0.05)[0] == pytest.approx(expected, abs=1e-15)
     touching = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0]])  # centres 0.05 m < 2h apart
     no_penalty = RewardWeights(error_scale=0.1, effort_weight=0.01, collision_penalty=0.0)
-    penalty = reward(spec, touching, action, robot, no_penalty, 0.05) - reward(spec, touching, action, robot, weights, 0.05)
-    assert penalty[0] == pytest.approx(10.0, abs=1e-12) and in_contact(touching, robot)
-    assert reward(spec, poses, action, robot, no_penalty, 0.05)[0] == reward(spec, poses, action, robot, weights, 0.05)[0]
+    def r(state, w):
+        return reward(spec, state, action, robot, w, 0.05)[0]
+
+    assert r(touching, no_penalty) - r(touching, weights) == pytest.approx(10.0, abs=1e-12)
+    assert in_contact(touching, robot) and not in_contact(poses, robot)
+    assert r(poses, no_penalty) == r(poses, weights)  # no contact, no penalty
 
 
 def test_a_missing_second_parent_is_zero_and_the_wrap_is_bit_for_bit():

@@ -1,74 +1,40 @@
 """Rigid-body world in pymunk: differential-drive robots with top-down friction.
 
-Each robot is a dynamic disc (radius ``h``, mass ``m``) pulled by a kinematic
-*control body* through two constraints, the top-down friction pattern of
-pymunk's ``tank.py`` example:
+The model. Each robot is a dynamic disc (radius ``h``, mass ``m``) dragged over
+the floor by a kinematic *control body* through two velocity-only constraints,
+the top-down friction pattern of pymunk's ``tank.py`` example: a pivot joint
+makes the axle centre's velocity follow the control body's (which points along
+the heading), a gear joint makes the turn rate follow the control body's, and
+each holds with at most the wheels' grip (``traction_force``,
+``traction_torque``). A robot therefore drives as a unicycle until something
+pushes it harder than its wheels grip, and then slips. Robots collide with each
+other and with the optional arena walls as inelastic pymunk circles; the drives
+are the only source of motion. Every control step runs ``substeps`` physics
+steps of ``τ = dt / substeps``; in free motion each substep is an exact unicycle
+arc (the velocity aim, see :meth:`PymunkWorld.step`).
 
-* a ``PivotJoint`` at the axle centre with ``max_bias = 0`` (velocity only) and
-  ``max_force = traction_force``: the centre's velocity follows the control
-  body's, which always points along the heading, so the robot cannot slip
-  sideways unless something pushes it harder than its wheels grip;
-* a ``GearJoint`` with ``max_bias = 0`` and ``max_force = traction_torque``: the
-  turn rate follows the control body's.
+Limits (``tests/test_stress_physics.py`` measures them):
 
-Robots collide with each other (and with optional arena walls) as ordinary
-pymunk circles, so they push with bounded force and do not interpenetrate.
-Contacts are inelastic and the drives are the only source of motion, so a
-body never moves much faster than its drive's top speed: at most about
-``√2 · wheel_speed_max`` when it is shoved sideways at full speed while driving
-at full speed, before its grip stops the slip.
-
-Chipmunk integrates positions *before* it solves velocities: a velocity set now
-moves the body during the next substep, when its heading has already turned
-by ``ω·dt``. The control velocity is therefore aimed along the heading the
-body will have mid-way through the substep in which it is used, with the arc's
-chord length: in free motion every substep is then an exact unicycle arc, one
-substep late.
-
-Contacts are found after each substep's position update, so two robots closing
-at speed ``u`` first overlap by up to ``u τ`` (``τ = dt / substeps``, one
-substep) before the contact stops them; then 40 % of the overlap is corrected
-per substep, down to ``COLLISION_SLOP``. Two robots meeting head-on at 0.5 m/s
-each overlap by up to 1 cm in the 10 ms substep they meet (the default), 2.2 mm
-three substeps later and under 1 mm a control step later; with one 50 ms
-substep, by up to 5 cm. A contact the drives keep pushing rests within about
-``F τ² / m`` of touching (``F`` the traction force): 1 mm with 10 ms substeps.
-Robots closing by more than ``2 h`` (two body radii) in one substep can pass
-through each other: at 1 m/s, substeps longer than 95 ms.
-``tests/test_stress_physics.py`` measures these bounds.
-
-Overlapping starts are pushed apart by the same correction. Positions then jump
-(by up to 40 % of an overlap per substep, metres per second if read as speed)
-while the bodies' velocities stay those the drives give them; twelve robots
-started at one point are apart within 0.3 s (0.4 s with one 50 ms substep).
-Robots started at exactly the same point are separated along +x (Chipmunk's
-contact normal for coincident circles) and stay in a line; where the line does
-not fit between walls they stay jammed, overlapping but at rest.
-
-Arena walls are static segments of radius ``r ≥ WALL_RADIUS`` (1 m) laid along
-the outside of the arena, their inner faces on its boundary. A contact pushes a
-robot away from the wall's centre line, so a thin wall let a robot through once
-it moved further than its radius plus the wall's in one substep (a robot at
-0.5 m/s with 0.2 s substeps escaped the arena); a robot would now have to cross
-``r`` in one substep, and ``r`` grows with the substep (to ``2 wheel_speed_max τ``)
-to stay out of reach.
+* speed: a body moves at most about ``√2 · wheel_speed_max`` (shoved sideways at
+  full speed while driving at full speed, before its grip stops the slip);
+* overlap: contacts are found after each substep's position update, so robots
+  closing at speed ``u`` first overlap by up to ``u τ``, then lose 40 % of the
+  overlap per substep down to ``COLLISION_SLOP``: head-on at 0.5 m/s each, up to
+  1 cm with 10 ms substeps (the default), 5 cm with one 50 ms substep; a contact
+  the drives keep pushing rests within about ``F τ² / m`` of touching (1 mm at 10 ms);
+* tunnelling: robots closing by more than ``2 h`` in one substep can pass
+  through each other (at 1 m/s, substeps longer than 95 ms); the env refuses
+  such settings;
+* overlapping starts are pushed apart by the same correction (positions jump,
+  velocities stay the drives'): twelve robots started at one point are apart
+  within 0.3 s; robots started at exactly one point separate along +x and stay
+  in a line, jammed if the line does not fit between the walls.
 
 The hot path calls the Chipmunk functions that pymunk's ``Body`` properties and
-``Space.step`` wrap, through pymunk's own CFFI handles, skipping the Python
-layers (``Vec2d`` objects, property dispatch, the bookkeeping of deferred
-additions and post-step callbacks, of which this world registers none).
+``Space.step`` wrap, through pymunk's own CFFI handles (no ``Vec2d`` objects,
+property dispatch or post-step bookkeeping, of which this world registers none);
 ``tests/test_physics.py`` holds the result bit-identical to stepping through
 pymunk's public attributes and ``Space.step``.
-
-A new ``pymunk.Space`` is built at every reset (Chipmunk caches
-contact impulses, so reusing one would break replay). The old one is dropped
-raw handles first, so that Chipmunk frees it while pymunk's ``Space`` still
-holds its bodies and shapes, as pymunk does on its own. In the other order the
-``Space`` and the bodies went first, the bodies to be collected later as
-cyclic garbage; a garbage collection that ran while Chipmunk iterated over the
-space being freed (a tracer or profiler allocating in pymunk's callbacks is
-enough) then removed a body's shapes from the locked space, and Chipmunk
-aborted the process.
 """
 
 from __future__ import annotations
@@ -76,7 +42,6 @@ from __future__ import annotations
 import math
 from array import array
 from collections.abc import Sequence
-
 from typing import Any
 
 import pymunk
@@ -109,13 +74,15 @@ try:
 except ImportError:  # pragma: no cover - another pymunk: PymunkWorld() says so
     _chipmunk = None
 
-#: Chipmunk's defaults assume pixels; in metres the allowed overlap must be tiny.
+#: overlap Chipmunk leaves uncorrected (m); its default of 0.1 assumes pixels
 COLLISION_SLOP = 2e-4  # m
 #: share of a contact's overlap corrected per substep (Chipmunk's default, 10 % per 1/60 s, lets
 #: robots closing at 1 m/s sink in by half a centimetre)
 CONTACT_CORRECTION = 0.4
+#: constraint-solver passes per substep (Chipmunk's default)
 SOLVER_ITERATIONS = 10
-#: least radius of the arena walls (m): far more than a robot moves in one substep
+#: least radius of the arena walls (m): far more than a robot moves in one substep, since a
+#: contact pushes a robot away from a wall's centre line, not from its inner face
 WALL_RADIUS = 1.0
 
 
@@ -167,37 +134,41 @@ class PymunkWorld:
         self._start = [(float(x), float(y), float(theta)) for x, y, theta in poses]
         self._inputs = array("d")
         robot = self.robot
-        space = pymunk.Space()
+        # a new space at every reset: Chipmunk caches contact impulses, so a reused one would not replay
+        space = pymunk.Space()  # no gravity: the floor is the plane of the space, friction is the joints'
         space.collision_slop = COLLISION_SLOP
+        # share of overlap left after one second, so that (1 − CONTACT_CORRECTION) is left after a substep
         space.collision_bias = (1.0 - CONTACT_CORRECTION) ** (1.0 / self.h)
         space.iterations = SOLVER_ITERATIONS
-        moment = pymunk.moment_for_circle(robot.mass, 0.0, robot.body_radius)
+        moment = pymunk.moment_for_circle(robot.mass, 0.0, robot.body_radius)  # a uniform disc
         for x, y, theta in poses:
             body = pymunk.Body(robot.mass, moment)
             body.position = (float(x), float(y))
             body.angle = float(theta)
             shape = pymunk.Circle(body, robot.body_radius)
-            shape.friction = 0.3
-            shape.elasticity = 0.0
+            shape.friction = 0.3  # between robots (and walls): bodies grazing each other drag a little
+            shape.elasticity = 0.0  # inelastic: a bump does not bounce a robot away
+            # the drive: infinite mass, moved only by the velocity we set; the joints drag the body after it
             control = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-            control.position = body.position
-            pivot = pymunk.PivotJoint(control, body, (0.0, 0.0), (0.0, 0.0))
-            pivot.max_bias = 0.0
-            pivot.max_force = robot.traction_force
-            gear = pymunk.GearJoint(control, body, 0.0, 1.0)
-            gear.max_bias = 0.0
-            gear.max_force = robot.traction_torque
+            control.position = body.position  # the start only: the joints act on velocities, drift is harmless
+            pivot = pymunk.PivotJoint(control, body, (0.0, 0.0), (0.0, 0.0))  # both anchors at the axle centre
+            pivot.max_bias = 0.0  # velocity only: never pull the body back to the control body's position
+            pivot.max_force = robot.traction_force  # the wheels' grip: a harder push makes the robot slip
+            gear = pymunk.GearJoint(control, body, 0.0, 1.0)  # phase 0, ratio 1: same turn rate
+            gear.max_bias = 0.0  # velocity only: no correction of the heading error
+            gear.max_force = robot.traction_torque  # the grip against turning (N·m)
             space.add(body, shape, control, pivot, gear)
             self.bodies.append(body)
             self.controls.append(control)
         if self.walls and self.arena is not None:
-            # thick walls outside the arena, inner faces on its boundary (see the module docstring)
+            # thick walls outside the arena, inner faces on its boundary; a robot would have to cross
+            # the radius r in one substep to get through, so r grows with the substep
             r = max(WALL_RADIUS, 2.0 * robot.wheel_speed_max * self.h)
             c = self.arena + r  # the walls' core lines
             corners = [(-c, -c), (c, -c), (c, c), (-c, c)]
             for k in range(4):
                 wall = pymunk.Segment(space.static_body, corners[k], corners[(k + 1) % 4], r)
-                wall.friction = 0.3
+                wall.friction = 0.3  # as between robots
                 space.add(wall)
         self.space = space
         # Chipmunk's own handles: the hot path calls the C functions that pymunk's Body
@@ -216,20 +187,23 @@ class PymunkWorld:
         sin, cos = math.sin, math.cos
         set_velocity, set_spin = _chipmunk.cpBodySetVelocity, _chipmunk.cpBodySetAngularVelocity
         get_angle, get_spin = _chipmunk.cpBodyGetAngle, _chipmunk.cpBodyGetAngularVelocity
-        # the first substep: heading mid-way through the next substep's position update (see the
-        # module docstring) from the angles read after the last step; the turn over half a substep
-        # and the speed along the chord of a substep's arc stay the same for the whole control step
+        # The velocity aim. Chipmunk integrates positions before it solves velocities, so a velocity
+        # set now moves the body during the next substep, when its heading has already turned by ω τ:
+        # aim the control velocity along the heading mid-way through that substep, θ + ω τ + ω τ / 2,
+        # with the length of the arc's chord, v sinc(ω τ / 2) (geometry.unicycle_arc); free motion is
+        # then an exact unicycle arc per substep, one substep late. The half turn and the chord speed
+        # stay the same for the whole control step; the first substep aims from the angles read last.
         plan = []
         for (body, control), vi, w, theta, spin in zip(self._pointers, v, omega, self.theta, self._spin):
             half = w * half_h
-            chord = vi * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)
+            chord = vi * (sin(half) / half if half > 1e-9 or half < -1e-9 else 1.0)  # sinc(x) = 1 − x²/6 …
             mid = theta + spin * h + half
             set_velocity(control, (chord * cos(mid), chord * sin(mid)))
-            set_spin(control, w)
+            set_spin(control, w)  # the gear joint makes the body follow this turn rate
             plan.append((body, control, half, chord))
         space_step(space, h)
         for _ in range(self.substeps - 1):
-            for body, control, half, chord in plan:  # a kinematic body keeps its turn rate
+            for body, control, half, chord in plan:  # a kinematic body keeps its turn rate: re-aim only
                 mid = get_angle(body) + get_spin(body) * h + half
                 set_velocity(control, (chord * cos(mid), chord * sin(mid)))
             space_step(space, h)
@@ -273,7 +247,9 @@ class PymunkWorld:
                 self.step(inputs[k : k + n], inputs[k + n : k + 2 * n])
 
     def _release(self) -> None:
-        """Drop the space, the raw handles first (see the module docstring)."""
+        """Drop the space: the raw handles first, then pymunk's objects, so that Chipmunk frees the
+        space while pymunk's ``Space`` still holds its bodies and shapes (as pymunk does on its own);
+        bodies left to the cyclic garbage collector could be collected while Chipmunk frees the space."""
         self._pointers = []
         self._space_handle = None
         self.bodies, self.controls = [], []
