@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import shlex
 import statistics
 import sys
@@ -181,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     if rounds < 1 or not block > 0 or args.batch < 1:
         p.error("--rounds and --batch must be ≥ 1, --block > 0")
 
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     t0 = time.perf_counter()
     table = {n: systems_for(n, args.batch) for n in SIZES}
     measure([s for trio in table.values() for s in trio], rounds, block, warmup=3)
@@ -196,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{n:>6}  {k:>10.1f}  {r:>12.1f}  {b:>24.2f}  {rk:>11.2f}×  {bk:>19.3f}×" for n, k, r, b, rk, bk in rows
     ]
     method = (f"median over {rounds} interleaved rounds of ~{block:g} s blocks per system, gc off while timing; "
-              f"wall time {elapsed:.1f} s")
+              f"wall time {elapsed:.1f} s; load average before: {load}")
     out += ["", method]
     print("\n".join(out))
 
