@@ -1,9 +1,11 @@
 """Formation graphs and geometry: presets are served, bad graphs are refused with reasons."""
 
 import math
+import re
 
+import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from baselines import NavigationFunctionPolicy
@@ -163,3 +165,38 @@ def test_inside_barriers_are_l_in_at_the_clearance_points(l1, b1, l2, turn, h, c
     assert l_in_world(near_p1, c0, p1, g.rc, g.psi21des) == pytest.approx(g.a_in)
     assert l_in_world(near_c0, c0, p1, g.rc, g.psi21des) == pytest.approx(g.b)
     assert g.a_in < g.l_indes < g.b
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 10**6), st.booleans(), st.floats(0.1, 1.5), st.floats(-math.pi, math.pi)),
+        min_size=1,
+        max_size=4,
+    )
+)
+def test_any_geometrically_valid_formation_runs_and_the_baseline_serves_it_or_names_the_follower(draws):
+    """Validity is geometry only: the env accepts every formation with a DAG, distinct points and
+    no overlapping bodies; the navigation functions serve it or refuse it naming a follower."""
+    followers = []
+    for k, (pick, two, r, angle) in enumerate(draws, start=1):
+        parents = (pick % k, (pick // k) % k) if two and k > 1 else (pick % k,)
+        parents = tuple(dict.fromkeys(parents))  # one parent if the two picks coincide
+        followers.append(FollowerSpec(parents, (r * math.cos(angle), r * math.sin(angle))))
+    robot = RobotParams()
+    try:
+        spec = FormationSpec(tuple(followers))
+        spec.check_robot(robot)
+    except ValueError as err:
+        assert "coincides" in str(err) or "overlap in formation" in str(err)
+        event("refused by geometry")
+        return
+    env = parallel_env(formation=spec, robot=robot, arena=None, dynamics="kinematic", max_cycles=3)
+    env.reset(seed=0)
+    env.step({a: np.zeros(2, dtype=np.float32) for a in env.agents})
+    try:
+        NavigationFunctionPolicy.for_env(env)
+        event("served")
+    except ValueError as err:
+        assert re.search(r"follower_\d+: .*(short by|positive)", str(err)), str(err)
+        event("accepted by the env, refused by the baseline")
