@@ -174,6 +174,20 @@ def overlapping_pair(
 # --- batched forms: numpy arrays with any leading batch dimensions --------------------
 
 
+def batched(name: str, value: object, *tail: int) -> np.ndarray:
+    """``value`` as a float array of shape ``(..., *tail)``; ``ValueError`` naming ``name`` unless
+    it is numeric, of that trailing shape and finite."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an array of numbers of shape (..., {', '.join(map(str, tail))})") from None
+    if arr.shape[arr.ndim - len(tail):] != tail or arr.ndim < len(tail):
+        raise ValueError(f"{name} must have shape (..., {', '.join(map(str, tail))}), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} is not finite")
+    return arr
+
+
 def wrap_angles(angle: np.ndarray) -> np.ndarray:
     """:func:`wrap_angle` of every entry, bit for bit: ``fmod`` is exact, and so is the one
     correction by ``2π`` (Sterbenz), so the result is the unique exact remainder in ``(−π, π]``."""

@@ -40,7 +40,7 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_env.formation import FormationSpec, parent_table
-from formation_env.geometry import headings, into_frame
+from formation_env.geometry import batched, headings, into_frame
 from formation_env.geometry import reference_points as reference_points_of
 from formation_env.robot import RobotParams
 
@@ -93,6 +93,8 @@ def observe(
     output-point distance (m); ``bound`` (m) clips the relative positions. Returns
     ``[..., n − 1, OBS_SIZE]`` float64, row ``k − 1`` for ``follower_k``.
     """
+    n = formation.n_robots
+    poses, last_action = batched("poses", poses, n, 3), batched("last_action", last_action, n, 2)
     table = parent_table(formation)
     points = reference_points_of(poses, d)  # r_i: leader centre c0, followers' output points p_i (§1)
     theta = poses[..., 2]
@@ -106,13 +108,15 @@ def observe(
     present = np.broadcast_to(table.mask[..., None], ref.shape[:-1] + (1,))
     slots = np.concatenate((present.astype(float), ref, heading, goal), axis=-1)
     slots = np.where(present, slots, 0.0)  # a missing second parent: all zero
-    return np.concatenate((slots.reshape(slots.shape[:-2] + (MAX_PARENTS * SLOT_SIZE,)), last_action[..., 1:, :]), -1)
+    slots = slots.reshape(slots.shape[:-2] + (MAX_PARENTS * SLOT_SIZE,))  # slot 1, then slot 2
+    return np.concatenate((slots, last_action[..., 1:, :]), axis=-1)  # then the follower's last (v, ω)
 
 
 def parent_velocities(formation: FormationSpec, body_velocities: np.ndarray) -> np.ndarray:
     """The infos' ``parent_velocities``: each parent's body velocity ``(v, ω)`` (m/s, rad/s) from
     ``body_velocities[..., n, 2]`` (leader first), ``[..., n − 1, MAX_PARENTS, 2]``, zero for a
     missing second parent (rows marked by the infos' ``parent_mask``)."""
+    body_velocities = batched("body_velocities", body_velocities, formation.n_robots, 2)
     table = parent_table(formation)
     return np.where(table.mask[..., None], body_velocities[..., table.parents, :], 0.0)
 

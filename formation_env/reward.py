@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from formation_env.formation import FormationSpec, parent_table
-from formation_env.geometry import bearing, norm, reference_points, rotated, wrap_angles
+from formation_env.geometry import batched, bearing, norm, reference_points, rotated, wrap_angles
 from formation_env.robot import RobotParams
 from formation_env.validation import number
 
@@ -79,6 +79,12 @@ def separations(x: Sequence[float], y: Sequence[float], two_h: float) -> tuple[l
 # --- the reference: errors, separations and the reward on batched arrays ---------------
 
 
+def _robot_poses(poses: np.ndarray) -> np.ndarray:
+    """``poses[..., n, 3]`` of any number ``n ≥ 1`` of robots, checked (:func:`geometry.batched`)."""
+    n = np.shape(poses)[-2] if np.ndim(poses) >= 2 else 1
+    return batched("poses", poses, max(n, 1), 3)
+
+
 def _base_turn(formation: FormationSpec, points: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """Per follower, the angle that carries the leader frame onto its parents' actual frame:
     the parent's heading ``θ_j`` for one parent (§2), for two the turn of the desired base
@@ -96,6 +102,7 @@ def local_goal(formation: FormationSpec, poses: np.ndarray, d: float) -> np.ndar
     actual poses: the desired offset from its last parent ``b``, turned onto the parents' frame
     and attached at ``r_b`` (goals of charts (3) and (6); ``geometry.desired_one_parent``,
     ``geometry.desired_two_parents``)."""
+    poses = batched("poses", poses, formation.n_robots, 3)
     table = parent_table(formation)
     points = reference_points(poses, d)
     turn = _base_turn(formation, points, poses[..., 2])
@@ -105,11 +112,13 @@ def local_goal(formation: FormationSpec, poses: np.ndarray, d: float) -> np.ndar
 
 def local_error(formation: FormationSpec, poses: np.ndarray, d: float) -> np.ndarray:
     """``e_k = |p_k − local goal|`` (m) of every follower: ``[..., n − 1]``."""
+    poses = batched("poses", poses, formation.n_robots, 3)
     return norm(reference_points(poses, d)[..., 1:, :] - local_goal(formation, poses, d))
 
 
 def global_goal(formation: FormationSpec, poses: np.ndarray) -> np.ndarray:
     """The leader-anchored formation ``c0 + R(θ0) p_des`` (m, world): ``[..., n − 1, 2]``."""
+    poses = batched("poses", poses, formation.n_robots, 3)
     table = parent_table(formation)
     theta0 = poses[..., 0, 2, None]
     return poses[..., 0, None, :2] + rotated(table.desired, np.cos(theta0), np.sin(theta0))
@@ -117,6 +126,7 @@ def global_goal(formation: FormationSpec, poses: np.ndarray) -> np.ndarray:
 
 def global_error(formation: FormationSpec, poses: np.ndarray, d: float) -> np.ndarray:
     """``|p_k − (c0 + R(θ0) p_des)|`` (m) of every follower: ``[..., n − 1]``."""
+    poses = batched("poses", poses, formation.n_robots, 3)
     return norm(reference_points(poses, d)[..., 1:, :] - global_goal(formation, poses))
 
 
@@ -126,6 +136,7 @@ def chart_error(formation: FormationSpec, poses: np.ndarray, d: float) -> np.nda
     One parent, eq. (3): ``l = |p − r|``, ``ψ = arg(p − r) − θ_r``. Two parents, eq. (6):
     ``l21 = |p − r_b|``, ``ψ21 = arg(p − r_b) − arg(r_b − r_a)``; wrap into ``(−π, π]`` (§5).
     """
+    poses = batched("poses", poses, formation.n_robots, 3)
     table = parent_table(formation)
     points = reference_points(poses, d)
     a, b = table.parents[:, 0], table.parents[:, 1]
@@ -137,6 +148,7 @@ def chart_error(formation: FormationSpec, poses: np.ndarray, d: float) -> np.nda
 
 def nearest_distances(poses: np.ndarray) -> np.ndarray:
     """Every robot's smallest centre distance to another robot (m): ``[..., n]``."""
+    poses = _robot_poses(poses)
     centres = poses[..., :2]
     gaps = norm(centres[..., :, None, :] - centres[..., None, :, :])
     n = poses.shape[-2]
@@ -151,6 +163,7 @@ def in_contact(poses: np.ndarray, robot: RobotParams) -> np.ndarray:
 
 def outside(poses: np.ndarray, arena: float | None) -> np.ndarray:
     """Whether any robot's centre is outside the square ``[−arena, arena]²`` (m): ``[...]`` bool."""
+    poses = _robot_poses(poses)
     if arena is None:
         return np.zeros(poses.shape[:-2], dtype=bool)
     return (np.abs(poses[..., :2]) > arena).any(axis=(-2, -1))
@@ -172,6 +185,8 @@ def reward(
         r_k = −[ (e_k / error_scale)² + effort_weight ((v_k/v_max)² + (ω_k/ω_max)²) ] · dt
               − collision_penalty · [follower k touches another robot]
     """
+    poses = batched("poses", poses, formation.n_robots, 3)
+    action = batched("action", action, formation.n_robots, 2)
     e = local_error(formation, poses, robot.d)
     v, w = action[..., 1:, 0], action[..., 1:, 1]
     effort = (v / robot.v_max) ** 2 + (w / robot.omega_max) ** 2

@@ -267,3 +267,21 @@ def test_a_missing_second_parent_is_zero_and_the_wrap_is_bit_for_bit():
     spec = preset("line")
     obs = observe(spec, np.zeros((3, 3)) + [[0, 0, 0], [0, 1, 0], [0, -1, 0]], np.zeros((3, 2)), 0.04, 10.0)
     assert not obs[:, 7:14].any() and (obs[:, 0] == 1.0).all()
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda s, r: observe(s, np.zeros((2, 3)), np.zeros((3, 2)), r.d, 1.0), r"poses must have shape .*3, 3"),
+        (lambda s, r: observe(s, np.zeros((3, 3)), np.zeros((3,)), r.d, 10.0), r"last_action must have shape"),
+        (lambda s, r: observe(s, np.full((3, 3), np.nan), np.zeros((3, 2)), r.d, 10.0), "poses is not finite"),
+        (lambda s, r: reward(s, np.zeros((3, 3)), [["fast", 0]] * 3, r, RewardWeights(), 0.05), "action must be"),
+        (lambda s, r: local_error(s, np.zeros((4, 3)), r.d), r"poses must have shape \(\.\.\., 3, 3\), got \(4, 3\)"),
+        (lambda s, r: nearest_distances(np.zeros(3)), r"poses must have shape \(\.\.\., 1, 3\)"),
+        (lambda s, r: outside(np.zeros((3, 2)), 4.0), r"poses must have shape"),
+        (lambda s, r: parent_velocities(s, np.zeros((3, 3))), r"body_velocities must have shape \(\.\.\., 3, 2\)"),
+    ],
+)
+def test_the_reference_refuses_bad_arrays_naming_the_argument(call, message):
+    with pytest.raises(ValueError, match=message):
+        call(preset("triangle"), RobotParams())
