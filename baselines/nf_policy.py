@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from baselines.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from baselines.checks import check_agents
 from baselines.navigation import (
     Evaluation,
@@ -45,7 +46,6 @@ from baselines.navigation import (
     saturate,
 )
 from baselines.observations import Parent, observed_parents, parents_from_poses
-from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env.formation import LEADER, FormationSpec
 from formation_env.robot import RobotParams
 from formation_env.validation import number
