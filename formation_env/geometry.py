@@ -216,3 +216,18 @@ def bearing(vector: np.ndarray) -> np.ndarray:
 def norm(vector: np.ndarray) -> np.ndarray:
     """``|v|`` of vectors ``vector[..., 2]`` (m)."""
     return np.hypot(vector[..., 0], vector[..., 1])
+
+
+def unicycle_arcs(
+    x: np.ndarray, y: np.ndarray, theta: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`unicycle_arc` of every entry (same shapes; m, rad, m/s, rad/s; ``dt`` in s): the
+    chord ``v dt sinc(ω dt / 2)`` along the mid-step heading, the series ``1 − h²/6`` for
+    ``|h| ≤ 1e-9`` as in the scalar form."""
+    half = 0.5 * omega * dt
+    small = np.abs(half) <= 1e-9
+    safe = np.where(small, 1.0, half)  # no 0/0 where the series is used
+    sinc = np.where(small, 1.0 - half * half / 6.0, np.sin(safe) / safe)
+    chord = v * dt * sinc
+    mid = theta + half
+    return x + chord * np.cos(mid), y + chord * np.sin(mid), theta + omega * dt

@@ -151,6 +151,7 @@ from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
 from formation_env.starts import InitFn, check_init_name, check_random_start, make_start
 from formation_env.validation import number
+from formation_env.vector_env import LeaderFollowerVectorEnv
 from formation_env.worlds import KinematicWorld, PymunkWorld
 
 DYNAMICS = ("pymunk", "kinematic")
@@ -667,6 +668,16 @@ def _coerce_action(agent: str, a: Any) -> tuple[float, float]:
     if arr.shape != (2,):
         raise ValueError(f"action of {agent} must have shape (2,) = (v, ω), got shape {arr.shape}")
     return float(arr[0]), float(arr[1])
+
+
+def vector_env(num_envs: int, **kwargs: Any) -> LeaderFollowerVectorEnv:
+    """``num_envs`` envs stepped at once in numpy arrays (:mod:`formation_env.vector_env`): the
+    keywords of :func:`parallel_env`, kinematic world only (``dynamics`` defaults to ``"kinematic"``;
+    ``"pymunk"`` or a ``render_mode`` raise ``ValueError``)."""
+    dynamics = kwargs.setdefault("dynamics", "kinematic")
+    if dynamics != "kinematic":
+        raise ValueError(f"vector_env steps the kinematic world only: dynamics must be 'kinematic', got {dynamics!r}")
+    return LeaderFollowerVectorEnv(num_envs, LeaderFollowerEnv(**kwargs))
 
 
 def parallel_env(**kwargs: Any) -> LeaderFollowerEnv:

@@ -26,6 +26,7 @@ Times in seconds, speeds in m/s, turn rates in rad/s, lengths in metres.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
 
@@ -306,3 +307,64 @@ def make_leader(leader: str | LeaderProgram | Callable, v_limit: float, omega_li
             f"leader program {program!r} exceeds the robot's limits |v| ≤ {v_limit}, |ω| ≤ {omega_limit}"
         )
     return program
+
+
+# --- batched programs: one program, many envs (numpy arrays over the env axis) ----------
+
+
+class BatchedLeader:
+    """One leader program for ``num_envs`` envs, seeded per env: :meth:`reset` takes one
+    generator per env (the one the single env would hand its program) and :meth:`__call__`
+    returns ``(v0[N], ω0[N])`` (m/s, rad/s) at times ``t[N]`` (s) and leader poses ``pose[N, 3]``.
+
+    Closed-form programs (``stop``, ``straight``, ``circle``, ``figure8``, ``stop_and_go``) and
+    ``random`` (its phases, frequencies and weights gathered into ``(N, 2, modes)`` arrays) are
+    evaluated in numpy. Stateful or opaque ones (``waypoints``, ``external``, callables,
+    user subclasses) keep one copy per env and are called env by env.
+    """
+
+    def __init__(self, program: LeaderProgram, num_envs: int) -> None:
+        self.program = program
+        self.num_envs = num_envs
+        self.v_bound, self.omega_bound = program.v_bound, program.omega_bound
+        self._kind = type(program) if type(program) in _VECTORISED else None
+        self.copies: list[LeaderProgram] = [copy.deepcopy(program) for _ in range(num_envs)]
+        self._amp = self._omega = self._phase = np.zeros((num_envs, 2, 0))
+
+    def reset(self, envs: np.ndarray, rngs: Sequence[np.random.Generator]) -> None:
+        """Start the programs of the envs ``envs`` (indices) again, drawing from ``rngs`` (one each)."""
+        for i, rng in zip(envs, rngs):
+            self.copies[i].reset(rng)
+        if self._kind is RandomSmooth:
+            if self._amp.shape[-1] != self.program.modes:
+                shape = (self.num_envs, 2, self.program.modes)
+                self._amp, self._omega, self._phase = np.zeros(shape), np.zeros(shape), np.zeros(shape)
+            for i in envs:
+                terms = np.array(self.copies[i]._terms)  # (2, modes, 3): a_k, 2π f_k, φ_k
+                self._amp[i], self._omega[i], self._phase[i] = terms[..., 0], terms[..., 1], terms[..., 2]
+
+    def __call__(self, t: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p, kind = self.program, self._kind
+        zero = np.zeros_like(t)
+        if kind is Stop:
+            return zero, zero.copy()
+        if kind is Straight:
+            return zero + p.v, zero
+        if kind is Circle:
+            return zero + p.v, zero + p.omega
+        if kind is FigureEight:  # int(t // lap) % 2 == 0: left
+            left = np.floor_divide(t, p.lap) % 2.0 == 0.0
+            return zero + p.v, np.where(left, p.omega_bound, -p.omega_bound)
+        if kind is StopAndGo:
+            going = np.remainder(t, p.go + p.stop) < p.go
+            return np.where(going, p.v, 0.0), np.where(going, p.omega_bound, 0.0)
+        if kind is RandomSmooth:  # v_mean + v_amp Σ a_k sin(2π f_k t + φ_k), summed in the scalar order
+            s = np.zeros((len(t), 2))
+            for m in range(self._amp.shape[-1]):
+                s = s + self._amp[..., m] * np.sin(self._omega[..., m] * t[:, None] + self._phase[..., m])
+            return p.v_mean + p.v_amp * s[:, 0], p.omega_amp * s[:, 1]
+        out = np.array([prog(float(ti), tuple(map(float, q))) for prog, ti, q in zip(self.copies, t, pose)])
+        return out[:, 0].copy(), out[:, 1].copy()
+
+
+_VECTORISED = (Stop, Straight, Circle, FigureEight, StopAndGo, RandomSmooth)

@@ -21,6 +21,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
 
+import numpy as np
+
 from formation_env.validation import number
 
 #: largest value (and its unit) each :class:`RobotParams` field may take: far beyond any wheeled
@@ -196,3 +198,64 @@ class DriveModel:
             v_out[i] = 0.5 * (r + l)  # body_velocity
             w_out[i] = (r - l) / base
         return v_out, w_out
+
+
+# --- batched forms: numpy arrays of any shape, one formula each (the twins of DriveModel.step) ---
+
+
+def wheel_speeds_array(v: np.ndarray, omega: np.ndarray, wheel_base: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`wheel_speeds` of every entry: ``v_R = v + ω L/2``, ``v_L = v − ω L/2`` (m/s)."""
+    half = omega * (0.5 * wheel_base)
+    return v + half, v - half
+
+
+def saturate_common_array(
+    a: np.ndarray, b: np.ndarray, limit: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`saturate_common` of every entry: ``(a', b', saturated)`` with both scaled by
+    ``limit / max(|a|, |b|)`` where that peak exceeds ``limit`` (the path's curvature kept)."""
+    peak = np.maximum(np.abs(a), np.abs(b))
+    saturated = peak > limit
+    factor = np.where(saturated, limit / np.where(saturated, peak, 1.0), 1.0)
+    return np.where(saturated, a * factor, a), np.where(saturated, b * factor, b), saturated
+
+
+def dead_band_array(wheel: np.ndarray, band: float) -> np.ndarray:
+    """Wheel rim speeds (m/s) with those commanded inside ``(−band, band)`` set to 0 (static friction)."""
+    return np.where((wheel > -band) & (wheel < band), 0.0, wheel)
+
+
+def motor_lag_array(actual: np.ndarray, commanded: np.ndarray, alpha: float) -> np.ndarray:
+    """One control period of the first-order lag: ``x ← x + α (u − x)``, ``α = 1 − e^{−dt/τ}``."""
+    return actual + alpha * (commanded - actual)
+
+
+def body_velocity_array(v_right: np.ndarray, v_left: np.ndarray, wheel_base: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`body_velocity` of every entry: ``v = (v_R + v_L)/2``, ``ω = (v_R − v_L)/L``."""
+    return 0.5 * (v_right + v_left), (v_right - v_left) / wheel_base
+
+
+def lag_factor(robot: RobotParams, dt: float) -> float:
+    """``α = 1 − e^{−dt/τ}`` of the motor lag over a control period ``dt`` (s); 1 without lag."""
+    return 1.0 if robot.motor_lag == 0.0 else -math.expm1(-dt / robot.motor_lag)
+
+
+def drive_step_array(
+    robot: RobotParams,
+    alpha: float,
+    right: np.ndarray,
+    left: np.ndarray,
+    v: np.ndarray,
+    omega: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`DriveModel.step` on arrays: wheels ``right, left`` (m/s, actual rim speeds) under
+    commands ``(v, ω)`` (m/s, rad/s), all of one shape. Returns the new ``(right, left)``, the
+    body velocity ``(v, ω)`` they produce and the saturation flags (steps 1–5 of the module docstring)."""
+    cmd_right, cmd_left = wheel_speeds_array(v, omega, robot.wheel_base)
+    cmd_right, cmd_left, saturated = saturate_common_array(cmd_right, cmd_left, robot.wheel_speed_max)
+    cmd_right = dead_band_array(cmd_right, robot.dead_band)
+    cmd_left = dead_band_array(cmd_left, robot.dead_band)
+    right = motor_lag_array(right, cmd_right, alpha)
+    left = motor_lag_array(left, cmd_left, alpha)
+    v_body, w_body = body_velocity_array(right, left, robot.wheel_base)
+    return right, left, v_body, w_body, saturated

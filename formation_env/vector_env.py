@@ -1,0 +1,328 @@
+"""Many leader–follower formations stepped at once in numpy arrays (kinematic world).
+
+:func:`formation_env.leader_follower_v0.vector_env` builds a :class:`LeaderFollowerVectorEnv`
+of ``num_envs`` copies of the single env (the same keywords, ``dynamics="kinematic"``
+only). Every array has a leading **env axis** of length ``num_envs``; arrays per
+follower then have an **agent axis**, follower ``k`` at index ``k − 1``
+(``formation.agents`` order):
+
+====================== ================================ ========================================
+returned               shape                            meaning
+====================== ================================ ========================================
+observations           ``(num_envs, n_followers, 16)``  float32, the single env's observation
+rewards                ``(num_envs, n_followers)``      float64
+terminations           ``(num_envs,)``                  bool; the single env ends every agent
+truncations            ``(num_envs,)``                  bool; together (one flag per env)
+infos[key]             ``(num_envs, n_followers, ...)`` the single env's infos' figures as arrays;
+                                                        ``leader_input (num_envs, 2)``,
+                                                        ``time (num_envs,)``
+====================== ================================ ========================================
+
+Autoreset: :attr:`gymnasium.vector.AutoresetMode.SAME_STEP`. An env whose episode ends
+in a step is reset within that step: ``rewards``, ``terminations`` and ``truncations``
+are those of the step that ended it, the observation and the infos' figures those of
+the new episode; the last observation is in ``infos["final_obs"]`` and the figures of
+the last step in ``infos["final_info"]``, rows marked by ``infos["_final_obs"]``
+(``(num_envs,)`` bool). The new episode continues the env's own random stream, as the
+single env's ``reset()`` without a seed.
+
+Seeding: ``reset(seed=s)`` seeds env ``i`` with ``s + i``; ``reset(seed=[s_0, …])`` one
+seed per env (``None`` entries: from entropy). Env ``i`` then draws exactly what a single
+env reset with its seed draws: each env owns the single env's generators (start,
+leader program, measurement noise). Noise is drawn per env in blocks of
+:data:`NOISE_BLOCK` steps (one generator call per env every ``NOISE_BLOCK`` steps, the
+same numbers as one call per step); that per-env loop is the cost of matching the
+single env. ``tests/test_vector_env.py`` holds every env of the batch equal to a single
+kinematic env (within 1e-9) over random configurations, seeds and actions.
+
+The math is not copied: observations are :func:`formation_env.observation.observe`,
+rewards :func:`formation_env.reward.reward`, the errors and flags the other reference
+functions of :mod:`formation_env.reward`, the drive model
+:func:`formation_env.robot.drive_step_array`, the world
+:class:`formation_env.worlds.batched.BatchedKinematicWorld`. Units: m, s, rad.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+
+from formation_env.leaders import BatchedLeader
+from formation_env.observation import observe, parent_velocities
+from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
+from formation_env.robot import drive_step_array, lag_factor
+from formation_env.starts import make_start
+from formation_env.worlds.batched import BatchedKinematicWorld
+
+#: steps of measurement noise drawn per env and generator call
+NOISE_BLOCK = 64
+#: most envs in one vector env
+MAX_ENVS = 1 << 20
+
+
+class LeaderFollowerVectorEnv:
+    """``num_envs`` kinematic leader–follower envs in arrays; see the module docstring."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "name": "leader_follower_v0_vector"}
+
+    def __init__(self, num_envs: int, single: Any) -> None:
+        """``num_envs`` copies of the single env ``single`` (a kinematic
+        :class:`~formation_env.leader_follower_v0.LeaderFollowerEnv`, which has validated every
+        keyword): use :func:`formation_env.leader_follower_v0.vector_env`."""
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or not 1 <= num_envs <= MAX_ENVS:
+            raise ValueError(f"num_envs must be an integer in [1, {MAX_ENVS}], got {num_envs!r}")
+        if single.spec.dynamics != "kinematic":
+            raise ValueError(
+                f"vector_env steps the kinematic world only: dynamics must be 'kinematic', got {single.spec.dynamics!r}"
+            )
+        if single.render_mode is not None:
+            raise ValueError(f"vector_env does not render: render_mode must be None, got {single.render_mode!r}")
+        self.single_env = single
+        self.spec = spec = single.spec
+        self.num_envs = n_env = int(num_envs)
+        self.init = single.init
+        self.possible_agents = list(single.possible_agents)
+        self.n_followers = len(self.possible_agents)
+        self.single_observation_space = single.observation_space(self.possible_agents[0])
+        self.single_action_space = single.action_space(self.possible_agents[0])
+        self.observation_space = _batched_box(self.single_observation_space, (n_env, self.n_followers))
+        self.action_space = _batched_box(self.single_action_space, (n_env, self.n_followers))
+        self._bound = single._observer.bound
+        self._n = n = spec.formation.n_robots
+        self._alpha = lag_factor(spec.robot, spec.dt)
+        self._world = BatchedKinematicWorld(n_env, n, spec.dt)
+        self._leader = BatchedLeader(spec.leader, n_env)
+        self._measured = spec.pose_noise > 0 or spec.heading_noise > 0 or spec.latency > 0
+        self._noisy = spec.pose_noise > 0 or spec.heading_noise > 0
+        self._rngs: list[np.random.Generator | None] = [None] * n_env
+        self._noise_rngs: list[np.random.Generator] = [np.random.default_rng(0)] * n_env
+        self._noise = np.zeros((n_env, NOISE_BLOCK, 3, n))
+        self._noise_pos = np.zeros(n_env, dtype=np.intp)
+        self._history = np.zeros((spec.latency + 1, n_env, n, 3))
+        self._head = 0
+        self._lim = self.single_action_space.high.astype(float)
+        self._mask = np.broadcast_to(
+            np.array([len(spec.formation.parents(k)) == 2 for k in range(1, n)])[:, None]
+            | np.array([True, False]), (n_env, n - 1, 2)
+        )
+        self._started = False
+        self._state_zero(np.arange(n_env))
+
+    # --- Gymnasium vector API ----------------------------------------------------------
+    def reset(
+        self, seed: int | Sequence[int | None] | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start every env; see the module docstring for ``seed``. ``options`` is not supported."""
+        if options:
+            raise ValueError(f"vector_env reset takes no options, got {options!r}")
+        seeds = self._seeds(seed)
+        envs = np.arange(self.num_envs)
+        self._reset_envs(envs, seeds)
+        self._started = True
+        frame = self._frame(self._world.poses(), self._measure_reset(envs))
+        self._obs, self._figures = frame[0], frame[4]
+        return frame[0], dict(frame[4])
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Advance every env by one control period under ``actions[num_envs, n_followers, 2]``
+        (``(v, ω)`` in m/s, rad/s, clipped to the action box; ``ValueError`` naming the env and
+        follower for a non-finite entry, ``ValueError`` for a wrong shape or dtype)."""
+        if not self._started:
+            raise RuntimeError("step() called before the first reset(): call reset() first")
+        commands = self._parse(actions)
+        spec = self.spec
+        t = self._cycle * spec.dt
+        w = self._world
+        v0, w0 = self._leader(t, np.stack((w.x[:, 0], w.y[:, 0], w.theta[:, 0]), axis=-1))
+        self._check_leader(v0, w0, t)
+        commands[:, 0, 0], commands[:, 0, 1] = v0, w0
+        self._right, self._left, v_body, w_body, self._saturated = drive_step_array(
+            spec.robot, self._alpha, self._right, self._left, commands[..., 0], commands[..., 1]
+        )
+        w.step(v_body, w_body)
+        self._cycle += 1
+        self._last, self._body = commands, np.stack((v_body, w_body), axis=-1)
+        self._u0 = np.stack((v0, w0), axis=-1)
+        poses = w.poses()
+        observed = self._measure_step(poses) if self._measured else poses
+        obs, rewards, contact, out, figures = self._frame(poses, observed)
+        terminated = out | (contact if spec.terminate_on_collision else False)
+        truncated = (self._cycle >= spec.max_cycles) & ~terminated
+        done = terminated | truncated
+        infos: dict[str, Any] = dict(figures)
+        if done.any():
+            envs = np.flatnonzero(done)
+            final_obs = np.zeros_like(obs)
+            final_obs[envs] = obs[envs]
+            final_info = {key: value.copy() for key, value in figures.items()}
+            self._reset_envs(envs, [None] * len(envs))
+            new = self._frame(w.poses(), self._measure_reset(envs, poses))
+            obs = obs.copy()
+            obs[envs] = new[0][envs]
+            for key, value in new[4].items():
+                infos[key] = infos[key].copy()
+                infos[key][envs] = value[envs]
+            infos.update(final_obs=final_obs, _final_obs=done, final_info=final_info, _final_info=done)
+        self._obs, self._figures = obs, infos
+        return obs, rewards, terminated, truncated, infos
+
+    def close(self) -> None:
+        """Nothing to release (no window, no world resources); kept for the vector API."""
+
+    def poses(self) -> np.ndarray:
+        """True poses ``(num_envs, n_robots, 3)`` ``(x, y, θ)`` (m, rad), leader first."""
+        return self._world.poses()
+
+    # --- internals -----------------------------------------------------------------------
+    def _seeds(self, seed: Any) -> list[int | None]:
+        if seed is None:
+            return [None] * self.num_envs
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            seeds: list[Any] = [int(seed) + i for i in range(self.num_envs)]
+        elif isinstance(seed, (list, tuple, np.ndarray)):
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed must list one seed per env ({self.num_envs}), got {len(seeds)}")
+        else:
+            raise ValueError(f"seed must be None, an integer ≥ 0 or a list of {self.num_envs} of them, got {seed!r}")
+        for i, s in enumerate(seeds):
+            if s is not None and (isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0):
+                raise ValueError(f"seed of env {i} must be None or an integer ≥ 0, got {s!r}")
+        return seeds
+
+    def _reset_envs(self, envs: np.ndarray, seeds: Sequence[int | None]) -> None:
+        """What the single env's ``reset(seed)`` does, for the envs ``envs``: the same generators,
+        the same draws (``leader_follower_v0.LeaderFollowerEnv.reset``)."""
+        spec = self.spec
+        starts, leader_rngs = [], []
+        for i, seed in zip(envs, seeds):
+            if seed is not None:
+                rng = np.random.default_rng(seed)
+            else:
+                rng = self._rngs[i] or np.random.default_rng()
+            start_rng, leader_rng, noise_rng = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 3))
+            starts.append(make_start(self.init, start_rng, spec.formation, spec.robot, spec.arena))
+            self._rngs[i], self._noise_rngs[i] = rng, noise_rng
+            leader_rngs.append(leader_rng)
+        poses = np.array(starts, dtype=float).reshape(len(envs), self._n, 3)
+        if spec.arena is not None and (np.abs(poses[..., :2]) > spec.arena).any():
+            i = envs[np.flatnonzero((np.abs(poses[..., :2]) > spec.arena).any(axis=(-2, -1)))[0]]
+            raise ValueError(f"start of env {i} is outside the arena (half-width {spec.arena} m)")
+        self._leader.reset(envs, leader_rngs)
+        self._noise_pos[envs] = NOISE_BLOCK  # the block is drawn at the first measurement
+        self._world.reset(envs, poses)
+        self._state_zero(envs)
+
+    def _state_zero(self, envs: np.ndarray) -> None:
+        """Wheels at rest, no command yet, cycle 0 (the single env's ``_reset_state``)."""
+        n_env, n = self.num_envs, self._n
+        if not hasattr(self, "_cycle"):
+            self._cycle = np.zeros(n_env, dtype=np.int64)
+            self._right, self._left = np.zeros((n_env, n)), np.zeros((n_env, n))
+            self._last, self._body = np.zeros((n_env, n, 2)), np.zeros((n_env, n, 2))
+            self._saturated = np.zeros((n_env, n), dtype=bool)
+            self._u0 = np.zeros((n_env, 2))
+        for array in (self._cycle, self._right, self._left, self._last, self._body, self._saturated, self._u0):
+            array[envs] = 0
+
+    def _parse(self, actions: Any) -> np.ndarray:
+        """``(num_envs, n_robots, 2)`` commands, followers' clipped, slot 0 left for the leader."""
+        arr = np.asarray(actions)
+        shape = (self.num_envs, self.n_followers, 2)
+        if arr.dtype.kind not in "fiu":
+            raise ValueError(f"actions must be numeric, got dtype {arr.dtype}")
+        if arr.shape != shape:
+            raise ValueError(f"actions must have shape {shape} = (num_envs, n_followers, (v, ω)), got {arr.shape}")
+        arr = arr.astype(np.float64)
+        bad = ~np.isfinite(arr).all(axis=-1)
+        if bad.any():
+            i, k = np.argwhere(bad)[0]
+            raise ValueError(f"action of {self.possible_agents[k]} in env {i} is not finite: {tuple(arr[i, k])}")
+        commands = np.zeros((self.num_envs, self._n, 2))
+        commands[:, 1:] = np.clip(arr, -self._lim, self._lim)
+        return commands
+
+    def _check_leader(self, v0: np.ndarray, w0: np.ndarray, t: np.ndarray) -> None:
+        program = self.spec.leader
+        bad = ~(np.isfinite(v0) & np.isfinite(w0))
+        bad |= (np.abs(v0) > program.v_bound + 1e-9) | (np.abs(w0) > program.omega_bound + 1e-9)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"leader program {program!r} returned ({v0[i]}, {w0[i]}) at t = {t[i]} s in env {i}: "
+                "not finite or outside its declared bounds"
+            )
+
+    def _measured_poses(self, poses: np.ndarray, envs: np.ndarray | None = None) -> np.ndarray:
+        """Poses as the camera sees them: ``poses + (σ_p, σ_p, σ_θ) · N(0, 1)`` from each env's
+        own noise generator (the single env's ``_measure``), for all envs or those in ``envs``."""
+        if not self._noisy:
+            return poses
+        spec = self.spec
+        envs = np.arange(self.num_envs) if envs is None else envs
+        pos = self._noise_pos
+        for i in envs[pos[envs] >= NOISE_BLOCK]:  # refill: NOISE_BLOCK single-env draws in one call
+            self._noise[i] = self._noise_rngs[i].standard_normal((NOISE_BLOCK, 3, self._n))
+            pos[i] = 0
+        noise = self._noise[envs, pos[envs]]  # (len(envs), 3, n)
+        pos[envs] += 1
+        scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])
+        return poses + np.swapaxes(noise, -1, -2) * scale
+
+    def _measure_step(self, poses: np.ndarray) -> np.ndarray:
+        """This step's measurement into the latency ring; the one ``latency`` steps old out."""
+        size = self.spec.latency + 1
+        self._head = (self._head + 1) % size
+        self._history[self._head] = self._measured_poses(poses)
+        return self._history[(self._head + 1) % size]
+
+    def _measure_reset(self, envs: np.ndarray, poses_now: np.ndarray | None = None) -> np.ndarray:
+        """The single env's reset: the ring filled with one measurement, then one more appended."""
+        poses = self._world.poses()
+        if not self._measured:
+            return poses
+        size = self.spec.latency + 1
+        sub = poses[envs]
+        self._history[:, envs] = self._measured_poses(sub, envs)
+        self._history[self._head, envs] = self._measured_poses(sub, envs)
+        observed = self._history[(self._head + 1) % size].copy()
+        return observed
+
+    def _frame(
+        self, poses: np.ndarray, observed: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """Observations, rewards, contact and outside flags and the infos' figures of every env
+        from the true ``poses`` and the ``observed`` ones (the reference functions)."""
+        spec = self.spec
+        formation, robot = spec.formation, spec.robot
+        obs = observe(formation, observed, self._last, robot.d, self._bound).astype(np.float32)
+        rewards = reward(formation, poses, self._last, robot, spec.reward, spec.dt)
+        nearest = nearest_distances(poses)
+        two_h = 2.0 * robot.body_radius
+        contact = nearest.min(axis=-1) < two_h
+        figures = {
+            "local_error": local_error(formation, poses, robot.d),
+            "global_error": global_error(formation, poses, robot.d),
+            "chart_error": chart_error(formation, poses, robot.d),
+            "min_center_distance": nearest[:, 1:],
+            "collision": nearest[:, 1:] < two_h,
+            "saturated": self._saturated[:, 1:].copy(),
+            "leader_input": self._u0.copy(),
+            "parent_velocities": parent_velocities(formation, self._body),
+            "parent_mask": self._mask.copy(),
+            "time": self._cycle * spec.dt,
+        }
+        return obs, rewards, contact, outside(poses, spec.arena), figures
+
+
+def _batched_box(box: spaces.Box, lead: tuple[int, ...]) -> spaces.Box:
+    """``box`` with leading dimensions ``lead`` (the env and agent axes)."""
+    shape = lead + box.shape
+    return spaces.Box(np.broadcast_to(box.low, shape), np.broadcast_to(box.high, shape), dtype=box.dtype)
+
+
+__all__ = ["LeaderFollowerVectorEnv", "NOISE_BLOCK"]
