@@ -1,0 +1,334 @@
+"""The vector env is the single kinematic env N times over, to 1e-9.
+
+For random configurations (preset and random formations, every leader program, every
+start, noise, latency, robot parameters with lag, dead band and saturation), the same
+seeds and the same actions, every env of a batch matches a single kinematic env over
+1000 steps with resets: observations, rewards, terminations, truncations and every
+figure of the infos. The array twins of the scalar drive model, arcs and leader
+programs are held equal to them on their own as well.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from test_frame import formations
+
+from formation_env import RobotParams, leader_follower_v0
+from formation_env.geometry import unicycle_arc, unicycle_arcs
+from formation_env.leaders import (
+    BatchedLeader,
+    Circle,
+    FigureEight,
+    RandomSmooth,
+    StopAndGo,
+    Waypoints,
+    make_leader,
+)
+from formation_env.robot import DriveModel, drive_step_array, lag_factor
+from formation_env.starts import check_init_name, check_random_start
+from formation_env.vector_env import NOISE_BLOCK
+
+TOL = 1e-9
+#: examples of the twin test: each runs a batch for 1000 steps beside as many single envs
+TWIN = settings(
+    max_examples=int(os.environ.get("VECTOR_EXAMPLES", "8")), deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
+LEADERS = ("stop", "straight", "circle", "figure8", "stop_and_go", "random", "waypoints", "external")
+INITS = ("formation", "random", "paper_outside", "paper_inside")
+
+
+def _programs():
+    """Leader programs by name, as instances with other parameters, and as a callable."""
+    return st.one_of(
+        st.sampled_from(LEADERS),
+        st.builds(FigureEight, v=st.floats(0.05, 0.2), radius=st.floats(0.2, 1.0)),
+        st.builds(StopAndGo, go=st.floats(0.1, 3.0), stop=st.floats(0.1, 3.0)),
+        st.builds(RandomSmooth, modes=st.integers(1, 6), f_max=st.floats(0.05, 1.0), omega_amp=st.floats(0.0, 1.0)),
+        st.builds(Waypoints, points=st.just(((0.5, 0.0), (0.5, 0.5), (0.0, 0.2))), tolerance=st.floats(0.05, 0.3)),
+        st.just(lambda t: (0.1, 0.3 * math.sin(t))),
+    )
+
+
+@st.composite
+def vector_configs(draw) -> dict:
+    formation = draw(formations)
+    init = draw(st.sampled_from(INITS))
+    robot = RobotParams(
+        wheel_speed_max=draw(st.floats(0.2, 0.6)), v_max=draw(st.floats(0.2, 0.5)),
+        omega_max=draw(st.floats(1.0, 6.0)), motor_lag=draw(st.sampled_from((0.0, 0.02, 0.3))),
+        dead_band=draw(st.sampled_from((0.0, 0.01, 0.1))), d=draw(st.floats(0.01, 0.08)),
+    )
+    arena = draw(st.one_of(st.none(), st.floats(4.0, 10.0)))
+    try:
+        check_init_name(init, formation)
+        if init == "random":
+            check_random_start(formation, robot, arena)
+        formation.check_robot(robot)
+    except ValueError:
+        assume(False)
+    return {
+        "formation": formation,
+        "leader": draw(_programs()),
+        "init": init,
+        "robot": robot,
+        "arena": arena,
+        "max_cycles": draw(st.integers(1, 300)),
+        "dt": draw(st.floats(0.01, 0.2)),
+        "pose_noise": draw(st.sampled_from((0.0, 0.003, 0.05))),
+        "heading_noise": draw(st.sampled_from((0.0, 0.01, 0.2))),
+        "latency": draw(st.integers(0, 3)),
+        "error_scale": draw(st.floats(0.01, 10.0)),
+        "effort_weight": draw(st.floats(0.0, 10.0)),
+        "collision_penalty": draw(st.floats(0.0, 100.0)),
+        "terminate_on_collision": draw(st.booleans()),
+    }
+
+
+def _same(vec, single, what: str) -> None:
+    vec, single = np.asarray(vec, dtype=float), np.asarray(single, dtype=float)
+    assert vec.shape == single.shape, f"{what}: shape {vec.shape} != {single.shape}"
+    assert np.allclose(vec, single, rtol=0.0, atol=TOL), f"{what}: vector {vec} != single {single}"
+
+
+#: the infos' figures per follower, in the order of the rows compared
+FOLLOWER_KEYS = ("local_error", "global_error", "chart_error", "min_center_distance", "collision",
+                 "saturated", "parent_velocities", "parent_mask")
+#: what a row holds, entry by entry (for the failure message)
+def _labels(agents) -> list[str]:
+    sizes = {"chart_error": 2, "parent_velocities": 4, "parent_mask": 2}
+    labels = []
+    for agent in agents:
+        labels += [f"{agent} obs[{j}]" for j in range(16)]
+        for key in FOLLOWER_KEYS:
+            labels += [f"{agent} {key}"] * sizes.get(key, 1)
+    return labels + ["leader_input v0", "leader_input w0", "time"]
+
+
+def _vector_rows(obs, infos) -> np.ndarray:
+    """Every env's observations and figures as one flat row: ``(num_envs, F)``."""
+    n_env, m = obs.shape[:2]
+    parts = [obs.astype(float)] + [np.asarray(infos[key], dtype=float).reshape(n_env, m, -1) for key in FOLLOWER_KEYS]
+    per_agent = np.concatenate(parts, axis=-1).reshape(n_env, -1)
+    return np.concatenate((per_agent, infos["leader_input"], infos["time"][:, None]), axis=-1)
+
+
+def _single_row(obs, infos, agents) -> np.ndarray:
+    """The same row of one single env."""
+    parts = []
+    for agent in agents:
+        info = infos[agent]
+        parts.append(obs[agent].astype(float))
+        parts += [np.asarray(info[key], dtype=float).ravel() for key in FOLLOWER_KEYS]
+    info = infos[agents[0]]
+    parts.append(np.array([*info["leader_input"], info["time"]]))
+    return np.concatenate(parts)
+
+
+def _compare(vec_rows, single_rows, labels, what: str) -> None:
+    vec_rows, single_rows = np.array(vec_rows), np.array(single_rows)
+    assert vec_rows.shape == single_rows.shape, what
+    bad = ~(np.abs(vec_rows - single_rows) <= TOL)
+    if bad.any():
+        step, env, j = np.argwhere(bad)[0]
+        pytest.fail(f"{what}: record {step}, env {env}, {labels[j]}: vector {vec_rows[step, env, j]!r} "
+                    f"!= single {single_rows[step, env, j]!r}")
+
+
+def _run_twins(config: dict, seeds: list[int], steps: int, action_seed: int) -> int:
+    """Step a batch and one single env per seed side by side; returns the episodes ended."""
+    n_env = len(seeds)
+    vec = leader_follower_v0.vector_env(n_env, **config)
+    singles = [leader_follower_v0.parallel_env(dynamics="kinematic", **config) for _ in seeds]
+    agents = singles[0].possible_agents
+    labels = _labels(agents)
+    obs, infos = vec.reset(seed=seeds)
+    vec_rows = [_vector_rows(obs, infos)]
+    single_rows = [[_single_row(*env.reset(seed=seed), agents) for env, seed in zip(singles, seeds)]]
+    vec_rewards, single_rewards, vec_flags, single_flags = [], [], [], []
+    vec_resets, single_resets = [], []
+    rng = np.random.default_rng(action_seed)
+    high = vec.single_action_space.high
+    ended = 0
+    for _ in range(steps):
+        actions = (rng.uniform(-1.2, 1.2, (n_env, len(agents), 2)) * high).astype(np.float32)
+        obs, rewards, terms, truncs, infos = vec.step(actions)
+        rows = _vector_rows(obs, infos)
+        done = terms | truncs
+        if done.any():
+            assert np.array_equal(infos["_final_obs"], done)
+            final = _vector_rows(infos["final_obs"], infos["final_info"])
+            vec_resets.append(rows[done])
+            rows = np.where(done[:, None], final, rows)
+        vec_rows.append(rows)
+        vec_rewards.append(rewards)
+        vec_flags.append(np.stack((terms, truncs), axis=-1))
+        step_rows, step_rewards, step_flags = [], [], []
+        for i, env in enumerate(singles):
+            s_obs, s_rew, s_terms, s_truncs, s_infos = env.step({a: actions[i, k] for k, a in enumerate(agents)})
+            step_rows.append(_single_row(s_obs, s_infos, agents))
+            step_rewards.append([s_rew[a] for a in agents])
+            step_flags.append((s_terms[agents[0]], s_truncs[agents[0]]))
+            if not env.agents:  # the vector env reset env i within this step
+                single_resets.append(_single_row(*env.reset(), agents))
+                ended += 1
+        single_rows.append(step_rows)
+        single_rewards.append(step_rewards)
+        single_flags.append(step_flags)
+    assert np.array_equal(np.array(vec_flags), np.array(single_flags)), "terminations / truncations"
+    _compare(vec_rows, single_rows, labels, "observations and infos")
+    _compare(np.array(vec_rewards)[..., None], np.array(single_rewards)[..., None], ["reward"], "rewards")
+    if ended:
+        _compare(np.concatenate(vec_resets)[None], np.array(single_resets)[None], labels, "autoreset episodes")
+    return ended
+
+
+@TWIN
+@given(config=vector_configs(), seed=st.integers(0, 2**32), n_env=st.integers(1, 3))
+def test_every_env_of_the_batch_is_the_single_kinematic_env(config, seed, n_env):
+    """1000 steps with resets; more than one noise block, so the blocks are the single draws."""
+    _run_twins(config, [seed + 7 * i for i in range(n_env)], 1000, seed)
+
+
+def test_the_twin_run_has_resets_noise_latency_and_contacts():
+    """One fixed run with every feature on, long episodes and short ones: resets happen."""
+    config = {"formation": "diamond", "leader": "random", "init": "random", "pose_noise": 0.02,
+              "heading_noise": 0.05, "latency": 2, "max_cycles": 150, "terminate_on_collision": True}
+    assert _run_twins(config, [3, 4, 5], 1000, 11) >= 3 * (1000 // 150)
+    assert 1000 > 2 * NOISE_BLOCK
+
+
+def test_an_integer_seed_seeds_env_i_with_seed_plus_i_and_runs_repeat_bit_for_bit():
+    config = {"formation": "wedge", "leader": "random", "init": "random", "pose_noise": 0.01, "latency": 1}
+    runs = []
+    for _ in range(2):
+        vec = leader_follower_v0.vector_env(4, **config)
+        obs, _ = vec.reset(seed=10)
+        rng = np.random.default_rng(0)
+        out = [obs]
+        for _ in range(80):
+            out.append(vec.step(rng.uniform(-0.3, 0.3, vec.action_space.shape))[0])
+        runs.append(np.stack(out))
+    assert np.array_equal(runs[0], runs[1])
+    single = leader_follower_v0.parallel_env(dynamics="kinematic", **config)
+    obs, _ = single.reset(seed=12)
+    _same(runs[0][0, 2], np.stack([obs[a] for a in single.possible_agents]), "env 2 seeded 12")
+
+
+def test_spaces_and_autoreset_mode_follow_gymnasium_vector_conventions():
+    from gymnasium.vector import AutoresetMode
+
+    vec = leader_follower_v0.vector_env(5, formation="wedge")
+    assert vec.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
+    assert vec.num_envs == 5 and vec.single_observation_space.shape == (16,)
+    assert vec.observation_space.shape == (5, 4, 16) and vec.action_space.shape == (5, 4, 2)
+    obs, infos = vec.reset(seed=0)
+    assert vec.observation_space.contains(obs)
+    obs, rewards, terms, truncs, infos = vec.step(vec.action_space.sample())
+    assert rewards.shape == (5, 4) and terms.shape == truncs.shape == (5,)
+    assert infos["chart_error"].shape == (5, 4, 2) and infos["parent_velocities"].shape == (5, 4, 2, 2)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"dynamics": "pymunk"}, "kinematic"),
+        ({"render_mode": "rgb_array"}, "render_mode"),
+        ({"dt": -1.0}, "dt"),
+    ],
+)
+def test_bad_keywords_raise_a_clear_error(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        leader_follower_v0.vector_env(2, **kwargs)
+
+
+@pytest.mark.parametrize("num_envs", [0, -1, 2.0, True, "3"])
+def test_bad_num_envs_raise(num_envs):
+    with pytest.raises(ValueError, match="num_envs"):
+        leader_follower_v0.vector_env(num_envs)
+
+
+def test_bad_actions_and_seeds_name_what_is_wrong():
+    vec = leader_follower_v0.vector_env(3, formation="triangle")
+    with pytest.raises(RuntimeError, match="reset"):
+        vec.step(np.zeros((3, 2, 2)))
+    vec.reset(seed=0)
+    before = vec.poses()
+    actions = np.zeros((3, 2, 2))
+    actions[1, 1, 0] = np.nan
+    with pytest.raises(ValueError, match="follower_2 in env 1"):
+        vec.step(actions)
+    with pytest.raises(ValueError, match="shape"):
+        vec.step(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="numeric"):
+        vec.step(np.full((3, 2, 2), "a"))
+    assert np.array_equal(vec.poses(), before)  # nothing moved
+    with pytest.raises(ValueError, match="one seed per env"):
+        vec.reset(seed=[1, 2])
+    with pytest.raises(ValueError, match="env 2"):
+        vec.reset(seed=[1, 2, -3])
+
+
+# --- the array twins of the scalar functions ---------------------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    v=st.lists(st.floats(-2.0, 2.0), min_size=4, max_size=4),
+    w=st.lists(st.floats(-20.0, 20.0), min_size=4, max_size=4),
+    lag=st.sampled_from((0.0, 0.05, 1.0)),
+    band=st.sampled_from((0.0, 0.01, 0.2)),
+    steps=st.integers(1, 5),
+)
+def test_drive_step_array_is_the_drive_model(v, w, lag, band, steps):
+    robot = RobotParams(motor_lag=lag, dead_band=band)
+    model = DriveModel(robot, 4, 0.05)
+    right = left = np.zeros(4)
+    for _ in range(steps):
+        vb, wb = model.step(v, w)
+        right, left, va, wa, sat = drive_step_array(robot, lag_factor(robot, 0.05), right, left, np.array(v), np.array(w))
+        assert np.array_equal(va, vb) and np.array_equal(wa, wb)
+        assert sat.tolist() == model.saturated
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    pose=st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-7, 7)),
+    v=st.floats(-1, 1),
+    w=st.one_of(st.floats(-10, 10), st.floats(-1e-7, 1e-7), st.just(0.0)),
+    dt=st.floats(1e-4, 1.0),
+)
+def test_unicycle_arcs_are_unicycle_arc(pose, v, w, dt):
+    """Also at ``ω dt/2`` around the 1e-9 switch to the series (no 0/0 in the array form)."""
+    single = unicycle_arc(*pose, v, w, dt)
+    batched = unicycle_arcs(*(np.array([p]) for p in pose), np.array([v]), np.array([w]), dt)
+    assert np.allclose([b[0] for b in batched], single, rtol=0.0, atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(program=_programs(), seed=st.integers(0, 2**32), times=st.lists(st.floats(0.0, 200.0), min_size=3, max_size=3))
+def test_batched_leader_is_the_program_in_every_env(program, seed, times):
+    program = make_leader(program, 0.5, 6.0)
+    batched = BatchedLeader(program, 3)
+    rngs = [np.random.default_rng(seed + i) for i in range(3)]
+    batched.reset(np.arange(3), rngs)
+    copies = [copy.deepcopy(program) for _ in range(3)]
+    for i, twin in enumerate(copies):
+        twin.reset(np.random.default_rng(seed + i))
+    pose = np.array([[0.1, 0.2, 0.3]] * 3)
+    v, w = batched(np.array(times), pose)
+    for i in range(3):
+        _same((v[i], w[i]), copies[i](times[i], tuple(pose[i])), f"env {i} of {program!r}")
+
+
+def test_circle_in_the_batch_is_constant():
+    batched = BatchedLeader(Circle(v=0.2, radius=0.5), 2)
+    v, w = batched(np.array([0.0, 9.0]), np.zeros((2, 3)))
+    assert v.tolist() == [0.2, 0.2] and w.tolist() == [0.4, 0.4]
