@@ -123,7 +123,7 @@ class LeaderFollowerVectorEnv:
         envs = np.arange(self.num_envs)
         self._reset_envs(envs, seeds)
         self._started = True
-        frame = self._frame(self._world.poses(), self._measure_reset(envs))
+        frame = self._frame(self._world.poses(), self._measure_reset(envs), envs)
         self._obs, self._figures = frame[0], frame[4]
         return frame[0], dict(frame[4])
 
@@ -160,12 +160,12 @@ class LeaderFollowerVectorEnv:
             final_obs[envs] = obs[envs]
             final_info = {key: value.copy() for key, value in figures.items()}
             self._reset_envs(envs, [None] * len(envs))
-            new = self._frame(w.poses(), self._measure_reset(envs, poses))
+            new = self._frame(w.poses()[envs], self._measure_reset(envs), envs)
             obs = obs.copy()
-            obs[envs] = new[0][envs]
+            obs[envs] = new[0]
             for key, value in new[4].items():
                 infos[key] = infos[key].copy()
-                infos[key][envs] = value[envs]
+                infos[key][envs] = value
             infos.update(final_obs=final_obs, _final_obs=done, final_info=final_info, _final_info=done)
         self._obs, self._figures = obs, infos
         return obs, rewards, terminated, truncated, infos
@@ -280,27 +280,28 @@ class LeaderFollowerVectorEnv:
         self._history[self._head] = self._measured_poses(poses)
         return self._history[(self._head + 1) % size]
 
-    def _measure_reset(self, envs: np.ndarray, poses_now: np.ndarray | None = None) -> np.ndarray:
-        """The single env's reset: the ring filled with one measurement, then one more appended."""
-        poses = self._world.poses()
+    def _measure_reset(self, envs: np.ndarray) -> np.ndarray:
+        """The single env's reset for the envs ``envs``: the ring filled with one measurement,
+        then one more appended; returns what they observe, ``(len(envs), n, 3)``."""
+        poses = self._world.poses()[envs]
         if not self._measured:
             return poses
         size = self.spec.latency + 1
-        sub = poses[envs]
-        self._history[:, envs] = self._measured_poses(sub, envs)
-        self._history[self._head, envs] = self._measured_poses(sub, envs)
-        observed = self._history[(self._head + 1) % size].copy()
-        return observed
+        self._history[:, envs] = self._measured_poses(poses, envs)
+        self._history[self._head, envs] = self._measured_poses(poses, envs)
+        return self._history[(self._head + 1) % size, envs]
 
     def _frame(
-        self, poses: np.ndarray, observed: np.ndarray
+        self, poses: np.ndarray, observed: np.ndarray, envs: np.ndarray | slice = slice(None)
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        """Observations, rewards, contact and outside flags and the infos' figures of every env
-        from the true ``poses`` and the ``observed`` ones (the reference functions)."""
+        """Observations, rewards, contact and outside flags and the infos' figures of the envs
+        ``envs`` (all by default) from their true ``poses`` and ``observed`` ones (the reference
+        functions of :mod:`formation_env.observation` and :mod:`formation_env.reward`)."""
         spec = self.spec
         formation, robot = spec.formation, spec.robot
-        obs = observe(formation, observed, self._last, robot.d, self._bound).astype(np.float32)
-        rewards = reward(formation, poses, self._last, robot, spec.reward, spec.dt)
+        last = self._last[envs]
+        obs = observe(formation, observed, last, robot.d, self._bound).astype(np.float32)
+        rewards = reward(formation, poses, last, robot, spec.reward, spec.dt)
         nearest = nearest_distances(poses)
         two_h = 2.0 * robot.body_radius
         contact = nearest.min(axis=-1) < two_h
@@ -310,11 +311,11 @@ class LeaderFollowerVectorEnv:
             "chart_error": chart_error(formation, poses, robot.d),
             "min_center_distance": nearest[:, 1:],
             "collision": nearest[:, 1:] < two_h,
-            "saturated": self._saturated[:, 1:].copy(),
-            "leader_input": self._u0.copy(),
-            "parent_velocities": parent_velocities(formation, self._body),
-            "parent_mask": self._mask.copy(),
-            "time": self._cycle * spec.dt,
+            "saturated": self._saturated[envs, 1:].copy(),
+            "leader_input": self._u0[envs].copy(),
+            "parent_velocities": parent_velocities(formation, self._body[envs]),
+            "parent_mask": self._mask[envs],
+            "time": self._cycle[envs] * spec.dt,
         }
         return obs, rewards, contact, outside(poses, spec.arena), figures
 

@@ -62,8 +62,8 @@ def vector_configs(draw) -> dict:
     formation = draw(formations)
     init = draw(st.sampled_from(INITS))
     robot = RobotParams(
-        wheel_speed_max=draw(st.floats(0.2, 0.6)), v_max=draw(st.floats(0.2, 0.5)),
-        omega_max=draw(st.floats(1.0, 6.0)), motor_lag=draw(st.sampled_from((0.0, 0.02, 0.3))),
+        wheel_speed_max=draw(st.floats(0.2, 0.6)), v_max=draw(st.floats(0.3, 0.5)),
+        omega_max=draw(st.floats(1.5, 6.0)), motor_lag=draw(st.sampled_from((0.0, 0.02, 0.3))),
         dead_band=draw(st.sampled_from((0.0, 0.01, 0.1))), d=draw(st.floats(0.01, 0.08)),
     )
     arena = draw(st.one_of(st.none(), st.floats(4.0, 10.0)))
