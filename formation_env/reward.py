@@ -163,6 +163,9 @@ def reward(
     robot: RobotParams,
     weights: RewardWeights,
     dt: float,
+    *,
+    errors: np.ndarray | None = None,
+    nearest: np.ndarray | None = None,
 ) -> np.ndarray:
     """Reward ``[..., n − 1]`` of every follower for one control step of ``dt`` seconds.
 
@@ -171,10 +174,14 @@ def reward(
 
         r_k = −[ (e_k / error_scale)² + effort_weight ((v_k/v_max)² + (ω_k/ω_max)²) ] · dt
               − collision_penalty · [follower k touches another robot]
+
+    A caller that has already computed ``local_error(formation, poses, robot.d)`` and
+    ``nearest_distances(poses)`` passes them as ``errors`` and ``nearest``.
     """
-    e = local_error(formation, poses, robot.d)
+    e = local_error(formation, poses, robot.d) if errors is None else errors
     v, w = action[..., 1:, 0], action[..., 1:, 1]
     effort = (v / robot.v_max) ** 2 + (w / robot.omega_max) ** 2
     cost = ((e / weights.error_scale) ** 2 + weights.effort_weight * effort) * dt
-    touching = nearest_distances(poses)[..., 1:] < 2.0 * robot.body_radius
+    nearest = nearest_distances(poses) if nearest is None else nearest
+    touching = nearest[..., 1:] < 2.0 * robot.body_radius
     return -cost - weights.collision_penalty * touching

@@ -268,7 +268,10 @@ class LeaderFollowerVectorEnv:
         for i in envs[pos[envs] >= NOISE_BLOCK]:  # refill: NOISE_BLOCK single-env draws in one call
             self._noise[i] = self._noise_rngs[i].standard_normal((NOISE_BLOCK, 3, self._n))
             pos[i] = 0
-        noise = self._noise[envs, pos[envs]]  # (len(envs), 3, n)
+        if len(envs) == self.num_envs and (pos == pos[0]).all():  # in step: a slice, not a gather
+            noise = self._noise[:, pos[0]]
+        else:
+            noise = self._noise[envs, pos[envs]]  # (len(envs), 3, n)
         pos[envs] += 1
         scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])
         return poses + np.swapaxes(noise, -1, -2) * scale
@@ -301,12 +304,12 @@ class LeaderFollowerVectorEnv:
         formation, robot = spec.formation, spec.robot
         last = self._last[envs]
         obs = observe(formation, observed, last, robot.d, self._bound).astype(np.float32)
-        rewards = reward(formation, poses, last, robot, spec.reward, spec.dt)
-        nearest = nearest_distances(poses)
+        errors, nearest = local_error(formation, poses, robot.d), nearest_distances(poses)
+        rewards = reward(formation, poses, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
         two_h = 2.0 * robot.body_radius
         contact = nearest.min(axis=-1) < two_h
         figures = {
-            "local_error": local_error(formation, poses, robot.d),
+            "local_error": errors,
             "global_error": global_error(formation, poses, robot.d),
             "chart_error": chart_error(formation, poses, robot.d),
             "min_center_distance": nearest[:, 1:],

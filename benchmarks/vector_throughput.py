@@ -1,0 +1,162 @@
+"""Env-steps per second of ``leader_follower_v0.vector_env`` against the single env and VMAS.
+
+Every feature of the vector env is on: triangle formation (3 robots), ``random``
+leader, ``init="random"``, pose and heading noise, latency 2, motor lag and dead band
+(the 3pi defaults). The single kinematic env runs the same configuration. VMAS
+(if installed) runs its ``navigation`` scenario with 3 agents on the CPU
+(``torch.set_num_threads(1)``), continuous actions, at the same numbers of envs.
+
+An env-step is one control step of one env (all its robots). Actions are built once,
+so sampling is not timed; episodes end and reset inside the timed spans (the vector
+env's autoreset, ``reset()`` for the single env, VMAS's ``reset_at`` for its done
+envs). All systems are timed in one run, interleaved: each round times one block of
+every system at every N, and the figure of a system is the median over rounds.
+
+Run from the repository root::
+
+    python benchmarks/vector_throughput.py            # full run, writes benchmarks/RESULTS.md
+    python benchmarks/vector_throughput.py --quick    # smoke run, prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import statistics
+import sys
+import time
+import warnings
+from collections.abc import Callable
+
+import numpy as np
+from _common import RESULTS, machine_facts, markers, section_head, version, write_section
+
+from formation_env import leader_follower_v0
+
+NAME = "vector_throughput"
+SIZES = (1, 64, 1024, 4096)
+CONFIG = {
+    "formation": "triangle", "leader": "random", "init": "random", "dynamics": "kinematic",
+    "pose_noise": 0.005, "heading_noise": 0.01, "latency": 2, "max_cycles": 1200,
+}
+ACTION = (0.05, 0.1)  # (v m/s, ω rad/s) of every follower
+#: env-steps per timed block (at least 3 steps of the batch) ...
+BLOCK = 20000
+#: ... or as many as fit in this many seconds (s), whichever comes first
+SPAN = 0.5
+
+
+def vector_block(n_env: int) -> Callable[[], float]:
+    env = leader_follower_v0.vector_env(n_env, **CONFIG)
+    env.reset(seed=0)
+    actions = np.broadcast_to(np.array(ACTION, dtype=np.float32), env.action_space.shape).copy()
+    steps = max(3, BLOCK // n_env)
+
+    def block() -> float:
+        start, done = time.perf_counter(), 0
+        while done < steps and (done < 3 or time.perf_counter() - start < SPAN):
+            env.step(actions)
+            done += 1
+        return done * n_env / (time.perf_counter() - start)
+
+    return block
+
+
+def single_block() -> Callable[[], float]:
+    env = leader_follower_v0.parallel_env(**CONFIG)
+    env.reset(seed=0)
+    actions = {a: np.array(ACTION, dtype=np.float32) for a in env.possible_agents}
+    steps = BLOCK // 4
+
+    def block() -> float:
+        start, done = time.perf_counter(), 0
+        while done < steps and time.perf_counter() - start < SPAN:
+            env.step(actions)
+            if not env.agents:
+                env.reset()
+            done += 1
+        return done / (time.perf_counter() - start)
+
+    return block
+
+
+def vmas_block(n_env: int) -> Callable[[], float] | None:
+    try:
+        import torch
+        import vmas
+    except ImportError:
+        return None
+    torch.set_num_threads(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = vmas.make_env("navigation", num_envs=n_env, device="cpu", continuous_actions=True, n_agents=3, seed=0)
+    env.reset()
+    actions = [torch.full((n_env, env.get_agent_action_size(a)), 0.1) for a in env.agents]
+    steps = max(3, BLOCK // n_env)
+
+    def block() -> float:
+        start, done = time.perf_counter(), 0
+        while done < steps and (done < 3 or time.perf_counter() - start < SPAN):
+            _, _, dones, _ = env.step(actions)
+            for i in torch.nonzero(dones).flatten().tolist():
+                env.reset_at(i)
+            done += 1
+        return done * n_env / (time.perf_counter() - start)
+
+    return block
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--rounds", type=int, default=None, help="timed rounds (default 5; quick: 1)")
+    p.add_argument("--quick", action="store_true", help="smoke run: one round, N ≤ 64, does not write RESULTS.md")
+    p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
+    args = p.parse_args(argv)
+    rounds = args.rounds or (1 if args.quick else 5)
+    sizes = tuple(n for n in SIZES if n <= 64) if args.quick else SIZES
+    systems: dict[str, Callable[[], float]] = {"single": single_block()}
+    for n in sizes:
+        systems[f"vector {n}"] = vector_block(n)
+        peer = vmas_block(n)
+        if peer is not None:
+            systems[f"vmas {n}"] = peer
+    for block in systems.values():  # warm-up
+        block()
+    rates: dict[str, list[float]] = {name: [] for name in systems}
+    for _ in range(rounds):
+        for name, block in systems.items():
+            rates[name].append(block())
+    rate = {name: statistics.median(values) for name, values in rates.items()}
+    single = rate["single"]
+    rows = ["| N | vector env-steps/s | VMAS env-steps/s | vector / single | vector / VMAS |", "|---:|---:|---:|---:|---:|"]
+    for n in sizes:
+        vec, peer = rate[f"vector {n}"], rate.get(f"vmas {n}")
+        vs_peer = f"{vec / peer:.1f}×" if peer else "—"
+        rows.append(f"| {n} | {vec:,.0f} | {f'{peer:,.0f}' if peer else '—'} | {vec / single:.1f}× | {vs_peer} |")
+    rows.append(f"| single env | {single:,.0f} | | 1.0× | |")
+    print("\n".join(rows))
+    if args.quick or args.no_write:
+        return 0
+    command = "python " + " ".join(shlex.quote(a) for a in ["benchmarks/vector_throughput.py", *sys.argv[1:]])
+    md = section_head(NAME, "Vector env throughput", machine_facts("numpy", "torch", "vmas"))
+    md += [
+        "",
+        f"Configuration: {CONFIG}, every follower commanding {ACTION}; motor lag and dead band of "
+        "the 3pi defaults. VMAS: `navigation`, 3 agents, CPU, `torch.set_num_threads(1)`, "
+        f"vmas {version('vmas')}. Median of {rounds} interleaved rounds; resets inside the timed spans.",
+        "",
+        *rows,
+        "",
+        "Reproduce (from the repository root):",
+        "",
+        "```",
+        command,
+        "```",
+        markers(NAME)[1],
+    ]
+    write_section(NAME, "\n".join(md) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
