@@ -359,9 +359,10 @@ class BatchedLeader:
             going = np.remainder(t, p.go + p.stop) < p.go
             return np.where(going, p.v, 0.0), np.where(going, p.omega_bound, 0.0)
         if kind is RandomSmooth:  # v_mean + v_amp Σ a_k sin(2π f_k t + φ_k), summed in the scalar order
+            terms = self._amp * np.sin(self._omega * t[:, None, None] + self._phase)  # (N, 2, modes)
             s = np.zeros((len(t), 2))
-            for m in range(self._amp.shape[-1]):
-                s = s + self._amp[..., m] * np.sin(self._omega[..., m] * t[:, None] + self._phase[..., m])
+            for m in range(terms.shape[-1]):
+                s = s + terms[..., m]
             return p.v_mean + p.v_amp * s[:, 0], p.omega_amp * s[:, 1]
         out = np.array([prog(float(ti), tuple(map(float, q))) for prog, ti, q in zip(self.copies, t, pose)])
         return out[:, 0].copy(), out[:, 1].copy()

@@ -100,7 +100,7 @@ class LeaderFollowerVectorEnv:
         self._noisy = spec.pose_noise > 0 or spec.heading_noise > 0
         self._rngs: list[np.random.Generator | None] = [None] * n_env
         self._noise_rngs: list[np.random.Generator] = [np.random.default_rng(0)] * n_env
-        self._noise = np.zeros((n_env, NOISE_BLOCK, 3, n))
+        self._noise = np.zeros((n_env, NOISE_BLOCK, n, 3))
         self._noise_pos = np.zeros(n_env, dtype=np.intp)
         self._history = np.zeros((spec.latency + 1, n_env, n, 3))
         self._head = 0
@@ -265,16 +265,17 @@ class LeaderFollowerVectorEnv:
         spec = self.spec
         envs = np.arange(self.num_envs) if envs is None else envs
         pos = self._noise_pos
+        scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])
         for i in envs[pos[envs] >= NOISE_BLOCK]:  # refill: NOISE_BLOCK single-env draws in one call
-            self._noise[i] = self._noise_rngs[i].standard_normal((NOISE_BLOCK, 3, self._n))
+            draws = self._noise_rngs[i].standard_normal((NOISE_BLOCK, 3, self._n))
+            self._noise[i] = np.swapaxes(draws, -1, -2) * scale  # stored as (step, robot, x y θ), scaled
             pos[i] = 0
         if len(envs) == self.num_envs and (pos == pos[0]).all():  # in step: a slice, not a gather
             noise = self._noise[:, pos[0]]
         else:
-            noise = self._noise[envs, pos[envs]]  # (len(envs), 3, n)
+            noise = self._noise[envs, pos[envs]]  # (len(envs), n, 3)
         pos[envs] += 1
-        scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])
-        return poses + np.swapaxes(noise, -1, -2) * scale
+        return poses + noise
 
     def _measure_step(self, poses: np.ndarray) -> np.ndarray:
         """This step's measurement into the latency ring; the one ``latency`` steps old out."""
