@@ -332,3 +332,50 @@ def test_circle_in_the_batch_is_constant():
     batched = BatchedLeader(Circle(v=0.2, radius=0.5), 2)
     v, w = batched(np.array([0.0, 9.0]), np.zeros((2, 3)))
     assert v.tolist() == [0.2, 0.2] and w.tolist() == [0.4, 0.4]
+
+
+@settings(max_examples=50, deadline=None)
+@given(formation=formations, seed=st.integers(0, 2**32), batch=st.integers(1, 4))
+def test_reward_with_precomputed_errors_and_distances_is_the_reward(formation, seed, batch):
+    from formation_env.reward import RewardWeights, local_error, nearest_distances, reward
+
+    rng = np.random.default_rng(seed)
+    robot = RobotParams()
+    poses = rng.normal(scale=0.5, size=(batch, formation.n_robots, 3))
+    action = rng.normal(scale=0.2, size=(batch, formation.n_robots, 2))
+    weights = RewardWeights()
+    plain = reward(formation, poses, action, robot, weights, 0.05)
+    given_ = reward(formation, poses, action, robot, weights, 0.05,
+                    errors=local_error(formation, poses, robot.d), nearest=nearest_distances(poses))
+    assert np.array_equal(plain, given_)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_a_noise_block_is_the_single_envs_draws_step_by_step(n):
+    """What makes the block draw valid: one call for K steps gives the K calls' numbers."""
+    one = np.random.default_rng(9).standard_normal((NOISE_BLOCK, 3, n))
+    rng = np.random.default_rng(9)
+    steps = np.stack([rng.standard_normal((3, n)) for _ in range(NOISE_BLOCK)])
+    assert np.array_equal(one, steps)
+
+
+def test_returned_arrays_are_not_changed_by_later_steps_and_resets():
+    vec = leader_follower_v0.vector_env(3, formation="triangle", init="random", max_cycles=2, pose_noise=0.01)
+    obs, infos = vec.reset(seed=1)
+    kept_obs, kept = obs.copy(), {k: np.array(v, copy=True) for k, v in infos.items()}
+    actions = np.full(vec.action_space.shape, 0.3, dtype=np.float32)
+    out = vec.step(actions)
+    kept_step = [np.array(a, copy=True) for a in out[:4]] + [{k: np.array(v, copy=True) for k, v in out[4].items()
+                                                               if not isinstance(v, dict)}]
+    for _ in range(3):  # steps and autoresets
+        vec.step(actions)
+    assert np.array_equal(obs, kept_obs)
+    assert all(np.array_equal(infos[k], kept[k]) for k in kept)
+    assert all(np.array_equal(a, b) for a, b in zip(out[:4], kept_step[:4]))
+    assert all(np.array_equal(out[4][k], kept_step[4][k]) for k in kept_step[4])
+
+
+def test_reset_refuses_options():
+    vec = leader_follower_v0.vector_env(2)
+    with pytest.raises(ValueError, match="options"):
+        vec.reset(seed=0, options={"init": "random"})
