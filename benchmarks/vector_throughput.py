@@ -21,6 +21,7 @@ Run from the repository root::
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import statistics
 import sys
@@ -114,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     rounds = args.rounds or (1 if args.quick else 5)
     sizes = tuple(n for n in SIZES if n <= 64) if args.quick else SIZES
+    load = " ".join(f"{x:.2f}" for x in os.getloadavg())
     systems: dict[str, Callable[[], float]] = {"single": single_block()}
     for n in sizes:
         systems[f"vector {n}"] = vector_block(n)
@@ -143,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Configuration: {CONFIG}, every follower commanding {ACTION}; motor lag and dead band of "
         "the 3pi defaults. VMAS: `navigation`, 3 agents, CPU, `torch.set_num_threads(1)`, "
-        f"vmas {version('vmas')}. Median of {rounds} interleaved rounds; resets inside the timed spans.",
+        f"vmas {version('vmas')}. Median of {rounds} interleaved rounds of blocks of at most {BLOCK} env-steps "
+        f"or {SPAN} s; resets inside the timed spans. Load average before: {load} (2 cores).",
         "",
         *rows,
         "",

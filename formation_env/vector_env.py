@@ -51,7 +51,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
-from formation_env.leaders import BatchedLeader
+from formation_env.leaders import BatchedLeader, External
 from formation_env.observation import observe, parent_velocities
 from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
 from formation_env.robot import drive_step_array, lag_factor
@@ -172,6 +172,21 @@ class LeaderFollowerVectorEnv:
 
     def close(self) -> None:
         """Nothing to release (no window, no world resources); kept for the vector API."""
+
+    def set_leader_input(self, v: Any, omega: Any) -> None:
+        """Set every env's leader input ``(v0, ω0)`` (m/s, rad/s; scalars or ``(num_envs,)``
+        arrays) for the next steps; needs ``leader="external"``. ``ValueError`` as the single
+        env's, naming the env, for a value not finite or outside the program's bounds."""
+        if not isinstance(self.spec.leader, External):
+            raise RuntimeError(f"set_leader_input needs leader='external'; this env's leader is {self.spec.leader!r}")
+        v, omega = np.broadcast_to(v, (self.num_envs,)), np.broadcast_to(omega, (self.num_envs,))
+        for i, program in enumerate(self._leader.copies):  # check all before setting any
+            try:
+                External(program.v_bound, program.omega_bound).set_input(v[i], omega[i])
+            except ValueError as err:
+                raise ValueError(f"env {i}: {err}") from None
+        for i, program in enumerate(self._leader.copies):
+            program.set_input(v[i], omega[i])
 
     def poses(self) -> np.ndarray:
         """True poses ``(num_envs, n_robots, 3)`` ``(x, y, θ)`` (m, rad), leader first."""

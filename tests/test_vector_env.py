@@ -379,3 +379,23 @@ def test_reset_refuses_options():
     vec = leader_follower_v0.vector_env(2)
     with pytest.raises(ValueError, match="options"):
         vec.reset(seed=0, options={"init": "random"})
+
+
+def test_an_external_leader_takes_per_env_inputs_as_the_single_env():
+    vec = leader_follower_v0.vector_env(2, leader="external")
+    single = leader_follower_v0.parallel_env(dynamics="kinematic", leader="external")
+    vec.reset(seed=0)
+    single.reset(seed=1)
+    vec.set_leader_input([0.1, 0.2], 0.5)
+    single.set_leader_input(0.2, 0.5)
+    zero = {a: np.zeros(2, dtype=np.float32) for a in single.possible_agents}
+    for _ in range(5):
+        _, _, _, _, infos = vec.step(np.zeros(vec.action_space.shape))
+        single.step(zero)
+    _same(infos["leader_input"], [[0.1, 0.5], [0.2, 0.5]], "leader inputs")
+    _same(vec.poses()[1], single.poses(), "env 1 against the single env")
+    with pytest.raises(ValueError, match="env 1"):
+        vec.set_leader_input([0.1, 9.0], 0.0)
+    assert vec._leader.copies[0]._u == (0.1, 0.5)  # nothing set by the refused call
+    with pytest.raises(RuntimeError, match="external"):
+        leader_follower_v0.vector_env(1).set_leader_input(0.1, 0.0)
