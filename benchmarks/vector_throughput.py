@@ -130,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
             rates[name].append(block())
     rate = {name: statistics.median(values) for name, values in rates.items()}
     single = rate["single"]
-    rows = ["| N | vector env-steps/s | VMAS env-steps/s | vector / single | vector / VMAS |", "|---:|---:|---:|---:|---:|"]
+    rows = ["| N | vector env-steps/s | VMAS env-steps/s | vector / single | vector / VMAS |",
+            "|---:|---:|---:|---:|---:|"]
     for n in sizes:
         vec, peer = rate[f"vector {n}"], rate.get(f"vmas {n}")
         vs_peer = f"{vec / peer:.1f}×" if peer else "—"

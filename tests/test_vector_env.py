@@ -293,7 +293,8 @@ def test_drive_step_array_is_the_drive_model(v, w, lag, band, steps):
     right = left = np.zeros(4)
     for _ in range(steps):
         vb, wb = model.step(v, w)
-        right, left, va, wa, sat = drive_step_array(robot, lag_factor(robot, 0.05), right, left, np.array(v), np.array(w))
+        alpha = lag_factor(robot, 0.05)
+        right, left, va, wa, sat = drive_step_array(robot, alpha, right, left, np.array(v), np.array(w))
         assert np.array_equal(va, vb) and np.array_equal(wa, wb)
         assert sat.tolist() == model.saturated
 
