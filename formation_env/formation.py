@@ -23,11 +23,13 @@ diamond    4       the triangle plus a tail with parents (1, 2)
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env.geometry import overlapping_pair
+from formation_env.registry import Registry
 
 if TYPE_CHECKING:
     from formation_env.robot import RobotParams
@@ -210,30 +212,50 @@ def _triangle_points(side: float) -> tuple[tuple[float, float], tuple[float, flo
     return (-_S3 * side, 0.5 * side), (-_S3 * side, -0.5 * side)
 
 
+#: builds the followers of a preset of side ``side`` (m), leader-frame offsets as in the module docstring
+PresetFactory = Callable[[float], tuple[FollowerSpec, ...]]
+
+#: the preset formations by name; ``preset(name)`` and ``formation="name"`` read it
+PRESETS: Registry[PresetFactory] = Registry("formation preset")
+
+
+@PRESETS.register("triangle", summary="two followers, the second keeps to the leader and the first")
+def _triangle(side: float) -> tuple[FollowerSpec, ...]:
+    p1, p2 = _triangle_points(side)
+    return FollowerSpec((0,), p1), FollowerSpec((0, 1), p2)
+
+
+@PRESETS.register("line", summary="two followers abreast of the leader")
+def _line(side: float) -> tuple[FollowerSpec, ...]:
+    return FollowerSpec((0,), (0.0, side)), FollowerSpec((0,), (0.0, -side))
+
+
+@PRESETS.register("column", summary="two followers in single file behind the leader")
+def _column(side: float) -> tuple[FollowerSpec, ...]:
+    return FollowerSpec((0,), (-side, 0.0)), FollowerSpec((1,), (-2.0 * side, 0.0))
+
+
+@PRESETS.register("wedge", summary="four followers in a V behind the leader")
+def _wedge(side: float) -> tuple[FollowerSpec, ...]:
+    p1, p2 = _triangle_points(side)
+    return (
+        FollowerSpec((0,), p1),
+        FollowerSpec((0, 1), p2),
+        FollowerSpec((1,), (2.0 * p1[0], 2.0 * p1[1])),
+        FollowerSpec((2,), (2.0 * p2[0], 2.0 * p2[1])),
+    )
+
+
+@PRESETS.register("diamond", summary="three followers, a rhombus with the leader ahead")
+def _diamond(side: float) -> tuple[FollowerSpec, ...]:
+    p1, p2 = _triangle_points(side)
+    return FollowerSpec((0,), p1), FollowerSpec((0, 1), p2), FollowerSpec((1, 2), (-2.0 * _S3 * side, 0.0))
+
+
 def preset(name: str, side: float = 0.5) -> FormationSpec:
-    """A preset formation by name (see the module docstring); ``side`` in metres."""
+    """A preset formation of :data:`PRESETS` by name (see the module docstring); ``side`` in metres."""
     if not (isinstance(side, (int, float)) and math.isfinite(side) and side > 0):
         raise ValueError(f"side must be a positive length in metres, got {side!r}")
-    p1, p2 = _triangle_points(side)
-    specs: dict[str, tuple[FollowerSpec, ...]] = {
-        "triangle": (FollowerSpec((0,), p1), FollowerSpec((0, 1), p2)),
-        "line": (FollowerSpec((0,), (0.0, side)), FollowerSpec((0,), (0.0, -side))),
-        "column": (FollowerSpec((0,), (-side, 0.0)), FollowerSpec((1,), (-2.0 * side, 0.0))),
-        "wedge": (
-            FollowerSpec((0,), p1),
-            FollowerSpec((0, 1), p2),
-            FollowerSpec((1,), (2.0 * p1[0], 2.0 * p1[1])),
-            FollowerSpec((2,), (2.0 * p2[0], 2.0 * p2[1])),
-        ),
-        "diamond": (
-            FollowerSpec((0,), p1),
-            FollowerSpec((0, 1), p2),
-            FollowerSpec((1, 2), (-2.0 * _S3 * side, 0.0)),
-        ),
-    }
-    if name not in specs:
-        raise ValueError(f"unknown formation {name!r}; presets are {sorted(specs)} or a FormationSpec")
-    return FormationSpec(specs[name], name=name)
-
-
-PRESETS: tuple[str, ...] = ("triangle", "line", "column", "wedge", "diamond")
+    if name not in PRESETS:
+        raise ValueError(f"unknown formation {name!r}; presets are {PRESETS.names()} or a FormationSpec")
+    return FormationSpec(tuple(PRESETS[name](side)), name=name)

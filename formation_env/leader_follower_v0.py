@@ -112,7 +112,8 @@ Arguments
                             :class:`~formation_env.leaders.LeaderProgram`, or ``f(t)``
 ``init``                    see *Starting state*
 ``robot``                   :class:`~formation_env.RobotParams` (3pi defaults)
-``dynamics``                ``"pymunk"`` or ``"kinematic"``
+``dynamics``                a world of :data:`~formation_env.worlds.WORLDS` (``"pymunk"``,
+                            ``"kinematic"``)
 ``max_cycles``              steps per episode (1200 = 60 s at the default ``dt``)
 ``dt``                      control period (s), default 0.05
 ``physics_substeps``        pymunk steps per control step, default 5; ``dt / physics_substeps``
@@ -151,9 +152,8 @@ from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
 from formation_env.starts import InitFn, check_init_name, check_random_start, make_start
 from formation_env.validation import number
-from formation_env.worlds import KinematicWorld, PymunkWorld
+from formation_env.worlds import WORLDS
 
-DYNAMICS = ("pymunk", "kinematic")
 #: longest pymunk substep (s): robots closing at 1 m/s cross two body radii (95 mm) in 95 ms, and
 #: with substeps of 0.1 s some head-on pairs pass through each other (tests/test_stress_physics.py)
 MAX_SUBSTEP = 0.05
@@ -213,8 +213,14 @@ def _flag(name: str, value: Any) -> bool:
 class LeaderFollowerEnv(ParallelEnv):
     """The parallel env; see the module docstring for spaces, rewards and arguments."""
 
-    #: the values ``dynamics=`` accepts (a subclass with another world extends it)
-    dynamics_choices: tuple[str, ...] = DYNAMICS
+    #: ``dynamics=`` names a subclass serves itself, beyond the registered worlds
+    #: (:data:`formation_env.worlds.WORLDS`); the real-robot env adds ``"real"``
+    extra_dynamics: tuple[str, ...] = ()
+
+    @classmethod
+    def dynamics_choices(cls) -> tuple[str, ...]:
+        """The values ``dynamics=`` accepts: the registered worlds, then :attr:`extra_dynamics`."""
+        return (*WORLDS, *cls.extra_dynamics)
 
     metadata = {
         "render_modes": list(RENDER_MODES),
@@ -248,13 +254,13 @@ class LeaderFollowerEnv(ParallelEnv):
         if isinstance(formation, str):
             formation = preset(formation)
         elif not isinstance(formation, FormationSpec):
-            raise ValueError(f"formation must be one of {list(PRESETS)} or a FormationSpec, got {formation!r}")
+            raise ValueError(f"formation must be one of {PRESETS.names()} or a FormationSpec, got {formation!r}")
         robot = RobotParams() if robot is None else robot
         if not isinstance(robot, RobotParams):
             raise ValueError(f"robot must be a RobotParams, got {robot!r}")
         formation.check_robot(robot)
-        if dynamics not in self.dynamics_choices:
-            raise ValueError(f"dynamics must be one of {list(self.dynamics_choices)}, got {dynamics!r}")
+        if not isinstance(dynamics, str) or dynamics not in self.dynamics_choices():
+            raise ValueError(f"dynamics must be one of {list(self.dynamics_choices())}, got {dynamics!r}")
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {list(RENDER_MODES)}, got {render_mode!r}")
         max_cycles = _integer("max_cycles", max_cycles, 1)
@@ -524,7 +530,7 @@ class LeaderFollowerEnv(ParallelEnv):
         """True pose ``(x, y, θ)`` of every robot, leader first (m, rad). A simulated world has
         none before the first ``reset()`` or after ``close()``: ``RuntimeError`` (real robots
         stand somewhere, so a world of them answers at any time)."""
-        if isinstance(self._world, (KinematicWorld, PymunkWorld)):
+        if self.spec.dynamics in WORLDS:  # a simulated world; not the real robots' own
             self._require_episode("poses()")
         w = self._world
         return list(zip(w.x, w.y, w.theta))
@@ -551,9 +557,8 @@ class LeaderFollowerEnv(ParallelEnv):
         velocities of every robot, leader first, held for one control period), the pose lists
         ``x, y, theta`` and ``close()``. The real-robot env overrides this."""
         spec = self.spec
-        if spec.dynamics == "pymunk":
-            return PymunkWorld(spec.robot, self._n, spec.dt, spec.physics_substeps, spec.arena, spec.walls)
-        return KinematicWorld(self._n, spec.dt)
+        return WORLDS[spec.dynamics](self._n, robot=spec.robot, dt=spec.dt, physics_substeps=spec.physics_substeps,
+                                     arena=spec.arena, walls=spec.walls)
 
     def _require_episode(self, what: str) -> None:
         """``RuntimeError`` saying what to call when there are no poses to read."""

@@ -17,6 +17,7 @@ name            input
 ``random``      smooth sums of sinusoids with random phases and frequencies
                 (seeded by the env); bounded by construction
 ``waypoints``   pure pursuit through a list of points at speed ``v``
+``arc``         ``(v, ω)`` held: a circle of radius ``|v/ω|``, either direction
 callable        ``f(t) -> (v0, ω0)`` (wrap it in :class:`FromCallable` to declare bounds)
 ``external``    set each step with ``env.unwrapped.set_leader_input(v0, ω0)`` (a gamepad)
 =============== ===================================================================
@@ -27,10 +28,13 @@ Times in seconds, speeds in m/s, turn rates in rad/s, lengths in metres.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from formation_env.registry import Registry
 from formation_env.validation import number
 
 
@@ -281,9 +285,92 @@ class External(LeaderProgram):
         return self._u
 
 
-PROGRAMS: dict[str, type[LeaderProgram]] = {
-    cls.name: cls for cls in (Stop, Straight, Circle, FigureEight, StopAndGo, RandomSmooth, Waypoints, External)
-}
+class Arc(LeaderProgram):
+    """Constant input ``(v, ω)`` (m/s, rad/s): a circle of radius ``|v/ω|``, either direction."""
+
+    name = "arc"
+
+    def __init__(self, v: float = 0.1, omega: float = -0.1) -> None:
+        self.v, self.omega = number("v", v), number("omega", omega)
+        self.v_bound, self.omega_bound = abs(self.v), abs(self.omega)
+
+    def __call__(self, t, pose):
+        return self.v, self.omega
+
+
+class MixedLeader(LeaderProgram):
+    """At every ``reset(rng)`` picks one of ``programs`` (with probabilities ``weights``) and
+    resets it with ``rng``; then drives the leader with it. Its bounds are the largest of
+    its members', so every member fits them. Not in :data:`LEADERS`: it needs its members."""
+
+    name = "mixed"
+
+    def __init__(self, programs: Sequence[LeaderProgram], weights: Sequence[float] | None = None) -> None:
+        programs = list(programs)
+        if not programs or not all(isinstance(p, LeaderProgram) for p in programs):
+            raise ValueError("programs must be a non-empty sequence of LeaderProgram instances")
+        self.programs = programs
+        self.weights = probabilities(weights, len(programs), "weights")
+        self.v_bound = max(p.v_bound for p in programs)
+        self.omega_bound = max(p.omega_bound for p in programs)
+        self.index = 0
+        self.active: LeaderProgram = programs[0]
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.index = int(rng.choice(len(self.programs), p=self.weights))
+        self.active = self.programs[self.index]
+        self.active.reset(rng)
+
+    def __call__(self, t, pose):
+        return self.active(t, pose)
+
+    def __repr__(self) -> str:
+        return f"MixedLeader({len(self.programs)} programs, v_bound={self.v_bound:g}, omega_bound={self.omega_bound:g})"
+
+
+def probabilities(weights: Sequence[float] | None, n: int, name: str) -> np.ndarray:
+    """``n`` probabilities from ``weights`` (uniform without), or ``ValueError`` naming ``name``."""
+    if weights is None:
+        return np.full(n, 1.0 / n)
+    w = np.asarray(weights, dtype=float)
+    if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(f"{name} must be {n} finite numbers ≥ 0 with a positive sum, got {weights!r}")
+    return w / w.sum()
+
+
+#: the leader programs by name (each a class whose defaults make a valid program); ``leader="name"``
+#: in the env, ``--leader name`` on the command line and recipes read it
+LEADERS: Registry[type[LeaderProgram]] = Registry("leader program")
+for _cls in (Stop, Straight, Circle, FigureEight, StopAndGo, RandomSmooth, Waypoints, External, Arc):
+    LEADERS.register(_cls.name, _cls, summary=((_cls.__doc__ or "").strip().splitlines() or [""])[0])
+del _cls
+#: the former name of :data:`LEADERS`
+PROGRAMS = LEADERS
+
+
+@dataclass(frozen=True)
+class LeaderChoice:
+    """A leader program named in :data:`LEADERS` with its constructor keywords and a label for
+    tables: a configuration, not a new program. ``build()`` makes a fresh instance."""
+
+    name: str
+    kwargs: Mapping[str, Any] = field(default_factory=dict)
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        LEADERS.entry(self.name)  # ValueError listing the known programs
+        if not isinstance(self.kwargs, Mapping) or not all(isinstance(k, str) for k in self.kwargs):
+            raise ValueError(f"leader {self.name!r}: kwargs must be a mapping of keyword names, got {self.kwargs!r}")
+        object.__setattr__(self, "kwargs", dict(self.kwargs))
+        if not self.label:
+            object.__setattr__(self, "label", self.name)
+
+    def build(self) -> LeaderProgram:
+        """A fresh program (programs keep state between resets, so each env gets its own)."""
+        try:
+            return LEADERS[self.name](**self.kwargs)
+        except TypeError as exc:
+            raise ValueError(f"leader {self.name!r} does not take {dict(self.kwargs)!r}: {exc}") from None
 
 
 def make_leader(leader: str | LeaderProgram | Callable, v_limit: float, omega_limit: float) -> LeaderProgram:
@@ -291,12 +378,12 @@ def make_leader(leader: str | LeaderProgram | Callable, v_limit: float, omega_li
     if isinstance(leader, LeaderProgram):
         program = leader
     elif isinstance(leader, str):
-        if leader not in PROGRAMS:
+        if leader not in LEADERS:
             raise ValueError(
-                f"unknown leader program {leader!r}; choose one of {sorted(PROGRAMS)}, "
+                f"unknown leader program {leader!r}; choose one of {sorted(LEADERS)}, "
                 "a LeaderProgram or a callable f(t) -> (v0, ω0)"
             )
-        program = PROGRAMS[leader]()
+        program = LEADERS[leader]()
     elif callable(leader):
         program = FromCallable(leader, v_limit, omega_limit)
     else:

@@ -24,12 +24,14 @@ import numpy as np
 
 from formation_env.formation import FormationSpec
 from formation_env.geometry import centre_from_output_point, overlapping_pair
+from formation_env.registry import Registry
 from formation_env.robot import RobotParams
 
 Pose = tuple[float, float, float]
 InitFn = Callable[[np.random.Generator, FormationSpec, RobotParams], Sequence[Pose]]
 
-INITS: tuple[str, ...] = ("formation", "random", "paper_outside", "paper_inside")
+#: a named start: ``f(rng, formation, robot, arena) -> poses`` (``arena``: half side in m, or ``None``)
+StartFn = Callable[[np.random.Generator, FormationSpec, RobotParams, float | None], list[Pose]]
 
 #: extra gap (m) between bodies in a random start
 RANDOM_MARGIN = 0.02
@@ -124,6 +126,18 @@ def paper_inside_start(formation: FormationSpec, robot: RobotParams) -> list[Pos
     return [(0.0, 0.0, 0.0), (c1[0], c1[1], 0.0), (c2[0], c2[1], 0.0)]
 
 
+#: the named starts of ``init=`` (the table of the module docstring), in that order
+INITS: Registry[StartFn] = Registry("start")
+INITS.register("formation", lambda rng, formation, robot, arena: formation_start(formation, robot),
+               summary="the leader at the origin, followers at their goals")
+INITS.register("random", lambda rng, formation, robot, arena: random_start(rng, formation, robot, arena=arena),
+               summary="followers near their goals, random headings, no overlap")
+INITS.register("paper_outside", lambda rng, formation, robot, arena: paper_outside_start(formation, robot),
+               summary="the paper's Fig. 12 start")
+INITS.register("paper_inside", lambda rng, formation, robot, arena: paper_inside_start(formation, robot),
+               summary="the paper's Fig. 13 start")
+
+
 def _real_array(poses: object, n: int) -> np.ndarray:
     """``poses`` as a float array, or ``ValueError`` for entries that are not real numbers."""
     expected = f"{n} poses (x, y, θ) of real numbers (m, rad), leader first"
@@ -141,7 +155,7 @@ def check_init_name(init: str | InitFn, formation: FormationSpec) -> None:
     if callable(init):
         return
     if not isinstance(init, str) or init not in INITS:
-        raise ValueError(f"init must be one of {list(INITS)} or a callable, got {init!r}")
+        raise ValueError(f"init must be one of {INITS.names()} or a callable, got {init!r}")
     if init.startswith("paper"):
         _paper_formation_check(formation, init)
 
@@ -155,14 +169,8 @@ def make_start(
 ) -> list[Pose]:
     """Poses of every robot for ``init``; a callable's result is validated (real numbers, shape,
     finite, no overlap), with ``ValueError`` for anything else."""
-    if init == "formation":
-        return formation_start(formation, robot)
-    if init == "random":
-        return random_start(rng, formation, robot, arena=arena)
-    if init == "paper_outside":
-        return paper_outside_start(formation, robot)
-    if init == "paper_inside":
-        return paper_inside_start(formation, robot)
+    if isinstance(init, str):
+        return INITS[init](rng, formation, robot, arena)
     poses = _real_array(init(rng, formation, robot), formation.n_robots)
     if poses.shape != (formation.n_robots, 3):
         raise ValueError(

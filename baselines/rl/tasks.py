@@ -31,64 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from formation_env import leader_follower_v0
-from formation_env.formation import FormationSpec, preset
-from formation_env.leaders import (
-    PROGRAMS,
-    Circle,
-    FigureEight,
-    LeaderProgram,
-    RandomSmooth,
-    Stop,
-    StopAndGo,
-    Straight,
-)
+from formation_env.formation import PRESETS, FormationSpec, preset
+from formation_env.leaders import LEADERS, LeaderChoice, MixedLeader, probabilities
+from formation_env.recipe import PerEnv, Recipe
 from formation_env.robot import RobotParams
 from formation_env.starts import INITS, check_init_name, make_start
-from formation_env.validation import number
 
-
-class Arc(LeaderProgram):
-    """Constant input ``(v, ω)`` (m/s, rad/s): a circle of radius ``|v/ω|``, either direction."""
-
-    name = "arc"
-
-    def __init__(self, v: float = 0.1, omega: float = -0.1) -> None:
-        self.v, self.omega = number("v", v), number("omega", omega)
-        self.v_bound, self.omega_bound = abs(self.v), abs(self.omega)
-
-    def __call__(self, t, pose):
-        return self.v, self.omega
-
-
-class MixedLeader(LeaderProgram):
-    """At every ``reset(rng)`` picks one of ``programs`` (with probabilities ``weights``) and
-    resets it with ``rng``; then drives the leader with it. Its bounds are the largest of
-    its members', so every member fits them."""
-
-    name = "mixed"
-
-    def __init__(self, programs: Sequence[LeaderProgram], weights: Sequence[float] | None = None) -> None:
-        programs = list(programs)
-        if not programs or not all(isinstance(p, LeaderProgram) for p in programs):
-            raise ValueError("programs must be a non-empty sequence of LeaderProgram instances")
-        self.programs = programs
-        self.weights = _probabilities(weights, len(programs), "weights")
-        self.v_bound = max(p.v_bound for p in programs)
-        self.omega_bound = max(p.omega_bound for p in programs)
-        self.index = 0
-        self.active: LeaderProgram = programs[0]
-
-    def reset(self, rng: np.random.Generator) -> None:
-        self.index = int(rng.choice(len(self.programs), p=self.weights))
-        self.active = self.programs[self.index]
-        self.active.reset(rng)
-
-    def __call__(self, t, pose):
-        return self.active(t, pose)
-
-    def __repr__(self) -> str:
-        return f"MixedLeader({len(self.programs)} programs, v_bound={self.v_bound:g}, omega_bound={self.omega_bound:g})"
+__all__ = ["DEFAULT_LEADERS", "DEFAULT_STARTS", "DEFAULT_TASK", "MixedLeader", "MixedStart", "Task", "evaluate",
+           "mixed_leader", "mixed_start"]
 
 
 class MixedStart:
@@ -99,9 +49,9 @@ class MixedStart:
     def __init__(self, inits: Sequence[str], weights: Sequence[float] | None = None) -> None:
         inits = list(inits)
         if not inits or any(i not in INITS for i in inits):
-            raise ValueError(f"inits must be a non-empty list of names from {list(INITS)}, got {inits!r}")
+            raise ValueError(f"inits must be a non-empty list of names from {INITS.names()}, got {inits!r}")
         self.inits = inits
-        self.weights = _probabilities(weights, len(inits), "weights")
+        self.weights = probabilities(weights, len(inits), "weights")
         self.last: str | None = None
 
     def __call__(self, rng: np.random.Generator, formation: FormationSpec, robot: RobotParams):
@@ -112,29 +62,22 @@ class MixedStart:
         return f"MixedStart({self.inits})"
 
 
-def _probabilities(weights: Sequence[float] | None, n: int, name: str) -> np.ndarray:
-    if weights is None:
-        return np.full(n, 1.0 / n)
-    w = np.asarray(weights, dtype=float)
-    if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
-        raise ValueError(f"{name} must be {n} finite numbers ≥ 0 with a positive sum, got {weights!r}")
-    return w / w.sum()
-
-
-#: the leader programs of the default task: (description, program factory, weight)
-DEFAULT_LEADERS: tuple[tuple[str, Any, float], ...] = (
-    ("stop", lambda: Stop(), 2.0),
-    ("straight 0.05 m/s", lambda: Straight(0.05), 1.0),
-    ("straight 0.1 m/s", lambda: Straight(0.1), 1.0),
-    ("straight 0.15 m/s", lambda: Straight(0.15), 1.0),
-    ("circle 0.1 m/s, r 1 m (left)", lambda: Circle(0.1, 1.0), 1.0),
-    ("circle 0.05 m/s, r 0.5 m (left)", lambda: Circle(0.05, 0.5), 1.0),
-    ("circle 0.15 m/s, r 1.5 m (left)", lambda: Circle(0.15, 1.5), 1.0),
-    ("arc 0.1 m/s, r 1 m (right)", lambda: Arc(0.1, -0.1), 1.0),
-    ("arc 0.1 m/s, r 0.6 m (right)", lambda: Arc(0.1, -1.0 / 6.0), 1.0),
-    ("figure8 0.1 m/s, r 0.75 m", lambda: FigureEight(0.1, 0.75), 1.0),
-    ("stop_and_go 0.1 m/s, r 1 m, 8 s / 4 s", lambda: StopAndGo(0.1, 1.0, 8.0, 4.0), 1.0),
-    ("random (v 0.1 ± 0.06 m/s, |ω| ≤ 0.4 rad/s)", lambda: RandomSmooth(), 2.0),
+#: the leader programs of the default task: configurations of :data:`~formation_env.leaders.LEADERS`
+#: (the label names the member in a task's description) and their weights
+DEFAULT_LEADERS: tuple[tuple[LeaderChoice, float], ...] = (
+    (LeaderChoice("stop", {}, "stop"), 2.0),
+    (LeaderChoice("straight", {"v": 0.05}, "straight 0.05 m/s"), 1.0),
+    (LeaderChoice("straight", {"v": 0.1}, "straight 0.1 m/s"), 1.0),
+    (LeaderChoice("straight", {"v": 0.15}, "straight 0.15 m/s"), 1.0),
+    (LeaderChoice("circle", {"v": 0.1, "radius": 1.0}, "circle 0.1 m/s, r 1 m (left)"), 1.0),
+    (LeaderChoice("circle", {"v": 0.05, "radius": 0.5}, "circle 0.05 m/s, r 0.5 m (left)"), 1.0),
+    (LeaderChoice("circle", {"v": 0.15, "radius": 1.5}, "circle 0.15 m/s, r 1.5 m (left)"), 1.0),
+    (LeaderChoice("arc", {"v": 0.1, "omega": -0.1}, "arc 0.1 m/s, r 1 m (right)"), 1.0),
+    (LeaderChoice("arc", {"v": 0.1, "omega": -1.0 / 6.0}, "arc 0.1 m/s, r 0.6 m (right)"), 1.0),
+    (LeaderChoice("figure8", {"v": 0.1, "radius": 0.75}, "figure8 0.1 m/s, r 0.75 m"), 1.0),
+    (LeaderChoice("stop_and_go", {"v": 0.1, "radius": 1.0, "go": 8.0, "stop": 4.0},
+                  "stop_and_go 0.1 m/s, r 1 m, 8 s / 4 s"), 1.0),
+    (LeaderChoice("random", {}, "random (v 0.1 ± 0.06 m/s, |ω| ≤ 0.4 rad/s)"), 2.0),
 )
 
 #: the starts of the default task: name → weight (paper starts only where the formation allows)
@@ -143,7 +86,7 @@ DEFAULT_STARTS: dict[str, float] = {"formation": 1.0, "random": 3.0, "paper_outs
 
 def mixed_leader() -> MixedLeader:
     """A fresh :class:`MixedLeader` of :data:`DEFAULT_LEADERS`."""
-    return MixedLeader([make() for _, make, _ in DEFAULT_LEADERS], [w for _, _, w in DEFAULT_LEADERS])
+    return MixedLeader([choice.build() for choice, _ in DEFAULT_LEADERS], [w for _, w in DEFAULT_LEADERS])
 
 
 def mixed_start(formation: FormationSpec) -> MixedStart:
@@ -190,37 +133,35 @@ class Task:
     robot: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.leader != "mixed" and self.leader not in PROGRAMS:
-            raise ValueError(f"leader must be 'mixed' or one of {sorted(PROGRAMS)}, got {self.leader!r}")
+        if self.leader != "mixed" and self.leader not in LEADERS:
+            raise ValueError(f"leader must be 'mixed' or one of {sorted(LEADERS)}, got {self.leader!r}")
         if self.leader == "external":
             raise ValueError("leader='external' needs someone to drive it; it cannot be trained on")
         if self.init != "mixed" and self.init not in INITS:
-            raise ValueError(f"init must be 'mixed' or one of {list(INITS)}, got {self.init!r}")
+            raise ValueError(f"init must be 'mixed' or one of {INITS.names()}, got {self.init!r}")
+        if self.formation not in PRESETS:
+            raise ValueError(f"formation must be one of {PRESETS.names()}, got {self.formation!r}")
 
     def robot_params(self) -> RobotParams:
         return RobotParams(**self.robot)
 
+    def recipe(self) -> Recipe:
+        """The :class:`~formation_env.recipe.Recipe` of one env of this task (the mixtures are
+        built fresh for every env)."""
+        leader = PerEnv(lambda formation: mixed_leader(), "mixed") if self.leader == "mixed" else self.leader
+        init = PerEnv(mixed_start, "mixed") if self.init == "mixed" else self.init
+        return Recipe(formation=preset(self.formation), leader=leader, init=init, world=self.dynamics,
+                      robot=self.robot_params(), max_cycles=self.max_cycles, dt=self.dt,
+                      physics_substeps=self.physics_substeps, error_scale=self.error_scale,
+                      effort_weight=self.effort_weight, collision_penalty=self.collision_penalty)
+
     def env_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``leader_follower_v0.parallel_env`` (fresh programs every call)."""
-        formation = preset(self.formation)
-        return {
-            "formation": formation,
-            "leader": mixed_leader() if self.leader == "mixed" else self.leader,
-            "init": mixed_start(formation) if self.init == "mixed" else self.init,
-            "robot": self.robot_params(),
-            "dynamics": self.dynamics,
-            "max_cycles": self.max_cycles,
-            "dt": self.dt,
-            "physics_substeps": self.physics_substeps,
-            "error_scale": self.error_scale,
-            "effort_weight": self.effort_weight,
-            "collision_penalty": self.collision_penalty,
-        }
+        return self.recipe().env_kwargs()
 
     def make_env(self, **overrides: Any):
         """One ``leader_follower_v0`` parallel env of this task; ``overrides`` go to the env."""
-
-        return leader_follower_v0.parallel_env(**{**self.env_kwargs(), **overrides})
+        return self.recipe().make_env(**overrides)
 
     def __call__(self):
         """The task is its own env factory (for :class:`baselines.rl.vec_env.FollowerVecEnv`)."""
@@ -230,7 +171,7 @@ class Task:
         """Plain JSON-able description, with the members of the mixtures spelled out."""
         d = dataclasses.asdict(self)
         if self.leader == "mixed":
-            d["leader_programs"] = [{"program": name, "weight": w} for name, _, w in DEFAULT_LEADERS]
+            d["leader_programs"] = [{"program": choice.label, "weight": w} for choice, w in DEFAULT_LEADERS]
         if self.init == "mixed":
             start = mixed_start(preset(self.formation))
             d["inits"] = [{"init": n, "weight": float(w)} for n, w in zip(start.inits, start.weights)]

@@ -13,7 +13,7 @@ Data path of one ``step``::
         ─► safety clip ─► WheelMapper (bytes) ─► Link (serial) ─► pace to dt
         ─► pose source ─► x, y, θ ─► the env's observations, rewards, infos
 
-* ``dynamics="real"`` (added to ``dynamics_choices``); the env's own drive model is
+* ``dynamics="real"`` (added to ``dynamics_choices()``); the env's own drive model is
   ideal (no lag, no dead band: the real motors have both).
 * The leader: a leader program whose input ``u0`` is sent to the leader robot
   (when it has a link), or ``leader="external"`` with a :class:`LeaderInput`
@@ -81,7 +81,7 @@ from formation_env.hardware.clock import RealClock
 from formation_env.hardware.link import LinkError
 from formation_env.hardware.safety import Safety, SafetyLimits, SafetyStop, Terminated, Watchdog
 from formation_env.hardware.wheels import WheelCalibration, WheelMapper, ideal_robot
-from formation_env.leader_follower_v0 import DYNAMICS, LeaderFollowerEnv
+from formation_env.leader_follower_v0 import LeaderFollowerEnv
 
 #: signals that end a run; SIGTERM and SIGHUP get a handler raising :class:`Terminated`
 END_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -435,7 +435,7 @@ class RealFormationEnv(LeaderFollowerEnv):
             ``robot`` to an ideal robot with the followers' calibrated wheel base.
     """
 
-    dynamics_choices = (*DYNAMICS, "real")
+    extra_dynamics = ("real",)
 
     def __init__(self, links: Sequence[Any], pose_source: Any, *,
                  calibrations: Sequence[WheelCalibration] | None = None, names: Sequence[str] | None = None,
