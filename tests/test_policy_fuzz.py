@@ -96,7 +96,7 @@ def check_policy_on(name: str, formation: str, observations, infos, good) -> Non
 
 
 @FUZZ
-@given(data=st.data(), formation=st.sampled_from(PRESETS), name=st.sampled_from(ANALYTIC + ("learned",)),
+@given(data=st.data(), formation=st.sampled_from(PRESETS.names()), name=st.sampled_from(ANALYTIC + ("learned",)),
        seed=st.integers(0, 99))
 def test_every_policy_answers_or_names_the_follower_on_any_observation_inside_the_space(data, formation, name, seed):
     if name == "learned":  # the shipped policy serves the formation it was trained on

@@ -52,7 +52,7 @@ def kernel_for(formation, weights=None):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.sampled_from(PRESETS), st.data())
+@given(st.sampled_from(PRESETS.names()), st.data())
 def test_kernel_errors_rewards_and_observations_equal_the_geometry_functions(name, data):
     formation = preset(name)
     n = formation.n_robots
@@ -148,7 +148,7 @@ def _weight(low: float, high: float):
 
 @settings(max_examples=80, deadline=None)
 @given(
-    formation=st.sampled_from(PRESETS),
+    formation=st.sampled_from(PRESETS.names()),
     error_scale=_weight(1e-6, 1e3),
     effort_weight=_weight(0.0, 1e9),
     penalty=_weight(0.0, 1e9),

@@ -58,20 +58,21 @@ from baselines.rl.runs import (
 from baselines.rl.tasks import DEFAULT_DYNAMICS, EVALUATION_DYNAMICS
 from formation_env.formation import PRESETS
 from formation_env.leader_follower_v0 import LeaderFollowerEnv
-from formation_env.leaders import PROGRAMS
+from formation_env.leaders import LEADERS
 from formation_env.starts import INITS
+from formation_env.worlds import WORLDS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``formation-env train``."""
     parser.description = "Train one shared follower policy with stable-baselines3 (PPO or SAC)."
     g = parser.add_argument_group("task")
-    g.add_argument("--formation", default="triangle", choices=PRESETS)
-    g.add_argument("--leader", default="mixed", choices=["mixed", *sorted(p for p in PROGRAMS if p != "external")],
+    g.add_argument("--formation", default="triangle", choices=PRESETS.names())
+    g.add_argument("--leader", default="mixed", choices=["mixed", *sorted(p for p in LEADERS if p != "external")],
                    help="leader program, or 'mixed' (a program drawn at every reset; default)")
-    g.add_argument("--init", default="mixed", choices=["mixed", *INITS],
+    g.add_argument("--init", default="mixed", choices=["mixed", *INITS.names()],
                    help="start, or 'mixed' (a start drawn at every reset; default)")
-    g.add_argument("--dynamics", default=DEFAULT_DYNAMICS, choices=("pymunk", "kinematic"),
+    g.add_argument("--dynamics", default=DEFAULT_DYNAMICS, choices=WORLDS.names(),
                    help=f"world to train in (default {DEFAULT_DYNAMICS}: episodes end at the first contact, so "
                         f"pymunk's contact physics would not act; the end-of-run evaluation uses "
                         f"{EVALUATION_DYNAMICS})")

@@ -19,14 +19,14 @@ from baselines import POLICIES
 from formation_env import leader_follower_v0
 from formation_env.apps.compare import load_policy, policy_spec
 from formation_env.apps.laws import DEFAULT_POLICIES, markdown_table, run_laws
-from formation_env.apps.options import int_option
+from formation_env.apps.options import EVERY_WORLD, add_world_option, chosen_worlds, int_option
 from formation_env.apps.paper import add_arguments as add_paper_arguments
 from formation_env.apps.paper import run_from_args
 from formation_env.apps.plotting import plot_episode, save_animation
 from formation_env.apps.rollout import check_output_file, run_episode
 from formation_env.apps.scenarios import SCENARIOS, SINGULAR_SCENARIOS
 from formation_env.formation import PRESETS
-from formation_env.leaders import PROGRAMS
+from formation_env.leaders import LEADERS
 from formation_env.starts import INITS
 
 #: files ``demo`` writes: the animation (``--out``) and the plot (``--plot``)
@@ -116,7 +116,7 @@ def _reproduce_paper(args: argparse.Namespace) -> int:
 
 def _compare_laws(args: argparse.Namespace) -> int:
 
-    dynamics = ("kinematic", "pymunk") if args.dynamics == "both" else (args.dynamics,)
+    dynamics = chosen_worlds(args.dynamics)
     report = run_laws(
         args.out,
         scenarios=args.scenario or SINGULAR_SCENARIOS,
@@ -142,10 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="policy for every follower: nf (navigation functions), ll, lpsi, ll+ff, zero, random, learned "
              "(the shipped one) or a .npz file; the same as compare's",
     )
-    demo.add_argument("--formation", default="triangle", choices=PRESETS)
-    demo.add_argument("--leader", default="circle", choices=sorted(PROGRAMS))
-    demo.add_argument("--init", default="random", choices=INITS, help="starting state (default: random)")
-    demo.add_argument("--dynamics", default="pymunk", choices=("pymunk", "kinematic"))
+    demo.add_argument("--formation", default="triangle", choices=PRESETS.names())
+    demo.add_argument("--leader", default="circle", choices=sorted(LEADERS))
+    demo.add_argument("--init", default="random", choices=INITS.names(), help="starting state (default: random)")
+    add_world_option(demo, "pymunk")
     demo.add_argument("--max-cycles", type=int_option(1), default=600, help="steps of 0.05 s (default 600 = 30 s)")
     demo.add_argument("--seed", type=int_option(0), default=0, help="seed of the start and the policy (≥ 0)")
     demo.add_argument(
@@ -185,7 +185,7 @@ def _add_compare_laws(sub) -> None:
                       help="scenario to run (repeatable; default: mirror, near_line, column_on_line)")
     laws.add_argument("--policy", action="append", choices=sorted(POLICIES),
                       help="policy to compare (repeatable; default: nf, ll, ll+ff)")
-    laws.add_argument("--dynamics", default="both", choices=("kinematic", "pymunk", "both"))
+    add_world_option(laws, EVERY_WORLD, every=True)
     laws.add_argument("--steps", type=int_option(1), default=None,
                       help="steps per run, ≥ 1 (default: the scenario's length)")
     laws.add_argument("--quiet", action="store_true", help="no progress bar")

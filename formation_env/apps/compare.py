@@ -82,11 +82,14 @@ import numpy as np
 import baselines
 from formation_env.apps.compare_ray import describe, run_jobs
 from formation_env.apps.jobs import GLOBAL_METRICS, LEADERS, Episode, Job, make_env, run_job
-from formation_env.apps.options import int_option, positive_float
+from formation_env.apps.jobs import recipe as job_recipe
+from formation_env.apps.options import add_world_option, int_option, positive_float
 from formation_env.apps.plotting import new_figure, plot_trajectories
 from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
 from formation_env.metrics import METRICS
+from formation_env.recipe import Recipe
 from formation_env.robot import RobotParams
+from formation_env.worlds import WORLDS
 
 STARTS: tuple[str, ...] = ("formation", "paper_outside", "paper_inside", "random")
 DEFAULT_POLICIES: tuple[str, ...] = ("nf", "ll", "ll+ff", "learned", "zero", "random")
@@ -120,6 +123,13 @@ class Suite:
     max_cycles: int
     #: (leader, start) pairs whose paths are plotted
     representative: tuple[tuple[str, str], ...]
+
+    def cells(self, dynamics: str = "pymunk", max_cycles: int | None = None) -> dict[tuple[str, str], Recipe]:
+        """The suite's cells: one :class:`~formation_env.recipe.Recipe` per (leader, start), in the
+        order the jobs run; ``max_cycles`` defaults to the suite's."""
+        steps = self.max_cycles if max_cycles is None else max_cycles
+        return {(lead, start): job_recipe(lead, start, steps, dynamics)
+                for lead in self.leaders for start in self.starts}
 
 
 SUITES: dict[str, Suite] = {
@@ -459,7 +469,7 @@ def plot_gamma(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders:
     ax.set_yscale("log")
     ax.set_ylim(floor, max([floor * 10, *[v for v in top_all if math.isfinite(v)]]) * 6.0)
     ax.set_xticks(range(len(shown)))
-    ax.set_xticklabels([LEADERS[lead][1] if lead in LEADERS else lead for lead in shown], rotation=20, ha="right",
+    ax.set_xticklabels([LEADERS[lead].label if lead in LEADERS else lead for lead in shown], rotation=20, ha="right",
                        fontsize=8)
     ax.set_ylabel(r"$\hat\gamma = \sup_{t \geq T_s}\|\tilde x\| \,/\, \sup\|u_0\|$")
     ax.grid(True, axis="y", which="major", color="0.88", lw=0.6)
@@ -496,7 +506,7 @@ def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: S
                 if ep.global_error is not None:
                     ax.plot(ep.t, np.maximum(ep.global_error, 1e-5), color=colours[policy], lw=0.9, ls="--")
         ax.set_yscale("log")
-        ax.set_title(LEADERS[lead][1] if lead in LEADERS else lead, fontsize=9)
+        ax.set_title(LEADERS[lead].label if lead in LEADERS else lead, fontsize=9)
         ax.grid(True, which="major", color="0.9", lw=0.6)
         if n % cols == 0:
             ax.set_ylabel("‖x̃‖ (m)")
@@ -535,7 +545,7 @@ def plot_paths(episodes: Sequence[Episode], policies: Sequence[str], leader: str
             legend.set_visible(True)
             for text in legend.get_texts():
                 text.set_fontsize(7)
-    title = LEADERS[leader][1] if leader in LEADERS else leader
+    title = LEADERS[leader].label if leader in LEADERS else leader
     fig.suptitle(f"paths, leader {title}, start {start}, seed {chosen[0].seed if chosen else 0}", fontsize=10)
     fig.savefig(path, dpi=110)
     return path
@@ -599,8 +609,8 @@ def run_compare(
         if suite not in SUITES:
             raise ValueError(f"unknown suite {suite!r}; choose from {list(SUITES)}")
         suite = SUITES[suite]
-    if dynamics not in ("pymunk", "kinematic"):
-        raise ValueError(f"dynamics must be 'pymunk' or 'kinematic', got {dynamics!r}")
+    if not isinstance(dynamics, str) or dynamics not in WORLDS:
+        raise ValueError(f"dynamics must be one of {WORLDS.names()}, got {dynamics!r}")
     n_seeds = suite.seeds if seeds is None else _check_int("seeds", seeds, 1)
     steps = suite.max_cycles if max_cycles is None else _check_int("max_cycles", max_cycles, 1)
     workers = default_workers() if workers is None else _check_int("workers", workers, 1)
@@ -611,18 +621,19 @@ def run_compare(
     resolved, skipped = resolve_policies(names, suite, dynamics)
     labels = [label for label, _, _ in resolved]
     report = CompareReport(suite, labels, skipped=skipped, warnings=list(skipped.values()))
+    cells = suite.cells(dynamics, steps)  # every cell's recipe is checked before the first episode
+    base = next(iter(cells.values()))
     report.settings = {
         "suite": suite.name, "leaders": list(suite.leaders), "starts": list(suite.starts), "seeds": n_seeds,
-        "max_cycles": steps, "dt": 0.05, "duration_s": steps * 0.05, "dynamics": dynamics, "formation": "triangle",
-        "terminate_on_collision": False, "policies": labels,
+        "max_cycles": steps, "dt": base.dt, "duration_s": steps * base.dt, "dynamics": dynamics,
+        "formation": base.formation, "terminate_on_collision": base.terminate_on_collision, "policies": labels,
         "privileged": [label for label, _, priv in resolved if priv],
     }
     keep = set(suite.representative)
     jobs = [
         Job(label, spec, priv, lead, start, seed, steps, dynamics, (lead, start) in keep and seed == 0)
         for label, spec, priv in resolved
-        for lead in suite.leaders
-        for start in suite.starts
+        for lead, start in cells
         for seed in range(n_seeds)
     ]
     phases = 1 + (out is not None) + (out is not None and plots)
@@ -725,7 +736,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     length.add_argument("--max-cycles", type=int_option(1), default=None,
                         help="steps of 0.05 s per episode (default 1200 = 60 s, quick suite 240)")
     length.add_argument("--seconds", type=positive_float, default=None, help="episode length in seconds instead")
-    parser.add_argument("--dynamics", default="pymunk", choices=("pymunk", "kinematic"))
+    add_world_option(parser, "pymunk")
     parser.add_argument("--out", default=DEFAULT_OUT,
                         help=f"output folder (default: {DEFAULT_OUT}); the files of an earlier comparison "
                              "there are replaced, nothing else is touched")

@@ -7,7 +7,6 @@ length, world), so that any process builds the same env and policy from it and
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
@@ -15,21 +14,23 @@ from typing import Any
 import numpy as np
 
 from baselines import make_policy
-from formation_env import leader_follower_v0
 from formation_env.apps.rollout import run_episode
-from formation_env.leaders import Circle, FigureEight, LeaderProgram, RandomSmooth, Stop, StopAndGo, Straight
+from formation_env.leaders import LeaderChoice
 from formation_env.metrics import episode_metrics, error_norm
+from formation_env.recipe import Recipe
 
-#: leader programs by name: a factory (a fresh program per episode) and a description
-LEADERS: dict[str, tuple[Callable[[], LeaderProgram], str]] = {
-    "stop": (Stop, "stopped"),
-    "straight": (lambda: Straight(v=0.1), "straight, 0.1 m/s"),
-    "circle_0.05": (lambda: Circle(v=0.05, radius=1.0), "circle r = 1 m, 0.05 m/s"),
-    "circle_0.1": (lambda: Circle(v=0.1, radius=1.0), "circle r = 1 m, 0.1 m/s"),
-    "circle_0.2": (lambda: Circle(v=0.2, radius=1.0), "circle r = 1 m, 0.2 m/s"),
-    "figure8": (lambda: FigureEight(v=0.1, radius=0.45), "figure eight, 0.1 m/s"),
-    "random": (RandomSmooth, "smooth random input"),
-    "stop_and_go": (lambda: StopAndGo(v=0.1, radius=1.0, go=8.0, stop=4.0), "stop and go, 0.1 m/s"),
+#: the comparison's leader configurations by name: programs of :data:`formation_env.leaders.LEADERS`
+#: with their settings and the description the tables show (a fresh program per episode)
+LEADERS: dict[str, LeaderChoice] = {
+    "stop": LeaderChoice("stop", {}, "stopped"),
+    "straight": LeaderChoice("straight", {"v": 0.1}, "straight, 0.1 m/s"),
+    "circle_0.05": LeaderChoice("circle", {"v": 0.05, "radius": 1.0}, "circle r = 1 m, 0.05 m/s"),
+    "circle_0.1": LeaderChoice("circle", {"v": 0.1, "radius": 1.0}, "circle r = 1 m, 0.1 m/s"),
+    "circle_0.2": LeaderChoice("circle", {"v": 0.2, "radius": 1.0}, "circle r = 1 m, 0.2 m/s"),
+    "figure8": LeaderChoice("figure8", {"v": 0.1, "radius": 0.45}, "figure eight, 0.1 m/s"),
+    "random": LeaderChoice("random", {}, "smooth random input"),
+    "stop_and_go": LeaderChoice("stop_and_go", {"v": 0.1, "radius": 1.0, "go": 8.0, "stop": 4.0},
+                                "stop and go, 0.1 m/s"),
 }
 #: the leader-frame (global) error metrics beside the local ones: (key, unit, description)
 GLOBAL_METRICS: tuple[tuple[str, str, str], ...] = (
@@ -51,6 +52,10 @@ class Job:
     max_cycles: int
     dynamics: str
     keep_record: bool
+
+    def recipe(self) -> Recipe:
+        """The :class:`~formation_env.recipe.Recipe` of this job's episode (see :func:`recipe`)."""
+        return recipe(self.leader, self.start, self.max_cycles, self.dynamics)
 
 
 @dataclass
@@ -82,22 +87,25 @@ class Episode:
         return out
 
 
-def make_env(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk"):
-    """The comparison's env: the default ``leader_follower_v0`` with this leader program and start,
-    contacts not ending the episode."""
+def recipe(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk") -> Recipe:
+    """The comparison's recipe: the default env with the leader configuration ``leader`` of
+    :data:`LEADERS` and the start ``start``, contacts not ending the episode."""
 
     if leader not in LEADERS:
         raise ValueError(f"unknown leader program {leader!r}; known: {list(LEADERS)}")
-    return leader_follower_v0.parallel_env(
-        leader=LEADERS[leader][0](), init=start, max_cycles=max_cycles, dynamics=dynamics,
-        terminate_on_collision=False,
-    )
+    return Recipe(leader=LEADERS[leader], init=start, max_cycles=max_cycles, world=dynamics,
+                  terminate_on_collision=False)
+
+
+def make_env(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk"):
+    """The env of :func:`recipe` (a fresh leader program every call)."""
+    return recipe(leader, start, max_cycles, dynamics).make_env()
 
 
 def run_job(job: Job) -> Episode:
     """Run one episode in a fresh env with a fresh policy; return its metrics."""
 
-    env = make_env(job.leader, job.start, job.max_cycles, job.dynamics)
+    env = job.recipe().make_env()
     policy = make_policy(job.spec, env, seed=job.seed)
     result = run_episode(env, policy, seed=job.seed)
     env.close()

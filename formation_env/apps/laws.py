@@ -19,6 +19,7 @@ from baselines import make_policy
 from formation_env.apps.plotting import new_figure, plot_trajectories
 from formation_env.apps.rollout import EpisodeResult, ProgressBar, check_output_dir, clear_owned, run_episode
 from formation_env.apps.scenarios import SINGULAR_SCENARIOS, scenario
+from formation_env.worlds import WORLDS
 
 #: policies compared by default: (name for make_policy, label in the table)
 DEFAULT_POLICIES: tuple[str, ...] = ("nf", "ll", "ll+ff")
@@ -80,7 +81,7 @@ def run_laws(
     out_dir: str | Path = "laws_results",
     scenarios: Sequence[str] = SINGULAR_SCENARIOS,
     policies: Sequence[str] = DEFAULT_POLICIES,
-    dynamics: Sequence[str] = ("kinematic", "pymunk"),
+    dynamics: Sequence[str] = tuple(WORLDS),
     steps: int | None = None,
     progress: bool = True,
     plots: bool = True,

@@ -62,14 +62,15 @@ import numpy as np
 
 from baselines import NavigationFunctionPolicy
 from baselines.nf_policy import NFOptions, follower_geometry
-from formation_env import leader_follower_v0
-from formation_env.apps.options import int_option
+from formation_env.apps.options import EVERY_WORLD, add_world_option, chosen_worlds, int_option
 from formation_env.apps.plotting import EpisodeRecord, EpisodeRecorder, new_figure, plot_errors, plot_trajectories
 from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
 from formation_env.formation import preset
-from formation_env.leaders import Circle, Stop
+from formation_env.leaders import LeaderChoice
+from formation_env.recipe import Recipe
 from formation_env.render import robot_colour
 from formation_env.robot import RobotParams
+from formation_env.worlds import WORLDS
 
 #: the paper's body radius h (m); d = 0.04 m is the RobotParams default
 PAPER_BODY_RADIUS = 0.05
@@ -80,7 +81,8 @@ PAPER_LEADER_SPEED = 0.1
 PAPER_LEADER_RADIUS = 1.0
 #: default episode length: 1200 steps of 0.05 s = 60 s
 DEFAULT_STEPS = 1200
-DYNAMICS = ("kinematic", "pymunk")
+#: the worlds the reproduction runs by default: every registered one (the exact model first)
+DYNAMICS = tuple(WORLDS)
 
 #: the steady-state window: the last 20 s of a run
 STEADY_WINDOW = 20.0
@@ -109,6 +111,13 @@ class PaperScenario:
     leader: str
     title: str
 
+    def recipe(self, dynamics: str, steps: int) -> Recipe:
+        """The :class:`~formation_env.recipe.Recipe` of this run: the triangle, the paper's robot
+        and leader, ``steps`` steps of :data:`PAPER_DT` in ``dynamics``, contacts not ending it."""
+        return Recipe(formation="triangle", leader=paper_leader_choice(self.leader), init=self.init,
+                      robot=paper_robot(), world=dynamics, dt=PAPER_DT, max_cycles=steps,
+                      terminate_on_collision=False)
+
 
 SCENARIOS: tuple[PaperScenario, ...] = (
     PaperScenario(
@@ -128,29 +137,30 @@ def paper_robot() -> RobotParams:
     return RobotParams.ideal(body_radius=PAPER_BODY_RADIUS)
 
 
-def paper_leader(kind: str) -> Any:
-    """The leader program of a scenario: ``"circle"`` (R = 1 m at 0.1 m/s) or ``"stop"``."""
+#: the paper's leaders: configurations of :data:`formation_env.leaders.LEADERS`
+PAPER_LEADERS: dict[str, LeaderChoice] = {
+    "circle": LeaderChoice("circle", {"v": PAPER_LEADER_SPEED, "radius": PAPER_LEADER_RADIUS},
+                           "circle R = 1 m at 0.1 m/s"),
+    "stop": LeaderChoice("stop", {}, "stopped"),
+}
 
-    if kind == "circle":
-        return Circle(v=PAPER_LEADER_SPEED, radius=PAPER_LEADER_RADIUS)
-    if kind == "stop":
-        return Stop()
-    raise ValueError(f"leader must be 'circle' or 'stop', got {kind!r}")
+
+def paper_leader_choice(kind: str) -> LeaderChoice:
+    """The leader configuration of a scenario: ``"circle"`` (R = 1 m at 0.1 m/s) or ``"stop"``."""
+    if not isinstance(kind, str) or kind not in PAPER_LEADERS:
+        raise ValueError(f"leader must be one of {list(PAPER_LEADERS)}, got {kind!r}")
+    return PAPER_LEADERS[kind]
+
+
+def paper_leader(kind: str) -> Any:
+    """A fresh leader program of a scenario (see :func:`paper_leader_choice`)."""
+    return paper_leader_choice(kind).build()
 
 
 def make_paper_env(scenario: PaperScenario, dynamics: str, steps: int) -> Any:
     """The ``leader_follower_v0`` parallel env of ``scenario`` in ``dynamics``, ``steps`` long."""
 
-    return leader_follower_v0.parallel_env(
-        formation="triangle",
-        leader=paper_leader(scenario.leader),
-        init=scenario.init,
-        robot=paper_robot(),
-        dynamics=dynamics,
-        dt=PAPER_DT,
-        max_cycles=steps,
-        terminate_on_collision=False,
-    )
+    return scenario.recipe(dynamics, steps).make_env()
 
 
 # --- one run -------------------------------------------------------------------------------
@@ -861,8 +871,8 @@ def run_paper(
     if isinstance(dynamics, str):
         dynamics = (dynamics,)
     for dyn in dynamics:
-        if dyn not in DYNAMICS:
-            raise ValueError(f"dynamics must be among {list(DYNAMICS)}, got {dyn!r}")
+        if not isinstance(dyn, str) or dyn not in WORLDS:
+            raise ValueError(f"dynamics must be among {WORLDS.names()}, got {dyn!r}")
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps must be an integer ≥ 1, got {steps!r}")
     start = time.perf_counter()
@@ -918,7 +928,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         "--steps", type=_steps_option, default=DEFAULT_STEPS,
         help=f"steps of {PAPER_DT} s per run (default {DEFAULT_STEPS} = {DEFAULT_STEPS * PAPER_DT:g} s)",
     )
-    parser.add_argument("--dynamics", default="both", choices=("kinematic", "pymunk", "both"))
+    add_world_option(parser, EVERY_WORLD, every=True)
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
@@ -928,7 +938,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.steps < 1:
         print(f"reproduce-paper: error: --steps must be ≥ 1, got {args.steps}", file=sys.stderr)
         return 2
-    dynamics = DYNAMICS if args.dynamics == "both" else (args.dynamics,)
+    dynamics = chosen_worlds(args.dynamics)
     try:
         report = run_paper(args.out, dynamics=dynamics, steps=args.steps, progress=not args.quiet)
     except ValueError as err:

@@ -52,7 +52,7 @@ from formation_env.hardware.wheels import (
     load_config,
     save_config,
 )
-from formation_env.leaders import PROGRAMS, make_leader
+from formation_env.leaders import LEADERS, make_leader
 from formation_env.robot import wheel_speeds
 from formation_env.starts import INITS
 from formation_env.validation import number
@@ -97,7 +97,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--config", help="robot config file (.toml or .json): ports, marker ids, calibration")
         p.add_argument("--emulate", action="store_true", help="emulated robots and a simulated camera")
         p.add_argument("--formation", default="triangle", choices=sorted(PRESETS))
-        p.add_argument("--leader", default="stop", choices=sorted(PROGRAMS))
+        p.add_argument("--leader", default="stop", choices=sorted(LEADERS))
         p.add_argument("--max-cycles", type=_number(integer=True, minimum=1), default=600,
                        help="steps of the episode (default 600 = 30 s)")
         p.add_argument("--dt", type=POSITIVE, default=0.05, help="control period (s)")

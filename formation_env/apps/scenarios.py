@@ -1,8 +1,9 @@
 """The scenario library: named starts and settings that benchmarks and comparisons run.
 
-A :class:`Scenario` is a formation, a leader program, a start and a length;
-``scenario.make_env(**overrides)`` builds the ``leader_follower_v0`` parallel
-env for it. Units: metres, seconds, radians.
+A :class:`Scenario` is a name, a description and a
+:class:`~formation_env.recipe.Recipe` (a formation, a leader program, a start and
+a length); ``scenario.make_env(**overrides)`` builds the ``leader_follower_v0``
+parallel env for it. Units: metres, seconds, radians.
 
 =================== ==========================================================================
 name                what it probes
@@ -25,14 +26,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from formation_env import leader_follower_v0
 from formation_env.formation import FollowerSpec, FormationSpec
 from formation_env.geometry import centre_from_output_point
+from formation_env.recipe import Recipe
 from formation_env.robot import RobotParams
 
 Pose = tuple[float, float, float]
@@ -80,47 +81,50 @@ COLUMN_ON_LINE = FormationSpec(
 
 @dataclass(frozen=True)
 class Scenario:
-    """A named experiment setting (see the module docstring)."""
+    """A named experiment setting (see the module docstring): its env is ``recipe``."""
 
     name: str
     description: str
-    formation: str | FormationSpec = "triangle"
-    leader: Any = "stop"
-    init: Any = "formation"
-    max_cycles: int = 1200
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    recipe: Recipe
+
+    @property
+    def formation(self) -> str | FormationSpec:
+        return self.recipe.formation
+
+    @property
+    def leader(self) -> Any:
+        return self.recipe.leader
+
+    @property
+    def init(self) -> Any:
+        """The start: a name of :data:`formation_env.starts.INITS` or an ``init`` callable."""
+        return self.recipe.init
+
+    @property
+    def max_cycles(self) -> int:
+        return self.recipe.max_cycles
 
     def make_env(self, **overrides: Any):
         """The ``leader_follower_v0`` parallel env of this scenario; keywords override its settings."""
-
-        kwargs = {
-            "formation": self.formation,
-            "leader": self.leader,
-            "init": self.init,
-            "max_cycles": self.max_cycles,
-            **self.env_kwargs,
-            **overrides,
-        }
-        return leader_follower_v0.parallel_env(**kwargs)
+        return self.recipe.make_env(**overrides)
 
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
-        Scenario("paper_outside", "the paper's Fig. 12 start, leader on a circle", leader="circle",
-                 init="paper_outside"),
-        Scenario("paper_inside", "the paper's Fig. 13 start, leader on a circle", leader="circle",
-                 init="paper_inside"),
-        Scenario("mirror", "follower 2 at the mirror image of its goal", leader="straight",
-                 init=_start(mirror_point)),
-        Scenario("near_line", "follower 2 8 mm from the line through its references", leader="straight",
-                 init=_start(near_line_point)),
+        Scenario("paper_outside", "the paper's Fig. 12 start, leader on a circle",
+                 Recipe(leader="circle", init="paper_outside")),
+        Scenario("paper_inside", "the paper's Fig. 13 start, leader on a circle",
+                 Recipe(leader="circle", init="paper_inside")),
+        Scenario("mirror", "follower 2 at the mirror image of its goal",
+                 Recipe(leader="straight", init=_start(mirror_point))),
+        Scenario("near_line", "follower 2 8 mm from the line through its references",
+                 Recipe(leader="straight", init=_start(near_line_point))),
         Scenario(
             "column_on_line",
             "a column whose last robot's goal lies on the line through its two parents",
-            formation=COLUMN_ON_LINE,
-            leader="straight",
-            init=_start(lambda f: (f.followers[1].desired[0], f.followers[1].desired[1] + 0.1)),
+            Recipe(formation=COLUMN_ON_LINE, leader="straight",
+                   init=_start(lambda f: (f.followers[1].desired[0], f.followers[1].desired[1] + 0.1))),
         ),
     )
 }

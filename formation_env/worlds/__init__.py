@@ -42,9 +42,10 @@ def _kinematic(n: int, *, dt: float, **_: Any) -> KinematicWorld:
     return KinematicWorld(n, dt)
 
 
-#: the worlds by name, in the order the command line offers them (the first is the env's default)
+#: the worlds by name, in the order the command line offers them and ``--dynamics both`` runs them
+#: (the exact model first); the env's default is ``"pymunk"``
 WORLDS: Registry[WorldFactory] = Registry("world")
-WORLDS.register("pymunk", _pymunk, summary="rigid discs with friction, finite traction and contacts")
 WORLDS.register("kinematic", _kinematic, summary="exact unicycle arcs; robots pass through each other")
+WORLDS.register("pymunk", _pymunk, summary="rigid discs with friction, finite traction and contacts")
 
 __all__ = ["WORLDS", "KinematicWorld", "PymunkWorld", "WorldFactory"]
