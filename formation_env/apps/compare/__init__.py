@@ -1,0 +1,388 @@
+"""``formation-env compare``: the baselines and the learned policy on one benchmark suite.
+
+Every policy drives the followers of the default env (``triangle`` formation,
+3pi robots, ``dynamics="pymunk"``, ``dt = 0.05`` s) for every leader program ×
+start × seed of a suite; the metrics of :mod:`formation_env.metrics` are taken
+per episode and aggregated per policy and per policy × leader program. Contacts
+do not end an episode (``terminate_on_collision=False``): every episode lasts
+its full length and the steps in contact are counted. Units: metres, seconds,
+radians.
+
+Leader programs (:data:`LEADERS`):
+
+================= ============================================================
+``stop``          standing still (γ̂ is undefined: ``sup ‖u0‖ = 0``)
+``straight``      0.1 m/s straight ahead
+``circle_0.05``   circle of radius 1 m at 0.05 m/s (the paper's circle, slower)
+``circle_0.1``    circle of radius 1 m at 0.1 m/s (the paper's)
+``circle_0.2``    circle of radius 1 m at 0.2 m/s
+``figure8``       figure eight of two 0.45 m circles at 0.1 m/s (one eight: 56.5 s)
+``random``        smooth random input (0.04 … 0.16 m/s, ±0.4 rad/s), seeded
+``stop_and_go``   the 0.1 m/s circle for 8 s, stopped for 4 s, repeated
+================= ============================================================
+
+Starts: ``formation`` (followers at their goals), ``paper_outside`` and
+``paper_inside`` (the paper's Fig. 12 and Fig. 13 starts), ``random`` (within
+0.5 m of the goals, seeded). Suites (:data:`SUITES`): ``default`` is all of them
+× 2 seeds × 60 s; ``quick`` (for tests) is ``stop`` and ``circle_0.1`` ×
+``formation`` and ``paper_outside`` × 1 seed × 12 s.
+
+Policies (default :data:`DEFAULT_POLICIES`): ``nf`` (navigation functions),
+``ll``, ``ll+ff`` (l–l with *privileged* feed-forward of the parents' velocities,
+which followers cannot observe), ``learned`` (``baselines.SHIPPED_POLICY``;
+skipped with a warning if it does not exist), ``zero`` and ``random``; any
+``baselines.make_policy`` name or ``.npz`` path can be given instead, as
+``LABEL=NAME_OR_PATH`` to choose its label in the tables (a ``.npz`` file's
+default label is its stem, or its folder when two stems clash). Policies are
+loaded by :func:`load_policy`, the one lookup ``formation-env demo`` uses too.
+
+Errors: the metrics are of the *local* error (each follower's distance from the
+point its parents' actual poses ask of it); :data:`GLOBAL_METRICS` add the mean,
+peak and steady-state *global* error (distance from the slot in the formation
+anchored at the leader's actual pose), which accumulates the local errors down
+the tree of parents.
+
+Aggregation per policy (the printed table): mean over episodes of the mean,
+peak and steady-state error, effort and time saturated; settling time: mean over
+the episodes that settle, with their count; γ̂ and decay rate: median over the
+episodes where they are defined; collisions: episodes with any contact;
+minimum separation: the smallest over all episodes. The CSV files also hold
+mean, median, min and max of every metric.
+
+Outputs in ``out_dir`` (default ``compare_results/``): ``compare_table.md``,
+``compare_episodes.csv`` (one row per episode), ``compare_policies.csv`` and
+``compare_policy_leader.csv`` (aggregates), ``compare_results.json`` (all of
+it), ``gamma_hat.png`` (γ̂ per policy and leader program), ``errors_<start>.png``
+(``‖x̃‖`` against time, one panel per leader program) and
+``trajectories_<leader>_<start>.png`` (paths of a few representative episodes).
+
+Episodes run in a pool of ``workers`` processes (default: the cores); each
+builds its own env and policy from the job's names and seeds, so results do not
+depend on the number of workers and are the same for the same seeds. The output
+folder is checked before the first episode, and a rerun deletes the files an
+earlier comparison wrote there (:data:`OWNED_FILES`) before writing its own.
+
+The package by concern: :mod:`~formation_env.apps.compare.suites` (starts, suites and their
+recipes), :mod:`~formation_env.apps.compare.policies` (policy options and labels),
+:mod:`~formation_env.apps.compare.tables` (aggregation, tables, CSV and JSON),
+:mod:`~formation_env.apps.compare.figures`, :mod:`~formation_env.apps.compare.options`
+(command-line options); this module runs the comparison and re-exports the names of the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formation_env.apps.compare.figures import (  # noqa: F401  (re-exported)
+    plot_errors,
+    plot_gamma,
+    plot_paths,
+)
+from formation_env.apps.compare.options import (  # noqa: F401  (re-exported)
+    add_arguments,
+)
+from formation_env.apps.compare.policies import (  # noqa: F401  (re-exported)
+    PolicyChoice,
+    load_policy,
+    parse_policy,
+    policy_spec,
+    resolve_policies,
+)
+from formation_env.apps.compare.suites import (  # noqa: F401  (re-exported)
+    DEFAULT_OUT,
+    DEFAULT_POLICIES,
+    DEFAULT_WORKERS,
+    OWNED_FILES,
+    STARTS,
+    SUITES,
+    Suite,
+    default_workers,
+)
+from formation_env.apps.compare.tables import (  # noqa: F401  (re-exported)
+    TABLE_COLUMNS,
+    TABLE_NOTES,
+    aggregate,
+    gamma_table,
+    json_safe,
+    markdown_table,
+    write_csv,
+)
+from formation_env.apps.compare_ray import describe, run_jobs
+from formation_env.apps.jobs import GLOBAL_METRICS, Episode, Job, run_job
+from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
+from formation_env.metrics import METRICS
+from formation_env.worlds import WORLDS
+
+
+def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar) -> list[Episode]:
+    """Run ``jobs`` serially (``workers == 1``) or in a pool of ``workers`` processes; the episodes come
+    back in the order of ``jobs`` and are the same either way (each job seeds its own env and policy).
+    ``progress`` is a flag, or a bar to update and leave open for the phases that follow."""
+    own_bar = not isinstance(progress, ProgressBar)
+    bar = ProgressBar(len(jobs), "compare", enabled=bool(progress)) if own_bar else progress
+    episodes: list[Episode] = []
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            episodes.append(run_job(job))
+            bar.update(len(episodes))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        methods = multiprocessing.get_all_start_methods()
+        context = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+        chunk = max(1, min(8, len(jobs) // (4 * workers)))
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
+            for episode in pool.map(run_job, jobs, chunksize=chunk):
+                episodes.append(episode)
+                bar.update(len(episodes))
+    if own_bar:
+        bar.close(len(episodes))
+    return episodes
+
+
+# --- the comparison ---------------------------------------------------------------------------------
+@dataclass
+class CompareReport:
+    """What :func:`run_compare` did: per-episode metrics, aggregates, tables, files, warnings."""
+
+    suite: Suite
+    policies: list[str]
+    episodes: list[Episode] = field(default_factory=list)
+    by_policy: list[dict[str, Any]] = field(default_factory=list)
+    by_policy_leader: list[dict[str, Any]] = field(default_factory=list)
+    skipped: dict[str, str] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    table: str = ""
+    gamma: str = ""
+    files: list[Path] = field(default_factory=list)
+    elapsed: float = 0.0
+    settings: dict[str, Any] = field(default_factory=dict)
+    #: files of an earlier comparison deleted from the output folder before this one wrote there
+    cleared: list[Path] = field(default_factory=list)
+    #: where the episodes ran (``compare_ray.describe``); local runs keep it out of the written settings
+    executor: dict[str, Any] = field(default_factory=dict)
+
+
+def _check_int(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer ≥ {minimum}, got {value!r}")
+    return int(value)
+
+
+def run_compare(
+    policies: Sequence[str] | None = None,
+    suite: str | Suite = "default",
+    seeds: int | None = None,
+    max_cycles: int | None = None,
+    dynamics: str = "pymunk",
+    out_dir: str | Path | None = DEFAULT_OUT,
+    workers: int | None = None,
+    progress: bool = True,
+    plots: bool = True,
+    ray: bool | str = False,
+) -> CompareReport:
+    """Run ``policies`` (default :data:`DEFAULT_POLICIES`) on ``suite`` and write the results to ``out_dir``.
+
+    ``seeds`` (episodes per leader program × start, seeds ``0 … seeds − 1``) and
+    ``max_cycles`` (steps of 0.05 s) override the suite's. ``out_dir=None``
+    writes nothing; ``out_dir`` is checked before the first episode, and the
+    files an earlier comparison wrote there (:data:`OWNED_FILES`) are deleted
+    before this one writes (listed in ``report.cleared``), so the folder holds
+    one run's results only. ``workers`` (default: the cores) processes run the
+    episodes; the results do not depend on it. ``ValueError`` for an unknown
+    policy, suite, dynamics, an unusable ``out_dir`` or a bad number; a missing
+    shipped learned policy is skipped with a warning.
+    """
+    started = time.perf_counter()
+    if isinstance(suite, str):
+        if suite not in SUITES:
+            raise ValueError(f"unknown suite {suite!r}; choose from {list(SUITES)}")
+        suite = SUITES[suite]
+    if not isinstance(dynamics, str) or dynamics not in WORLDS:
+        raise ValueError(f"dynamics must be one of {WORLDS.names()}, got {dynamics!r}")
+    n_seeds = suite.seeds if seeds is None else _check_int("seeds", seeds, 1)
+    steps = suite.max_cycles if max_cycles is None else _check_int("max_cycles", max_cycles, 1)
+    workers = default_workers() if workers is None else _check_int("workers", workers, 1)
+    out = None if out_dir is None else check_output_dir(out_dir)
+    names = list(DEFAULT_POLICIES if policies is None else policies)
+    if not names:
+        raise ValueError("give at least one policy")
+    resolved, skipped = resolve_policies(names, suite, dynamics)
+    labels = [label for label, _, _ in resolved]
+    report = CompareReport(suite, labels, skipped=skipped, warnings=list(skipped.values()))
+    cells = suite.cells(dynamics, steps)  # every cell's recipe is checked before the first episode
+    base = next(iter(cells.values()))
+    report.settings = {
+        "suite": suite.name, "leaders": list(suite.leaders), "starts": list(suite.starts), "seeds": n_seeds,
+        "max_cycles": steps, "dt": base.dt, "duration_s": steps * base.dt, "dynamics": dynamics,
+        "formation": base.formation, "terminate_on_collision": base.terminate_on_collision, "policies": labels,
+        "privileged": [label for label, _, priv in resolved if priv],
+    }
+    keep = set(suite.representative)
+    jobs = [
+        Job(label, spec, priv, lead, start, seed, steps, dynamics, (lead, start) in keep and seed == 0)
+        for label, spec, priv in resolved
+        for lead, start in cells
+        for seed in range(n_seeds)
+    ]
+    phases = 1 + (out is not None) + (out is not None and plots)
+    label = "compare" if ray is False else "compare (ray)"
+    bar = ProgressBar(len(jobs), label, enabled=progress, phases=phases)
+    if ray is False:
+        report.episodes = _run_all(jobs, workers, bar)
+        report.executor = {"backend": "local", "workers": min(workers, len(jobs))}
+    else:  # extra 'ray': the same jobs as Ray tasks (formation_env/apps/compare_ray.py)
+
+        address = None if ray is True else str(ray)
+        report.episodes, report.executor = run_jobs(jobs, address, progress=progress, bar=bar)
+        report.settings["executor"] = report.executor
+    bar.phase("aggregating")
+    report.by_policy = aggregate(report.episodes, ("policy",))
+    report.by_policy_leader = aggregate(report.episodes, ("policy", "leader"))
+    report.table = markdown_table(report.by_policy)
+    report.gamma = gamma_table(report.by_policy_leader, labels, suite.leaders)
+    if out is not None:
+        bar.phase(f"writing tables to {out}")
+        out.mkdir(parents=True, exist_ok=True)
+        report.cleared = clear_owned(out, OWNED_FILES)
+        report.files += _write_outputs(report, out)
+        if plots:
+            bar.phase("plotting")
+            report.files += _write_plots(report, out)
+    bar.close()
+    report.elapsed = time.perf_counter() - started
+    return report
+
+
+def _write_outputs(report: CompareReport, out: Path) -> list[Path]:
+    s = report.settings
+    md = out / "compare_table.md"
+    text = [
+        "# Formation control: policies on the benchmark suite",
+        "",
+        f"Suite `{s['suite']}`: {len(s['leaders'])} leader programs × {len(s['starts'])} starts × {s['seeds']} "
+        f"seed(s), {s['duration_s']:g} s episodes, triangle formation, {s['dynamics']} dynamics.",
+        "",
+        *report.warnings,
+        *([""] if report.warnings else []),
+        report.table,
+        "",
+        TABLE_NOTES,
+        "",
+        "## γ̂ per leader program (median over starts and seeds)",
+        "",
+        report.gamma,
+        "",
+    ]
+    md.write_text("\n".join(text))
+    files = [md]
+    files.append(write_csv(out / "compare_episodes.csv", [ep.row() for ep in report.episodes]))
+    files.append(write_csv(out / "compare_policies.csv", report.by_policy))
+    files.append(write_csv(out / "compare_policy_leader.csv", report.by_policy_leader))
+    data = {
+        "settings": s,
+        "warnings": report.warnings,
+        "skipped": report.skipped,
+        "metrics": {key: {"unit": unit, "description": desc} for key, unit, desc in (*METRICS, *GLOBAL_METRICS)},
+        "episodes": [ep.row() for ep in report.episodes],
+        "aggregate": {"policy": report.by_policy, "policy_leader": report.by_policy_leader},
+    }
+    js = out / "compare_results.json"
+    js.write_text(json.dumps(json_safe(data), indent=1, allow_nan=False) + "\n")
+    files.append(js)
+    return files
+
+
+def _write_plots(report: CompareReport, out: Path) -> list[Path]:
+    suite, labels, privileged = report.suite, report.policies, report.settings["privileged"]
+    files = [plot_gamma(report.by_policy_leader, labels, suite.leaders, out / "gamma_hat.png", privileged)]
+    start = "paper_outside" if "paper_outside" in suite.starts else suite.starts[0]
+    files.append(plot_errors(report.episodes, labels, suite.leaders, start, 0, out / f"errors_{start}.png",
+                             privileged))
+    pairs = [p for p in suite.representative if p[0] in suite.leaders and p[1] in suite.starts]
+    for leader, start in pairs:
+        if not any(ep.record is not None and ep.leader == leader and ep.start == start for ep in report.episodes):
+            continue
+        files.append(plot_paths(report.episodes, labels, leader, start,
+                                out / f"trajectories_{leader}_{start}.png", privileged))
+    return files
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the comparison for parsed ``args``; print warnings, the table and the files. Exit code 0,
+    or 2 with a message for bad options."""
+    max_cycles = args.max_cycles
+    if args.seconds is not None:
+        max_cycles = max(1, round(args.seconds / 0.05))
+    try:
+        report = run_compare(
+            policies=args.policy, suite=args.suite, seeds=args.seeds, max_cycles=max_cycles,
+            dynamics=args.dynamics, out_dir=args.out, workers=args.workers, progress=not args.quiet,
+            plots=not args.no_plots, ray=args.ray,
+        )
+    except (ValueError, ImportError) as err:
+        print(f"formation-env compare: error: {err}", file=sys.stderr)
+        return 2
+    for line in report.warnings:
+        print(line)
+    s = report.settings
+    print(f"suite {s['suite']}: {len(report.episodes)} episodes of {s['duration_s']:g} s "
+          f"({len(s['leaders'])} leader programs × {len(s['starts'])} starts × {s['seeds']} seed(s) × "
+          f"{len(report.policies)} policies), {s['dynamics']} dynamics")
+    print()
+    print(report.table)
+    print()
+    print(TABLE_NOTES)
+    print()
+    print("γ̂ per leader program (median):")
+    print(report.gamma)
+    print()
+    if report.cleared:
+        print(f"cleared {len(report.cleared)} file(s) of an earlier comparison from {Path(args.out)}")
+    for path in report.files:
+        print(f"wrote {path}")
+
+    print(describe(report.executor))
+    print(f"done in {report.elapsed:.1f} s")
+    return 0
+
+
+__all__ = [
+    "json_safe",
+    "write_csv",
+    "CompareReport",
+    "DEFAULT_OUT",
+    "DEFAULT_POLICIES",
+    "DEFAULT_WORKERS",
+    "OWNED_FILES",
+    "PolicyChoice",
+    "STARTS",
+    "SUITES",
+    "Suite",
+    "TABLE_COLUMNS",
+    "TABLE_NOTES",
+    "add_arguments",
+    "aggregate",
+    "default_workers",
+    "gamma_table",
+    "load_policy",
+    "markdown_table",
+    "parse_policy",
+    "plot_errors",
+    "plot_gamma",
+    "plot_paths",
+    "policy_spec",
+    "resolve_policies",
+    "run_compare",
+    "run_from_args",
+]

@@ -1,0 +1,120 @@
+"""The policies of a comparison: ``--policy`` options, labels, loading."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import baselines
+from formation_env.apps.compare.suites import (
+    Suite,
+)
+from formation_env.apps.jobs import make_env
+
+# --- policies --------------------------------------------------------------------------------------
+_LABEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_+-.")
+
+
+@dataclass(frozen=True)
+class PolicyChoice:
+    """One ``--policy`` argument: ``spec`` (a ``baselines.make_policy`` name, ``learned`` or a ``.npz``
+    path) and the ``label`` given to it with ``LABEL=SPEC`` (``None``: chosen by :func:`resolve_policies`)."""
+
+    spec: str
+    label: str | None = None
+
+
+def parse_policy(text: str) -> PolicyChoice:
+    """``NAME_OR_PATH`` or ``LABEL=NAME_OR_PATH`` as a :class:`PolicyChoice`; ``ValueError`` for an empty
+    label or spec. A ``=`` belongs to the label only if what precedes it is a plain label (letters,
+    digits, ``_+-.``) and not itself a ``.npz`` path."""
+    text = str(text)
+    head, sep, tail = text.partition("=")
+    if sep and head and set(head) <= _LABEL_CHARS and not head.endswith(".npz"):
+        if not tail:
+            raise ValueError(f"--policy {text!r}: nothing after '='; give LABEL=NAME_OR_PATH")
+        return PolicyChoice(tail, head)
+    if sep and not head:
+        raise ValueError(f"--policy {text!r}: empty label before '='; give LABEL=NAME_OR_PATH")
+    if not text:
+        raise ValueError("--policy '': give a policy name, 'learned' or a .npz path")
+    return PolicyChoice(text)
+
+
+def policy_spec(spec: str) -> tuple[str | None, str | None]:
+    """``(make_policy spec, warning)``: ``learned`` becomes the path of ``baselines.SHIPPED_POLICY``;
+    ``(None, warning)`` if that file does not exist."""
+
+    if spec != "learned":
+        return spec, None
+    path = Path(baselines.SHIPPED_POLICY)
+    if not path.exists():
+        return None, (f"warning: skipping policy 'learned': no shipped learned policy at {path} "
+                      "(baselines.SHIPPED_POLICY)")
+    return str(path), None
+
+
+def load_policy(spec: str, env: Any, seed: int | None = 0, name: str | None = None) -> Any:
+    """``baselines.make_policy(spec, env, seed)`` with every loading failure as a ``ValueError``
+    naming the policy ``name`` (default ``spec``): unknown names, missing, unreadable or corrupt
+    files, a missing extra. The one policy lookup of ``compare`` and ``demo``."""
+
+    name = spec if name is None else name
+    try:
+        return baselines.make_policy(spec, env, seed=seed)
+    except ValueError as err:
+        raise ValueError(str(err) if name == spec else f"policy {name!r}: {err}") from None
+    except (ImportError, OSError) as err:
+        raise ValueError(f"policy {name!r} cannot be loaded: {err}") from None
+
+
+def _default_labels(choices: Sequence[PolicyChoice]) -> list[str]:
+    """Labels for the choices: the given one, else the name, else a ``.npz`` file's stem, or its
+    folder's name (the run folder) where stems clash."""
+    stems = [Path(c.spec).stem if c.spec.endswith(".npz") else None for c in choices]
+    labels = []
+    for choice, stem in zip(choices, stems):
+        if choice.label is not None:
+            labels.append(choice.label)
+        elif stem is None:
+            labels.append(choice.spec)
+        elif stems.count(stem) > 1 and Path(choice.spec).parent.name:
+            labels.append(Path(choice.spec).parent.name)
+        else:
+            labels.append(stem)
+    return labels
+
+
+def resolve_policies(
+    names: Sequence[str | PolicyChoice], suite: Suite, dynamics: str
+) -> tuple[list[tuple[str, str, bool]], dict[str, str]]:
+    """``(label, make_policy spec, privileged)`` of every policy that can run, and a warning line for
+    each policy skipped (by name). Each name is ``NAME_OR_PATH`` or ``LABEL=NAME_OR_PATH``; a ``.npz``
+    file is labelled by its stem, or by its folder when stems clash. ``ValueError`` for an unknown
+    policy, a policy file that cannot be loaded or two policies with one label."""
+    choices = [n if isinstance(n, PolicyChoice) else parse_policy(n) for n in names]
+    labels = _default_labels(choices)
+    seen: dict[str, str] = {}
+    for choice, label in zip(choices, labels):
+        if label in seen:
+            raise ValueError(f"two policies are labelled {label!r} ({seen[label]!r} and {choice.spec!r}); "
+                             "name them with --policy LABEL=NAME_OR_PATH")
+        seen[label] = choice.spec
+    resolved: list[tuple[str, str, bool]] = []
+    skipped: dict[str, str] = {}
+    env = make_env(suite.leaders[0], suite.starts[0], 1, dynamics)
+    try:
+        for choice, label in zip(choices, labels):
+            spec, warning = policy_spec(choice.spec)
+            if spec is None:
+                skipped[label] = str(warning)
+                continue
+            policy = load_policy(spec, env, seed=0, name=label)
+            resolved.append((label, spec, bool(getattr(policy, "privileged", False))))
+    finally:
+        env.close()
+    if not resolved:
+        raise ValueError("no policy left to compare" + (f" ({'; '.join(skipped.values())})" if skipped else ""))
+    return resolved, skipped
