@@ -18,15 +18,20 @@ from hypothesis import strategies as st
 
 from formation_env import RobotParams, leader_follower_v0
 from formation_env.formation import PRESETS, preset
+from formation_env.leaders import LEADERS as LEADER_PROGRAMS
+from formation_env.recipe import Recipe
+from formation_env.starts import INITS as STARTS
 from formation_env.starts import check_init_name
+from formation_env.worlds import WORLDS
 
 #: examples per fuzz test: bounded in CI; ``FUZZ_EXAMPLES=2000 pytest tests/test_fuzz.py`` digs deeper
 FUZZ = settings(
     max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 
-LEADERS = ("stop", "straight", "circle", "figure8", "stop_and_go", "random", "waypoints", "external")
-INITS = ("formation", "random", "paper_outside", "paper_inside")
+#: every registered leader program, start and world (read from the registries, never listed by hand)
+LEADERS = LEADER_PROGRAMS.names()
+INITS = STARTS.names()
 
 
 @st.composite
@@ -38,7 +43,7 @@ def valid_configs(draw) -> dict:
     except ValueError:  # the paper's starts need the triangle
         init = "formation"
     arena = draw(st.one_of(st.none(), st.floats(3.0, 20.0)))
-    dynamics = draw(st.sampled_from(("pymunk", "kinematic")))
+    dynamics = draw(st.sampled_from(WORLDS.names()))
     dt = draw(st.floats(0.01, 0.2))
     config = {
         "formation": formation,
@@ -499,3 +504,38 @@ def test_any_malformed_start_poses_are_a_value_error_never_another_error(poses):
         assert env.poses() == before
     else:  # only a valid start is taken
         assert len(env.poses()) == 3 and all(math.isfinite(v) for p in env.poses() for v in p)
+
+
+@FUZZ
+@given(config=valid_configs(), seed=st.integers(0, 2**32 - 1), data=st.data())
+def test_a_recipe_of_any_valid_config_is_the_env_of_its_keywords_bit_for_bit(config, seed, data):
+    """The one recipe type builds exactly the env its keywords build: same observations, rewards,
+    infos and poses for the same seed and actions, in every world."""
+    fields = {("world" if k == "dynamics" else k): v for k, v in config.items()}
+    recipe = Recipe(**fields)
+    assert recipe.replace() == recipe
+    envs = (recipe.make_env(), leader_follower_v0.parallel_env(**config))
+    firsts = [env.reset(seed=seed) for env in envs]
+    assert _same(firsts[0], firsts[1])
+    for _ in range(data.draw(st.integers(1, 6), label="steps")):
+        if not envs[0].agents:
+            break
+        actions = {a: np.asarray(data.draw(st.tuples(st.floats(-0.5, 0.5), st.floats(-6.0, 6.0))), np.float32)
+                   for a in envs[0].agents}
+        outs = [env.step(actions) for env in envs]
+        assert _same(outs[0], outs[1])
+        assert envs[0].unwrapped.poses() == envs[1].unwrapped.poses()
+        assert envs[0].agents == envs[1].agents
+
+
+def _same(a, b) -> bool:
+    """Equal bit for bit: dicts of arrays, floats, bools, nested."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    if isinstance(a, float) and math.isnan(a):
+        return isinstance(b, float) and math.isnan(b)
+    return a == b
