@@ -105,10 +105,12 @@ bit.
 Arguments
 ---------
 =========================== ============================================================
-``formation``               preset name (``triangle``, ``line``, ``column``, ``wedge``,
-                            ``diamond``) or a :class:`~formation_env.FormationSpec`
-``leader``                  program name (``stop``, ``straight``, ``circle``, ``figure8``,
-                            ``stop_and_go``, ``random``, ``waypoints``, ``external``), a
+``formation``               a name of :data:`~formation_env.formation.PRESETS` (``triangle``,
+                            ``line``, ``column``, ``wedge``, ``diamond``) or a
+                            :class:`~formation_env.FormationSpec`
+``leader``                  a name of :data:`~formation_env.leaders.LEADERS` (``stop``,
+                            ``straight``, ``circle``, ``figure8``, ``stop_and_go``, ``random``,
+                            ``waypoints``, ``external``, ``arc``), a
                             :class:`~formation_env.leaders.LeaderProgram`, or ``f(t)``
 ``init``                    see *Starting state*
 ``robot``                   :class:`~formation_env.RobotParams` (3pi defaults)
