@@ -24,7 +24,7 @@ from formation_env import leader_follower_v0
 from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.leaders import LEADERS, LeaderChoice
 from formation_env.robot import RobotParams
-from formation_env.starts import INITS, check_init_name
+from formation_env.starts import INITS, InitFn, check_init_name
 from formation_env.validation import number
 from formation_env.worlds import WORLDS
 
@@ -63,7 +63,7 @@ class Recipe:
 
     formation: str | FormationSpec = "triangle"
     leader: str | LeaderChoice | PerEnv = "circle"
-    init: Any = "formation"
+    init: str | InitFn | PerEnv = "formation"
     world: str = "pymunk"
     robot: RobotParams = field(default_factory=RobotParams)
     max_cycles: int = 1200

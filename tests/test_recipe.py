@@ -155,3 +155,19 @@ def test_arc_and_mixed_leader_live_in_the_library():
     assert LEADERS["arc"] is leaders.Arc
     assert tasks.MixedLeader is leaders.MixedLeader
     assert "mixed" not in LEADERS  # a mixture needs its members: a recipe builds it with PerEnv
+
+
+# --- the registries themselves --------------------------------------------------------------------
+@given(st.lists(st.text(alphabet="abcxyz_0", min_size=1, max_size=6), min_size=1, max_size=6, unique=True))
+def test_registering_then_unregistering_leaves_every_registry_as_it_was(names):
+    for registry in (WORLDS, LEADERS, INITS):
+        before = registry.items()
+        fresh = [n for n in names if n not in registry]
+        for n in fresh:
+            registry.register(n, object())
+        assert registry.names() == tuple(name for name, _ in before) + tuple(fresh)  # registration order
+        for n in fresh:
+            with pytest.raises(ValueError, match="already registered"):
+                registry.register(n, object())
+            registry.unregister(n)
+        assert registry.items() == before
