@@ -117,7 +117,7 @@ from formation_env.apps.compare.tables import (  # noqa: F401  (re-exported)
     write_csv,
 )
 from formation_env.apps.compare_ray import describe, run_jobs
-from formation_env.apps.jobs import GLOBAL_METRICS, Episode, Job, run_job
+from formation_env.apps.jobs import GLOBAL_METRICS, LEADERS, Episode, Job, make_env, run_job  # noqa: F401
 from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
 from formation_env.metrics import METRICS
 from formation_env.worlds import WORLDS
@@ -358,6 +358,11 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 
 __all__ = [
+    "LEADERS",
+    "Episode",
+    "Job",
+    "make_env",
+    "run_job",
     "json_safe",
     "write_csv",
     "CompareReport",
