@@ -18,6 +18,9 @@ column     3       single file: each robot follows the one ahead
 wedge      5       a V: the triangle plus one robot behind each outer vertex
 diamond    4       the triangle plus a tail with parents (1, 2)
 ========== ======= ==================================================================
+
+They are the entries of :data:`PRESETS` (a registry of factories ``f(side) -> followers``);
+``preset(name)`` and ``formation="name"`` read it, and one ``PRESETS.register`` line adds one.
 """
 
 from __future__ import annotations

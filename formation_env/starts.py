@@ -12,7 +12,8 @@ callable                  ``f(rng, formation, robot) -> [(x, y, θ), ...]`` for 
 ========================= ===============================================================
 
 The paper's starts need a formation of two followers in which follower 2 has
-parents (leader, follower 1), such as the ``triangle``.
+parents (leader, follower 1), such as the ``triangle``. The names are the entries of
+:data:`INITS` (a registry of ``f(rng, formation, robot, arena) -> poses``).
 """
 
 from __future__ import annotations
