@@ -13,8 +13,8 @@ import baselines.barriers as barriers
 import baselines.desai as desai
 import baselines.navigation as navigation
 import baselines.nf_policy as nf_policy
-import formation_env.geometry as geometry
 import formation_env.apps.paper as paper
+import formation_env.geometry as geometry
 from baselines import NavigationFunctionPolicy
 from baselines.nf_policy import FollowerController
 from formation_env import FormationSpec

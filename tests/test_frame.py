@@ -62,7 +62,7 @@ def random_formations(draw) -> FormationSpec:
     return spec
 
 
-formations = st.one_of(st.sampled_from(PRESETS).map(preset), random_formations())
+formations = st.one_of(st.sampled_from(PRESETS.names()).map(preset), random_formations())
 
 
 def _close(a, b, what: str, rel: bool = False) -> None:

@@ -196,7 +196,7 @@ def test_an_unregistered_policy_is_gone(creep):
 
 # --- the one observation decoder ---------------------------------------------------------------
 @FUZZ
-@given(formation=st.sampled_from(PRESETS), seed=st.integers(0, 10_000), steps=st.integers(0, 5))
+@given(formation=st.sampled_from(PRESETS.names()), seed=st.integers(0, 10_000), steps=st.integers(0, 5))
 def test_the_decoder_reads_what_the_env_wrote_from_the_true_poses(formation, seed, steps):
     env = leader_follower_v0.parallel_env(formation=formation, dynamics="kinematic", init="random", max_cycles=20)
     spec = env.unwrapped.spec
@@ -291,7 +291,7 @@ def test_an_option_of_an_open_ended_for_env_is_checked_by_the_policy():
 
 
 @FUZZ
-@given(name=st.sampled_from(list(POLICIES)), formation=st.sampled_from(PRESETS), seed=st.integers(0, 10_000),
+@given(name=st.sampled_from(list(POLICIES)), formation=st.sampled_from(PRESETS.names()), seed=st.integers(0, 10_000),
        dynamics=st.sampled_from(("kinematic", "pymunk")))
 def test_every_registered_policy_on_every_formation_is_a_deterministic_policy_or_refuses_by_name(
     name, formation, seed, dynamics

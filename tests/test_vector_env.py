@@ -32,6 +32,7 @@ from formation_env.leaders import (
     make_leader,
 )
 from formation_env.robot import DriveModel, drive_step_array, lag_factor
+from formation_env.starts import INITS as STARTS
 from formation_env.starts import check_init_name, check_random_start
 from formation_env.vector_env import NOISE_BLOCK
 
@@ -42,7 +43,7 @@ TWIN = settings(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )
 LEADERS = ("stop", "straight", "circle", "figure8", "stop_and_go", "random", "waypoints", "external")
-INITS = ("formation", "random", "paper_outside", "paper_inside")
+INITS = STARTS.names()  # every registered start
 
 
 def _programs():
