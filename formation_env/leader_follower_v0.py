@@ -153,7 +153,7 @@ from formation_env.render import Renderer, Scene
 from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
 from formation_env.starts import InitFn, check_init_name, check_random_start, make_start
-from formation_env.validation import number
+from formation_env.validation import flag, integer, number
 from formation_env.vector_env import LeaderFollowerVectorEnv
 from formation_env.worlds import WORLDS
 
@@ -197,20 +197,6 @@ class LeaderFollowerSpec:
     @property
     def agents(self) -> tuple[str, ...]:
         return self.formation.agents
-
-
-def _integer(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer ≥ {minimum}, got {value!r}")
-    if maximum is not None and value > maximum:
-        raise ValueError(f"{name} must be an integer ≤ {maximum}, got {value!r}")
-    return int(value)
-
-
-def _flag(name: str, value: Any) -> bool:
-    if not isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name} must be True or False, got {value!r}")
-    return bool(value)
 
 
 class LeaderFollowerEnv(ParallelEnv):
@@ -266,9 +252,9 @@ class LeaderFollowerEnv(ParallelEnv):
             raise ValueError(f"dynamics must be one of {list(self.dynamics_choices())}, got {dynamics!r}")
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(f"render_mode must be None or one of {list(RENDER_MODES)}, got {render_mode!r}")
-        max_cycles = _integer("max_cycles", max_cycles, 1)
+        max_cycles = integer("max_cycles", max_cycles, minimum=1)
         dt = number("dt", dt, minimum=DT_RANGE[0], maximum=DT_RANGE[1], unit=" s")
-        physics_substeps = _integer("physics_substeps", physics_substeps, 1, MAX_SUBSTEPS)
+        physics_substeps = integer("physics_substeps", physics_substeps, minimum=1, maximum=MAX_SUBSTEPS)
         if dynamics == "pymunk" and dt / physics_substeps > MAX_SUBSTEP * (1.0 + 1e-12):
             raise ValueError(
                 f"dt / physics_substeps = {dt / physics_substeps:.3f} s: pymunk substeps longer than {MAX_SUBSTEP} s "
@@ -276,14 +262,14 @@ class LeaderFollowerEnv(ParallelEnv):
             )
         if arena is not None:
             arena = number("arena", arena, positive=True, maximum=MAX_ARENA, unit=" m")
-        walls = _flag("walls", walls)
+        walls = flag("walls", walls)
         if walls and arena is None:
             raise ValueError("walls=True needs an arena half-width, got arena=None")
         pose_noise = number("pose_noise", pose_noise, minimum=0.0, maximum=MAX_POSE_NOISE, unit=" m")
         heading_noise = number("heading_noise", heading_noise, minimum=0.0, maximum=MAX_HEADING_NOISE, unit=" rad")
-        latency = _integer("latency", latency, 0, MAX_LATENCY)
+        latency = integer("latency", latency, minimum=0, maximum=MAX_LATENCY)
         weights = RewardWeights(error_scale, effort_weight, collision_penalty)
-        terminate_on_collision = _flag("terminate_on_collision", terminate_on_collision)
+        terminate_on_collision = flag("terminate_on_collision", terminate_on_collision)
         check_init_name(init, formation)
         if isinstance(leader, LeaderProgram):  # the env drives its own copy: programs keep state
             leader = copy.deepcopy(leader)

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from formation_env.registry import Registry
-from formation_env.validation import number
+from formation_env.validation import integer, number
 
 
 class LeaderProgram:
@@ -151,9 +151,7 @@ class RandomSmooth(LeaderProgram):
         self.v_mean = _non_negative("v_mean", v_mean)
         self.v_amp = _non_negative("v_amp", v_amp)
         self.omega_amp = _non_negative("omega_amp", omega_amp)
-        if isinstance(modes, bool) or not isinstance(modes, int) or modes < 1:
-            raise ValueError(f"modes must be an integer ≥ 1, got {modes!r}")
-        self.modes = modes
+        self.modes = integer("modes", modes, minimum=1)
         self.f_min = _positive("f_min", f_min)
         self.f_max = _positive("f_max", f_max)
         if self.f_max < self.f_min:

@@ -55,6 +55,8 @@ from typing import Any
 
 import numpy as np
 
+from formation_env.validation import integer
+
 #: relative part of the settling band: a share of the peak error
 BAND_REL = 0.05
 #: absolute floor of the settling band (m)
@@ -289,8 +291,7 @@ def decay_rate(
     t, e = _pair(t, e)
     offset = _non_negative("offset", offset)
     floor = settling_band(e) if floor is None else _non_negative("floor", floor)
-    if isinstance(min_points, bool) or not isinstance(min_points, (int, np.integer)) or min_points < 2:
-        raise ValueError(f"min_points must be an integer ≥ 2, got {min_points!r}")
+    integer("min_points", min_points, minimum=2)
     min_duration = _non_negative("min_duration", min_duration)
     excess = e - offset
     start = int(np.argmax(e))

@@ -25,7 +25,7 @@ from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.leaders import LEADERS, LeaderChoice
 from formation_env.robot import RobotParams
 from formation_env.starts import INITS, InitFn, check_init_name
-from formation_env.validation import number
+from formation_env.validation import integer, number
 from formation_env.worlds import WORLDS
 
 
@@ -40,12 +40,6 @@ class PerEnv:
     def __post_init__(self) -> None:
         if not callable(self.factory):
             raise ValueError(f"PerEnv factory must be callable f(formation), got {self.factory!r}")
-
-
-def _integer(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"recipe {name} must be an integer ≥ {minimum}, got {value!r}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -97,9 +91,9 @@ class Recipe:
         WORLDS.entry(self.world)
         if not isinstance(self.robot, RobotParams):
             raise ValueError(f"recipe robot must be a RobotParams, got {self.robot!r}")
-        _integer("max_cycles", self.max_cycles, 1)
-        _integer("physics_substeps", self.physics_substeps, 1)
-        _integer("latency", self.latency, 0)
+        integer("recipe max_cycles", self.max_cycles, minimum=1)
+        integer("recipe physics_substeps", self.physics_substeps, minimum=1)
+        integer("recipe latency", self.latency, minimum=0)
         number("recipe dt", self.dt, positive=True, unit=" s")
         if self.arena is not None:
             number("recipe arena", self.arena, positive=True, unit=" m")

@@ -32,3 +32,24 @@ def number(
     if maximum is not None and value > maximum:
         raise ValueError(f"{name} must be ≤ {maximum:g}{unit}, got {value!r}")
     return value
+
+
+def integer(name: str, value: Any, *, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as an int, or ``ValueError`` naming ``name``: not an integer (bools and floats are
+    not, even ``2.0``; numpy integers are), below ``minimum``, above ``maximum``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        bound = "" if minimum is None else f" ≥ {minimum}"
+        raise ValueError(f"{name} must be an integer{bound}, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be an integer ≥ {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be an integer ≤ {maximum}, got {value!r}")
+    return int(value)
+
+
+def flag(name: str, value: Any) -> bool:
+    """``value`` as a bool, or ``ValueError`` naming ``name`` unless it is ``True`` or ``False``
+    (``0``, ``1`` and strings are not)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)

@@ -268,6 +268,15 @@ def test_output_checks_name_the_option_and_the_problem(tmp_path):
     assert check_output_file(tmp_path / "new" / "deep" / "a.GIF", (".gif",)) == tmp_path / "new" / "deep" / "a.GIF"
     assert not (tmp_path / "new").exists()  # checking creates nothing
     for steps in (0, -3, 2.5, True):
-        with pytest.raises(ValueError, match="steps must be an integer ≥ 1"):
+        with pytest.raises(ValueError, match=r"steps.* must be an integer ≥ 1"):
             run_laws(tmp_path / "laws", steps=steps, progress=False)
     assert not (tmp_path / "laws").exists()
+
+
+@pytest.mark.parametrize("argv", [["reproduce-paper", "--steps", "--"], ["demo", "--max-cycles", "--"],
+                                  ["compare", "--seeds", "--", "3"], ["reproduce-paper", "--steps=--"]])
+def test_a_bare_double_dash_is_a_usage_error_not_a_traceback(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(argv)
+    assert exit_info.value.code == 2
+    assert "unexpected '--'" in capsys.readouterr().err

@@ -4,9 +4,12 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from formation_env import FollowerSpec, FormationSpec, RobotParams, leader_follower_v0
 from formation_env.leaders import Circle
+from formation_env.validation import flag, integer
 
 
 def make(**kwargs):
@@ -171,3 +174,26 @@ def test_leader_breaking_its_declared_bounds_is_reported():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="non-finite"):
         env.step({a: np.zeros(2, np.float32) for a in env.agents})
+
+
+@pytest.mark.parametrize("bad", [True, False, 2.0, 1.5, "3", None, np.float64(2.0), np.bool_(True), [1]])
+def test_integer_refuses_what_is_not_an_integer_naming_it(bad):
+    with pytest.raises(ValueError, match="^steps must be an integer"):
+        integer("steps", bad, minimum=0)
+
+
+@given(st.integers(-10**6, 10**6), st.integers(-100, 100), st.integers(0, 200))
+def test_integer_accepts_exactly_the_integers_in_range(value, lo, width):
+    hi = lo + width
+    if lo <= value <= hi:
+        assert integer("k", np.int64(value), minimum=lo, maximum=hi) == value
+    else:
+        with pytest.raises(ValueError, match="^k must be an integer [≥≤]"):
+            integer("k", value, minimum=lo, maximum=hi)
+
+
+@pytest.mark.parametrize("bad", [0, 1, "True", None, 1.0])
+def test_flag_takes_only_true_or_false(bad):
+    with pytest.raises(ValueError, match="^walls must be True or False"):
+        flag("walls", bad)
+    assert flag("walls", np.bool_(True)) is True

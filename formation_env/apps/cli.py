@@ -209,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; exit status 0, or 2 with a one-line message for a bad argument (argparse
     prints usage and exits 2 itself for a malformed one)."""
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a == "--" or a.endswith("=--") for a in argv):  # argparse turns '--' into an empty list
+        parser.error("unexpected '--': no command takes positional arguments, and '--' is no value")
     args = parser.parse_args(argv)
     try:
         return args.func(args)

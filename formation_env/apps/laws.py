@@ -19,6 +19,7 @@ from baselines import make_policy
 from formation_env.apps.plotting import new_figure, plot_trajectories
 from formation_env.apps.rollout import EpisodeResult, ProgressBar, check_output_dir, clear_owned, run_episode
 from formation_env.apps.scenarios import SINGULAR_SCENARIOS, scenario
+from formation_env.validation import integer
 from formation_env.worlds import WORLDS
 
 #: policies compared by default: (name for make_policy, label in the table)
@@ -93,8 +94,8 @@ def run_laws(
     run, default the scenario's length) must be an integer ≥ 1: ``ValueError`` otherwise.
     """
 
-    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
-        raise ValueError(f"steps must be an integer ≥ 1 (or None for the scenario's length), got {steps!r}")
+    if steps is not None:
+        integer("steps (or None for the scenario's length)", steps, minimum=1)
     out = check_output_dir(out_dir)
     report = LawsReport()
     runs: dict[tuple[str, str, str], EpisodeResult] = {}

@@ -56,7 +56,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from formation_env.validation import number
+from formation_env.validation import integer, number
 
 #: command bytes (Pololu 3pi serial slave)
 SIGNATURE = 0x81
@@ -148,8 +148,7 @@ class Link:
     ) -> None:
 
         number(f"link {name or url!r}: timeout (s)", timeout, positive=True)
-        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-            raise ValueError(f"link {name or url!r}: retries must be an integer ≥ 0, got {retries!r}")
+        integer(f"link {name or url!r}: retries", retries, minimum=0)
         self.url = url
         self.name = name or url
         self.baudrate = baudrate

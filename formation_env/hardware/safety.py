@@ -41,7 +41,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from formation_env.hardware.link import BATTERY_PLAUSIBLE_MV, LinkError
-from formation_env.validation import number
+from formation_env.validation import integer, number
 
 
 class Terminated(BaseException):
@@ -107,8 +107,7 @@ class SafetyLimits:
         number("SafetyLimits.arena_margin", self.arena_margin, minimum=0.0)
         for name in ("max_missed_frames", "battery_every"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"SafetyLimits.{name} must be an integer ≥ 0, got {value!r}")
+            integer(f"SafetyLimits.{name}", value, minimum=0)
         lo, hi = BATTERY_PLAUSIBLE_MV
         mv = number("SafetyLimits.battery_min_mv", self.battery_min_mv, minimum=0.0)
         if mv > hi:

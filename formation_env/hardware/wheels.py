@@ -57,7 +57,7 @@ from typing import Any
 
 from formation_env.hardware.safety import SafetyLimits
 from formation_env.robot import RobotParams, saturate_common, wheel_speeds
-from formation_env.validation import number
+from formation_env.validation import integer, number
 
 MAX_BYTE = 127
 
@@ -261,8 +261,8 @@ def _robot(i: int, entry: Any, defaults: dict[str, Any]) -> RobotConfig:
     if not isinstance(port, str) or not port.strip():
         raise ValueError(f"{where}: port must be a serial URL string or {NO_PORT!r}, got {port!r}")
     marker = entry.pop("marker_id", None)
-    if marker is not None and (isinstance(marker, bool) or not isinstance(marker, int) or marker < 0):
-        raise ValueError(f"{where}: marker_id must be an integer ≥ 0, got {marker!r}")
+    if marker is not None:
+        integer(f"{where}: marker_id", marker, minimum=0)
     values = {**defaults, **_calibration_values(where, entry)}
     try:
         calibration = WheelCalibration(**values)

@@ -120,6 +120,7 @@ from formation_env.apps.paper.tables import (  # noqa: F401  (re-exported)
     write_csv,
 )
 from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
+from formation_env.validation import integer
 from formation_env.worlds import WORLDS
 
 
@@ -164,8 +165,7 @@ def run_paper(
     for dyn in dynamics:
         if not isinstance(dyn, str) or dyn not in WORLDS:
             raise ValueError(f"dynamics must be among {WORLDS.names()}, got {dyn!r}")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps must be an integer ≥ 1, got {steps!r}")
+    integer("steps", steps, minimum=1)
     start = time.perf_counter()
     out = check_output_dir(out_dir)
     equilibrium = paper_equilibrium()
