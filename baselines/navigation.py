@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry
+from formation_env.robot import wheel_speeds
 from formation_env.geometry import wrap_angle
 from formation_env.validation import number
 
@@ -220,6 +221,21 @@ def saturate(v: float, omega: float, v_max: float, omega_max: float, mode: Satur
         return vc, wc, 1.0 if (vc == v and wc == omega) else 0.0
     factor = min(1.0, v_max / abs(v) if v else math.inf, omega_max / abs(omega) if omega else math.inf)
     return v * factor, omega * factor, factor
+
+
+def lift_dead_band(v: float, omega: float, wheel_base: float, target: float) -> tuple[float, float, float]:
+    """Lift a command whose wheels all lie below ``target`` (m/s) so that its faster wheel turns at
+    ``target`` (§11): ``(λv, λω)`` with ``λ = target / max(|v_R|, |v_L|) ≥ 1``.
+
+    One common factor ``λ > 0`` keeps the direction of ``u`` and so of ``ṗ = J(θ) u``: ``V̇`` is
+    multiplied by ``λ`` and keeps its sign. A command that is zero, or whose faster wheel already
+    reaches ``target``, is returned unchanged (``λ = 1``). Returns ``(v, ω, λ)``."""
+    right, left = wheel_speeds(v, omega, wheel_base)
+    peak = max(abs(right), abs(left))
+    if peak == 0.0 or peak >= target:
+        return v, omega, 1.0
+    factor = target / peak
+    return factor * v, factor * omega, factor
 
 
 def branch(psi_error_wrapped: float, previous: float | None, delta: float) -> float:

@@ -21,6 +21,12 @@ option               values (default first)     meaning
 ``a1``               ``2h + d`` (``2h + 2d``)   barrier of one-parent followers (leader parent)
 ``ridge_delta``      0 (0.05 with pose noise)   hysteresis at the ``ψ̃ = ±π`` ridge (§5), rad
 ``recovery_speed``   0.1                        speed of the output point outside every domain, m/s
+``dead_band``        ``"lift"``, ``"none"``     compensate the robot's wheel dead band (§11)
+``lift_margin``      1.2                        a lifted command's faster wheel turns at this
+                                                multiple of the dead band
+``rest_below``       0.25                       come to rest when the law's faster wheel falls
+                                                below this share of the dead band (§11)
+``wake_above``       0.5                        leave rest when it rises above this share
 ==================== ========================== ==================================================
 """
 
@@ -41,13 +47,14 @@ from baselines.navigation import (
     chart_command,
     evaluate_one_parent,
     evaluate_two_parents,
+    lift_dead_band,
     recovery_direction,
     saturate,
 )
 from baselines.observations import Parent, observed_parents, parents_from_poses
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.robot import RobotParams
+from formation_env.robot import RobotParams, wheel_speeds
 from formation_env.validation import number
 
 #: keep the active function unless the other is smaller by more than this (§3, switching)
@@ -60,6 +67,7 @@ _CHOICES = {
     "inside_rate": ("product", "gradient"),
     "a_in": ("paper", "uniform"),
     "saturation": ("scale", "clip", "none"),
+    "dead_band": ("lift", "none"),
 }
 
 
@@ -76,6 +84,10 @@ class NFOptions:
     a1: float | None = None
     ridge_delta: float = 0.0
     recovery_speed: float = 0.1
+    dead_band: str = "lift"
+    lift_margin: float = 1.2
+    rest_below: float = 0.25
+    wake_above: float = 0.5
 
     def __post_init__(self) -> None:
         for name, allowed in _CHOICES.items():
@@ -87,6 +99,14 @@ class NFOptions:
             number(name, getattr(self, name), minimum=0.0)
         if self.a1 is not None:
             number("a1 (a length in metres, or None)", self.a1)
+        number("lift_margin", self.lift_margin, minimum=1.0, maximum=10.0)
+        number("rest_below", self.rest_below, minimum=0.0, maximum=1.0)
+        number("wake_above", self.wake_above, minimum=0.0, maximum=1.0)
+        if not self.wake_above >= self.rest_below:
+            raise ValueError(
+                f"wake_above ({self.wake_above}) must be at least rest_below ({self.rest_below}): "
+                "a follower at rest must not wake at once"
+            )
 
 
 @dataclass
@@ -99,6 +119,8 @@ class Diagnostics:
     psi_error: float = math.nan  #: ψ̃ on the branch used (rad)
     commanded: tuple[float, float] = (0.0, 0.0)  #: (v, ω) before saturation
     saturation: float = 1.0  #: common factor applied (scale), 0 if clipped, 1 if none
+    lift: float = 1.0  #: factor λ ≥ 1 by which the dead-band compensation lifted the command (§11)
+    resting: bool = False  #: the law's command is inside the dead band and left there (§11)
     switches: int = 0  #: function switches since reset
 
 
@@ -115,6 +137,9 @@ class FollowerController:
         self.two = isinstance(geometry, TwoParentGeometry)
         self.d = robot.d
         self.v_max, self.omega_max = robot.v_max, robot.omega_max
+        self.wheel_base = robot.wheel_base
+        self.band = robot.dead_band if options.dead_band == "lift" else 0.0
+        self.lift_target = min(options.lift_margin * self.band, robot.wheel_speed_max)
         self.options = options
         self.reset()
 
@@ -123,6 +148,7 @@ class FollowerController:
         self.recovering = False
         self.previous_psi: float | None = None
         self.switches = 0
+        self.resting = False
 
     def evaluate(self, parents: Sequence[Parent]) -> dict[str, Evaluation]:
         """Every navigation function of this follower at the current relative poses."""
@@ -178,7 +204,28 @@ class FollowerController:
                 self.active = None
         v, w, factor = saturate(u[0], u[1], self.v_max, self.omega_max, o.saturation)
         diag.commanded, diag.saturation, diag.switches = u, factor, self.switches
+        if self.band > 0.0:
+            v, w = self._compensate(v, w, diag)
         return v, w, diag
+
+    def _compensate(self, v: float, w: float, diag: Diagnostics) -> tuple[float, float]:
+        """Dead-band compensation (§11): lift a wanted command below the band by one factor λ ≥ 1,
+        unless the follower is at rest (hysteresis between ``rest_below`` and ``wake_above``)."""
+        o = self.options
+        right, left = wheel_speeds(v, w, self.wheel_base)
+        peak = max(abs(right), abs(left))
+        if self.resting:
+            self.resting = not peak > o.wake_above * self.band
+        else:
+            self.resting = peak < o.rest_below * self.band
+        diag.resting = self.resting
+        if self.resting:
+            return v, w
+        lv, lw, diag.lift = lift_dead_band(v, w, self.wheel_base, self.lift_target)
+        if diag.lift == 1.0:
+            return v, w
+        lv, lw, _ = saturate(lv, lw, self.v_max, self.omega_max, "scale")
+        return lv, lw
 
 
 def follower_geometry(
