@@ -238,6 +238,21 @@ def lift_dead_band(v: float, omega: float, wheel_base: float, target: float) -> 
     return factor * v, factor * omega, factor
 
 
+def goal_distance(parents: list[tuple[float, float, float, float]], geometry: OneParentGeometry | TwoParentGeometry) -> float:
+    """Distance (m) of the output point (the origin) from its local goal, seen from the parents
+    ``(x, y, cos, sin)`` (follower frame): the env's ``local_error``. One parent: the goal is
+    ``r + l10des (cos(θ_p + ψ10des), sin(θ_p + ψ10des))``; two parents a, b: it is
+    ``r_b + l21des (cos(β10 + ψ21des), sin(β10 + ψ21des))``, the desired triangle turned onto
+    the parents' actual base ``r_b − r_a`` (§3)."""
+    if isinstance(geometry, TwoParentGeometry):
+        (ax, ay, _, _), (bx, by, _, _) = parents
+        angle = math.atan2(by - ay, bx - ax) + geometry.psi21des
+        return math.hypot(bx + geometry.l21des * math.cos(angle), by + geometry.l21des * math.sin(angle))
+    rx, ry, c, s = parents[0]
+    angle = math.atan2(s, c) + geometry.psi_des
+    return math.hypot(rx + geometry.l_des * math.cos(angle), ry + geometry.l_des * math.sin(angle))
+
+
 def branch(psi_error_wrapped: float, previous: float | None, delta: float) -> float:
     """The ridge tie-break (§5): keep the branch of the previous ``ψ̃`` until it is more than
     ``π + δ`` away from zero; the wrapped value (``+π`` on the ridge) otherwise."""

@@ -24,9 +24,9 @@ option               values (default first)     meaning
 ``dead_band``        ``"lift"``, ``"none"``     compensate the robot's wheel dead band (§11)
 ``lift_margin``      1.2                        a lifted command's faster wheel turns at this
                                                 multiple of the dead band
-``rest_below``       0.25                       come to rest when the law's faster wheel falls
-                                                below this share of the dead band (§11)
-``wake_above``       0.5                        leave rest when it rises above this share
+``rest_within``      0.0004                     come to rest (no lift) within this distance of
+                                                the local goal, m (§11)
+``wake_beyond``      0.0008                     leave rest beyond this distance, m
 ==================== ========================== ==================================================
 """
 
@@ -47,6 +47,7 @@ from baselines.navigation import (
     chart_command,
     evaluate_one_parent,
     evaluate_two_parents,
+    goal_distance,
     lift_dead_band,
     recovery_direction,
     saturate,
@@ -54,7 +55,7 @@ from baselines.navigation import (
 from baselines.observations import Parent, observed_parents, parents_from_poses
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.robot import RobotParams, wheel_speeds
+from formation_env.robot import RobotParams
 from formation_env.validation import number
 
 #: keep the active function unless the other is smaller by more than this (§3, switching)
@@ -86,8 +87,8 @@ class NFOptions:
     recovery_speed: float = 0.1
     dead_band: str = "lift"
     lift_margin: float = 1.2
-    rest_below: float = 0.25
-    wake_above: float = 0.5
+    rest_within: float = 4e-4
+    wake_beyond: float = 8e-4
 
     def __post_init__(self) -> None:
         for name, allowed in _CHOICES.items():
@@ -100,11 +101,11 @@ class NFOptions:
         if self.a1 is not None:
             number("a1 (a length in metres, or None)", self.a1)
         number("lift_margin", self.lift_margin, minimum=1.0, maximum=10.0)
-        number("rest_below", self.rest_below, minimum=0.0, maximum=1.0)
-        number("wake_above", self.wake_above, minimum=0.0, maximum=1.0)
-        if not self.wake_above >= self.rest_below:
+        number("rest_within (m)", self.rest_within, minimum=0.0, maximum=1.0)
+        number("wake_beyond (m)", self.wake_beyond, minimum=0.0, maximum=1.0)
+        if not self.wake_beyond >= self.rest_within:
             raise ValueError(
-                f"wake_above ({self.wake_above}) must be at least rest_below ({self.rest_below}): "
+                f"wake_beyond ({self.wake_beyond} m) must be at least rest_within ({self.rest_within} m): "
                 "a follower at rest must not wake at once"
             )
 
@@ -149,6 +150,7 @@ class FollowerController:
         self.previous_psi: float | None = None
         self.switches = 0
         self.resting = False
+        self.last_lift: tuple[float, float] | None = None
 
     def evaluate(self, parents: Sequence[Parent]) -> dict[str, Evaluation]:
         """Every navigation function of this follower at the current relative poses."""
@@ -204,25 +206,26 @@ class FollowerController:
                 self.active = None
         v, w, factor = saturate(u[0], u[1], self.v_max, self.omega_max, o.saturation)
         diag.commanded, diag.saturation, diag.switches = u, factor, self.switches
-        if self.band > 0.0:
-            v, w = self._compensate(v, w, diag)
+        if self.band > 0.0 and diag.mode == "nf":
+            v, w = self._compensate(v, w, parents, diag)
         return v, w, diag
 
-    def _compensate(self, v: float, w: float, diag: Diagnostics) -> tuple[float, float]:
+    def _compensate(self, v: float, w: float, parents: Sequence[Parent], diag: Diagnostics) -> tuple[float, float]:
         """Dead-band compensation (§11): lift a wanted command below the band by one factor λ ≥ 1,
-        unless the follower is at rest (hysteresis between ``rest_below`` and ``wake_above``)."""
+        unless the follower is at rest. It comes to rest within ``rest_within`` of its local goal,
+        or when a lifted command reverses the previous one (the goal was crossed); it wakes
+        beyond ``wake_beyond``."""
         o = self.options
-        right, left = wheel_speeds(v, w, self.wheel_base)
-        peak = max(abs(right), abs(left))
-        if self.resting:
-            self.resting = not peak > o.wake_above * self.band
-        else:
-            self.resting = peak < o.rest_below * self.band
-        diag.resting = self.resting
-        if self.resting:
-            return v, w
-        lv, lw, diag.lift = lift_dead_band(v, w, self.wheel_base, self.lift_target)
-        if diag.lift == 1.0:
+        error = goal_distance(parents, self.geometry)
+        self.resting = not error > o.wake_beyond if self.resting else error < o.rest_within
+        lv, lw, lift = (v, w, 1.0) if self.resting else lift_dead_band(v, w, self.wheel_base, self.lift_target)
+        if lift > 1.0:
+            pv, pw = self.last_lift or (0.0, 0.0)
+            if pv * lv + self.d * self.d * pw * lw < 0.0:  # ṗ = (v, d ω) reversed (§11)
+                self.resting, lv, lw, lift = True, v, w, 1.0
+        self.last_lift = (lv, lw) if lift > 1.0 else None
+        diag.resting, diag.lift = self.resting, lift
+        if lift == 1.0:
             return v, w
         lv, lw, _ = saturate(lv, lw, self.v_max, self.omega_max, "scale")
         return lv, lw
