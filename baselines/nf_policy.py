@@ -24,9 +24,11 @@ option               values (default first)     meaning
 ``dead_band``        ``"lift"``, ``"none"``     compensate the robot's wheel dead band (§11)
 ``lift_margin``      1.2                        a lifted command's faster wheel turns at this
                                                 multiple of the dead band
-``rest_within``      0.0004                     come to rest (no lift) within this distance of
+``rest_within``      0.0003                     come to rest (no lift) within this distance of
                                                 the local goal, m (§11)
 ``wake_beyond``      0.0008                     leave rest beyond this distance, m
+``rest_share``       0.2                        within ``wake_beyond``, also rest where the
+                                                law's faster wheel is below this share of the band
 ==================== ========================== ==================================================
 """
 
@@ -55,7 +57,7 @@ from baselines.navigation import (
 from baselines.observations import Parent, observed_parents, parents_from_poses
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.robot import RobotParams
+from formation_env.robot import RobotParams, wheel_speeds
 from formation_env.validation import number
 
 #: keep the active function unless the other is smaller by more than this (§3, switching)
@@ -87,8 +89,9 @@ class NFOptions:
     recovery_speed: float = 0.1
     dead_band: str = "lift"
     lift_margin: float = 1.2
-    rest_within: float = 4e-4
+    rest_within: float = 3e-4
     wake_beyond: float = 8e-4
+    rest_share: float = 0.2
 
     def __post_init__(self) -> None:
         for name, allowed in _CHOICES.items():
@@ -103,6 +106,7 @@ class NFOptions:
         number("lift_margin", self.lift_margin, minimum=1.0, maximum=10.0)
         number("rest_within (m)", self.rest_within, minimum=0.0, maximum=1.0)
         number("wake_beyond (m)", self.wake_beyond, minimum=0.0, maximum=1.0)
+        number("rest_share", self.rest_share, minimum=0.0, maximum=1.0)
         if not self.wake_beyond >= self.rest_within:
             raise ValueError(
                 f"wake_beyond ({self.wake_beyond} m) must be at least rest_within ({self.rest_within} m): "
@@ -212,16 +216,23 @@ class FollowerController:
 
     def _compensate(self, v: float, w: float, parents: Sequence[Parent], diag: Diagnostics) -> tuple[float, float]:
         """Dead-band compensation (§11): lift a wanted command below the band by one factor λ ≥ 1,
-        unless the follower is at rest. It comes to rest within ``rest_within`` of its local goal,
-        or when a lifted command reverses the previous one (the goal was crossed); it wakes
-        beyond ``wake_beyond``."""
+        unless the follower is at rest. It comes to rest within ``rest_within`` (m) of its local
+        goal, or within ``wake_beyond`` (m) when the law's faster wheel is below ``rest_share`` of
+        the band or a lifted command reverses the previous one (the goal was crossed); it wakes
+        beyond ``wake_beyond``. At rest the command is the law's own."""
         o = self.options
         error = goal_distance(parents, self.geometry)
-        self.resting = not error > o.wake_beyond if self.resting else error < o.rest_within
+        if self.resting:
+            self.resting = not error > o.wake_beyond
+        else:
+            # the law's own faster wheel, as a share of the band: a weak command near the goal
+            right, left = wheel_speeds(v, w, self.wheel_base)
+            peak = max(abs(right), abs(left)) / self.band
+            self.resting = error < o.rest_within or (error < o.wake_beyond and peak < o.rest_share)
         lv, lw, lift = (v, w, 1.0) if self.resting else lift_dead_band(v, w, self.wheel_base, self.lift_target)
-        if lift > 1.0:
+        if lift > 1.0 and error < o.wake_beyond:
             pv, pw = self.last_lift or (0.0, 0.0)
-            if pv * lv + self.d * self.d * pw * lw < 0.0:  # ṗ = (v, d ω) reversed (§11)
+            if pv * lv + self.d * self.d * pw * lw < 0.0:  # ṗ = (v, d ω) reversed: the goal was crossed
                 self.resting, lv, lw, lift = True, v, w, 1.0
         self.last_lift = (lv, lw) if lift > 1.0 else None
         diag.resting, diag.lift = self.resting, lift

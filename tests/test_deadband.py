@@ -181,7 +181,7 @@ def test_rest_is_entered_within_and_left_beyond_its_thresholds():
     until it is beyond ``wake_beyond``."""
     spec = preset("triangle")
     goal = spec.followers[0].desired
-    policy = NavigationFunctionPolicy(spec, ROBOT)
+    policy = NavigationFunctionPolicy(spec, ROBOT, rest_share=0.0)  # the distance hysteresis alone
     plain = NavigationFunctionPolicy(spec, ROBOT, dead_band="none")
     band = ROBOT.dead_band
 
@@ -200,16 +200,41 @@ def test_rest_is_entered_within_and_left_beyond_its_thresholds():
     assert peak < band and diag.lift > 1.0 and not diag.resting
     assert max(abs(x) for x in wheel_speeds(*command, ROBOT.wheel_base)) == pytest.approx(1.2 * band)
     assert command[0] * law[1] == pytest.approx(command[1] * law[0], rel=1e-5)  # parallel
-    command, law, peak, diag = at(0.00045)  # between the thresholds, from beyond: still lifted
+    command, law, peak, diag = at(0.0006)  # between the thresholds, from beyond: still lifted
     assert diag.lift > 1.0 and not diag.resting
     command, law, peak, diag = at(0.0002)  # within rest_within: at rest, the law's own command
     assert peak < band and diag.resting and diag.lift == 1.0 and (command == law).all()
-    command, law, peak, diag = at(0.00045)  # between the thresholds, from within: still at rest
+    command, law, peak, diag = at(0.0006)  # between the thresholds, from within: still at rest
     assert diag.resting and (command == law).all()
-    command, law, peak, diag = at(0.0008)  # beyond wake_beyond: lifted again
+    command, law, peak, diag = at(0.0009)  # beyond wake_beyond: lifted again
     assert not diag.resting and diag.lift > 1.0
     policy.reset()  # reset forgets the rest
     assert not policy.controllers["follower_1"].resting
+    # within wake_beyond, a law too weak to matter (faster wheel below rest_share × band) rests too
+    policy = NavigationFunctionPolicy(spec, ROBOT)
+    command, law, peak, diag = at(0.00045)
+    assert peak < 0.2 * band and diag.resting and (command == law).all()
+    command, law, peak, diag = at(0.0009)  # beyond wake_beyond it is lifted, however weak
+    assert diag.lift > 1.0 and not diag.resting
+
+
+def test_a_reversed_lift_brings_the_follower_to_rest():
+    """Within ``wake_beyond``, a lifted command opposite to the previous lifted one means the
+    goal was crossed: the follower rests instead of stepping back (which would chatter)."""
+    spec = preset("triangle")
+    goal = spec.followers[0].desired
+    policy = NavigationFunctionPolicy(spec, ROBOT, rest_share=0.0, rest_within=1e-4)
+
+    def at(dx):
+        c = centre_from_output_point(goal[0] - dx, goal[1], 0.0, ROBOT.d)
+        state = [(0.0, 0.0, 0.0), (c[0], c[1], 0.0), (c[0], c[1] - 0.5, 0.0)]
+        return policy.act_from_poses(state)["follower_1"].astype(float), policy.diagnostics["follower_1"]
+
+    forward, diag = at(0.0006)
+    assert forward[0] > 0.0 and diag.lift > 1.0
+    command, diag = at(-0.0006)  # crossed: the law now says back
+    assert diag.resting and diag.lift == 1.0
+    assert max(abs(x) for x in wheel_speeds(*command, ROBOT.wheel_base)) < ROBOT.dead_band
 
 
 @pytest.mark.parametrize(
