@@ -1,0 +1,152 @@
+"""Dead-band compensation of the navigation-function policy: final errors and chattering.
+
+For every preset formation and both worlds (pymunk, kinematic), the NF policy with
+``dead_band="lift"`` (the default) and ``dead_band="none"`` runs episodes with the default 3pi
+robot (dead band 0.01 m/s, motor lag 0.05 s), the leader stopped and random starts (seeds
+``0 .. N-1``), for 60 s. Per cell it reports the final local and leader-frame (global) errors of
+every follower (median and maximum over seeds and followers, mm), the share of followers below
+1 mm, the wheel-command sign changes per second over the last 20 s (at rest; maximum over runs
+of the sum over followers) and the episodes that ended in a contact (skipped from the figures).
+
+Run from the repository root::
+
+    python benchmarks/deadband.py                 # 100 seeds, writes benchmarks/RESULTS.md
+    python benchmarks/deadband.py --seeds 5 --no-write
+
+The results go into this script's section of ``benchmarks/RESULTS.md`` (between the
+``deadband`` markers); other sections are kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+
+import numpy as np
+from _common import machine_facts, section_head, write_section
+
+from baselines import NavigationFunctionPolicy
+from formation_env import RobotParams, leader_follower_v0
+from formation_env.formation import PRESETS
+from formation_env.robot import wheel_speeds
+
+STEPS = 1200  #: 60 s at dt = 0.05 s
+TAIL = 400  #: the last 20 s, "at rest"
+WORLDS = ("pymunk", "kinematic")
+
+
+def episode(formation: str, dynamics: str, seed: int, compensation: str):
+    """Final local and global errors (m) of every follower and wheel-command sign changes per
+    second over the last ``TAIL`` steps, or ``None`` after a contact."""
+    robot = RobotParams()
+    env = leader_follower_v0.parallel_env(
+        formation=formation, leader="stop", init="random", dynamics=dynamics, robot=robot, max_cycles=STEPS
+    )
+    obs, infos = env.reset(seed=seed)
+    policy = NavigationFunctionPolicy.for_env(env, dead_band=compensation)
+    signs: dict[str, np.ndarray] = {}
+    changes = 0
+    for t in range(STEPS):
+        actions = policy(obs)
+        if t >= STEPS - TAIL:
+            for agent, (v, w) in actions.items():
+                s = np.sign(wheel_speeds(float(v), float(w), robot.wheel_base))
+                if agent in signs:
+                    changes += int(np.sum(s * signs[agent] < 0))
+                signs[agent] = s
+        obs, _, terminations, _, infos = env.step(actions)
+        if any(terminations.values()):
+            env.close()
+            return None
+    dt = env.unwrapped.spec.dt
+    env.close()
+    local = [i["local_error"] for i in infos.values()]
+    global_ = [i["global_error"] for i in infos.values()]
+    return local, global_, changes / (TAIL * dt)
+
+
+def cell(formation: str, dynamics: str, compensation: str, seeds: int) -> dict:
+    runs = [r for r in (episode(formation, dynamics, s, compensation) for s in range(seeds)) if r is not None]
+    local = np.array([x for r in runs for x in r[0]]) * 1e3
+    global_ = np.array([x for r in runs for x in r[1]]) * 1e3
+    return {
+        "runs": len(runs),
+        "contacts": seeds - len(runs),
+        "local_median": float(np.median(local)),
+        "local_max": float(local.max()),
+        "local_below": float(np.mean(local < 1.0)),
+        "global_median": float(np.median(global_)),
+        "global_max": float(global_.max()),
+        "changes": max(r[2] for r in runs),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, default=100, help="random starts per preset, world and option (default 100)")
+    p.add_argument("--formations", default=",".join(PRESETS), help="comma-separated presets (default: all)")
+    p.add_argument("--no-write", action="store_true", help="do not update RESULTS.md")
+    args = p.parse_args(argv)
+    if args.seeds < 1:
+        p.error(f"--seeds must be at least 1, got {args.seeds}")
+    formations = [f.strip() for f in args.formations.split(",") if f.strip()]
+    unknown = sorted(set(formations) - set(PRESETS))
+    if unknown:
+        p.error(f"--formations: unknown {unknown}; presets are {list(PRESETS)}")
+    started = time.perf_counter()
+    rows = []
+    for formation in formations:
+        for dynamics in WORLDS:
+            for compensation in ("lift", "none"):
+                c = cell(formation, dynamics, compensation, args.seeds)
+                rows.append(
+                    f"| {formation} | {dynamics} | `{compensation}` | {c['runs']} | {c['contacts']} | "
+                    f"{c['local_median']:.3f} | {c['local_max']:.3f} | {100 * c['local_below']:.0f} % | "
+                    f"{c['global_median']:.3f} | {c['global_max']:.3f} | {c['changes']:.2f} |"
+                )
+                print(rows[-1], flush=True)
+    elapsed = time.perf_counter() - started
+    command = "python benchmarks/deadband.py" + ("" if args.seeds == 100 else f" --seeds {args.seeds}")
+    if args.formations != ",".join(PRESETS):
+        command += f" --formations {shlex.quote(args.formations)}"
+    lines = [
+        *section_head("deadband", "Dead-band compensation (`benchmarks/deadband.py`)", machine_facts("pymunk", "numpy")),
+        "",
+        f"Systems: the NF policy on every preset, `leader=\"stop\"`, `init=\"random\"` (seeds 0–{args.seeds - 1}), "
+        "the default 3pi robot (dead band 0.01 m/s, motor lag 0.05 s), 60 s episodes, both worlds; "
+        "`dead_band=\"lift\"` (the default, `docs/navigation-function.md` §11) against `\"none\"`.",
+        "",
+        "Columns: episodes measured and episodes that ended in a contact from the random start (not "
+        "counted); final local and leader-frame (global) error of every follower, median and maximum "
+        "(mm), share of followers whose local error is below 1 mm; wheel-command sign changes per "
+        "second over the last 20 s (the largest over the episodes, all followers together). In "
+        "`column` and `wedge` a follower whose single parent is a follower holds its offset in that "
+        "parent's frame, so their global error measures the parents' headings, not the dead band.",
+        "",
+        "| formation | world | `dead_band` | episodes | contacts | local median mm | local max mm "
+        "| local < 1 mm | global median mm | global max mm | sign changes /s at rest |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *rows,
+        "",
+        f"Wall time: {elapsed:.0f} s.",
+        "",
+        "Reproduce (from the repository root):",
+        "",
+        "```",
+        command,
+        "```",
+        "<!-- deadband:end -->",
+    ]
+    text = "\n".join(lines) + "\n"
+    if args.no_write:
+        print(text)
+    else:
+        write_section("deadband", text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
