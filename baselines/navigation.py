@@ -21,12 +21,13 @@ implemented once in :func:`chart_command`; each chart only supplies ``l``,
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 from formation_env.barriers import OneParentGeometry, TwoParentGeometry
-from formation_env.robot import wheel_speeds
 from formation_env.geometry import wrap_angle
+from formation_env.robot import wheel_speeds
 from formation_env.validation import number
 
 InsideRate = Literal["product", "gradient"]
@@ -238,7 +239,9 @@ def lift_dead_band(v: float, omega: float, wheel_base: float, target: float) -> 
     return factor * v, factor * omega, factor
 
 
-def goal_distance(parents: list[tuple[float, float, float, float]], geometry: OneParentGeometry | TwoParentGeometry) -> float:
+def goal_distance(
+    parents: Sequence[tuple[float, float, float, float]], geometry: OneParentGeometry | TwoParentGeometry
+) -> float:
     """Distance (m) of the output point (the origin) from its local goal, seen from the parents
     ``(x, y, cos, sin)`` (follower frame): the env's ``local_error``. One parent: the goal is
     ``r + l10des (cos(θ_p + ψ10des), sin(θ_p + ψ10des))``; two parents a, b: it is

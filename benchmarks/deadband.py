@@ -113,7 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.formations != ",".join(PRESETS):
         command += f" --formations {shlex.quote(args.formations)}"
     lines = [
-        *section_head("deadband", "Dead-band compensation (`benchmarks/deadband.py`)", machine_facts("pymunk", "numpy")),
+        *section_head(
+            "deadband", "Dead-band compensation (`benchmarks/deadband.py`)", machine_facts("pymunk", "numpy")
+        ),
         "",
         f"Systems: the NF policy on every preset, `leader=\"stop\"`, `init=\"random\"` (seeds 0–{args.seeds - 1}), "
         "the default 3pi robot (dead band 0.01 m/s, motor lag 0.05 s), 60 s episodes, both worlds; "
