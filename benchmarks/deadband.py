@@ -7,6 +7,8 @@ robot (dead band 0.01 m/s, motor lag 0.05 s), the leader stopped and random star
 every follower (median and maximum over seeds and followers, mm), the share of followers below
 1 mm, the wheel-command sign changes per second over the last 20 s (at rest; maximum over runs
 of the sum over followers) and the episodes that ended in a contact (skipped from the figures).
+Then the ``compare`` suite (``default``, in one process) for ``nf`` with and without the
+compensation: the mean and steady local and global errors per leader program.
 
 Run from the repository root::
 
@@ -22,13 +24,16 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+import tempfile
 import time
 
 import numpy as np
 from _common import machine_facts, section_head, write_section
 
-from baselines import NavigationFunctionPolicy
+from baselines import POLICIES, NavigationFunctionPolicy
+from baselines.policy import factory
 from formation_env import RobotParams, leader_follower_v0
+from formation_env.apps import compare
 from formation_env.formation import PRESETS
 from formation_env.robot import wheel_speeds
 
@@ -83,11 +88,32 @@ def cell(formation: str, dynamics: str, compensation: str, seeds: int) -> dict:
     }
 
 
+#: the NF policy without compensation, registered for this script's comparison only
+UNLIFTED = "nf (dead_band=none)"
+
+
+def compare_rows(suite: str) -> list[str]:
+    """Rows of the ``compare`` suite's per-leader table for ``nf`` with and without the lift."""
+    if UNLIFTED not in POLICIES:
+        POLICIES.register(UNLIFTED, factory(NavigationFunctionPolicy, dead_band="none"), summary="NF, no lift")
+    with tempfile.TemporaryDirectory() as out:
+        report = compare.run_compare(
+            policies=["nf", UNLIFTED], suite=suite, workers=1, progress=False, plots=False, out_dir=out
+        )
+    rows = []
+    keys = ("mean_error_mean", "steady_error_mean", "global_mean_error_mean", "global_steady_error_mean")
+    for row in report.by_policy_leader:
+        values = " | ".join(f"{1e3 * row[k]:.2f}" for k in keys)
+        rows.append(f"| {row['leader']} | `{row['policy']}` | {row['n_episodes']} | {row['n_collided']} | {values} |")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, default=100, help="random starts per preset, world and option (default 100)")
     p.add_argument("--formations", default=",".join(PRESETS), help="comma-separated presets (default: all)")
+    p.add_argument("--suite", default="default", choices=list(compare.SUITES), help="compare suite (default: default)")
     p.add_argument("--no-write", action="store_true", help="do not update RESULTS.md")
     args = p.parse_args(argv)
     if args.seeds < 1:
@@ -108,8 +134,12 @@ def main(argv: list[str] | None = None) -> int:
                     f"{c['global_median']:.3f} | {c['global_max']:.3f} | {c['changes']:.2f} |"
                 )
                 print(rows[-1], flush=True)
+    suite_rows = compare_rows(args.suite)
+    print("\n".join(suite_rows), flush=True)
     elapsed = time.perf_counter() - started
     command = "python benchmarks/deadband.py" + ("" if args.seeds == 100 else f" --seeds {args.seeds}")
+    if args.suite != "default":
+        command += f" --suite {args.suite}"
     if args.formations != ",".join(PRESETS):
         command += f" --formations {shlex.quote(args.formations)}"
     lines = [
@@ -132,6 +162,14 @@ def main(argv: list[str] | None = None) -> int:
         "| local < 1 mm | global median mm | global max mm | sign changes /s at rest |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
         *rows,
+        "",
+        f"The `compare` suite `{args.suite}` (3pi robots, pymunk), `nf` with the lift (the default) and "
+        f"without: errors in mm, means over the suite's episodes per leader program.",
+        "",
+        "| leader | policy | episodes | collided | mean error | steady error | mean global error "
+        "| steady global error |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+        *suite_rows,
         "",
         f"Wall time: {elapsed:.0f} s.",
         "",
