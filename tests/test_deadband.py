@@ -19,8 +19,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from baselines import NavigationFunctionPolicy
-from baselines.navigation import lift_dead_band
+from baselines.navigation import goal_distance, lift_dead_band
 from baselines.nf_policy import NFOptions
+from baselines.observations import observed_parents
 from formation_env import RobotParams, leader_follower_v0
 from formation_env.formation import PRESETS, preset
 from formation_env.geometry import centre_from_output_point
@@ -275,3 +276,20 @@ def test_any_dead_band_up_to_the_3pis_settles_below_a_millimetre(formation, dyna
     infos, changes_per_second = result
     assert max(i["local_error"] for i in infos.values()) < 1e-3
     assert changes_per_second == 0.0
+
+
+@FUZZ
+@given(formation=st.sampled_from(PRESETS), seed=st.integers(0, 2**16), steps=st.integers(0, 30))
+def test_the_rest_is_judged_by_the_envs_local_error_seen_from_the_observation(formation, seed, steps):
+    """``goal_distance`` of the observed parents is the env's ``local_error`` (to float32 precision
+    of the observation): the rest test needs no privileged state."""
+    env = leader_follower_v0.parallel_env(formation=formation, leader="circle", init="random", robot=ROBOT)
+    obs, infos = env.reset(seed=seed)
+    policy = NavigationFunctionPolicy.for_env(env)
+    for _ in range(steps):
+        obs, _, terminations, _, infos = env.step(policy(obs))
+        if any(terminations.values()):
+            break
+    for agent, controller in policy.controllers.items():
+        parents = observed_parents(agent, obs[agent], policy._n_parents[agent])
+        assert goal_distance(parents, controller.geometry) == pytest.approx(infos[agent]["local_error"], abs=2e-5)
