@@ -4,8 +4,9 @@
 parameters from ``env.unwrapped.spec`` once; at every step it acts from the
 observations alone (the parents' reference points and headings relative to
 each follower), through the pure math of :mod:`baselines.navigation`. It keeps,
-per follower, the active navigation function, the branch of ``ψ̃`` and whether
-it is recovering; ``reset()`` clears them.
+per follower, the active navigation function, the branch of ``ψ̃``, whether
+it is recovering and whether it is at rest in the robot's dead band (§11);
+``reset()`` clears them.
 
 Options (all validated; § are sections of ``docs/navigation-function.md``):
 
@@ -125,7 +126,7 @@ class Diagnostics:
     commanded: tuple[float, float] = (0.0, 0.0)  #: (v, ω) before saturation
     saturation: float = 1.0  #: common factor applied (scale), 0 if clipped, 1 if none
     lift: float = 1.0  #: factor λ ≥ 1 by which the dead-band compensation lifted the command (§11)
-    resting: bool = False  #: the law's command is inside the dead band and left there (§11)
+    resting: bool = False  #: at rest: the command is the law's own, unlifted, inside the band (§11)
     switches: int = 0  #: function switches since reset
 
 
@@ -212,6 +213,8 @@ class FollowerController:
         diag.commanded, diag.saturation, diag.switches = u, factor, self.switches
         if self.band > 0.0 and diag.mode == "nf":
             v, w = self._compensate(v, w, parents, diag)
+        else:  # no dead band, or recovering at its own speed: nothing to lift, no rest to keep
+            self.resting, self.last_lift = False, None
         return v, w, diag
 
     def _compensate(self, v: float, w: float, parents: Sequence[Parent], diag: Diagnostics) -> tuple[float, float]:
