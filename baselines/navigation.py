@@ -224,16 +224,22 @@ def saturate(v: float, omega: float, v_max: float, omega_max: float, mode: Satur
     return v * factor, omega * factor, factor
 
 
+#: a command whose faster wheel is below this (m/s) is no command: it is never lifted (lifting it
+#: would take factors so large that they overflow for subnormal inputs)
+LIFT_FLOOR = 1e-9
+
+
 def lift_dead_band(v: float, omega: float, wheel_base: float, target: float) -> tuple[float, float, float]:
     """Lift a command whose wheels all lie below ``target`` (m/s) so that its faster wheel turns at
     ``target`` (§11): ``(λv, λω)`` with ``λ = target / max(|v_R|, |v_L|) ≥ 1``.
 
     One common factor ``λ > 0`` keeps the direction of ``u`` and so of ``ṗ = J(θ) u``: ``V̇`` is
-    multiplied by ``λ`` and keeps its sign. A command that is zero, or whose faster wheel already
-    reaches ``target``, is returned unchanged (``λ = 1``). Returns ``(v, ω, λ)``."""
+    multiplied by ``λ`` and keeps its sign. A command whose faster wheel is below
+    :data:`LIFT_FLOOR` (none at all) or already reaches ``target`` is returned unchanged
+    (``λ = 1``). Returns ``(v, ω, λ)``."""
     right, left = wheel_speeds(v, omega, wheel_base)
     peak = max(abs(right), abs(left))
-    if peak == 0.0 or peak >= target:
+    if peak < LIFT_FLOOR or peak >= target:
         return v, omega, 1.0
     factor = target / peak
     return factor * v, factor * omega, factor

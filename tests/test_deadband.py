@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from baselines import NavigationFunctionPolicy
-from baselines.navigation import goal_distance, lift_dead_band
+from baselines.navigation import LIFT_FLOOR, goal_distance, lift_dead_band
 from baselines.nf_policy import NFOptions
 from baselines.observations import observed_parents
 from formation_env import RobotParams, leader_follower_v0
@@ -110,17 +110,22 @@ turns = st.floats(-6.0, 6.0, allow_nan=False)
 
 
 @FUZZ
-@given(v=speeds, w=turns, base=st.floats(0.02, 0.3), target=st.floats(1e-4, 0.1))
+@given(
+    v=speeds | st.floats(-1e-300, 1e-300), w=turns | st.floats(-1e-300, 1e-300),
+    base=st.floats(0.02, 0.3), target=st.floats(1e-4, 0.1),
+)
 def test_the_lift_scales_by_one_factor_and_clears_the_band(v, w, base, target):
     """For any command: ``(v', ω') = λ (v, ω)`` with λ ≥ 1 (so ``ṗ = J u`` keeps its direction and
-    ``V̇`` its sign); a nonzero command whose faster wheel was below ``target`` now reaches it; one
-    already at or above it is returned bit for bit."""
+    ``V̇`` its sign); a command whose faster wheel was below ``target`` now reaches it; one already
+    at or above it, or below ``LIFT_FLOOR`` (subnormal commands once overflowed to inf), is
+    returned bit for bit. Everything stays finite."""
     lv, lw, factor = lift_dead_band(v, w, base, target)
+    assert math.isfinite(lv) and math.isfinite(lw) and math.isfinite(factor)
     assert factor >= 1.0
     assert lv == factor * v and lw == factor * w
     peak = max(abs(x) for x in wheel_speeds(v, w, base))
     lifted = max(abs(x) for x in wheel_speeds(lv, lw, base))
-    if peak == 0.0 or peak >= target:
+    if peak < LIFT_FLOOR or peak >= target:
         assert (lv, lw, factor) == (v, w, 1.0)
     else:
         assert lifted == pytest.approx(target, rel=1e-9)
