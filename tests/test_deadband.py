@@ -12,6 +12,7 @@ and an ideal robot (no dead band) sees bit-identical commands. Metres, seconds, 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -26,16 +27,20 @@ from formation_env import RobotParams, leader_follower_v0
 from formation_env.formation import PRESETS, preset
 from formation_env.geometry import centre_from_output_point
 from formation_env.robot import wheel_speeds
-from tests.test_fuzz import FUZZ
 
+#: examples per fuzz test: bounded in CI; ``FUZZ_EXAMPLES=2000`` digs deeper
+FUZZ = settings(
+    max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
 ROBOT = RobotParams()  # the default 3pi: dead band 0.01 m/s, motor lag 0.05 s
 SEEDS = range(20)
 STEPS = 1200  # 60 s at dt = 0.05 s
 TAIL = 400  # the last 20 s: "at rest"
-#: presets in which every follower's desired offset is in its parents' frame and every parent is
-#: the leader or has the leader's heading at rest, so that the leader-frame (global) error is the
-#: local errors' sum; in ``column`` and ``wedge`` a follower whose single parent is a follower holds
-#: its shape in that parent's (arbitrary at rest) frame, and only the local error is meaningful
+#: presets whose followers have the leader or two robots as parents, so that with the leader
+#: stopped the leader-frame (global) error is set by the local errors along the chain; in
+#: ``column`` and ``wedge`` a follower whose single parent is a follower holds its offset in that
+#: parent's frame, whose heading at rest is whatever the transient left, and only the local error
+#: measures the dead band
 SHAPE_KEPT = ("triangle", "line", "diamond")
 
 
