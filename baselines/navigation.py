@@ -21,11 +21,13 @@ implemented once in :func:`chart_command`; each chart only supplies ``l``,
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 from baselines.barriers import OneParentGeometry, TwoParentGeometry
 from formation_env.geometry import wrap_angle
+from formation_env.robot import wheel_speeds
 from formation_env.validation import number
 
 InsideRate = Literal["product", "gradient"]
@@ -190,10 +192,13 @@ def solve_output(
     for good."""
     g11, g12, g21, g22 = row_1[0], row_1[1], row_2[0], row_2[1]
     det_g = g11 * g22 - g12 * g21
-    if not abs(det_g) >= min_det * math.hypot(g21, g22) or det_g == 0.0:
-        return None
     det = d * det_g
-    return (d * g22 * target_1 - d * g12 * target_2) / det, (g11 * target_2 - g21 * target_1) / det
+    if not abs(det_g) >= min_det * math.hypot(g21, g22) or det == 0.0:  # det == 0: d · det_g underflowed
+        return None
+    v, w = (d * g22 * target_1 - d * g12 * target_2) / det, (g11 * target_2 - g21 * target_1) / det
+    if not (math.isfinite(v) and math.isfinite(w)):  # a (near-)subnormal det: singular in floating point
+        return None
+    return v, w
 
 
 def chart_command(
@@ -220,6 +225,44 @@ def saturate(v: float, omega: float, v_max: float, omega_max: float, mode: Satur
         return vc, wc, 1.0 if (vc == v and wc == omega) else 0.0
     factor = min(1.0, v_max / abs(v) if v else math.inf, omega_max / abs(omega) if omega else math.inf)
     return v * factor, omega * factor, factor
+
+
+#: a command whose faster wheel is below this (m/s) is no command: it is never lifted (lifting it
+#: would take factors so large that they overflow for subnormal inputs)
+LIFT_FLOOR = 1e-9
+
+
+def lift_dead_band(v: float, omega: float, wheel_base: float, target: float) -> tuple[float, float, float]:
+    """Lift a command whose wheels all lie below ``target`` (m/s) so that its faster wheel turns at
+    ``target`` (§11): ``(λv, λω)`` with ``λ = target / max(|v_R|, |v_L|) ≥ 1``.
+
+    One common factor ``λ > 0`` keeps the direction of ``u`` and so of ``ṗ = J(θ) u``: ``V̇`` is
+    multiplied by ``λ`` and keeps its sign. A command whose faster wheel is below
+    :data:`LIFT_FLOOR` (none at all) or already reaches ``target`` is returned unchanged
+    (``λ = 1``). Returns ``(v, ω, λ)``."""
+    right, left = wheel_speeds(v, omega, wheel_base)
+    peak = max(abs(right), abs(left))
+    if peak < LIFT_FLOOR or peak >= target:
+        return v, omega, 1.0
+    factor = target / peak
+    return factor * v, factor * omega, factor
+
+
+def goal_distance(
+    parents: Sequence[tuple[float, float, float, float]], geometry: OneParentGeometry | TwoParentGeometry
+) -> float:
+    """Distance (m) of the output point (the origin) from its local goal, seen from the parents
+    ``(x, y, cos, sin)`` (follower frame): the env's ``local_error``. One parent: the goal is
+    ``r + l10des (cos(θ_p + ψ10des), sin(θ_p + ψ10des))``; two parents a, b: it is
+    ``r_b + l21des (cos(β10 + ψ21des), sin(β10 + ψ21des))``, the desired triangle turned onto
+    the parents' actual base ``r_b − r_a`` (§3)."""
+    if isinstance(geometry, TwoParentGeometry):
+        (ax, ay, _, _), (bx, by, _, _) = parents
+        angle = math.atan2(by - ay, bx - ax) + geometry.psi21des
+        return math.hypot(bx + geometry.l21des * math.cos(angle), by + geometry.l21des * math.sin(angle))
+    rx, ry, c, s = parents[0]
+    angle = math.atan2(s, c) + geometry.psi_des
+    return math.hypot(rx + geometry.l_des * math.cos(angle), ry + geometry.l_des * math.sin(angle))
 
 
 def branch(psi_error_wrapped: float, previous: float | None, delta: float) -> float:

@@ -4,8 +4,9 @@
 parameters from ``env.unwrapped.spec`` once; at every step it acts from the
 observations alone (the parents' reference points and headings relative to
 each follower), through the pure math of :mod:`baselines.navigation`. It keeps,
-per follower, the active navigation function, the branch of ``ψ̃`` and whether
-it is recovering; ``reset()`` clears them.
+per follower, the active navigation function, the branch of ``ψ̃``, whether
+it is recovering and whether it is at rest in the robot's dead band (§11);
+``reset()`` clears them.
 
 Options (all validated; § are sections of ``docs/navigation-function.md``):
 
@@ -21,6 +22,14 @@ option               values (default first)     meaning
 ``a1``               ``2h + d`` (``2h + 2d``)   barrier of one-parent followers (leader parent)
 ``ridge_delta``      0 (0.05 with pose noise)   hysteresis at the ``ψ̃ = ±π`` ridge (§5), rad
 ``recovery_speed``   0.1                        speed of the output point outside every domain, m/s
+``dead_band``        ``"lift"``, ``"none"``     compensate the robot's wheel dead band (§11)
+``lift_margin``      1.2                        a lifted command's faster wheel turns at this
+                                                multiple of the dead band
+``rest_within``      0.0003                     come to rest (no lift) within this distance of
+                                                the local goal, m (§11)
+``wake_beyond``      0.0008                     leave rest beyond this distance, m
+``rest_share``       0.2                        within ``wake_beyond``, also rest where the
+                                                law's faster wheel is below this share of the band
 ==================== ========================== ==================================================
 """
 
@@ -42,12 +51,14 @@ from baselines.navigation import (
     chart_command,
     evaluate_one_parent,
     evaluate_two_parents,
+    goal_distance,
+    lift_dead_band,
     recovery_direction,
     saturate,
 )
 from baselines.observations import Parent, observed_parents, parents_from_poses
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.robot import RobotParams
+from formation_env.robot import RobotParams, wheel_speeds
 from formation_env.validation import number
 
 #: keep the active function unless the other is smaller by more than this (§3, switching)
@@ -60,6 +71,7 @@ _CHOICES = {
     "inside_rate": ("product", "gradient"),
     "a_in": ("paper", "uniform"),
     "saturation": ("scale", "clip", "none"),
+    "dead_band": ("lift", "none"),
 }
 
 
@@ -76,6 +88,11 @@ class NFOptions:
     a1: float | None = None
     ridge_delta: float = 0.0
     recovery_speed: float = 0.1
+    dead_band: str = "lift"
+    lift_margin: float = 1.2
+    rest_within: float = 3e-4
+    wake_beyond: float = 8e-4
+    rest_share: float = 0.2
 
     def __post_init__(self) -> None:
         for name, allowed in _CHOICES.items():
@@ -87,6 +104,15 @@ class NFOptions:
             number(name, getattr(self, name), minimum=0.0)
         if self.a1 is not None:
             number("a1 (a length in metres, or None)", self.a1)
+        number("lift_margin", self.lift_margin, minimum=1.0, maximum=10.0)
+        number("rest_within (m)", self.rest_within, minimum=0.0, maximum=1.0)
+        number("wake_beyond (m)", self.wake_beyond, minimum=0.0, maximum=1.0)
+        number("rest_share", self.rest_share, minimum=0.0, maximum=1.0)
+        if not self.wake_beyond >= self.rest_within:
+            raise ValueError(
+                f"wake_beyond ({self.wake_beyond} m) must be at least rest_within ({self.rest_within} m): "
+                "a follower at rest must not wake at once"
+            )
 
 
 @dataclass
@@ -99,6 +125,8 @@ class Diagnostics:
     psi_error: float = math.nan  #: ψ̃ on the branch used (rad)
     commanded: tuple[float, float] = (0.0, 0.0)  #: (v, ω) before saturation
     saturation: float = 1.0  #: common factor applied (scale), 0 if clipped, 1 if none
+    lift: float = 1.0  #: factor λ ≥ 1 by which the dead-band compensation lifted the command (§11)
+    resting: bool = False  #: at rest: the command is the law's own, unlifted, inside the band (§11)
     switches: int = 0  #: function switches since reset
 
 
@@ -115,6 +143,9 @@ class FollowerController:
         self.two = isinstance(geometry, TwoParentGeometry)
         self.d = robot.d
         self.v_max, self.omega_max = robot.v_max, robot.omega_max
+        self.wheel_base = robot.wheel_base
+        self.band = robot.dead_band if options.dead_band == "lift" else 0.0
+        self.lift_target = min(options.lift_margin * self.band, robot.wheel_speed_max)
         self.options = options
         self.reset()
 
@@ -123,6 +154,8 @@ class FollowerController:
         self.recovering = False
         self.previous_psi: float | None = None
         self.switches = 0
+        self.resting = False
+        self.last_lift: tuple[float, float] | None = None
 
     def evaluate(self, parents: Sequence[Parent]) -> dict[str, Evaluation]:
         """Every navigation function of this follower at the current relative poses."""
@@ -178,7 +211,38 @@ class FollowerController:
                 self.active = None
         v, w, factor = saturate(u[0], u[1], self.v_max, self.omega_max, o.saturation)
         diag.commanded, diag.saturation, diag.switches = u, factor, self.switches
+        if self.band > 0.0 and diag.mode == "nf":
+            v, w = self._compensate(v, w, parents, diag)
+        else:  # no dead band, or recovering at its own speed: nothing to lift, no rest to keep
+            self.resting, self.last_lift = False, None
         return v, w, diag
+
+    def _compensate(self, v: float, w: float, parents: Sequence[Parent], diag: Diagnostics) -> tuple[float, float]:
+        """Dead-band compensation (§11): lift a wanted command below the band by one factor λ ≥ 1,
+        unless the follower is at rest. It comes to rest within ``rest_within`` (m) of its local
+        goal, or within ``wake_beyond`` (m) when the law's faster wheel is below ``rest_share`` of
+        the band or a lifted command reverses the previous one (the goal was crossed); it wakes
+        beyond ``wake_beyond``. At rest the command is the law's own."""
+        o = self.options
+        error = goal_distance(parents, self.geometry)
+        if self.resting:
+            self.resting = not error > o.wake_beyond
+        else:
+            # the law's own faster wheel, as a share of the band: a weak command near the goal
+            right, left = wheel_speeds(v, w, self.wheel_base)
+            peak = max(abs(right), abs(left)) / self.band
+            self.resting = error < o.rest_within or (error < o.wake_beyond and peak < o.rest_share)
+        lv, lw, lift = (v, w, 1.0) if self.resting else lift_dead_band(v, w, self.wheel_base, self.lift_target)
+        if lift > 1.0 and error < o.wake_beyond:
+            pv, pw = self.last_lift or (0.0, 0.0)
+            if pv * lv + self.d * self.d * pw * lw < 0.0:  # ṗ = (v, d ω) reversed: the goal was crossed
+                self.resting, lv, lw, lift = True, v, w, 1.0
+        self.last_lift = (lv, lw) if lift > 1.0 else None
+        diag.resting, diag.lift = self.resting, lift
+        if lift == 1.0:
+            return v, w
+        lv, lw, _ = saturate(lv, lw, self.v_max, self.omega_max, "scale")
+        return lv, lw
 
 
 def follower_geometry(

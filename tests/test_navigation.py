@@ -206,3 +206,15 @@ def test_gains_are_validated():
         N.Gains(k1=0.0)
     with pytest.raises(ValueError, match="kb"):
         N.Gains(kb=-1.0)
+
+
+@pytest.mark.parametrize("det_g_scale", [2.2e-309, 5e-324])
+def test_solve_output_is_singular_not_a_division_error_when_the_determinant_underflows(det_g_scale):
+    """A nonzero but subnormal ``det[row_1; row_2]`` times ``d`` can underflow to 0 or give an
+    infinite command: both mean singular in floating point, so the answer is ``None``."""
+    from baselines.navigation import solve_output
+
+    assert solve_output((1.0, 0.0), (det_g_scale, det_g_scale), 1.0, 1.0, 0.0625, min_det=0.0) is None
+    # a tiny but normal determinant is still a (huge, finite) answer, for saturation to bound
+    v, w = solve_output((1.0, 0.0), (1e-300, 1e-300), 1.0, 1.0, 0.0625, min_det=0.0)
+    assert math.isfinite(v) and math.isfinite(w)
