@@ -194,8 +194,26 @@ class EpisodeRecorder:
         self.body_radius = float(body_radius)
         self._rows: dict[str, list[np.ndarray]] = {name: [] for name in ("t", "poses", "desired", "local", "global")}
 
+    @classmethod
+    def for_env(cls, env: Any) -> EpisodeRecorder:
+        """A recorder for ``env``'s formation and robot (its ``unwrapped.spec``)."""
+        spec = env.unwrapped.spec
+        parents = [spec.formation.parents(k) for k in range(1, spec.formation.n_robots)]
+        return cls(parents, spec.robot.d, spec.robot.body_radius)
+
     def __len__(self) -> int:
         return len(self._rows["t"])
+
+    def sample(self, env: Any, infos: dict[str, dict[str, Any]]) -> None:
+        """Add the sample of ``env`` now: its time, poses, desired points and the errors of ``infos``."""
+        base, agents = env.unwrapped, env.possible_agents
+        self.append(
+            base.cycle * base.spec.dt,
+            base.poses(),
+            base.desired_points(),
+            [infos[a]["local_error"] for a in agents],
+            [infos[a]["global_error"] for a in agents],
+        )
 
     def append(
         self,

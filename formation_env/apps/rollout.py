@@ -284,9 +284,7 @@ def run_episode(
     ``record``) and the commands, leader input, separations and flags (the ``trace``)."""
     base = env.unwrapped
     spec = base.spec
-    recorder = EpisodeRecorder(
-        [spec.formation.parents(k) for k in range(1, spec.formation.n_robots)], spec.robot.d, spec.robot.body_radius
-    )
+    recorder = EpisodeRecorder.for_env(env)
     if hasattr(policy, "reset"):
         policy.reset(seed)
     obs, infos = env.reset(seed=seed)
@@ -295,14 +293,7 @@ def run_episode(
     returns = dict.fromkeys(env.possible_agents, 0.0)
 
     def sample(infos: dict) -> None:
-        agents = env.possible_agents
-        recorder.append(
-            base.cycle * spec.dt,
-            base.poses(),
-            base.desired_points(),
-            [infos[a]["local_error"] for a in agents],
-            [infos[a]["global_error"] for a in agents],
-        )
+        recorder.sample(env, infos)
         tracer.sample(base.cycle * spec.dt, infos)
         if render:
             frame = env.render()

@@ -208,9 +208,7 @@ def run_scenario(
     spec = base.spec
     agents = tuple(env.possible_agents)
     policy = NavigationFunctionPolicy.for_env(env)
-    recorder = EpisodeRecorder(
-        [spec.formation.parents(k) for k in range(1, spec.formation.n_robots)], spec.robot.d, spec.robot.body_radius
-    )
+    recorder = EpisodeRecorder.for_env(env)
     min_distance: list[list[float]] = []
     v_active: list[list[float]] = []
     v_functions: list[dict[str, list[float]]] = [{} for _ in agents]
@@ -218,13 +216,7 @@ def run_scenario(
     switches: list[list[int]] = []
 
     def sample(infos: dict) -> None:
-        recorder.append(
-            base.cycle * spec.dt,
-            base.poses(),
-            base.desired_points(),
-            [infos[a]["local_error"] for a in agents],
-            [infos[a]["global_error"] for a in agents],
-        )
+        recorder.sample(env, infos)
         min_distance.append([infos[a]["min_center_distance"] for a in agents])
 
     def diagnose() -> None:
