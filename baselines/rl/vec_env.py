@@ -265,3 +265,170 @@ class FollowerVecEnv(VecEnv):
         if self.render_mode != "rgb_array" or any(f is None for f in frames):
             return None
         return tile_images(frames)
+
+
+class VectorFollowerVecEnv(VecEnv):
+    """The vector env (:func:`formation_env.leader_follower_v0.vector_env`) as one SB3 ``VecEnv``
+    over env × follower: ``num_envs = n_envs · n_followers``, sub-environment ``i`` is follower
+    ``i % n`` of env ``i // n``, exactly the layout, spaces, action map, dones, infos and seeding
+    of :class:`FollowerVecEnv` (see the module docstring), with every env stepped in one call.
+
+    ``task``: a :class:`baselines.rl.tasks.Task` (its world must be kinematic), or ``None`` and
+    ``env_kwargs`` for ``vector_env``. A leader or start mixture of the task is honoured per env:
+    the vector env keeps one copy of a program it cannot evaluate in arrays per env (its
+    :class:`~formation_env.leaders.BatchedLeader`), reset with that env's own generator, so
+    env ``j`` draws its programs and starts as a single env of the task seeded alike.
+
+    ``infos[i]`` holds ``terminal_observation`` and ``TimeLimit.truncated`` when the episode of
+    its env ended, and nothing else (one small dict per sub-environment and step is what SB3
+    needs); the env's figures of the last step are in :attr:`last_infos` as the vector env's
+    arrays (``local_error`` ``(n_envs, n_followers)`` m, ``collision``, …).
+    """
+
+    def __init__(
+        self,
+        task: Any = None,
+        n_envs: int = 1,
+        history: int = 1,
+        env_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+            raise ValueError(f"n_envs must be an integer ≥ 1, got {n_envs!r}")
+        if task is not None and env_kwargs:
+            raise ValueError("give either task or env_kwargs, not both")
+        if task is not None:
+            if getattr(task, "dynamics", "kinematic") != "kinematic":
+                raise ValueError(
+                    f"the vector env steps the kinematic world only; this task's dynamics is {task.dynamics!r} "
+                    "(train it on FollowerVecEnv)"
+                )
+            kwargs = task.env_kwargs()
+        else:
+            kwargs = dict(env_kwargs or {})
+        self.env = leader_follower_v0.vector_env(int(n_envs), **kwargs)
+        self.agents: list[str] = list(self.env.possible_agents)
+        self.n_copies = self.env.num_envs
+        self.n_agents = len(self.agents)
+        self.single_observation_space: spaces.Box = self.env.single_observation_space
+        self.robot_action_space: spaces.Box = self.env.single_action_space
+        self.obs_size = int(np.prod(self.single_observation_space.shape))
+        self.history = int(history)
+        n = self.n_copies * self.n_agents
+        self._history = ObservationHistory(n, self.obs_size, self.history)
+        self._centre, self._half = action_scaling(self.robot_action_space)
+        self._actions = np.zeros((n, 2), dtype=np.float32)
+        self._seed: int | None = None
+        self.episode_steps = np.zeros(self.n_copies, dtype=np.int64)
+        self.episodes = np.zeros(self.n_copies, dtype=np.int64)
+        self.env_time = 0.0  #: wall time (s) in step_wait and reset
+        self.last_infos: dict[str, Any] = {}
+        super().__init__(n, stacked_space(self.single_observation_space, self.history), NORMALISED_ACTIONS)
+
+    # --- indices ------------------------------------------------------------------------
+    def copy_of(self, index: int) -> int:
+        """The env that sub-environment ``index`` belongs to."""
+        return int(index) // self.n_agents
+
+    def agent_of(self, index: int) -> str:
+        """The follower that sub-environment ``index`` is."""
+        return self.agents[int(index) % self.n_agents]
+
+    def _indices(self, indices: None | int | Iterable[int]) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, (int, np.integer)):
+            return [int(indices)]
+        return [int(i) for i in indices]
+
+    def to_robot(self, normalised: np.ndarray) -> np.ndarray:
+        """Normalised actions (clipped to ``[−1, 1]``) to ``(v, ω)`` in m/s, rad/s."""
+        a = np.clip(np.asarray(normalised, dtype=np.float32), -1.0, 1.0)
+        return (self._centre + self._half * a).astype(np.float32)
+
+    # --- VecEnv API ---------------------------------------------------------------------
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        """Seed the next :meth:`reset`: env ``j`` gets ``seed + j``; returns each sub-env's env seed."""
+        if seed is None:
+            seed = int(np.random.randint(0, np.iinfo(np.uint32).max, dtype=np.uint32))
+        self._seed = int(seed)
+        return [self._seed + self.copy_of(i) for i in range(self.num_envs)]
+
+    def reset(self) -> np.ndarray:
+        t0 = time.perf_counter()
+        if any(self._options):
+            raise ValueError(f"the vector env's reset takes no options, got {self._options[0]!r}")
+        obs, infos = self.env.reset(seed=self._seed)
+        self._seed = None
+        self._reset_seeds()
+        self._reset_options()
+        self._history.fill(slice(None), obs.reshape(self.num_envs, self.obs_size))
+        self.episode_steps[:] = 0
+        self.last_infos = infos
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        out = self._history.buffer.copy()
+        self.env_time += time.perf_counter() - t0
+        return out
+
+    def step_async(self, actions: np.ndarray) -> None:
+        np.copyto(self._actions, np.asarray(actions, dtype=np.float32).reshape(self.num_envs, 2))
+
+    def step_wait(self):
+        t0 = time.perf_counter()
+        n, size = self.n_agents, self.obs_size
+        robot = np.clip(self._actions, -1.0, 1.0)
+        robot *= self._half
+        robot += self._centre
+        obs, rewards, terminated, truncated, infos = self.env.step(robot.reshape(self.n_copies, n, 2))
+        done_env = terminated | truncated
+        self.episode_steps += 1
+        dones = np.repeat(done_env, n)
+        sub_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        if done_env.any():
+            ended = np.flatnonzero(done_env)
+            last = obs.copy()
+            last[ended] = infos["final_obs"][ended]
+            stacked = self._history.push(last.reshape(self.num_envs, size))
+            rows = (ended[:, None] * n + np.arange(n)).ravel()
+            for r in rows:
+                j = r // n
+                sub_infos[r]["terminal_observation"] = stacked[r].copy()
+                sub_infos[r]["TimeLimit.truncated"] = bool(truncated[j])
+            self._history.fill(rows, obs[ended].reshape(-1, size))
+            self.episodes[ended] += 1
+            self.episode_steps[ended] = 0
+        else:
+            self._history.push(obs.reshape(self.num_envs, size))
+        self.last_infos = infos
+        out = (self._history.buffer.copy(), rewards.reshape(-1).astype(np.float32), dones, sub_infos)
+        self.env_time += time.perf_counter() - t0
+        return out
+
+    def close(self) -> None:
+        self.env.close()
+
+    def get_attr(self, attr_name: str, indices: None | int | Iterable[int] = None) -> list[Any]:
+        """``attr_name`` of the vector env, once per sub-environment (``render_mode``: ``None``, it
+        does not render)."""
+        value = getattr(self.env, attr_name, None) if attr_name == "render_mode" else getattr(self.env, attr_name)
+        return [value for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: None | int | Iterable[int] = None) -> None:
+        """Set ``attr_name`` on the vector env (shared by every sub-environment)."""
+        setattr(self.env, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        """Call ``method_name`` once on the vector env; its result repeated per sub-environment."""
+        result = getattr(self.env, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices=None) -> list[bool]:
+        """``False`` for every sub-environment: the vector env wraps nothing."""
+        return [isinstance(self.env, wrapper_class) for _ in self._indices(indices)]
+
+    def get_images(self) -> list[np.ndarray | None]:
+        """The vector env does not render: ``None`` per sub-environment."""
+        return [None] * self.num_envs
+
+    def render(self, mode: str | None = None) -> np.ndarray | None:
+        """The vector env does not render: ``None``."""
+        return None
