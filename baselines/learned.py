@@ -20,6 +20,15 @@ every policy is built (:class:`baselines.policy.Policy`); in two steps,
 
 ``reset()`` clears the history; call it at the start of every episode.
 
+``policy.batch(obs)`` is the same policy over a whole batch of envs, ``obs`` of shape
+``(num_envs, n_followers, 16)`` as :func:`formation_env.leader_follower_v0.vector_env`
+returns them, answering ``(num_envs, n_followers, 2)`` ``(v m/s, ω rad/s)``: one pass of the
+MLP over every follower of every env. A policy with a history keeps one stack per env and
+follower; ``batch(obs, fresh=mask)`` starts the envs of ``mask`` afresh (those whose episode
+began with this observation, the vector env's ``_final_obs`` after an autoreset), and the first
+call, or :meth:`NumpyMLPPolicy.reset_batch`, starts them all. Each row equals the dict
+interface on that env's followers (``tests/test_vector_training.py``).
+
 A policy is trained on one formation, which its file records (``env_json``); ``for_env``
 (and ``bind_env``) refuses an env of another formation with a ``ValueError`` unless
 ``allow_other_formation=True``, which warns with :class:`OtherFormationWarning` instead (as
@@ -107,6 +116,7 @@ class NumpyMLPPolicy:
         self._rows: dict[str, int] = {}
         self._history: ObservationHistory | None = None
         self._started = np.zeros(0, dtype=bool)  #: per follower: its stack holds this episode's observations
+        self._batch_history: ObservationHistory | None = None  #: stacks of :meth:`batch`, one per env × follower
 
     # --- construction -------------------------------------------------------------------
     @classmethod
@@ -221,6 +231,54 @@ class NumpyMLPPolicy:
         """``[−1, 1]`` actions (clipped) to ``(v m/s, ω rad/s)``, float32, as the training adapter maps them."""
         a = np.clip(np.asarray(normalised, dtype=np.float32), -1.0, 1.0)
         return (self._centre + self._half * a).astype(np.float32)
+
+    def reset_batch(self) -> None:
+        """Forget the stacks of :meth:`batch`: its next call starts every env afresh."""
+        self._batch_history = None
+
+    def _batch_rows(self, observations: Any) -> np.ndarray:
+        """``(num_envs, n_followers, obs_size)`` float64 observations; ``ValueError`` for another
+        shape, a non-numeric dtype, or a non-finite entry (naming the env and follower)."""
+        obs = np.asarray(observations)
+        if obs.dtype.kind not in "fiu":
+            raise ValueError(f"batch observations must be numeric, got dtype {obs.dtype}")
+        if obs.ndim != 3 or obs.shape[-1] != self.obs_size or obs.shape[0] < 1 or obs.shape[1] < 1:
+            raise ValueError(
+                f"batch observations must have shape (num_envs, n_followers, {self.obs_size}), got {obs.shape}"
+            )
+        finite = np.isfinite(obs).all(axis=-1)
+        if not finite.all():
+            i, k = np.argwhere(~finite)[0]
+            who = self.agents[k] if k < len(self.agents) else f"follower index {k}"
+            raise ValueError(f"observation of {who} in env {i} is not finite: {obs[i, k].tolist()}")
+        return obs.astype(np.float64, copy=False)
+
+    def batch(self, observations: Any, fresh: Any = None) -> np.ndarray:
+        """``(v, ω)`` (m/s, rad/s, float32) of shape ``(num_envs, n_followers, 2)`` for the
+        observations ``(num_envs, n_followers, obs_size)`` of a batch of envs (see the module
+        docstring). ``fresh``: ``(num_envs,)`` bool, the envs whose episode starts with these
+        observations (their history stacks restart); ignored without a history."""
+        obs = self._batch_rows(observations)
+        n_env, n_fol, size = obs.shape
+        rows = obs.reshape(n_env * n_fol, size)
+        if self.history == 1:
+            inputs = rows
+        else:
+            hist = self._batch_history
+            if hist is None or hist.rows != n_env * n_fol:  # first call, or another batch: all afresh
+                hist = self._batch_history = ObservationHistory(n_env * n_fol, size, self.history, dtype=np.float64)
+                start = np.ones(n_env, dtype=bool)
+            else:
+                start = np.zeros(n_env, dtype=bool) if fresh is None else np.asarray(fresh, dtype=bool)
+                if start.shape != (n_env,):
+                    raise ValueError(f"fresh must be {n_env} booleans (one per env), got shape {start.shape}")
+            hist.push(rows)
+            if start.any():
+                mask = np.repeat(start, n_fol)
+                hist.fill(mask, rows[mask])
+            inputs = hist.buffer
+        actions = self._centre + self._half * self.normalised_actions(inputs)
+        return actions.reshape(n_env, n_fol, 2)
 
     def _observation_rows(self, agents: list[str], observations: dict[str, np.ndarray]) -> np.ndarray:
         """The agents' observations as float64 rows; ``ValueError`` naming the agent for a

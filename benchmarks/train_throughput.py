@@ -42,8 +42,10 @@ TARGET_ENV_SHARE = 0.15  # env time / learn time
 
 
 
-def measure(train_argv: list[str], timesteps: int) -> dict:
-    """One ``learn`` of ``timesteps`` with the ``formation-env train`` options ``train_argv``."""
+def measure(train_argv: list[str], timesteps: int, every: int = 0) -> dict:
+    """One ``learn`` of ``timesteps`` with the ``formation-env train`` options ``train_argv``; with
+    ``every``, the learning curve: :func:`evaluate_model` every ``every`` timesteps (its wall time
+    is taken out of the ``learn`` time)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     from baselines.rl.train import add_arguments, build
@@ -70,6 +72,31 @@ def measure(train_argv: list[str], timesteps: int) -> dict:
         def _on_step(self) -> bool:
             return True
 
+    class Curve(BaseCallback):
+        """The fixed-episode error every ``every`` timesteps (and at 0 and the end)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.points: list[tuple[int, float, int]] = []
+            self.seconds = 0.0
+            self._next = 0
+
+        def _record(self) -> None:
+            t0 = time.perf_counter()
+            self.points.append((int(self.model.num_timesteps), *evaluate_model(self.model, task, args.history)))
+            self.seconds += time.perf_counter() - t0
+
+        def _on_step(self) -> bool:
+            if every and self.model.num_timesteps >= self._next:
+                self._record()
+                self._next = self.model.num_timesteps + every
+            return True
+
+        def _on_training_end(self) -> None:
+            if every:
+                self._record()
+
+    curve = Curve()
     phases = Phases()
     inner = [0.0]  # time inside the copies' own step and reset (the adapter's work is the rest)
 
@@ -84,13 +111,13 @@ def measure(train_argv: list[str], timesteps: int) -> dict:
 
         return call
 
-    for env in venv.envs:
+    for env in getattr(venv, "envs", None) or [venv.env]:  # FollowerVecEnv's copies, or the vector env
         env.step = timed(env.step)
         env.reset = timed(env.reset)
     venv.env_time = 0.0
     t0 = time.perf_counter()
-    model.learn(timesteps, callback=phases)
-    learn = time.perf_counter() - t0
+    model.learn(timesteps, callback=[phases, curve])
+    learn = time.perf_counter() - t0 - curve.seconds
     venv.close()
     return {
         "args": args,
@@ -102,7 +129,43 @@ def measure(train_argv: list[str], timesteps: int) -> dict:
         "env": venv.env_time,
         "rollout": phases.rollout,
         "inner": inner[0],
+        "vector": type(venv).__name__ == "VectorFollowerVecEnv",
+        "curve": curve.points,
     }
+
+
+#: the fixed episodes of the learning curves: env ``i`` of the default task seeded ``EVAL_SEED + i``
+EVAL_EPISODES = 32
+EVAL_SEED = 10_000
+
+
+def evaluate_model(model, task, history: int = 1, episodes: int = EVAL_EPISODES) -> tuple[float, int]:
+    """``(mean local error m, episodes ended early)`` of ``model``'s deterministic actions on the
+    first episode of ``episodes`` envs of ``task`` (the vector env, kinematic world, env ``i``
+    seeded ``EVAL_SEED + i``): the mean over every follower and every step of the episode's
+    ``max_cycles``, an episode that ends early (collision, leaving the arena) holding its last error."""
+    import numpy as np
+
+    from baselines.rl.vec_env import VectorFollowerVecEnv
+
+    venv = VectorFollowerVecEnv(task.replace(dynamics="kinematic"), n_envs=episodes, history=history)
+    venv.seed(EVAL_SEED)
+    obs = venv.reset()
+    alive = np.ones(episodes, dtype=bool)
+    last = venv.last_infos["local_error"].copy()
+    total, early = 0.0, 0
+    for t in range(task.max_cycles):
+        actions, _ = model.predict(obs, deterministic=True)
+        obs, _, dones, _ = venv.step(actions)
+        errors = venv.last_infos.get("final_info", venv.last_infos)["local_error"]  # this step's, before a reset
+        last[alive] = errors[alive]
+        total += float(last.mean())
+        ended = alive & dones.reshape(episodes, -1)[:, 0]
+        if t < task.max_cycles - 1:
+            early += int(ended.sum())
+        alive &= ~ended
+    venv.close()
+    return total / task.max_cycles, early
 
 
 def _env_steps(m: dict) -> float:

@@ -90,6 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--n-envs", type=int, default=8,
                    help="copies of the env; each gives one sub-environment per follower (default 8)")
+    g.add_argument("--vector", action=argparse.BooleanOptionalAction, default=None,
+                   help="step the env copies at once in the vector env (leader_follower_v0.vector_env; "
+                        "default when --dynamics is kinematic, which it needs); --no-vector: one env per copy")
     g.add_argument("--history", type=int, default=1, help="observations stacked per follower (default 1: none)")
     g.add_argument("--net", default="128,128", help="hidden layer sizes of actor and critic (default 128,128)")
     g.add_argument("--log-std-init", type=float, default=-1.0,
@@ -144,13 +147,29 @@ def command_line(args: argparse.Namespace, task=None, params: dict[str, Any] | N
         for dest, key in HYPER_ARGS.items():
             if values.get(dest) is None and key in params and params[key] is not None:
                 values[dest] = params[key]
+    if "vector" in values and values["vector"] is None:  # resolved, so that the command says which env
+        values["vector"] = values.get("dynamics") == "kinematic"
     parts = ["formation-env", "train"]
     for key, value in values.items():
+        if key == "vector" and value is False:
+            parts.append("--no-vector")
+            continue
         if value is None or value is False:
             continue
         flag = "--" + key.replace("_", "-")
         parts += [flag] if value is True else [flag, str(value)]
     return shlex.join(parts)
+
+
+def use_vector(args: argparse.Namespace) -> bool:
+    """Whether the run trains on the vector env: ``--vector``/``--no-vector`` if given, else when the
+    task's world is kinematic; ``ValueError`` for ``--vector`` with another world."""
+    vector = getattr(args, "vector", None)
+    if vector is None:
+        return args.dynamics == "kinematic"
+    if vector and args.dynamics != "kinematic":
+        raise ValueError(f"--vector needs --dynamics kinematic (the vector env's world), got {args.dynamics!r}")
+    return bool(vector)
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -176,13 +195,14 @@ def build(args: argparse.Namespace, task=None):
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
-    from baselines.rl.vec_env import FollowerVecEnv
+    from baselines.rl.vec_env import FollowerVecEnv, VectorFollowerVecEnv
 
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
     task = task_from_args(args) if task is None else task
     params = hyperparameters(args)
-    venv = FollowerVecEnv(task, n_envs=args.n_envs, history=args.history)
+    adapter = VectorFollowerVecEnv if use_vector(args) else FollowerVecEnv
+    venv = adapter(task, n_envs=args.n_envs, history=args.history)
     gamma = params["gamma"]
     # raw rewards by default. With --norm-reward they are scaled by the running std of the discounted
     # return (which remembers the large errors of the first iterations and then shrinks the rewards of
@@ -221,6 +241,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         },
         "task": task.to_dict(),
         "reward_weights_changed_from_env_defaults": reward_changes(task),
+        "vector_env": use_vector(args),
         "sub_environments": venv.num_envs,
         "env_copies": venv.n_copies,
         "followers": venv.agents,
