@@ -52,7 +52,7 @@ import numpy as np
 
 from baselines.learned import NumpyMLPPolicy
 from baselines.rl.export import FORMAT, FORMAT_VERSION, write_policy_npz
-from baselines.rl.runs import PPO_DEFAULTS, evaluate_run, hyperparameters, task_from_args, versions
+from baselines.rl.runs import N_ENVS, PPO_DEFAULTS, evaluate_run, hyperparameters, task_from_args, versions
 from baselines.rl.tasks import Task
 
 #: the one RLModule every follower maps to
@@ -439,6 +439,8 @@ def train_rllib_from_args(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError("the rllib backend does not stack observations (--history 1)")
     if getattr(args, "norm_obs", False):
         raise ValueError("the rllib backend does not normalise observations (drop --norm-obs)")
+    if getattr(args, "n_envs", None) is None:
+        args.n_envs = N_ENVS
     for name, minimum in (("timesteps", 1), ("n_envs", 1), ("num_env_runners", 0), ("max_cycles", 1),
                           ("eval_episodes", 0), ("checkpoint_every", 1)):
         if getattr(args, name, minimum) < minimum:

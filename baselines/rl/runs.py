@@ -29,6 +29,19 @@ PPO_DEFAULTS: dict[str, Any] = {
     "vf_coef": 0.5,
     "max_grad_norm": 0.5,
 }
+#: env copies of a run on :class:`~baselines.rl.vec_env.FollowerVecEnv` (one env object per copy)
+N_ENVS = 8
+#: env copies of a run on the vector env (:class:`~baselines.rl.vec_env.VectorFollowerVecEnv`)
+VECTOR_N_ENVS = 256
+#: PPO on the vector env: what differs from :data:`PPO_DEFAULTS`. A rollout is 256 envs × 2
+#: followers × 64 steps = 32768 samples (4× today's 8192) and 64 steps of 0.05 s = 3.2 s outrun the
+#: 2.5 s horizon of γ = 0.98, so GAE still sees whole discounted futures. 4 minibatches of 8192 ×
+#: 3 epochs = 12 gradient steps per rollout instead of 320: each gradient is averaged over 32× more
+#: samples, so it is far less noisy and takes a 5× larger step (1.5e-3) without leaving the clip
+#: region. Fewer, larger updates are what makes PPO fast on one torch thread (the updates are ~70 %
+#: of its time on FollowerVecEnv); on 300k samples of the default task it reaches a lower error than
+#: the FollowerVecEnv defaults (benchmarks/RESULTS.md, train_throughput).
+PPO_VECTOR_DEFAULTS: dict[str, Any] = {"learning_rate": 1.5e-3, "n_steps": 64, "batch_size": 8192, "n_epochs": 3}
 #: SAC hyperparameters of the default task
 SAC_DEFAULTS: dict[str, Any] = {
     "learning_rate": 3e-4,
@@ -77,9 +90,32 @@ def task_from_args(args: argparse.Namespace):
     )
 
 
+def use_vector(args: argparse.Namespace) -> bool:
+    """Whether an SB3 run trains on the vector env: ``--vector``/``--no-vector`` if given, else when
+    the task's world is kinematic; ``ValueError`` for ``--vector`` with another world."""
+    vector = getattr(args, "vector", None)
+    dynamics = getattr(args, "dynamics", DEFAULT_TASK.dynamics)
+    if vector is None:
+        return getattr(args, "backend", "sb3") == "sb3" and dynamics == "kinematic"
+    if vector and dynamics != "kinematic":
+        raise ValueError(f"--vector needs --dynamics kinematic (the vector env's world), got {dynamics!r}")
+    return bool(vector)
+
+
+def resolve_n_envs(args: argparse.Namespace) -> int:
+    """``--n-envs``, or its default: :data:`VECTOR_N_ENVS` on the vector env, else :data:`N_ENVS`
+    (stored back into ``args``)."""
+    if getattr(args, "n_envs", None) is None:
+        args.n_envs = VECTOR_N_ENVS if use_vector(args) else N_ENVS
+    return args.n_envs
+
+
 def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
-    """SB3 keyword arguments of the algorithm (defaults, then the options given)."""
+    """SB3 keyword arguments of the algorithm (defaults — those of the vector env for PPO on it —
+    then the options given)."""
     params = dict(PPO_DEFAULTS if args.algo == "ppo" else SAC_DEFAULTS)
+    if args.algo == "ppo" and use_vector(args):
+        params.update(PPO_VECTOR_DEFAULTS)
     for dest, key in HYPER_ARGS.items():
         value = getattr(args, dest, None)
         if value is None:

@@ -22,11 +22,18 @@ output directory ``--out`` (default ``runs/<algo>_<formation>_<seed>``) gets
 The default task changes one reward weight of the env: a collision costs 300,
 not 10 (:data:`baselines.rl.tasks.DEFAULT_COLLISION_PENALTY`); ``config.json``
 lists the weights that differ from the env's defaults. Rewards reach PPO
-unscaled unless ``--norm-reward``. Defaults (PPO): MLP 128×128 (tanh) for
-actor and critic, initial log std −1, 8 env copies (16 sub-environments),
-512 steps per sub-environment per rollout, minibatch 256, 10 epochs,
-learning rate 3e-4 falling linearly to 0, γ = 0.98 (a 2.5 s horizon at
-0.05 s per step), GAE λ = 0.95, clip 0.2.
+unscaled unless ``--norm-reward``.
+
+In the kinematic world (the default) the run steps all its env copies at once in
+the vector env (:class:`baselines.rl.vec_env.VectorFollowerVecEnv`, ``--vector``);
+``--no-vector``, or ``--dynamics pymunk``, keeps one env object per copy
+(:class:`baselines.rl.vec_env.FollowerVecEnv`); ``config.json`` records which
+(``vector_env``). Defaults (PPO): MLP 128×128 (tanh) for actor and critic, initial
+log std −1, γ = 0.98 (a 2.5 s horizon at 0.05 s per step), GAE λ = 0.95, clip 0.2,
+learning rate falling linearly to 0; on the vector env 256 env copies (512
+sub-environments), 64 steps per sub-environment per rollout, minibatch 8192, 3 epochs,
+learning rate 1.5e-3 (why: :data:`baselines.rl.runs.PPO_VECTOR_DEFAULTS`); without it 8
+copies (16 sub-environments), 512 steps, minibatch 256, 10 epochs, learning rate 3e-4.
 
 Timesteps count follower-steps: one env step of a triangle copy is two. Runs
 with the same ``--seed`` give the same weights (one torch thread, seeded
@@ -52,7 +59,9 @@ from baselines.rl.runs import (
     REWARD_CLIP,
     evaluate_run,
     hyperparameters,
+    resolve_n_envs,
     task_from_args,
+    use_vector,
     versions,
 )
 from baselines.rl.tasks import DEFAULT_DYNAMICS, EVALUATION_DYNAMICS
@@ -88,8 +97,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--algo", default="ppo", choices=ALGOS)
     g.add_argument("--timesteps", type=int, default=1_000_000, help="follower-steps to train (default 1M)")
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--n-envs", type=int, default=8,
-                   help="copies of the env; each gives one sub-environment per follower (default 8)")
+    g.add_argument("--n-envs", type=int, default=None,
+                   help="copies of the env; each gives one sub-environment per follower (default 256 on the "
+                        "vector env, 8 without)")
     g.add_argument("--vector", action=argparse.BooleanOptionalAction, default=None,
                    help="step the env copies at once in the vector env (leader_follower_v0.vector_env; "
                         "default when --dynamics is kinematic, which it needs); --no-vector: one env per copy")
@@ -97,12 +107,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--net", default="128,128", help="hidden layer sizes of actor and critic (default 128,128)")
     g.add_argument("--log-std-init", type=float, default=-1.0,
                    help="PPO: initial log std of the normalised actions (default -1)")
-    g.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4)")
+    g.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4; PPO on the vector env 1.5e-3)")
     g.add_argument("--lr-schedule", default="linear", choices=("constant", "linear"),
                    help="learning rate falling linearly to 0 at the end (default), or constant")
-    g.add_argument("--n-steps", type=int, default=None, help="PPO: steps per sub-environment per rollout (512)")
-    g.add_argument("--batch-size", type=int, default=None, help="minibatch size (256)")
-    g.add_argument("--n-epochs", type=int, default=None, help="PPO: epochs per rollout (10)")
+    g.add_argument("--n-steps", type=int, default=None, help="PPO: steps per sub-environment per rollout (64 on the vector env, else 512)")
+    g.add_argument("--batch-size", type=int, default=None, help="minibatch size (PPO: 8192 on the vector env, else 256; SAC 256)")
+    g.add_argument("--n-epochs", type=int, default=None, help="PPO: epochs per rollout (3 on the vector env, else 10)")
     g.add_argument("--gamma", type=float, default=None, help="discount per 0.05 s step (PPO 0.98, SAC 0.99)")
     g.add_argument("--gae-lambda", type=float, default=None, help="PPO: GAE lambda (0.95)")
     g.add_argument("--clip-range", type=float, default=None, help="PPO: clip range (0.2)")
@@ -161,18 +171,9 @@ def command_line(args: argparse.Namespace, task=None, params: dict[str, Any] | N
     return shlex.join(parts)
 
 
-def use_vector(args: argparse.Namespace) -> bool:
-    """Whether the run trains on the vector env: ``--vector``/``--no-vector`` if given, else when the
-    task's world is kinematic; ``ValueError`` for ``--vector`` with another world."""
-    vector = getattr(args, "vector", None)
-    if vector is None:
-        return args.dynamics == "kinematic"
-    if vector and args.dynamics != "kinematic":
-        raise ValueError(f"--vector needs --dynamics kinematic (the vector env's world), got {args.dynamics!r}")
-    return bool(vector)
-
-
 def _check(args: argparse.Namespace) -> None:
+    resolve_n_envs(args)
+    use_vector(args)
     for name, minimum in (("timesteps", 1), ("n_envs", 1), ("history", 1), ("checkpoint_every", 1),
                           ("max_cycles", 1), ("eval_episodes", 0)):
         if getattr(args, name) < minimum:
@@ -200,6 +201,7 @@ def build(args: argparse.Namespace, task=None):
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
     task = task_from_args(args) if task is None else task
+    resolve_n_envs(args)
     params = hyperparameters(args)
     adapter = VectorFollowerVecEnv if use_vector(args) else FollowerVecEnv
     venv = adapter(task, n_envs=args.n_envs, history=args.history)
