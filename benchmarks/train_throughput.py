@@ -11,6 +11,13 @@ for ``--timesteps`` follower-steps in one ``learn`` call, and reports
   work) divided by the ``learn`` time — target below 15 %;
 * the split of the rest between collecting rollouts outside the env (policy
   inference, buffers, VecMonitor/VecNormalize) and the gradient updates;
+* today's trainer (``--no-vector``: :class:`~baselines.rl.vec_env.FollowerVecEnv`, its
+  hyperparameters) against the vector env's (``formation-env train``'s default in the kinematic
+  world: :class:`~baselines.rl.vec_env.VectorFollowerVecEnv`, the batch-shaped hyperparameters of
+  :data:`baselines.rl.runs.PPO_VECTOR_DEFAULTS`), same run, same number of samples: timesteps
+  per second, their ratio (target ≥ 5×), and both learning curves — the mean local error of the
+  deterministic policy on :data:`EVAL_EPISODES` fixed episodes every ``--every`` timesteps
+  (:func:`evaluate_model`; its time is not counted) — plotted to ``benchmarks/train_curves.png``;
 * for reference, the same run in the pymunk world (``--dynamics pymunk``): the
   default task trains in the kinematic world, since its episodes end at the first
   contact and pymunk's contact physics would never act (:data:`baselines.rl.tasks.DEFAULT_DYNAMICS`).
@@ -36,6 +43,8 @@ from _common import RESULTS, machine_facts, markers, section_head, write_section
 END_MARK = markers("train_throughput")[1]
 
 TARGET_ENV_SHARE = 0.15  # env time / learn time
+TARGET_SPEEDUP = 5.0  # vector trainer's timesteps/s over today's
+CURVES_PNG = RESULTS.parent / "train_curves.png"
 
 
 
@@ -173,7 +182,71 @@ def _env_steps(m: dict) -> float:
     return m["timesteps"] * m["copies"] / m["sub_envs"]
 
 
-def build_report(m: dict, command: str, reference: dict | None = None) -> tuple[str, str]:
+def plot_curves(today: dict, vector: dict, path=CURVES_PNG) -> None:
+    """Both learning curves (mean local error m against timesteps) into ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for m, label in ((today, "FollowerVecEnv (--no-vector)"), (vector, "vector env (default)")):
+        steps = [p[0] for p in m["curve"]]
+        ax.plot(steps, [p[1] for p in m["curve"]], marker="o", ms=3,
+                label=f"{label}: {m['timesteps'] / m['learn']:,.0f} timesteps/s")
+    ax.set_xlabel("timesteps (follower-steps)")
+    ax.set_ylabel(f"mean local error on {EVAL_EPISODES} fixed episodes (m)")
+    ax.set_title("PPO on the default task, one torch thread")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def vector_report(today: dict, vector: dict) -> tuple[list[str], list[str]]:
+    """Text and markdown lines comparing the two trainers."""
+    ratio = (vector["timesteps"] / vector["learn"]) / (today["timesteps"] / today["learn"])
+    rows = []
+    for name, m in (("today's trainer (--no-vector)", today), ("vector env (default)", vector)):
+        p, a = m["params"], m["args"]
+        first, last = m["curve"][0], m["curve"][-1]
+        best = min(m["curve"], key=lambda q: q[1])
+        rows.append((name, f"{m['copies']}×2 = {m['sub_envs']}", p["n_steps"], p["batch_size"], p["n_epochs"],
+                     f"{p['learning_rate']:g}", f"{m['timesteps']:,}", f"{m['timesteps'] / m['learn']:,.0f}",
+                     f"{100 * m['env'] / m['learn']:.0f} %", f"{first[1]:.3f}", f"{last[1]:.3f} ({last[2]})",
+                     f"{best[1]:.3f}"))
+    head = ("trainer", "sub-envs", "n_steps", "batch", "epochs", "lr", "timesteps", "timesteps/s", "env share",
+            "error at 0 (m)", "error at end (m) (early ends)", "best (m)")
+    verdict = "PASS" if ratio >= TARGET_SPEEDUP else "FAIL"
+    text = ["", " | ".join(head)] + [" | ".join(map(str, r)) for r in rows]
+    text.append(f"vector / today timesteps/s: {ratio:.1f}×  target ≥ {TARGET_SPEEDUP:.0f}×  {verdict}")
+    md = ["", "### PPO on the vector env against today's trainer", "",
+          "Both in this run, the same task and the same number of samples; the learning curve is the mean "
+          f"local error of the deterministic policy on {EVAL_EPISODES} fixed episodes of the default task "
+          f"(vector env, kinematic, env i seeded {EVAL_SEED} + i, 30 s each; an episode that ends early holds "
+          "its last error; early ends in brackets), taken every few rollouts and not counted in the time "
+          f"(`{CURVES_PNG.name}`).", "",
+          "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    md += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
+    md += ["", f"| ratio | value | target | result |", "|---|---:|---:|---|",
+           f"| vector env timesteps/s / today's | {ratio:.1f}× | ≥ {TARGET_SPEEDUP:.0f}× | {verdict} |", "",
+           "Why these settings (`baselines.rl.runs.PPO_VECTOR_DEFAULTS`): PPO spends most of its time in "
+           "the gradient updates, one Python round of optimiser calls per minibatch, so the vector "
+           "trainer takes 32768 samples per rollout (256 envs × 2 followers × 64 steps; 3.2 s of "
+           "episode per rollout, longer than the 2.5 s horizon of γ = 0.98) and makes 12 gradient steps "
+           "of 8192 samples (3 epochs) where today's makes 320 of 256 per 8192: each gradient averages "
+           "32× more samples, so it is much less noisy and takes a 5× larger step (learning rate 1.5e-3). "
+           "The rollout's forward pass runs once over all 512 sub-envs per step. In trial runs of 300k "
+           "samples (sharing the machine's cores with other work, so their speeds are low), smaller "
+           "minibatches with more epochs were slower and learned no better per sample: 4096 × 4 epochs, "
+           "lr 1e-3 (256 envs): 7k timesteps/s, error 0.60 m but 6 early ends; 2048 × 5, lr 1e-3 (128 "
+           "envs, 8192 per rollout): 4k timesteps/s, 0.59 m, 8 early ends."]
+    return text, md
+
+
+def build_report(m: dict, command: str, reference: dict | None = None,
+                 vector: dict | None = None) -> tuple[str, str]:
     learn, env, rollout = m["learn"], m["env"], m["rollout"]
     share = env / learn
     env_steps = _env_steps(m)
@@ -224,7 +297,7 @@ def build_report(m: dict, command: str, reference: dict | None = None) -> tuple[
     md = section_head("train_throughput", "Training throughput (`benchmarks/train_throughput.py`)", machine)
     md += [
         "",
-        "System: `formation-env train`'s PPO on the default task (triangle, mixed leader programs and "
+        "System: today's trainer (`formation-env train --no-vector`): PPO on the default task (triangle, mixed leader programs and "
         f"starts, {a.dynamics} world, 30 s episodes): {setup}. One `learn` call; the env's share is the wall time "
         "inside `FollowerVecEnv.step_wait` and `reset` (env steps, automatic resets, the adapter) over the "
         "whole `learn` time, split into the copies' own `step`/`reset` (timed around each call) and the "
@@ -241,6 +314,10 @@ def build_report(m: dict, command: str, reference: dict | None = None) -> tuple[
     md += [f"| {name} | {value} |" for name, value in rows]
     md += ["", "| ratio | value | target | result |", "|---|---:|---:|---|"]
     md += [f"| {d} | {v} | {t} | {ok} |" for d, v, t, ok in ratios]
+    if vector is not None:
+        vtext, vmd = vector_report(m, vector)
+        text += vtext
+        md += vmd
     md += ["", "Reproduce (from the repository root):", "", "```", command, "```", END_MARK]
     return "\n".join(text), "\n".join(md) + "\n"
 
@@ -257,19 +334,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="smoke run: short, does not write RESULTS.md")
     p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
     p.add_argument("--no-reference", action="store_true", help="skip the reference run in the pymunk world")
+    p.add_argument("--every", type=int, default=None,
+                   help="timesteps between points of the learning curves (default 20000; quick 10000)")
     args = p.parse_args(argv)
     if args.timesteps is None:
         args.timesteps = 20_000 if args.quick else 300_000
     if args.timesteps < 1:
         p.error("--timesteps must be ≥ 1")
-    m = measure(shlex.split(args.train_args), args.timesteps)
+    if args.every is None:
+        args.every = 10_000 if args.quick else 20_000
+    extra = shlex.split(args.train_args)
+    m = measure(["--no-vector", *extra], args.timesteps, args.every)
+    vector = None
+    if m["args"].dynamics == "kinematic":
+        vector = measure(extra, args.timesteps, args.every)
     reference = None
     if not args.no_reference and m["args"].dynamics != "pymunk":
-        reference = measure([*shlex.split(args.train_args), "--dynamics", "pymunk"], args.timesteps)
+        reference = measure([*extra, "--dynamics", "pymunk"], args.timesteps)
     command = " ".join(["python benchmarks/train_throughput.py", *map(shlex.quote, argv)])
-    text, section = build_report(m, command, reference)
+    text, section = build_report(m, command, reference, vector)
     print(text)
     if not (args.quick or args.no_write):
+        if vector is not None:
+            plot_curves(m, vector)
+            print(f"wrote {CURVES_PNG}")
         write_section("train_throughput", section)
         print(f"wrote {RESULTS}")
     return 0
