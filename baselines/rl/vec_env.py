@@ -1,4 +1,6 @@
-"""``FollowerVecEnv``: copies of ``leader_follower_v0`` as one stable-baselines3 ``VecEnv``.
+"""``FollowerVecEnv``: copies of ``leader_follower_v0`` as one stable-baselines3 ``VecEnv``;
+``VectorFollowerVecEnv``: the same over the vector env (``leader_follower_v0.vector_env``,
+kinematic world), every copy stepped in one call.
 
 Every follower of every copy is one sub-environment, and one policy acts for
 all of them (parameter sharing): with ``n_envs`` copies of a formation of
