@@ -310,3 +310,35 @@ def test_two_seeded_ppo_runs_on_the_vector_env_give_identical_weights():
     a, b, c = weights(3), weights(3), weights(4)
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert any(not np.array_equal(a[k], c[k]) for k in a)
+
+
+@FUZZ
+@given(formation=st.sampled_from(["triangle", "line", "column", "wedge", "diamond"]),
+       leader=st.sampled_from(["stop", "straight", "circle", "figure8", "random", "stop_and_go", "waypoints"]),
+       init=st.sampled_from(["formation", "random"]), noise=st.sampled_from([0.0, 0.005]),
+       latency=st.integers(0, 2), max_cycles=st.integers(3, 15), n_envs=st.integers(1, 3),
+       history=st.integers(1, 3), seed=st.integers(0, 2**20))
+def test_vector_adapter_equals_the_follower_vec_env_property(formation, leader, init, noise, latency, max_cycles,
+                                                              n_envs, history, seed):
+    """Random configurations (every preset, leader program, start, noise, latency, history): the
+    two adapters give the same observations, rewards, dones and end-of-episode infos."""
+    kwargs = dict(formation=formation, leader=leader, init=init, pose_noise=noise, heading_noise=2 * noise,
+                  latency=latency, max_cycles=max_cycles, dynamics="kinematic")
+    a = FollowerVecEnv(env_kwargs=kwargs, n_envs=n_envs, history=history)
+    b = VectorFollowerVecEnv(env_kwargs=kwargs, n_envs=n_envs, history=history)
+    assert a.num_envs == b.num_envs and a.observation_space == b.observation_space
+    a.seed(seed), b.seed(seed)
+    np.testing.assert_allclose(a.reset(), b.reset(), rtol=0, atol=1e-5)
+    rng = np.random.default_rng(seed)
+    for _ in range(2 * max_cycles + 3):
+        act = rng.uniform(-1, 1, (a.num_envs, 2)).astype(np.float32)
+        (oa, ra, da, ia), (ob, rb, db, ib) = a.step(act), b.step(act)
+        np.testing.assert_allclose(oa, ob, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(ra, rb, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(da, db)
+        for x, y in zip(ia, ib):
+            if "terminal_observation" in x:
+                assert x["TimeLimit.truncated"] is y["TimeLimit.truncated"]
+                np.testing.assert_allclose(x["terminal_observation"], y["terminal_observation"], rtol=0, atol=1e-5)
+            else:
+                assert "terminal_observation" not in y
