@@ -153,7 +153,6 @@ def test_vector_adapter_spaces_shapes_and_vecenv_api():
 
 
 def test_vector_adapter_passes_sb3s_vecenv_checks():
-    from stable_baselines3.common.env_checker import check_env  # noqa: F401  (gym envs only)
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
     venv = VectorFollowerVecEnv(Task(max_cycles=10), n_envs=2, history=2)
@@ -161,7 +160,9 @@ def test_vector_adapter_passes_sb3s_vecenv_checks():
     wrapped = VecNormalize(VecMonitor(venv), norm_obs=True, norm_reward=True)
     wrapped.seed(0)
     obs = wrapped.reset()
-    assert venv.observation_space.contains(venv.reset()[0]) or np.isfinite(obs).all()
+    assert obs.shape == (4, 2 * OBS_SIZE) and np.isfinite(obs).all()
+    assert all(venv.observation_space.contains(row) for row in venv._history.buffer)  # SB3's space checks
+    assert all(venv.action_space.contains(venv.action_space.sample()) for _ in range(5))
     episodes = 0
     for _ in range(25):
         obs, rewards, dones, infos = wrapped.step(np.ones((4, 2), dtype=np.float32) * 0.2)
