@@ -231,6 +231,7 @@ def vector_report(today: dict, vector: dict) -> tuple[list[str], list[str]]:
     md += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
     md += ["", f"| ratio | value | target | result |", "|---|---:|---:|---|",
            f"| vector env timesteps/s / today's | {ratio:.1f}× | ≥ {TARGET_SPEEDUP:.0f}× | {verdict} |", "",
+           "Both runs are early in learning at this budget (the shipped policy, trained on 2M samples, reaches about 0.03 m): the curves show that the vector trainer learns at least as well per sample over the first 300k, not how either ends; each run stops at a whole rollout, so the vector run has " f"{vector['timesteps']:,}" " samples. One seed each; PPO varies a lot from seed to seed.", "",
            "Why these settings (`baselines.rl.runs.PPO_VECTOR_DEFAULTS`): PPO spends most of its time in "
            "the gradient updates, one Python round of optimiser calls per minibatch, so the vector "
            "trainer takes 32768 samples per rollout (256 envs × 2 followers × 64 steps; 3.2 s of "
@@ -239,9 +240,10 @@ def vector_report(today: dict, vector: dict) -> tuple[list[str], list[str]]:
            "32× more samples, so it is much less noisy and takes a 5× larger step (learning rate 1.5e-3). "
            "The rollout's forward pass runs once over all 512 sub-envs per step. In trial runs of 300k "
            "samples (sharing the machine's cores with other work, so their speeds are low), smaller "
-           "minibatches with more epochs were slower and learned no better per sample: 4096 × 4 epochs, "
-           "lr 1e-3 (256 envs): 7k timesteps/s, error 0.60 m but 6 early ends; 2048 × 5, lr 1e-3 (128 "
-           "envs, 8192 per rollout): 4k timesteps/s, 0.59 m, 8 early ends."]
+           "minibatches with more epochs ran slower and reached a similar error with more early ends "
+           "(against 0.64 m and none here): 4096 × 4 epochs, lr 1e-3 (256 envs): 7k timesteps/s, 0.60 m, "
+           "6 early ends; 2048 × 5, lr 1e-3 (128 envs, 8192 per rollout): 4k timesteps/s, 0.59 m, 8 early "
+           "ends."]
     return text, md
 
 
