@@ -209,7 +209,7 @@ def vector_report(today: dict, vector: dict) -> tuple[list[str], list[str]]:
     ratio = (vector["timesteps"] / vector["learn"]) / (today["timesteps"] / today["learn"])
     rows = []
     for name, m in (("today's trainer (--no-vector)", today), ("vector env (default)", vector)):
-        p, a = m["params"], m["args"]
+        p = m["params"]
         first, last = m["curve"][0], m["curve"][-1]
         best = min(m["curve"], key=lambda q: q[1])
         rows.append((name, f"{m['copies']}×2 = {m['sub_envs']}", p["n_steps"], p["batch_size"], p["n_epochs"],
@@ -229,9 +229,13 @@ def vector_report(today: dict, vector: dict) -> tuple[list[str], list[str]]:
           f"(`{CURVES_PNG.name}`).", "",
           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     md += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
-    md += ["", f"| ratio | value | target | result |", "|---|---:|---:|---|",
+    md += ["", "| ratio | value | target | result |", "|---|---:|---:|---|",
            f"| vector env timesteps/s / today's | {ratio:.1f}× | ≥ {TARGET_SPEEDUP:.0f}× | {verdict} |", "",
-           "Both runs are early in learning at this budget (the shipped policy, trained on 2M samples, reaches about 0.03 m): the curves show that the vector trainer learns at least as well per sample over the first 300k, not how either ends; each run stops at a whole rollout, so the vector run has " f"{vector['timesteps']:,}" " samples. One seed each; PPO varies a lot from seed to seed.", "",
+           "Both runs are early in learning at this budget (the shipped policy, trained on 2M samples, "
+           "reaches about 0.03 m): the curves show that the vector trainer learns at least as well per "
+           "sample over the first 300k, not how either ends; each run stops at a whole rollout, so the "
+           f"vector run has {vector['timesteps']:,} samples. One seed each; PPO varies a lot from seed "
+           "to seed.", "",
            "Why these settings (`baselines.rl.runs.PPO_VECTOR_DEFAULTS`): PPO spends most of its time in "
            "the gradient updates, one Python round of optimiser calls per minibatch, so the vector "
            "trainer takes 32768 samples per rollout (256 envs × 2 followers × 64 steps; 3.2 s of "
@@ -299,7 +303,8 @@ def build_report(m: dict, command: str, reference: dict | None = None,
     md = section_head("train_throughput", "Training throughput (`benchmarks/train_throughput.py`)", machine)
     md += [
         "",
-        "System: today's trainer (`formation-env train --no-vector`): PPO on the default task (triangle, mixed leader programs and "
+        "System: today's trainer (`formation-env train --no-vector`): PPO on the default task (triangle, "
+        "mixed leader programs and "
         f"starts, {a.dynamics} world, 30 s episodes): {setup}. One `learn` call; the env's share is the wall time "
         "inside `FollowerVecEnv.step_wait` and `reset` (env steps, automatic resets, the adapter) over the "
         "whole `learn` time, split into the copies' own `step`/`reset` (timed around each call) and the "

@@ -286,7 +286,8 @@ def test_train_uses_the_vector_env_for_the_kinematic_world_and_records_it(tmp_pa
         assert main(["train", "--timesteps", "500", "--out", str(out), *SMALL, *flags]) == 0
         config = json.loads((out / "config.json").read_text())
         assert config["vector_env"] is vector
-        assert ("--no-vector" in config["command"]) is not vector and ("--vector" in config["command"].split()) is vector
+        words = config["command"].split()
+        assert ("--no-vector" in words) is not vector and ("--vector" in words) is vector
 
 
 def test_train_refuses_vector_with_pymunk(tmp_path, capsys):

@@ -110,8 +110,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4; PPO on the vector env 1.5e-3)")
     g.add_argument("--lr-schedule", default="linear", choices=("constant", "linear"),
                    help="learning rate falling linearly to 0 at the end (default), or constant")
-    g.add_argument("--n-steps", type=int, default=None, help="PPO: steps per sub-environment per rollout (64 on the vector env, else 512)")
-    g.add_argument("--batch-size", type=int, default=None, help="minibatch size (PPO: 8192 on the vector env, else 256; SAC 256)")
+    g.add_argument("--n-steps", type=int, default=None,
+                   help="PPO: steps per sub-environment per rollout (64 on the vector env, else 512)")
+    g.add_argument("--batch-size", type=int, default=None,
+                   help="minibatch size (PPO: 8192 on the vector env, else 256; SAC 256)")
     g.add_argument("--n-epochs", type=int, default=None, help="PPO: epochs per rollout (3 on the vector env, else 10)")
     g.add_argument("--gamma", type=float, default=None, help="discount per 0.05 s step (PPO 0.98, SAC 0.99)")
     g.add_argument("--gae-lambda", type=float, default=None, help="PPO: GAE lambda (0.95)")
