@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -209,9 +210,59 @@ def reference_points(poses: np.ndarray, d: float) -> np.ndarray:
     return points
 
 
+@dataclass(frozen=True, eq=False)
+class FrameGeometry:
+    """The geometry one frame shares between the observation, the errors and the reward,
+    computed once by :func:`frame_geometry` from poses ``[..., n, 3]`` (m, rad), leader first:
+    ``cos``, ``sin`` of every heading ``[..., n]`` and the reference points ``points[..., n, 2]``
+    (§1: the leader's centre ``c0``, every follower's output point ``p_i``) for the
+    output-point distance ``d`` (m). The reference functions of ``observation`` and ``reward``
+    take one in place of ``poses``."""
+
+    poses: np.ndarray  #: ``[..., n, 3]`` checked poses ``(X, Y, θ)`` (m, rad)
+    d: float  #: output-point distance (m) of ``points``
+    cos: np.ndarray  #: ``cos θ_i``, ``[..., n]``
+    sin: np.ndarray  #: ``sin θ_i``, ``[..., n]``
+    points: np.ndarray  #: reference points ``r_i`` (m, world), ``[..., n, 2]``
+
+
+def frame_geometry(poses: np.ndarray, d: float) -> FrameGeometry:
+    """The :class:`FrameGeometry` of ``poses[..., n, 3]`` (float, already checked, e.g. by
+    :func:`batched`) for output-point distance ``d`` (m): one ``cos`` and one ``sin`` per robot."""
+    theta = poses[..., 2]
+    c, s = np.cos(theta), np.sin(theta)
+    points = np.empty(poses.shape[:-1] + (2,))
+    np.multiply(c, d, out=points[..., 0])  # p_i = c_i + d (cos θ_i, sin θ_i)
+    np.multiply(s, d, out=points[..., 1])
+    points += poses[..., :2]
+    points[..., 0, :] = poses[..., 0, :2]  # the leader is referenced by its centre
+    return FrameGeometry(poses, float(d), c, s, points)
+
+
+def frame_of(name: str, poses: object, n: int, d: float | None) -> FrameGeometry:
+    """``poses`` as the :class:`FrameGeometry` of ``n`` robots at output-point distance ``d`` (m):
+    a :class:`FrameGeometry` is checked and passed through, anything else checked as ``name``
+    (:func:`batched`) and measured. ``d = None``: a given geometry of any ``d``; an array at ``d = 0``
+    (for functions that read only the poses and headings). ``ValueError`` for a geometry of another
+    number of robots or another ``d``."""
+    if isinstance(poses, FrameGeometry):
+        if poses.poses.shape[-2] != n:
+            raise ValueError(f"{name} is the geometry of {poses.poses.shape[-2]} robots, expected {n}")
+        if d is not None and poses.d != d:
+            raise ValueError(f"{name} is the geometry for d = {poses.d} m, expected d = {d} m")
+        return poses
+    return frame_geometry(batched(name, poses, n, 3), 0.0 if d is None else d)
+
+
 def into_frame(vector: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """World vectors ``vector[..., 2]`` in the frame of heading ``theta[...]``: ``R(θ)ᵀ v``."""
     c, s = np.cos(theta), np.sin(theta)
+    x, y = vector[..., 0], vector[..., 1]
+    return np.stack((c * x + s * y, c * y - s * x), axis=-1)
+
+
+def into_frame_cs(vector: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """:func:`into_frame` for a heading given by its cosine ``c`` and sine ``s``: ``R(θ)ᵀ v``."""
     x, y = vector[..., 0], vector[..., 1]
     return np.stack((c * x + s * y, c * y - s * x), axis=-1)
 

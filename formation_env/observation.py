@@ -40,8 +40,7 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_env.formation import FormationSpec, parent_table
-from formation_env.geometry import batched, headings, into_frame
-from formation_env.geometry import reference_points as reference_points_of
+from formation_env.geometry import FrameGeometry, batched, frame_of, into_frame_cs
 from formation_env.robot import RobotParams
 
 SLOT_SIZE = 7
@@ -83,33 +82,42 @@ def reference_points(
 
 
 def observe(
-    formation: FormationSpec, poses: np.ndarray, last_action: np.ndarray, d: float, bound: float
+    formation: FormationSpec,
+    poses: np.ndarray | FrameGeometry,
+    last_action: np.ndarray,
+    d: float,
+    bound: float,
 ) -> np.ndarray:
     """The observation of every follower (reference; the table of the module docstring).
 
     ``poses[..., n, 3]`` are the robots' measured poses ``(X, Y, θ)`` (m, rad; noisy or
-    delayed ones if the env measures so), leader first; ``last_action[..., n, 2]`` the
+    delayed ones if the env measures so), leader first, or their
+    :class:`~formation_env.geometry.FrameGeometry` (``geometry.frame_geometry(poses, d)``,
+    shared with other functions of the frame); ``last_action[..., n, 2]`` the
     commands ``(v, ω)`` (m/s, rad/s) of the step just taken, leader first; ``d`` the
     output-point distance (m); ``bound`` (m) clips the relative positions. Returns
     ``[..., n − 1, OBS_SIZE]`` float64, row ``k − 1`` for ``follower_k``.
     """
     n = formation.n_robots
-    poses, last_action = batched("poses", poses, n, 3), batched("last_action", last_action, n, 2)
+    g = frame_of("poses", poses, n, d)
+    last_action = batched("last_action", last_action, n, 2)
     table = parent_table(formation)
-    points = reference_points_of(poses, d)  # r_i: leader centre c0, followers' output points p_i (§1)
-    theta = poses[..., 2]
-    p = points[..., 1:, None, :]  # the follower's output point, one row per parent slot
-    theta_k = theta[..., 1:, None]
-    r = points[..., table.parents, :]  # each slot's parent reference point r_j
-    theta_j = theta[..., table.parents]
-    ref = np.clip(into_frame(r - p, theta_k), -bound, bound)  # R(θ_k)ᵀ (r_j − p_k), §1 follower frame
-    heading = headings(theta_j - theta_k)  # (cos, sin)(θ_j − θ_k)
-    goal = np.broadcast_to(table.offsets, ref.shape)  # o = p_des − r_j,des, a constant (§1 desired shape)
-    present = np.broadcast_to(table.mask[..., None], ref.shape[:-1] + (1,))
-    slots = np.concatenate((present.astype(float), ref, heading, goal), axis=-1)
-    slots = np.where(present, slots, 0.0)  # a missing second parent: all zero
-    slots = slots.reshape(slots.shape[:-2] + (MAX_PARENTS * SLOT_SIZE,))  # slot 1, then slot 2
-    return np.concatenate((slots, last_action[..., 1:, :]), axis=-1)  # then the follower's last (v, ω)
+    parents = table.parents
+    p = g.points[..., 1:, None, :]  # the follower's output point p_k, one row per parent slot (§1)
+    c_k, s_k = g.cos[..., 1:, None], g.sin[..., 1:, None]
+    c_j, s_j = g.cos[..., parents], g.sin[..., parents]  # each slot's parent heading θ_j
+    lead = np.broadcast_shapes(g.poses.shape[:-2], last_action.shape[:-2])
+    obs = np.empty(lead + (n - 1, OBS_SIZE))
+    slots = obs[..., : MAX_PARENTS * SLOT_SIZE].reshape(lead + (n - 1, MAX_PARENTS, SLOT_SIZE))
+    slots[..., MASK] = table.mask
+    ref = into_frame_cs(g.points[..., parents, :] - p, c_k, s_k)  # R(θ_k)ᵀ (r_j − p_k), §1 follower frame
+    np.clip(ref, -bound, bound, out=slots[..., REF : REF + 2])
+    slots[..., HEADING] = c_j * c_k + s_j * s_k  # cos(θ_j − θ_k)
+    slots[..., HEADING + 1] = s_j * c_k - c_j * s_k  # sin(θ_j − θ_k)
+    slots[..., GOAL : GOAL + 2] = table.offsets  # o = p_des − r_j,des, a constant (§1 desired shape)
+    slots[..., ~table.mask, :] = 0.0  # a missing second parent: all zero
+    obs[..., LAST_ACTION:] = last_action[..., 1:, :]  # then the follower's last (v, ω)
+    return obs
 
 
 def parent_velocities(formation: FormationSpec, body_velocities: np.ndarray) -> np.ndarray:

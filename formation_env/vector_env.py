@@ -51,6 +51,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
+from formation_env.geometry import frame_geometry
 from formation_env.leaders import BatchedLeader, External
 from formation_env.observation import observe, parent_velocities
 from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
@@ -319,15 +320,17 @@ class LeaderFollowerVectorEnv:
         spec = self.spec
         formation, robot = spec.formation, spec.robot
         last = self._last[envs]
-        obs = observe(formation, observed, last, robot.d, self._bound).astype(np.float32)
-        errors, nearest = local_error(formation, poses, robot.d), nearest_distances(poses)
-        rewards = reward(formation, poses, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
+        seen = frame_geometry(observed, robot.d)  # each frame's shared geometry, computed once
+        true = frame_geometry(poses, robot.d) if observed is not poses else seen
+        obs = observe(formation, seen, last, robot.d, self._bound).astype(np.float32)
+        errors, nearest = local_error(formation, true, robot.d), nearest_distances(true)
+        rewards = reward(formation, true, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
         two_h = 2.0 * robot.body_radius
         contact = nearest.min(axis=-1) < two_h
         figures = {
             "local_error": errors,
-            "global_error": global_error(formation, poses, robot.d),
-            "chart_error": chart_error(formation, poses, robot.d),
+            "global_error": global_error(formation, true, robot.d),
+            "chart_error": chart_error(formation, true, robot.d),
             "min_center_distance": nearest[:, 1:],
             "collision": nearest[:, 1:] < two_h,
             "saturated": self._saturated[envs, 1:].copy(),
