@@ -101,7 +101,9 @@ class LeaderFollowerVectorEnv:
         self._noisy = spec.pose_noise > 0 or spec.heading_noise > 0
         self._rngs: list[np.random.Generator | None] = [None] * n_env
         self._noise_rngs: list[np.random.Generator] = [np.random.default_rng(0)] * n_env
-        self._noise = np.zeros((n_env, NOISE_BLOCK, n, 3))
+        # standard normal draws as each env's generator gives them: (env, step, x y θ, robot)
+        self._noise = np.zeros((n_env if self._noisy else 0, NOISE_BLOCK, 3, n))
+        self._scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])[:, None]
         self._noise_pos = np.zeros(n_env, dtype=np.intp)
         self._history = np.zeros((spec.latency + 1, n_env, n, 3))
         self._head = 0
@@ -273,31 +275,36 @@ class LeaderFollowerVectorEnv:
                 "not finite or outside its declared bounds"
             )
 
-    def _measured_poses(self, poses: np.ndarray, envs: np.ndarray | None = None) -> np.ndarray:
+    def _measured_poses(
+        self, poses: np.ndarray, envs: np.ndarray | None = None, out: np.ndarray | None = None
+    ) -> np.ndarray:
         """Poses as the camera sees them: ``poses + (σ_p, σ_p, σ_θ) · N(0, 1)`` from each env's
-        own noise generator (the single env's ``_measure``), for all envs or those in ``envs``."""
+        own noise generator (the single env's ``_measure``), for all envs or those in ``envs``;
+        written to ``out`` if given."""
         if not self._noisy:
-            return poses
-        spec = self.spec
+            if out is None:
+                return poses
+            out[...] = poses
+            return out
+        everyone = envs is None
         envs = np.arange(self.num_envs) if envs is None else envs
         pos = self._noise_pos
-        scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])
         for i in envs[pos[envs] >= NOISE_BLOCK]:  # refill: NOISE_BLOCK single-env draws in one call
-            draws = self._noise_rngs[i].standard_normal((NOISE_BLOCK, 3, self._n))
-            self._noise[i] = np.swapaxes(draws, -1, -2) * scale  # stored as (step, robot, x y θ), scaled
+            self._noise_rngs[i].standard_normal(out=self._noise[i])  # (step, x y θ, robot)
             pos[i] = 0
-        if len(envs) == self.num_envs and (pos == pos[0]).all():  # in step: a slice, not a gather
-            noise = self._noise[:, pos[0]]
+        if everyone and (pos == pos[0]).all():  # in step: a slice, not a gather
+            draws = self._noise[:, pos[0]]
         else:
-            noise = self._noise[envs, pos[envs]]  # (len(envs), n, 3)
+            draws = self._noise[envs, pos[envs]]  # (len(envs), 3, n)
         pos[envs] += 1
-        return poses + noise
+        noise = (draws * self._scale).swapaxes(-1, -2)  # (σ_p, σ_p, σ_θ) · N(0, 1), per robot
+        return np.add(poses, noise, out=out)
 
     def _measure_step(self, poses: np.ndarray) -> np.ndarray:
         """This step's measurement into the latency ring; the one ``latency`` steps old out."""
         size = self.spec.latency + 1
         self._head = (self._head + 1) % size
-        self._history[self._head] = self._measured_poses(poses)
+        self._measured_poses(poses, out=self._history[self._head])
         return self._history[(self._head + 1) % size]
 
     def _measure_reset(self, envs: np.ndarray) -> np.ndarray:
