@@ -220,10 +220,12 @@ class FrameGeometry:
     take one in place of ``poses``."""
 
     poses: np.ndarray  #: ``[..., n, 3]`` checked poses ``(X, Y, θ)`` (m, rad)
-    d: float  #: output-point distance (m) of ``points``
+    d: float  #: output-point distance (m) of the reference points
     cos: np.ndarray  #: ``cos θ_i``, ``[..., n]``
     sin: np.ndarray  #: ``sin θ_i``, ``[..., n]``
-    points: np.ndarray  #: reference points ``r_i`` (m, world), ``[..., n, 2]``
+    rx: np.ndarray  #: reference points' ``x`` (m, world), ``[..., n]``
+    ry: np.ndarray  #: reference points' ``y`` (m, world), ``[..., n]``
+    points: np.ndarray  #: reference points ``r_i = (rx, ry)`` (m, world), ``[..., n, 2]``
 
 
 def frame_geometry(poses: np.ndarray, d: float) -> FrameGeometry:
@@ -231,12 +233,9 @@ def frame_geometry(poses: np.ndarray, d: float) -> FrameGeometry:
     :func:`batched`) for output-point distance ``d`` (m): one ``cos`` and one ``sin`` per robot."""
     theta = poses[..., 2]
     c, s = np.cos(theta), np.sin(theta)
-    points = np.empty(poses.shape[:-1] + (2,))
-    np.multiply(c, d, out=points[..., 0])  # p_i = c_i + d (cos θ_i, sin θ_i)
-    np.multiply(s, d, out=points[..., 1])
-    points += poses[..., :2]
-    points[..., 0, :] = poses[..., 0, :2]  # the leader is referenced by its centre
-    return FrameGeometry(poses, float(d), c, s, points)
+    rx, ry = poses[..., 0] + d * c, poses[..., 1] + d * s  # p_i = c_i + d (cos θ_i, sin θ_i)
+    rx[..., 0], ry[..., 0] = poses[..., 0, 0], poses[..., 0, 1]  # the leader is referenced by its centre
+    return FrameGeometry(poses, float(d), c, s, rx, ry, np.stack((rx, ry), axis=-1))
 
 
 def frame_of(name: str, poses: object, n: int, d: float | None) -> FrameGeometry:

@@ -40,7 +40,7 @@ import numpy as np
 from gymnasium import spaces
 
 from formation_env.formation import FormationSpec, parent_table
-from formation_env.geometry import FrameGeometry, batched, frame_of, into_frame_cs
+from formation_env.geometry import FrameGeometry, batched, frame_of
 from formation_env.robot import RobotParams
 
 SLOT_SIZE = 7
@@ -102,22 +102,27 @@ def observe(
     g = frame_of("poses", poses, n, d)
     last_action = batched("last_action", last_action, n, 2)
     table = parent_table(formation)
-    parents = table.parents
-    p = g.points[..., 1:, None, :]  # the follower's output point p_k, one row per parent slot (§1)
-    c_k, s_k = g.cos[..., 1:, None], g.sin[..., 1:, None]
-    c_j, s_j = g.cos[..., parents], g.sin[..., parents]  # each slot's parent heading θ_j
+    j = table.parents  # each slot's parent j, [n − 1, MAX_PARENTS]
+    k = _slot_followers(n)  # each slot's follower k, the same shape
+    c_k, s_k, c_j, s_j = g.cos[..., k], g.sin[..., k], g.cos[..., j], g.sin[..., j]
+    dx, dy = g.rx[..., j] - g.rx[..., k], g.ry[..., j] - g.ry[..., k]  # r_j − p_k (world, §1)
     lead = np.broadcast_shapes(g.poses.shape[:-2], last_action.shape[:-2])
     obs = np.empty(lead + (n - 1, OBS_SIZE))
-    slots = obs[..., : MAX_PARENTS * SLOT_SIZE].reshape(lead + (n - 1, MAX_PARENTS, SLOT_SIZE))
+    slots = obs[..., : MAX_PARENTS * SLOT_SIZE].reshape(lead + (n - 1, MAX_PARENTS, SLOT_SIZE))  # a view
     slots[..., MASK] = table.mask
-    ref = into_frame_cs(g.points[..., parents, :] - p, c_k, s_k)  # R(θ_k)ᵀ (r_j − p_k), §1 follower frame
-    np.clip(ref, -bound, bound, out=slots[..., REF : REF + 2])
+    np.clip(c_k * dx + s_k * dy, -bound, bound, out=slots[..., REF])  # R(θ_k)ᵀ (r_j − p_k), follower frame
+    np.clip(c_k * dy - s_k * dx, -bound, bound, out=slots[..., REF + 1])
     slots[..., HEADING] = c_j * c_k + s_j * s_k  # cos(θ_j − θ_k)
     slots[..., HEADING + 1] = s_j * c_k - c_j * s_k  # sin(θ_j − θ_k)
     slots[..., GOAL : GOAL + 2] = table.offsets  # o = p_des − r_j,des, a constant (§1 desired shape)
     slots[..., ~table.mask, :] = 0.0  # a missing second parent: all zero
     obs[..., LAST_ACTION:] = last_action[..., 1:, :]  # then the follower's last (v, ω)
     return obs
+
+
+def _slot_followers(n: int) -> np.ndarray:
+    """``[n − 1, MAX_PARENTS]``: the follower ``k`` of every parent slot (row ``k − 1``)."""
+    return np.repeat(np.arange(1, n)[:, None], MAX_PARENTS, axis=1)
 
 
 def parent_velocities(formation: FormationSpec, body_velocities: np.ndarray) -> np.ndarray:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from formation_env.formation import FormationSpec, parent_table
-from formation_env.geometry import FrameGeometry, batched, bearing, frame_of, norm, rotated, wrap_angles
+from formation_env.geometry import FrameGeometry, batched, frame_of, wrap_angles
 from formation_env.robot import RobotParams
 from formation_env.validation import number
 
@@ -89,18 +89,28 @@ def _robot_poses(poses: np.ndarray | FrameGeometry) -> np.ndarray:
 
 
 def _base_turn(formation: FormationSpec, g: FrameGeometry) -> tuple[np.ndarray, np.ndarray]:
-    """Per follower, ``(cos, sin)`` of the angle that carries the leader frame onto its parents'
-    actual frame: the parent's heading ``θ_j`` for one parent (§2), for two the turn of the
-    desired base ``o_a − o_b`` onto the actual one ``r_b − r_a`` (§3; none if the parents coincide)."""
+    """Per follower, ``(cos, sin)`` ``[..., n − 1]`` of the angle that carries the leader frame
+    onto its parents' actual frame: the parent's heading ``θ_j`` for one parent (§2), for two
+    the turn of the desired base ``o_a − o_b`` onto the actual one ``r_b − r_a`` (§3; none if
+    the parents coincide)."""
     table = parent_table(formation)
     a, b = table.parents[:, 0], table.parents[:, 1]
     two = table.mask[:, 1]
-    actual_base = g.points[..., b[two], :] - g.points[..., a[two], :]
-    desired_base = table.offsets[two, 0] - table.offsets[two, 1]
-    turn = np.where(norm(actual_base) > 0.0, bearing(actual_base) - bearing(desired_base), 0.0)
-    c, s = g.cos[..., a].copy(), g.sin[..., a].copy()  # one parent: cos θ_j, sin θ_j
+    ux, uy = g.rx[..., b[two]] - g.rx[..., a[two]], g.ry[..., b[two]] - g.ry[..., a[two]]  # r_b − r_a
+    wx, wy = (table.offsets[two, 0] - table.offsets[two, 1]).T  # o_a − o_b = r_b,des − r_a,des
+    turn = np.where((ux != 0.0) | (uy != 0.0), np.arctan2(uy, ux) - np.arctan2(wy, wx), 0.0)
+    c, s = g.cos[..., a], g.sin[..., a]  # one parent: cos θ_j, sin θ_j (gathered: new arrays)
     c[..., two], s[..., two] = np.cos(turn), np.sin(turn)
     return c, s
+
+
+def _local_goal_xy(formation: FormationSpec, g: FrameGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`local_goal` as its ``x`` and ``y`` components, ``[..., n − 1]`` each (m, world)."""
+    table = parent_table(formation)
+    c, s = _base_turn(formation, g)
+    ox, oy = np.where(table.mask[:, 1, None], table.offsets[:, 1], table.offsets[:, 0]).T  # o_b, or o
+    b = table.parents[:, 1]
+    return g.rx[..., b] + (c * ox - s * oy), g.ry[..., b] + (s * ox + c * oy)  # r_b + R o_b
 
 
 def local_goal(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float) -> np.ndarray:
@@ -109,30 +119,34 @@ def local_goal(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: f
     from its last parent ``b``, turned onto the parents' frame and attached at ``r_b`` (goals of
     charts (3) and (6); ``geometry.desired_one_parent``, ``geometry.desired_two_parents``)."""
     g = frame_of("poses", poses, formation.n_robots, d)
-    table = parent_table(formation)
-    c, s = _base_turn(formation, g)
-    offset_b = np.where(table.mask[:, 1, None], table.offsets[:, 1], table.offsets[:, 0])  # o_b, or o
-    return g.points[..., table.parents[:, 1], :] + rotated(offset_b, c, s)
+    return np.stack(_local_goal_xy(formation, g), axis=-1)
 
 
 def local_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float) -> np.ndarray:
     """``e_k = |p_k − local goal|`` (m) of every follower: ``[..., n − 1]``."""
     g = frame_of("poses", poses, formation.n_robots, d)
-    return norm(g.points[..., 1:, :] - local_goal(formation, g, d))
+    gx, gy = _local_goal_xy(formation, g)
+    return np.hypot(g.rx[..., 1:] - gx, g.ry[..., 1:] - gy)
+
+
+def _global_goal_xy(formation: FormationSpec, g: FrameGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`global_goal` as its ``x`` and ``y`` components, ``[..., n − 1]`` each (m, world)."""
+    px, py = parent_table(formation).desired.T
+    c0, s0 = g.cos[..., :1], g.sin[..., :1]
+    return g.poses[..., 0, 0, None] + (c0 * px - s0 * py), g.poses[..., 0, 1, None] + (s0 * px + c0 * py)
 
 
 def global_goal(formation: FormationSpec, poses: np.ndarray | FrameGeometry) -> np.ndarray:
     """The leader-anchored formation ``c0 + R(θ0) p_des`` (m, world): ``[..., n − 1, 2]``."""
     g = frame_of("poses", poses, formation.n_robots, None)
-    table = parent_table(formation)
-    c0, s0 = g.cos[..., 0, None], g.sin[..., 0, None]
-    return g.poses[..., 0, None, :2] + rotated(table.desired, c0, s0)
+    return np.stack(_global_goal_xy(formation, g), axis=-1)
 
 
 def global_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float) -> np.ndarray:
     """``|p_k − (c0 + R(θ0) p_des)|`` (m) of every follower: ``[..., n − 1]``."""
     g = frame_of("poses", poses, formation.n_robots, d)
-    return norm(g.points[..., 1:, :] - global_goal(formation, g))
+    gx, gy = _global_goal_xy(formation, g)
+    return np.hypot(g.rx[..., 1:] - gx, g.ry[..., 1:] - gy)
 
 
 def chart_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float) -> np.ndarray:
@@ -144,13 +158,14 @@ def chart_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: 
     g = frame_of("poses", poses, formation.n_robots, d)
     table = parent_table(formation)
     a, b = table.parents[:, 0], table.parents[:, 1]
-    points = g.points
-    from_b = points[..., 1:, :] - points[..., b, :]
-    base = np.where(table.mask[:, 1], bearing(points[..., b, :] - points[..., a, :]), g.poses[..., a, 2])
+    fx, fy = g.rx[..., 1:] - g.rx[..., b], g.ry[..., 1:] - g.ry[..., b]  # p − r_b
+    base = g.poses[..., a, 2]  # one parent: θ_r
+    two = table.mask[:, 1]
+    base[..., two] = np.arctan2(g.ry[..., b[two]] - g.ry[..., a[two]], g.rx[..., b[two]] - g.rx[..., a[two]])
     l_des, psi_des = table.chart_goals[:, 0], table.chart_goals[:, 1]
-    out = np.empty(from_b.shape)
-    np.subtract(norm(from_b), l_des, out=out[..., 0])
-    out[..., 1] = wrap_angles(bearing(from_b) - base - psi_des)
+    out = np.empty(fx.shape + (2,))
+    np.subtract(np.hypot(fx, fy), l_des, out=out[..., 0])
+    out[..., 1] = wrap_angles(np.arctan2(fy, fx) - base - psi_des)
     return out
 
 
@@ -159,8 +174,8 @@ def _pairs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     robot the pairs it is in, ``[n, n − 1]`` (cached per ``n``)."""
     if n not in _PAIRS:
         i, j = np.triu_indices(n, 1)
-        incident = np.array([[q for q in range(len(i)) if r in (i[q], j[q])] for r in range(n)], dtype=np.intp)
-        _PAIRS[n] = (i, j, incident.reshape(n, n - 1))
+        incident = [[q for q in range(len(i)) if r in (i[q], j[q])] for r in range(n)]
+        _PAIRS[n] = (i, j, np.array(incident, dtype=np.intp).reshape(n, n - 1))
     return _PAIRS[n]
 
 
@@ -175,8 +190,12 @@ def nearest_distances(poses: np.ndarray | FrameGeometry) -> np.ndarray:
     if n == 1:
         return np.full(poses.shape[:-1], np.inf)
     i, j, incident = _pairs(n)
-    gaps = norm(poses[..., j, :2] - poses[..., i, :2])  # |c_j − c_i| per pair
-    return gaps[..., incident].min(axis=-1)
+    x, y = poses[..., 0], poses[..., 1]
+    gaps = np.hypot(x[..., j] - x[..., i], y[..., j] - y[..., i])  # |c_j − c_i| per pair
+    nearest = gaps[..., incident[:, 0]]
+    for column in incident.T[1:]:  # the minimum over each robot's n − 1 pairs
+        np.minimum(nearest, gaps[..., column], out=nearest)
+    return nearest
 
 
 def in_contact(poses: np.ndarray | FrameGeometry, robot: RobotParams) -> np.ndarray:

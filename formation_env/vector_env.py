@@ -140,7 +140,7 @@ class LeaderFollowerVectorEnv:
         spec = self.spec
         t = self._cycle * spec.dt
         w = self._world
-        v0, w0 = self._leader(t, np.stack((w.x[:, 0], w.y[:, 0], w.theta[:, 0]), axis=-1))
+        v0, w0 = self._leader(t, w.array[:, 0])
         self._check_leader(v0, w0, t)
         commands[:, 0, 0], commands[:, 0, 1] = v0, w0
         self._right, self._left, v_body, w_body, self._saturated = drive_step_array(

@@ -14,22 +14,27 @@ from formation_env.geometry import unicycle_arcs
 
 
 class BatchedKinematicWorld:
-    """``num_envs`` kinematic worlds of ``n`` robots each, control period ``dt`` (s)."""
+    """``num_envs`` kinematic worlds of ``n`` robots each, control period ``dt`` (s).
+
+    The poses live in one ``(num_envs, n, 3)`` array; :attr:`x`, :attr:`y`, :attr:`theta`
+    are views of it, and :meth:`step` writes the new poses in place.
+    """
 
     def __init__(self, num_envs: int, n: int, dt: float) -> None:
         self.num_envs, self.n, self.dt = num_envs, n, dt
-        self.x = np.zeros((num_envs, n))
-        self.y = np.zeros((num_envs, n))
-        self.theta = np.zeros((num_envs, n))
+        #: the live ``(num_envs, n, 3)`` poses (read them; write through :meth:`reset` and :meth:`step`)
+        self.array = np.zeros((num_envs, n, 3))
+        self.x, self.y, self.theta = self.array[..., 0], self.array[..., 1], self.array[..., 2]
 
     def reset(self, envs: np.ndarray, poses: np.ndarray) -> None:
         """Place the robots of the envs ``envs`` (indices) at ``poses[len(envs), n, 3]`` (m, rad)."""
-        self.x[envs], self.y[envs], self.theta[envs] = poses[..., 0], poses[..., 1], poses[..., 2]
+        self.array[envs] = poses
 
     def step(self, v: np.ndarray, omega: np.ndarray) -> None:
         """Move every robot for one period at body velocities ``v, ω[num_envs, n]`` (m/s, rad/s)."""
-        self.x, self.y, self.theta = unicycle_arcs(self.x, self.y, self.theta, v, omega, self.dt)
+        x, y, theta = unicycle_arcs(self.x, self.y, self.theta, v, omega, self.dt)
+        self.x[...], self.y[...], self.theta[...] = x, y, theta
 
     def poses(self) -> np.ndarray:
-        """``(num_envs, n, 3)`` poses ``(x, y, θ)`` (m, rad)."""
-        return np.stack((self.x, self.y, self.theta), axis=-1)
+        """``(num_envs, n, 3)`` poses ``(x, y, θ)`` (m, rad), a copy."""
+        return self.array.copy()
