@@ -24,13 +24,16 @@ from hypothesis import strategies as st
 import formation_env.leader_follower_v0 as lf
 from formation_env import PRESETS, FollowerSpec, FormationSpec, RobotParams, preset
 from formation_env.frame import ONE_PARENT, TWO_PARENTS, FrameKernel, true_refs
+from formation_env.geometry import frame_geometry
 from formation_env.observation import OBS_SIZE, ObservationModel, observe, parent_velocities
 from formation_env.reward import (
     RewardWeights,
     chart_error,
     global_error,
+    global_goal,
     in_contact,
     local_error,
+    local_goal,
     nearest_distances,
     outside,
     reward,
@@ -285,3 +288,48 @@ def test_a_missing_second_parent_is_zero_and_the_wrap_is_bit_for_bit():
 def test_the_reference_refuses_bad_arrays_naming_the_argument(call, message):
     with pytest.raises(ValueError, match=message):
         call(preset("triangle"), RobotParams())
+
+
+@TWIN
+@given(spec=formations, data=st.data())
+def test_one_shared_frame_geometry_gives_what_each_function_computes_alone(spec, data):
+    """The frame's geometry computed once (``frame_geometry``) and handed to every reference
+    function gives bit for bit what each computes from the poses on its own, and
+    ``nearest_distances`` (each pair measured once) is the brute-force minimum over all pairs."""
+    robot = RobotParams()
+    poses, observed, action, _ = data.draw(states(spec.n_robots, 5))
+    d, bound = robot.d, 30.0
+    seen, true = frame_geometry(observed, d), frame_geometry(poses, d)
+    assert np.array_equal(observe(spec, seen, action, d, bound), observe(spec, observed, action, d, bound))
+    for fn in (local_error, global_error, chart_error, local_goal):
+        assert np.array_equal(fn(spec, true, d), fn(spec, poses, d)), fn.__name__
+    assert np.array_equal(global_goal(spec, true), global_goal(spec, poses))
+    weights = RewardWeights(0.1, 0.5, 7.0)
+    assert np.array_equal(reward(spec, true, action, robot, weights, 0.05), reward(spec, poses, action, robot, weights, 0.05))
+    assert np.array_equal(outside(true, 4.0), outside(poses, 4.0))
+    gaps = np.hypot(*np.moveaxis(poses[:, :, None, :2] - poses[:, None, :, :2], -1, 0))
+    gaps[:, np.arange(spec.n_robots), np.arange(spec.n_robots)] = np.inf
+    assert np.array_equal(nearest_distances(true), gaps.min(axis=-1))
+    assert np.array_equal(nearest_distances(poses), gaps.min(axis=-1))
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 9), seed=st.integers(0, 2**31 - 1))
+def test_nearest_distances_is_the_minimum_over_all_pairs_for_any_number_of_robots(n, seed):
+    poses = np.random.default_rng(seed).uniform(-1.0, 1.0, (4, n, 3))
+    gaps = np.hypot(*np.moveaxis(poses[:, :, None, :2] - poses[:, None, :, :2], -1, 0))
+    gaps[:, np.arange(n), np.arange(n)] = np.inf
+    assert np.array_equal(nearest_distances(poses), gaps.min(axis=-1))
+
+
+def test_a_frame_geometry_of_another_formation_or_d_is_refused():
+    spec, robot = preset("triangle"), RobotParams()
+    g = frame_geometry(np.zeros((3, 3)), robot.d)
+    with pytest.raises(ValueError, match=r"poses is the geometry of 3 robots, expected 4"):
+        local_error(_four(), g, robot.d)
+    with pytest.raises(ValueError, match=r"poses is the geometry for d = 0.04 m, expected d = 0.05 m"):
+        observe(spec, frame_geometry(np.zeros((3, 3)), 0.04), np.zeros((3, 2)), 0.05, 10.0)
+
+
+def _four() -> FormationSpec:
+    return FormationSpec([FollowerSpec((0,), (-0.5, 0.3)), FollowerSpec((0,), (-0.5, -0.3)), FollowerSpec((1, 2), (-1.0, 0.0))])
