@@ -226,16 +226,23 @@ class FrameGeometry:
     rx: np.ndarray  #: reference points' ``x`` (m, world), ``[..., n]``
     ry: np.ndarray  #: reference points' ``y`` (m, world), ``[..., n]``
     points: np.ndarray  #: reference points ``r_i = (rx, ry)`` (m, world), ``[..., n, 2]``
+    rows: np.ndarray  #: ``[4, ..., n]``: ``cos``, ``sin``, ``rx``, ``ry`` stacked (they are its rows)
 
 
 def frame_geometry(poses: np.ndarray, d: float) -> FrameGeometry:
     """The :class:`FrameGeometry` of ``poses[..., n, 3]`` (float, already checked, e.g. by
-    :func:`batched`) for output-point distance ``d`` (m): one ``cos`` and one ``sin`` per robot."""
+    :func:`batched`) for output-point distance ``d`` (m): one ``cos`` and one ``sin`` per robot.
+    ``cos``, ``sin``, ``rx``, ``ry`` are the rows of one ``[4, ..., n]`` array (:attr:`FrameGeometry.rows`),
+    so that one gather picks all four for a set of robots."""
     theta = poses[..., 2]
-    c, s = np.cos(theta), np.sin(theta)
-    rx, ry = poses[..., 0] + d * c, poses[..., 1] + d * s  # p_i = c_i + d (cos θ_i, sin θ_i)
+    rows = np.empty((4,) + theta.shape)
+    c, s, rx, ry = rows
+    np.cos(theta, out=c)
+    np.sin(theta, out=s)
+    np.add(poses[..., 0], np.multiply(c, d, out=rx), out=rx)  # p_i = c_i + d (cos θ_i, sin θ_i)
+    np.add(poses[..., 1], np.multiply(s, d, out=ry), out=ry)
     rx[..., 0], ry[..., 0] = poses[..., 0, 0], poses[..., 0, 1]  # the leader is referenced by its centre
-    return FrameGeometry(poses, float(d), c, s, rx, ry, np.stack((rx, ry), axis=-1))
+    return FrameGeometry(poses, float(d), c, s, rx, ry, np.stack((rx, ry), axis=-1), rows)
 
 
 def frame_of(name: str, poses: object, n: int, d: float | None) -> FrameGeometry:

@@ -416,19 +416,20 @@ class BatchedLeader:
         self.v_bound, self.omega_bound = program.v_bound, program.omega_bound
         self._kind = type(program) if type(program) in _VECTORISED else None
         self.copies: list[LeaderProgram] = [copy.deepcopy(program) for _ in range(num_envs)]
-        self._amp = self._omega = self._phase = np.zeros((num_envs, 2, 0))
+        self._amp = self._omega = self._phase = np.zeros((0, 2, num_envs))
 
     def reset(self, envs: np.ndarray, rngs: Sequence[np.random.Generator]) -> None:
         """Start the programs of the envs ``envs`` (indices) again, drawing from ``rngs`` (one each)."""
         for i, rng in zip(envs, rngs):
             self.copies[i].reset(rng)
         if self._kind is RandomSmooth:
-            if self._amp.shape[-1] != self.program.modes:
-                shape = (self.num_envs, 2, self.program.modes)
+            if self._amp.shape[0] != self.program.modes:  # (modes, 2, N): each mode's terms contiguous
+                shape = (self.program.modes, 2, self.num_envs)
                 self._amp, self._omega, self._phase = np.zeros(shape), np.zeros(shape), np.zeros(shape)
-            for i in envs:
-                terms = np.array(self.copies[i]._terms)  # (2, modes, 3): a_k, 2π f_k, φ_k
-                self._amp[i], self._omega[i], self._phase[i] = terms[..., 0], terms[..., 1], terms[..., 2]
+            modes = self.program.modes
+            terms = np.array([self.copies[i]._terms for i in envs], dtype=float).reshape(len(envs), 2, modes, 3)
+            terms = terms.transpose(3, 2, 1, 0)  # (a_k, 2π f_k, φ_k), mode, v|ω, env
+            self._amp[..., envs], self._omega[..., envs], self._phase[..., envs] = terms
 
     def __call__(self, t: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p, kind = self.program, self._kind
@@ -446,11 +447,11 @@ class BatchedLeader:
             going = np.remainder(t, p.go + p.stop) < p.go
             return np.where(going, p.v, 0.0), np.where(going, p.omega_bound, 0.0)
         if kind is RandomSmooth:  # v_mean + v_amp Σ a_k sin(2π f_k t + φ_k), summed in the scalar order
-            terms = self._amp * np.sin(self._omega * t[:, None, None] + self._phase)  # (N, 2, modes)
-            s = np.zeros((len(t), 2))
-            for m in range(terms.shape[-1]):
-                s = s + terms[..., m]
-            return p.v_mean + p.v_amp * s[:, 0], p.omega_amp * s[:, 1]
+            terms = self._amp * np.sin(self._omega * t + self._phase)  # (modes, 2, N)
+            s = np.zeros((2, len(t)))
+            for term in terms:
+                s = s + term
+            return p.v_mean + p.v_amp * s[0], p.omega_amp * s[1]
         out = np.array([prog(float(ti), tuple(map(float, q))) for prog, ti, q in zip(self.copies, t, pose)])
         return out[:, 0].copy(), out[:, 1].copy()
 

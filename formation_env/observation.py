@@ -104,14 +104,16 @@ def observe(
     table = parent_table(formation)
     j = table.parents  # each slot's parent j, [n − 1, MAX_PARENTS]
     k = _slot_followers(n)  # each slot's follower k, the same shape
-    c_k, s_k, c_j, s_j = g.cos[..., k], g.sin[..., k], g.cos[..., j], g.sin[..., j]
-    dx, dy = g.rx[..., j] - g.rx[..., k], g.ry[..., j] - g.ry[..., k]  # r_j − p_k (world, §1)
+    c_k, s_k, x_k, y_k = g.rows[..., k]  # follower k: cos θ_k, sin θ_k, p_k
+    c_j, s_j, x_j, y_j = g.rows[..., j]  # parent j: cos θ_j, sin θ_j, r_j
+    dx, dy = x_j - x_k, y_j - y_k  # r_j − p_k (world, §1)
     lead = np.broadcast_shapes(g.poses.shape[:-2], last_action.shape[:-2])
     obs = np.empty(lead + (n - 1, OBS_SIZE))
     slots = obs[..., : MAX_PARENTS * SLOT_SIZE].reshape(lead + (n - 1, MAX_PARENTS, SLOT_SIZE))  # a view
     slots[..., MASK] = table.mask
-    np.clip(c_k * dx + s_k * dy, -bound, bound, out=slots[..., REF])  # R(θ_k)ᵀ (r_j − p_k), follower frame
-    np.clip(c_k * dy - s_k * dx, -bound, bound, out=slots[..., REF + 1])
+    ref_x, ref_y = c_k * dx + s_k * dy, c_k * dy - s_k * dx  # R(θ_k)ᵀ (r_j − p_k), follower frame
+    np.minimum(np.maximum(ref_x, -bound, out=ref_x), bound, out=slots[..., REF])  # clipped to ±bound
+    np.minimum(np.maximum(ref_y, -bound, out=ref_y), bound, out=slots[..., REF + 1])
     slots[..., HEADING] = c_j * c_k + s_j * s_k  # cos(θ_j − θ_k)
     slots[..., HEADING + 1] = s_j * c_k - c_j * s_k  # sin(θ_j − θ_k)
     slots[..., GOAL : GOAL + 2] = table.offsets  # o = p_des − r_j,des, a constant (§1 desired shape)
