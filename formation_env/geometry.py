@@ -297,8 +297,11 @@ def unicycle_arcs(
     ``|h| ≤ 1e-9`` as in the scalar form."""
     half = 0.5 * omega * dt
     small = np.abs(half) <= 1e-9
-    safe = np.where(small, 1.0, half)  # no 0/0 where the series is used
-    sinc = np.where(small, 1.0 - half * half / 6.0, np.sin(safe) / safe)
+    if small.any():
+        safe = np.where(small, 1.0, half)  # no 0/0 where the series is used
+        sinc = np.where(small, 1.0 - half * half / 6.0, np.sin(safe) / safe)
+    else:  # the usual case: no series needed
+        sinc = np.sin(half) / half
     chord = v * dt * sinc
     mid = theta + half
     return x + chord * np.cos(mid), y + chord * np.sin(mid), theta + omega * dt

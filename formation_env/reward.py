@@ -208,7 +208,8 @@ def outside(poses: np.ndarray | FrameGeometry, arena: float | None) -> np.ndarra
     poses = _robot_poses(poses)
     if arena is None:
         return np.zeros(poses.shape[:-2], dtype=bool)
-    return (np.abs(poses[..., :2]) > arena).any(axis=(-2, -1))
+    extent = np.abs(poses[..., :2])  # |X|, |Y| of every robot, a new contiguous array
+    return extent.reshape(extent.shape[:-2] + (-1,)).max(axis=-1) > arena
 
 
 def reward(

@@ -256,12 +256,12 @@ class LeaderFollowerVectorEnv:
         if arr.shape != shape:
             raise ValueError(f"actions must have shape {shape} = (num_envs, n_followers, (v, ω)), got {arr.shape}")
         arr = arr.astype(np.float64)
-        bad = ~np.isfinite(arr).all(axis=-1)
-        if bad.any():
+        if not np.isfinite(arr).all():
+            bad = ~np.isfinite(arr).all(axis=-1)
             i, k = np.argwhere(bad)[0]
             raise ValueError(f"action of {self.possible_agents[k]} in env {i} is not finite: {tuple(arr[i, k])}")
         commands = np.zeros((self.num_envs, self._n, 2))
-        commands[:, 1:] = np.clip(arr, -self._lim, self._lim)
+        np.clip(arr, -self._lim, self._lim, out=commands[:, 1:])
         return commands
 
     def _check_leader(self, v0: np.ndarray, w0: np.ndarray, t: np.ndarray) -> None:
