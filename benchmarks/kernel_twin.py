@@ -8,7 +8,8 @@ observations, errors, rewards, infos and the contact/outside flags.
 * **reference** — the readable numpy functions it is the twin of
   (:func:`formation_env.observation.observe`, :func:`~formation_env.observation.parent_velocities`,
   :func:`formation_env.reward.reward`, ``local_error``, ``global_error``,
-  ``chart_error``, ``nearest_distances``, ``in_contact``, ``outside``), on the same single state;
+  ``chart_error``, ``nearest_distances``, ``in_contact``, ``outside``), on the same single state,
+  sharing one :func:`formation_env.geometry.frame_geometry` as the vector env does;
 * **reference ×B** — the same functions called once on ``B`` (default 1024) states
   stacked along a leading batch axis, reported per state (what a batched vector env
   built on them pays per formation).
@@ -45,6 +46,7 @@ from _common import RESULTS, machine_facts, markers, section_head, write_section
 
 from formation_env import FollowerSpec, FormationSpec, RobotParams
 from formation_env.frame import FrameKernel, true_refs
+from formation_env.geometry import frame_geometry
 from formation_env.observation import ObservationModel, observe, parent_velocities
 from formation_env.reward import (
     RewardWeights,
@@ -86,16 +88,18 @@ def states(n: int, count: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, n
 def reference_step(spec: FormationSpec, poses: np.ndarray, action: np.ndarray, body: np.ndarray) -> tuple:
     """Everything a step returns, from the reference functions (any leading batch dims)."""
     d = ROBOT.d
+    g = frame_geometry(poses, d)  # the frame's shared geometry, once (as the vector env does)
+    errors, nearest = local_error(spec, g, d), nearest_distances(g)
     return (
-        observe(spec, poses, action, d, BOUND),
-        reward(spec, poses, action, ROBOT, WEIGHTS, DT),
-        local_error(spec, poses, d),
-        global_error(spec, poses, d),
-        chart_error(spec, poses, d),
-        nearest_distances(poses),
+        observe(spec, g, action, d, BOUND),
+        reward(spec, g, action, ROBOT, WEIGHTS, DT, errors=errors, nearest=nearest),
+        errors,
+        global_error(spec, g, d),
+        chart_error(spec, g, d),
+        nearest,
         parent_velocities(spec, body),
-        in_contact(poses, ROBOT),
-        outside(poses, ARENA),
+        in_contact(g, ROBOT),
+        outside(g, ARENA),
     )
 
 
