@@ -189,6 +189,23 @@ def batched(name: str, value: object, *tail: int) -> np.ndarray:
     return arr
 
 
+def last_axis_min(values: np.ndarray) -> np.ndarray:
+    """``values.min(axis=-1)`` for a short last axis (a few robots), as one elementwise
+    ``np.minimum`` per column: numpy's reduction over a short axis pays per row."""
+    out = values[..., 0].copy()
+    for i in range(1, values.shape[-1]):
+        np.minimum(out, values[..., i], out=out)
+    return out
+
+
+def last_axis_max(values: np.ndarray) -> np.ndarray:
+    """``values.max(axis=-1)`` for a short last axis, as :func:`last_axis_min`."""
+    out = values[..., 0].copy()
+    for i in range(1, values.shape[-1]):
+        np.maximum(out, values[..., i], out=out)
+    return out
+
+
 def wrap_angles(angle: np.ndarray) -> np.ndarray:
     """:func:`wrap_angle` of every entry, bit for bit: ``fmod`` is exact, and so is the one
     correction by ``2π`` (Sterbenz), so the result is the unique exact remainder in ``(−π, π]``."""

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from formation_env.formation import FormationSpec, parent_table
-from formation_env.geometry import FrameGeometry, batched, frame_of, wrap_angles
+from formation_env.geometry import FrameGeometry, batched, frame_of, last_axis_max, last_axis_min, wrap_angles
 from formation_env.robot import RobotParams
 from formation_env.validation import number
 
@@ -200,7 +200,7 @@ def nearest_distances(poses: np.ndarray | FrameGeometry) -> np.ndarray:
 
 def in_contact(poses: np.ndarray | FrameGeometry, robot: RobotParams) -> np.ndarray:
     """Whether any two robots touch (centre distance below ``2h``): ``[...]`` bool."""
-    return nearest_distances(poses).min(axis=-1) < 2.0 * robot.body_radius
+    return last_axis_min(nearest_distances(poses)) < 2.0 * robot.body_radius
 
 
 def outside(poses: np.ndarray | FrameGeometry, arena: float | None) -> np.ndarray:
@@ -209,7 +209,7 @@ def outside(poses: np.ndarray | FrameGeometry, arena: float | None) -> np.ndarra
     if arena is None:
         return np.zeros(poses.shape[:-2], dtype=bool)
     extent = np.abs(poses[..., :2])  # |X|, |Y| of every robot, a new contiguous array
-    return extent.reshape(extent.shape[:-2] + (-1,)).max(axis=-1) > arena
+    return last_axis_max(extent.reshape(extent.shape[:-2] + (-1,))) > arena
 
 
 def reward(

@@ -51,7 +51,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
-from formation_env.geometry import frame_geometry
+from formation_env.geometry import frame_geometry, last_axis_min
 from formation_env.leaders import BatchedLeader, External
 from formation_env.observation import observe, parent_velocities
 from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
@@ -333,7 +333,7 @@ class LeaderFollowerVectorEnv:
         errors, nearest = local_error(formation, true, robot.d), nearest_distances(true)
         rewards = reward(formation, true, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
         two_h = 2.0 * robot.body_radius
-        contact = nearest.min(axis=-1) < two_h
+        contact = last_axis_min(nearest) < two_h
         figures = {
             "local_error": errors,
             "global_error": global_error(formation, true, robot.d),

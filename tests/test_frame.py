@@ -333,3 +333,14 @@ def test_a_frame_geometry_of_another_formation_or_d_is_refused():
 
 def _four() -> FormationSpec:
     return FormationSpec([FollowerSpec((0,), (-0.5, 0.3)), FollowerSpec((0,), (-0.5, -0.3)), FollowerSpec((1, 2), (-1.0, 0.0))])
+
+
+@settings(max_examples=40, deadline=None)
+@given(shape=st.lists(st.integers(1, 5), min_size=1, max_size=3), seed=st.integers(0, 2**31 - 1))
+def test_the_short_axis_reductions_are_numpys(shape, seed):
+    from formation_env.geometry import last_axis_max, last_axis_min
+
+    values = np.random.default_rng(seed).normal(size=shape)
+    values[values > 1.5] = np.inf
+    assert np.array_equal(last_axis_min(values), values.min(axis=-1))
+    assert np.array_equal(last_axis_max(values), values.max(axis=-1))
