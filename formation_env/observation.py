@@ -25,7 +25,10 @@ points relative to ``p`` (rotation invariance gives the rest), the parent's
 relative heading for one parent, and the desired offsets.
 
 :func:`observe` is the reference: the observation of every follower written as the
-math reads, on numpy arrays with any leading batch dimensions.
+math reads, on numpy arrays with any leading batch dimensions. It takes the poses or
+their :class:`formation_env.geometry.FrameGeometry` (cos/sin of every heading and the
+reference points, computed once per frame and shared with the errors of
+:mod:`formation_env.reward`).
 :class:`formation_env.frame.FrameKernel` is its fast scalar twin on the env's hot
 path, held equal to it by ``tests/test_frame.py``.
 """

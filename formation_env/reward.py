@@ -1,7 +1,8 @@
 """Formation errors and the LFS-style reward (from true poses, never from noisy ones).
 
 The functions here are the reference, written as the math reads on numpy arrays
-with any leading batch dimensions (``poses[..., n, 3]``, leader first);
+with any leading batch dimensions (``poses[..., n, 3]``, leader first, or their
+:class:`formation_env.geometry.FrameGeometry`, computed once per frame and shared);
 :class:`formation_env.frame.FrameKernel` is their fast scalar twin on the env's hot
 path, held equal to them by ``tests/test_frame.py``. Errors of follower ``k`` (m):
 

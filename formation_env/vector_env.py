@@ -37,7 +37,9 @@ kinematic env (within 1e-9) over random configurations, seeds and actions.
 
 The math is not copied: observations are :func:`formation_env.observation.observe`,
 rewards :func:`formation_env.reward.reward`, the errors and flags the other reference
-functions of :mod:`formation_env.reward`, the drive model
+functions of :mod:`formation_env.reward`, all handed one
+:func:`formation_env.geometry.frame_geometry` per frame (headings' cos/sin and reference
+points computed once for the true and once for the measured poses), the drive model
 :func:`formation_env.robot.drive_step_array`, the world
 :class:`formation_env.worlds.batched.BatchedKinematicWorld`. Units: m, s, rad.
 """
