@@ -305,7 +305,8 @@ def test_one_shared_frame_geometry_gives_what_each_function_computes_alone(spec,
         assert np.array_equal(fn(spec, true, d), fn(spec, poses, d)), fn.__name__
     assert np.array_equal(global_goal(spec, true), global_goal(spec, poses))
     weights = RewardWeights(0.1, 0.5, 7.0)
-    assert np.array_equal(reward(spec, true, action, robot, weights, 0.05), reward(spec, poses, action, robot, weights, 0.05))
+    shared, alone = (reward(spec, state, action, robot, weights, 0.05) for state in (true, poses))
+    assert np.array_equal(shared, alone)
     assert np.array_equal(outside(true, 4.0), outside(poses, 4.0))
     gaps = np.hypot(*np.moveaxis(poses[:, :, None, :2] - poses[:, None, :, :2], -1, 0))
     gaps[:, np.arange(spec.n_robots), np.arange(spec.n_robots)] = np.inf
@@ -332,7 +333,8 @@ def test_a_frame_geometry_of_another_formation_or_d_is_refused():
 
 
 def _four() -> FormationSpec:
-    return FormationSpec([FollowerSpec((0,), (-0.5, 0.3)), FollowerSpec((0,), (-0.5, -0.3)), FollowerSpec((1, 2), (-1.0, 0.0))])
+    followers = (FollowerSpec((0,), (-0.5, 0.3)), FollowerSpec((0,), (-0.5, -0.3)), FollowerSpec((1, 2), (-1.0, 0.0)))
+    return FormationSpec(list(followers))
 
 
 @settings(max_examples=40, deadline=None)
