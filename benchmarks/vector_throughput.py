@@ -10,7 +10,9 @@ An env-step is one control step of one env (all its robots). Actions are built o
 so sampling is not timed; episodes end and reset inside the timed spans (the vector
 env's autoreset, ``reset()`` for the single env, VMAS's ``reset_at`` for its done
 envs). All systems are timed in one run, interleaved: each round times one block of
-every system at every N, and the figure of a system is the median over rounds.
+every system at every N, and the figure of a system is the median over rounds. Each
+block is timed in wall time and in this process's CPU time; on a shared, loaded
+machine the CPU-time ratios are the steadier ones.
 
 Run from the repository root::
 
@@ -47,41 +49,47 @@ BLOCK = 20000
 SPAN = 0.5
 
 
-def vector_block(n_env: int) -> Callable[[], float]:
+def _rates(env_steps: int, start: float, cpu: float) -> tuple[float, float]:
+    """Env-steps per second of wall time and per second of this process's CPU time since
+    ``start`` (``time.perf_counter``) and ``cpu`` (``time.process_time``)."""
+    return env_steps / (time.perf_counter() - start), env_steps / (time.process_time() - cpu)
+
+
+def vector_block(n_env: int) -> Callable[[], tuple[float, float]]:
     env = leader_follower_v0.vector_env(n_env, **CONFIG)
     env.reset(seed=0)
     actions = np.broadcast_to(np.array(ACTION, dtype=np.float32), env.action_space.shape).copy()
     steps = max(3, BLOCK // n_env)
 
-    def block() -> float:
-        start, done = time.perf_counter(), 0
+    def block() -> tuple[float, float]:
+        start, cpu, done = time.perf_counter(), time.process_time(), 0
         while done < steps and (done < 3 or time.perf_counter() - start < SPAN):
             env.step(actions)
             done += 1
-        return done * n_env / (time.perf_counter() - start)
+        return _rates(done * n_env, start, cpu)
 
     return block
 
 
-def single_block() -> Callable[[], float]:
+def single_block() -> Callable[[], tuple[float, float]]:
     env = leader_follower_v0.parallel_env(**CONFIG)
     env.reset(seed=0)
     actions = {a: np.array(ACTION, dtype=np.float32) for a in env.possible_agents}
     steps = BLOCK // 4
 
-    def block() -> float:
-        start, done = time.perf_counter(), 0
+    def block() -> tuple[float, float]:
+        start, cpu, done = time.perf_counter(), time.process_time(), 0
         while done < steps and time.perf_counter() - start < SPAN:
             env.step(actions)
             if not env.agents:
                 env.reset()
             done += 1
-        return done / (time.perf_counter() - start)
+        return _rates(done, start, cpu)
 
     return block
 
 
-def vmas_block(n_env: int) -> Callable[[], float] | None:
+def vmas_block(n_env: int) -> Callable[[], tuple[float, float]] | None:
     try:
         import torch
         import vmas
@@ -95,14 +103,14 @@ def vmas_block(n_env: int) -> Callable[[], float] | None:
     actions = [torch.full((n_env, env.get_agent_action_size(a)), 0.1) for a in env.agents]
     steps = max(3, BLOCK // n_env)
 
-    def block() -> float:
-        start, done = time.perf_counter(), 0
+    def block() -> tuple[float, float]:
+        start, cpu, done = time.perf_counter(), time.process_time(), 0
         while done < steps and (done < 3 or time.perf_counter() - start < SPAN):
             _, _, dones, _ = env.step(actions)
             for i in torch.nonzero(dones).flatten().tolist():
                 env.reset_at(i)
             done += 1
-        return done * n_env / (time.perf_counter() - start)
+        return _rates(done * n_env, start, cpu)
 
     return block
 
@@ -116,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     rounds = args.rounds or (1 if args.quick else 5)
     sizes = tuple(n for n in SIZES if n <= 64) if args.quick else SIZES
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
-    systems: dict[str, Callable[[], float]] = {"single": single_block()}
+    systems: dict[str, Callable[[], tuple[float, float]]] = {"single": single_block()}
     for n in sizes:
         systems[f"vector {n}"] = vector_block(n)
         peer = vmas_block(n)
@@ -124,19 +132,24 @@ def main(argv: list[str] | None = None) -> int:
             systems[f"vmas {n}"] = peer
     for block in systems.values():  # warm-up
         block()
-    rates: dict[str, list[float]] = {name: [] for name in systems}
+    rates: dict[str, list[tuple[float, float]]] = {name: [] for name in systems}
     for _ in range(rounds):
         for name, block in systems.items():
             rates[name].append(block())
-    rate = {name: statistics.median(values) for name, values in rates.items()}
-    single = rate["single"]
-    rows = ["| N | vector env-steps/s | VMAS env-steps/s | vector / single | vector / VMAS |",
-            "|---:|---:|---:|---:|---:|"]
+    wall = {name: statistics.median(r[0] for r in values) for name, values in rates.items()}
+    cpu = {name: statistics.median(r[1] for r in values) for name, values in rates.items()}
+    rows = ["| N | vector env-steps/s | VMAS env-steps/s | vector / single | vector / VMAS "
+            "| CPU time: vector / single | CPU time: vector / VMAS |",
+            "|---:|---:|---:|---:|---:|---:|---:|"]
     for n in sizes:
-        vec, peer = rate[f"vector {n}"], rate.get(f"vmas {n}")
+        vec, peer = wall[f"vector {n}"], wall.get(f"vmas {n}")
         vs_peer = f"{vec / peer:.1f}×" if peer else "—"
-        rows.append(f"| {n} | {vec:,.0f} | {f'{peer:,.0f}' if peer else '—'} | {vec / single:.1f}× | {vs_peer} |")
-    rows.append(f"| single env | {single:,.0f} | | 1.0× | |")
+        cpu_peer = f"{cpu[f'vector {n}'] / cpu[f'vmas {n}']:.1f}×" if peer else "—"
+        rows.append(
+            f"| {n} | {vec:,.0f} | {f'{peer:,.0f}' if peer else '—'} | {vec / wall['single']:.1f}× | {vs_peer} "
+            f"| {cpu[f'vector {n}'] / cpu['single']:.1f}× | {cpu_peer} |"
+        )
+    rows.append(f"| single env | {wall['single']:,.0f} | | 1.0× | | 1.0× | |")
     print("\n".join(rows))
     if args.quick or args.no_write:
         return 0
@@ -147,7 +160,10 @@ def main(argv: list[str] | None = None) -> int:
         f"Configuration: {CONFIG}, every follower commanding {ACTION}; motor lag and dead band of "
         "the 3pi defaults. VMAS: `navigation`, 3 agents, CPU, `torch.set_num_threads(1)`, "
         f"vmas {version('vmas')}. Median of {rounds} interleaved rounds of blocks of at most {BLOCK} env-steps "
-        f"or {SPAN} s; resets inside the timed spans. Load average before: {load} (2 cores).",
+        f"or {SPAN} s; resets inside the timed spans. Load average before: {load} (2 cores). "
+        "Env-steps/s are per second of wall time; the CPU-time ratios divide env-steps per second of "
+        "each system's own process CPU time (`time.process_time`), which a loaded machine's "
+        "preemption does not inflate.",
         "",
         *rows,
         "",
