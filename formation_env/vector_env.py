@@ -348,7 +348,7 @@ class LeaderFollowerVectorEnv:
             "parent_mask": self._mask[envs],
             "time": self._cycle[envs] * spec.dt,
         }
-        return obs, rewards, contact, outside(poses, spec.arena), figures
+        return obs, rewards, contact, outside(true, spec.arena), figures
 
 
 def _batched_box(box: spaces.Box, lead: tuple[int, ...]) -> spaces.Box:
