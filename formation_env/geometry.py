@@ -284,12 +284,6 @@ def into_frame(vector: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return np.stack((c * x + s * y, c * y - s * x), axis=-1)
 
 
-def into_frame_cs(vector: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """:func:`into_frame` for a heading given by its cosine ``c`` and sine ``s``: ``R(θ)ᵀ v``."""
-    x, y = vector[..., 0], vector[..., 1]
-    return np.stack((c * x + s * y, c * y - s * x), axis=-1)
-
-
 def rotated(vector: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Vectors ``vector[..., 2]`` rotated by the angles of cosines ``c`` and sines ``s``: ``R v``."""
     x, y = vector[..., 0], vector[..., 1]
