@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -188,6 +189,23 @@ def batched(name: str, value: object, *tail: int) -> np.ndarray:
     return arr
 
 
+def last_axis_min(values: np.ndarray) -> np.ndarray:
+    """``values.min(axis=-1)`` for a short last axis (a few robots), as one elementwise
+    ``np.minimum`` per column: numpy's reduction over a short axis pays per row."""
+    out = values[..., 0].copy()
+    for i in range(1, values.shape[-1]):
+        np.minimum(out, values[..., i], out=out)
+    return out
+
+
+def last_axis_max(values: np.ndarray) -> np.ndarray:
+    """``values.max(axis=-1)`` for a short last axis, as :func:`last_axis_min`."""
+    out = values[..., 0].copy()
+    for i in range(1, values.shape[-1]):
+        np.maximum(out, values[..., i], out=out)
+    return out
+
+
 def wrap_angles(angle: np.ndarray) -> np.ndarray:
     """:func:`wrap_angle` of every entry, bit for bit: ``fmod`` is exact, and so is the one
     correction by ``2π`` (Sterbenz), so the result is the unique exact remainder in ``(−π, π]``."""
@@ -207,6 +225,56 @@ def reference_points(poses: np.ndarray, d: float) -> np.ndarray:
     points = poses[..., :2] + d * headings(poses[..., 2])
     points[..., 0, :] = poses[..., 0, :2]
     return points
+
+
+@dataclass(frozen=True, eq=False)
+class FrameGeometry:
+    """The geometry one frame shares between the observation, the errors and the reward,
+    computed once by :func:`frame_geometry` from poses ``[..., n, 3]`` (m, rad), leader first:
+    ``cos``, ``sin`` of every heading ``[..., n]`` and the reference points ``points[..., n, 2]``
+    (§1: the leader's centre ``c0``, every follower's output point ``p_i``) for the
+    output-point distance ``d`` (m). The reference functions of ``observation`` and ``reward``
+    take one in place of ``poses``."""
+
+    poses: np.ndarray  #: ``[..., n, 3]`` checked poses ``(X, Y, θ)`` (m, rad)
+    d: float  #: output-point distance (m) of the reference points
+    cos: np.ndarray  #: ``cos θ_i``, ``[..., n]``
+    sin: np.ndarray  #: ``sin θ_i``, ``[..., n]``
+    rx: np.ndarray  #: reference points' ``x`` (m, world), ``[..., n]``
+    ry: np.ndarray  #: reference points' ``y`` (m, world), ``[..., n]``
+    points: np.ndarray  #: reference points ``r_i = (rx, ry)`` (m, world), ``[..., n, 2]``
+    rows: np.ndarray  #: ``[4, ..., n]``: ``cos``, ``sin``, ``rx``, ``ry`` stacked (they are its rows)
+
+
+def frame_geometry(poses: np.ndarray, d: float) -> FrameGeometry:
+    """The :class:`FrameGeometry` of ``poses[..., n, 3]`` (float, already checked, e.g. by
+    :func:`batched`) for output-point distance ``d`` (m): one ``cos`` and one ``sin`` per robot.
+    ``cos``, ``sin``, ``rx``, ``ry`` are the rows of one ``[4, ..., n]`` array (:attr:`FrameGeometry.rows`),
+    so that one gather picks all four for a set of robots."""
+    theta = poses[..., 2]
+    rows = np.empty((4,) + theta.shape)
+    c, s, rx, ry = rows
+    np.cos(theta, out=c)
+    np.sin(theta, out=s)
+    np.add(poses[..., 0], np.multiply(c, d, out=rx), out=rx)  # p_i = c_i + d (cos θ_i, sin θ_i)
+    np.add(poses[..., 1], np.multiply(s, d, out=ry), out=ry)
+    rx[..., 0], ry[..., 0] = poses[..., 0, 0], poses[..., 0, 1]  # the leader is referenced by its centre
+    return FrameGeometry(poses, float(d), c, s, rx, ry, np.stack((rx, ry), axis=-1), rows)
+
+
+def frame_of(name: str, poses: object, n: int, d: float | None) -> FrameGeometry:
+    """``poses`` as the :class:`FrameGeometry` of ``n`` robots at output-point distance ``d`` (m):
+    a :class:`FrameGeometry` is checked and passed through, anything else checked as ``name``
+    (:func:`batched`) and measured. ``d = None``: a given geometry of any ``d``; an array at ``d = 0``
+    (for functions that read only the poses and headings). ``ValueError`` for a geometry of another
+    number of robots or another ``d``."""
+    if isinstance(poses, FrameGeometry):
+        if poses.poses.shape[-2] != n:
+            raise ValueError(f"{name} is the geometry of {poses.poses.shape[-2]} robots, expected {n}")
+        if d is not None and poses.d != d:
+            raise ValueError(f"{name} is the geometry for d = {poses.d} m, expected d = {d} m")
+        return poses
+    return frame_geometry(batched(name, poses, n, 3), 0.0 if d is None else d)
 
 
 def into_frame(vector: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -240,8 +308,11 @@ def unicycle_arcs(
     ``|h| ≤ 1e-9`` as in the scalar form."""
     half = 0.5 * omega * dt
     small = np.abs(half) <= 1e-9
-    safe = np.where(small, 1.0, half)  # no 0/0 where the series is used
-    sinc = np.where(small, 1.0 - half * half / 6.0, np.sin(safe) / safe)
+    if small.any():
+        safe = np.where(small, 1.0, half)  # no 0/0 where the series is used
+        sinc = np.where(small, 1.0 - half * half / 6.0, np.sin(safe) / safe)
+    else:  # the usual case: no series needed
+        sinc = np.sin(half) / half
     chord = v * dt * sinc
     mid = theta + half
     return x + chord * np.cos(mid), y + chord * np.sin(mid), theta + omega * dt

@@ -37,7 +37,9 @@ kinematic env (within 1e-9) over random configurations, seeds and actions.
 
 The math is not copied: observations are :func:`formation_env.observation.observe`,
 rewards :func:`formation_env.reward.reward`, the errors and flags the other reference
-functions of :mod:`formation_env.reward`, the drive model
+functions of :mod:`formation_env.reward`, all handed one
+:func:`formation_env.geometry.frame_geometry` per frame (headings' cos/sin and reference
+points computed once for the true and once for the measured poses), the drive model
 :func:`formation_env.robot.drive_step_array`, the world
 :class:`formation_env.worlds.batched.BatchedKinematicWorld`. Units: m, s, rad.
 """
@@ -51,6 +53,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
+from formation_env.geometry import frame_geometry, last_axis_min
 from formation_env.leaders import BatchedLeader, External
 from formation_env.observation import observe, parent_velocities
 from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
@@ -100,7 +103,9 @@ class LeaderFollowerVectorEnv:
         self._noisy = spec.pose_noise > 0 or spec.heading_noise > 0
         self._rngs: list[np.random.Generator | None] = [None] * n_env
         self._noise_rngs: list[np.random.Generator] = [np.random.default_rng(0)] * n_env
-        self._noise = np.zeros((n_env, NOISE_BLOCK, n, 3))
+        # standard normal draws as each env's generator gives them: (env, step, x y θ, robot)
+        self._noise = np.zeros((n_env if self._noisy else 0, NOISE_BLOCK, 3, n))
+        self._scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])[:, None]
         self._noise_pos = np.zeros(n_env, dtype=np.intp)
         self._history = np.zeros((spec.latency + 1, n_env, n, 3))
         self._head = 0
@@ -137,7 +142,7 @@ class LeaderFollowerVectorEnv:
         spec = self.spec
         t = self._cycle * spec.dt
         w = self._world
-        v0, w0 = self._leader(t, np.stack((w.x[:, 0], w.y[:, 0], w.theta[:, 0]), axis=-1))
+        v0, w0 = self._leader(t, w.array[:, 0])
         self._check_leader(v0, w0, t)
         commands[:, 0, 0], commands[:, 0, 1] = v0, w0
         self._right, self._left, v_body, w_body, self._saturated = drive_step_array(
@@ -253,12 +258,12 @@ class LeaderFollowerVectorEnv:
         if arr.shape != shape:
             raise ValueError(f"actions must have shape {shape} = (num_envs, n_followers, (v, ω)), got {arr.shape}")
         arr = arr.astype(np.float64)
-        bad = ~np.isfinite(arr).all(axis=-1)
-        if bad.any():
+        if not np.isfinite(arr).all():
+            bad = ~np.isfinite(arr).all(axis=-1)
             i, k = np.argwhere(bad)[0]
             raise ValueError(f"action of {self.possible_agents[k]} in env {i} is not finite: {tuple(arr[i, k])}")
         commands = np.zeros((self.num_envs, self._n, 2))
-        commands[:, 1:] = np.clip(arr, -self._lim, self._lim)
+        np.clip(arr, -self._lim, self._lim, out=commands[:, 1:])
         return commands
 
     def _check_leader(self, v0: np.ndarray, w0: np.ndarray, t: np.ndarray) -> None:
@@ -272,31 +277,36 @@ class LeaderFollowerVectorEnv:
                 "not finite or outside its declared bounds"
             )
 
-    def _measured_poses(self, poses: np.ndarray, envs: np.ndarray | None = None) -> np.ndarray:
+    def _measured_poses(
+        self, poses: np.ndarray, envs: np.ndarray | None = None, out: np.ndarray | None = None
+    ) -> np.ndarray:
         """Poses as the camera sees them: ``poses + (σ_p, σ_p, σ_θ) · N(0, 1)`` from each env's
-        own noise generator (the single env's ``_measure``), for all envs or those in ``envs``."""
+        own noise generator (the single env's ``_measure``), for all envs or those in ``envs``;
+        written to ``out`` if given."""
         if not self._noisy:
-            return poses
-        spec = self.spec
+            if out is None:
+                return poses
+            out[...] = poses
+            return out
+        everyone = envs is None
         envs = np.arange(self.num_envs) if envs is None else envs
         pos = self._noise_pos
-        scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])
         for i in envs[pos[envs] >= NOISE_BLOCK]:  # refill: NOISE_BLOCK single-env draws in one call
-            draws = self._noise_rngs[i].standard_normal((NOISE_BLOCK, 3, self._n))
-            self._noise[i] = np.swapaxes(draws, -1, -2) * scale  # stored as (step, robot, x y θ), scaled
+            self._noise_rngs[i].standard_normal(out=self._noise[i])  # (step, x y θ, robot)
             pos[i] = 0
-        if len(envs) == self.num_envs and (pos == pos[0]).all():  # in step: a slice, not a gather
-            noise = self._noise[:, pos[0]]
+        if everyone and (pos == pos[0]).all():  # in step: a slice, not a gather
+            draws = self._noise[:, pos[0]]
         else:
-            noise = self._noise[envs, pos[envs]]  # (len(envs), n, 3)
+            draws = self._noise[envs, pos[envs]]  # (len(envs), 3, n)
         pos[envs] += 1
-        return poses + noise
+        noise = (draws * self._scale).swapaxes(-1, -2)  # (σ_p, σ_p, σ_θ) · N(0, 1), per robot
+        return np.add(poses, noise, out=out)
 
     def _measure_step(self, poses: np.ndarray) -> np.ndarray:
         """This step's measurement into the latency ring; the one ``latency`` steps old out."""
         size = self.spec.latency + 1
         self._head = (self._head + 1) % size
-        self._history[self._head] = self._measured_poses(poses)
+        self._measured_poses(poses, out=self._history[self._head])
         return self._history[(self._head + 1) % size]
 
     def _measure_reset(self, envs: np.ndarray) -> np.ndarray:
@@ -319,15 +329,17 @@ class LeaderFollowerVectorEnv:
         spec = self.spec
         formation, robot = spec.formation, spec.robot
         last = self._last[envs]
-        obs = observe(formation, observed, last, robot.d, self._bound).astype(np.float32)
-        errors, nearest = local_error(formation, poses, robot.d), nearest_distances(poses)
-        rewards = reward(formation, poses, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
+        seen = frame_geometry(observed, robot.d)  # each frame's shared geometry, computed once
+        true = frame_geometry(poses, robot.d) if observed is not poses else seen
+        obs = observe(formation, seen, last, robot.d, self._bound).astype(np.float32)
+        errors, nearest = local_error(formation, true, robot.d), nearest_distances(true)
+        rewards = reward(formation, true, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
         two_h = 2.0 * robot.body_radius
-        contact = nearest.min(axis=-1) < two_h
+        contact = last_axis_min(nearest) < two_h
         figures = {
             "local_error": errors,
-            "global_error": global_error(formation, poses, robot.d),
-            "chart_error": chart_error(formation, poses, robot.d),
+            "global_error": global_error(formation, true, robot.d),
+            "chart_error": chart_error(formation, true, robot.d),
             "min_center_distance": nearest[:, 1:],
             "collision": nearest[:, 1:] < two_h,
             "saturated": self._saturated[envs, 1:].copy(),
@@ -336,7 +348,7 @@ class LeaderFollowerVectorEnv:
             "parent_mask": self._mask[envs],
             "time": self._cycle[envs] * spec.dt,
         }
-        return obs, rewards, contact, outside(poses, spec.arena), figures
+        return obs, rewards, contact, outside(true, spec.arena), figures
 
 
 def _batched_box(box: spaces.Box, lead: tuple[int, ...]) -> spaces.Box:
