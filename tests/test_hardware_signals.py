@@ -250,3 +250,20 @@ def test_the_emulator_itself_needs_no_pyserial(tmp_path):
                           timeout=WAIT)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "3pi1.1"
+
+
+@pytest.mark.parametrize("argv", [["robots", "check", "--config", "examples/robots.toml"],
+                                  ["robots", "check", "--emulate"]])
+def test_every_robots_command_without_pyserial_names_the_extra(tmp_path, argv):
+    """Not only ``run``: any ``robots`` command that reaches for pyserial says which extra brings it."""
+    code = BLOCK_SERIAL + textwrap.dedent(f"""
+        from formation_env.apps.cli import main
+        sys.exit(main({argv!r}))
+    """)
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-c", code], cwd=root, env=_env(), capture_output=True, text=True,
+                          timeout=WAIT)
+    assert "Traceback" not in done.stderr, done.stderr
+    if done.returncode != 0:  # a command that needs no link may pass; one that needs it names the extra
+        assert done.returncode == 2, done.stderr
+        assert "'hardware' extra" in done.stderr and "pip install" in done.stderr, done.stderr

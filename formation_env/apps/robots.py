@@ -156,8 +156,22 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except ImportError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_extra_hint(err, args.robots_command)}", file=sys.stderr)
         return 2
+
+
+#: the extra that brings each optional module the robots' commands import
+EXTRA_OF_MODULE = {"serial": "hardware", "cv2": "hardware"}
+
+
+def _extra_hint(err: ImportError, command: str) -> str:
+    """``err`` as a message; for a missing optional module, which extra to install for ``robots command``."""
+    root = (err.name or "").split(".")[0]
+    extra = EXTRA_OF_MODULE.get(root)
+    if extra is None:
+        return str(err)
+    return (f"robots {command} needs the '{root}' module: install the '{extra}' extra "
+            f"(pip install 'formation-env[{extra}]')")
 
 
 def _require_serial() -> None:
