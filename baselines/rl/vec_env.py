@@ -76,7 +76,40 @@ def to_normalised_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) 
     return np.clip((np.asarray(action, dtype=np.float32) - centre) / half, -1.0, 1.0).astype(np.float32)
 
 
-class FollowerVecEnv(VecEnv):
+class _EnvFollowerLayout:
+    """The layout both adapters share: sub-environment ``i`` is follower ``i mod F`` of env copy
+    ``i // F`` (F followers), and actions are normalised to ``[−1, 1]``. Expects ``n_agents``,
+    ``agents``, ``num_envs`` and the action map ``_centre``, ``_half`` set by the subclass."""
+
+    n_agents: int
+    agents: list[str]
+    num_envs: int
+    _centre: np.ndarray
+    _half: np.ndarray
+
+    # --- indices ------------------------------------------------------------------------
+    def copy_of(self, index: int) -> int:
+        """The copy that sub-environment ``index`` belongs to."""
+        return int(index) // self.n_agents
+
+    def agent_of(self, index: int) -> str:
+        """The follower that sub-environment ``index`` is."""
+        return self.agents[int(index) % self.n_agents]
+
+    def _indices(self, indices: None | int | Iterable[int]) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, (int, np.integer)):
+            return [int(indices)]
+        return [int(i) for i in indices]
+
+    def to_robot(self, normalised: np.ndarray) -> np.ndarray:
+        """Normalised actions (clipped to ``[−1, 1]``) to ``(v, ω)`` in m/s, rad/s."""
+        a = np.clip(np.asarray(normalised, dtype=np.float32), -1.0, 1.0)
+        return (self._centre + self._half * a).astype(np.float32)
+
+
+class FollowerVecEnv(_EnvFollowerLayout, VecEnv):
     """``n_envs`` copies of a parallel env, one sub-environment per follower (see the module docstring).
 
     ``make_env``: a callable returning a new ``leader_follower_v0`` parallel env (for
@@ -128,28 +161,6 @@ class FollowerVecEnv(VecEnv):
         #: wall time (s) spent in step_wait and reset, for measuring the env's share of training
         self.env_time = 0.0
         super().__init__(n, stacked_space(self.single_observation_space, self.history), NORMALISED_ACTIONS)
-
-    # --- indices ------------------------------------------------------------------------
-    def copy_of(self, index: int) -> int:
-        """The copy that sub-environment ``index`` belongs to."""
-        return int(index) // self.n_agents
-
-    def agent_of(self, index: int) -> str:
-        """The follower that sub-environment ``index`` is."""
-        return self.agents[int(index) % self.n_agents]
-
-    def _indices(self, indices: None | int | Iterable[int]) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, (int, np.integer)):
-            return [int(indices)]
-        return [int(i) for i in indices]
-
-    # --- actions ------------------------------------------------------------------------
-    def to_robot(self, normalised: np.ndarray) -> np.ndarray:
-        """Normalised actions (clipped to ``[−1, 1]``) to ``(v, ω)`` in m/s, rad/s."""
-        a = np.clip(np.asarray(normalised, dtype=np.float32), -1.0, 1.0)
-        return (self._centre + self._half * a).astype(np.float32)
 
     # --- VecEnv API ---------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -269,7 +280,7 @@ class FollowerVecEnv(VecEnv):
         return tile_images(frames)
 
 
-class VectorFollowerVecEnv(VecEnv):
+class VectorFollowerVecEnv(_EnvFollowerLayout, VecEnv):
     """The vector env (:func:`formation_env.leader_follower_v0.vector_env`) as one SB3 ``VecEnv``
     over env × follower: ``num_envs = n_envs · n_followers``, sub-environment ``i`` is follower
     ``i % n`` of env ``i // n``, exactly the layout, spaces, action map, dones, infos and seeding
@@ -325,27 +336,6 @@ class VectorFollowerVecEnv(VecEnv):
         self.env_time = 0.0  #: wall time (s) in step_wait and reset
         self.last_infos: dict[str, Any] = {}
         super().__init__(n, stacked_space(self.single_observation_space, self.history), NORMALISED_ACTIONS)
-
-    # --- indices ------------------------------------------------------------------------
-    def copy_of(self, index: int) -> int:
-        """The env that sub-environment ``index`` belongs to."""
-        return int(index) // self.n_agents
-
-    def agent_of(self, index: int) -> str:
-        """The follower that sub-environment ``index`` is."""
-        return self.agents[int(index) % self.n_agents]
-
-    def _indices(self, indices: None | int | Iterable[int]) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, (int, np.integer)):
-            return [int(indices)]
-        return [int(i) for i in indices]
-
-    def to_robot(self, normalised: np.ndarray) -> np.ndarray:
-        """Normalised actions (clipped to ``[−1, 1]``) to ``(v, ω)`` in m/s, rad/s."""
-        a = np.clip(np.asarray(normalised, dtype=np.float32), -1.0, 1.0)
-        return (self._centre + self._half * a).astype(np.float32)
 
     # --- VecEnv API ---------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
