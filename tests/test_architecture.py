@@ -1,7 +1,8 @@
 """The layers of the house (README, "Architecture"), checked on the source tree.
 
-* The import-linter contract in ``pyproject.toml`` holds: apps > baselines > hardware > env >
-  worlds > model > geometry, each importing only what lies below it.
+* The import-linter contract in ``pyproject.toml`` holds: apps > baselines > hardware > recipe >
+  env (``leader_follower_v0`` above its parts) > worlds > model > geometry, each importing only
+  what lies below it.
 * Every module of the library is named in that contract, so a new one cannot slip past it.
 * No function-local import of our own modules dodges a cycle: a local import of ours is allowed
   only where the imported module needs an optional dependency (an extra) when it is imported.
