@@ -24,7 +24,15 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from formation_env.formation import FormationSpec
-from formation_env.observation import HEADING, LAST_ACTION, REF, ObservationModel, reference_points
+from formation_env.observation import (
+    HEADING,
+    LAST_ACTION,
+    NEIGHBOUR_SIZE,
+    OBS_SIZE,
+    REF,
+    ObservationModel,
+    reference_points,
+)
 from formation_env.reward import RewardWeights
 from formation_env.robot import RobotParams
 
@@ -83,6 +91,9 @@ class FrameKernel:
         self._k_w = dt * weights.effort_weight / (robot.omega_max * robot.omega_max)
         self._penalty = weights.collision_penalty
         self._bound = observation.bound
+        self._neighbours = observation.neighbours
+        self._found = min(self._neighbours, self.n - 1)  # neighbour slots that can hold a robot
+        self._self_pairs = (np.arange(self.n - 1), np.arange(1, self.n))  # (follower row, its own column)
         self._plan = []
         for (k, template, slots), agent in zip(observation.plan, self.agents):
             self._plan.append(
@@ -145,6 +156,7 @@ class FrameKernel:
         k_error, k_v, k_w, penalty = self._k_error, self._k_v, self._k_w, self._penalty
         c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
         array, float32 = np.array, np.float32
+        blocks = self._neighbour_rows(orx, ory, oc, os_) if self._neighbours else None
         observations: dict[str, np.ndarray] = {}
         rewards: dict[str, float] = {}
         infos: dict[str, dict[str, Any]] = {}
@@ -167,6 +179,8 @@ class FrameKernel:
             vk, wk = v_cmd[k], w_cmd[k]
             row[LAST_ACTION] = vk
             row[LAST_ACTION + 1] = wk
+            if blocks is not None:
+                row[OBS_SIZE:] = blocks[k - 1]
             observations[agent] = array(row, dtype=float32)
 
             # reward.local_goal and reward.chart_error from the true poses: charts (3) and (6)
@@ -215,3 +229,28 @@ class FrameKernel:
                 "time": t,
             }
         return Frame(observations, rewards, infos, contact, outside, local, desired, refs)
+
+    def _neighbour_rows(
+        self, rx: Sequence[float], ry: Sequence[float], c: Sequence[float], s: Sequence[float]
+    ) -> list[list[float]]:
+        """observation.neighbour_block from measured reference points and headings: per follower
+        ``k`` (row ``k − 1``) its K slots (mask, R(θ_k)ᵀ (r_j − p_k)), nearest first.
+
+        One numpy pass over the ``(n − 1) × n`` separations and a stable argsort per row:
+        O(n² log n) in C, no Python loop over pairs, so the cost per follower stays flat for
+        the formation sizes of the benchmark (``benchmarks/neighbours.py``)."""
+        X, Y = np.array(rx), np.array(ry)
+        dx = X[None, :] - X[1:, None]  # r_j − p_k, world frame
+        dy = Y[None, :] - Y[1:, None]
+        dist2 = dx * dx + dy * dy
+        dist2[self._self_pairs] = np.inf  # not its own neighbour
+        found = self._found
+        order = np.argsort(dist2, axis=1, kind="stable")[:, :found]  # ties to the lower index
+        dx, dy = np.take_along_axis(dx, order, 1), np.take_along_axis(dy, order, 1)
+        ck, sk = np.array(c[1:])[:, None], np.array(s[1:])[:, None]
+        bound = self._bound
+        block = np.zeros((self.n - 1, self._neighbours, NEIGHBOUR_SIZE))
+        block[:, :found, 0] = 1.0
+        block[:, :found, 1] = np.clip(ck * dx + sk * dy, -bound, bound)
+        block[:, :found, 2] = np.clip(ck * dy - sk * dx, -bound, bound)
+        return block.reshape(self.n - 1, -1).tolist()

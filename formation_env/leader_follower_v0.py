@@ -37,8 +37,9 @@ saturation by one common factor, dead band, motor lag.
 
 Observation space
 -----------------
-``Box(shape=(16,), dtype=float32)``, the same for every follower; see
-:mod:`formation_env.observation` for bounds.
+``Box(shape=(16 + 3 K,), dtype=float32)``, the same for every follower, ``K =
+neighbours`` (0 here by default: 16 entries; :mod:`formation_env.leader_follower_v1`
+defaults to 3); see :mod:`formation_env.observation` for bounds and the neighbour block.
 
 ===== ============== ======= =================================================================
 index name           unit    meaning
@@ -52,6 +53,10 @@ index name           unit    meaning
 7-13  slot 2         as 0-6  the same for parent 2; all zero (mask 0) with one parent
 14    last v         m/s     the follower's previous (clipped) command
 15    last ω         rad/s
+16+   neighbours     m       K slots (mask, x, y): the K other robots (parents and leader
+                             included) whose reference points are nearest to the follower's
+                             output point, nearest first, in its frame; mask 0 and zeros
+                             for slots beyond the ``n − 1`` other robots
 ===== ============== ======= =================================================================
 
 The observation contains no leader velocity. Optional ``pose_noise`` (m) and
@@ -126,6 +131,8 @@ Arguments
 ``error_scale``, ``effort_weight``, ``collision_penalty``  reward weights
 ``terminate_on_collision``  end the episode on contact (default ``True``)
 ``render_mode``             ``None``, ``"human"`` or ``"rgb_array"``
+``neighbours``              K ≥ 0 neighbour slots in the observation (default 0, the 16-entry
+                            layout of the shipped policy)
 =========================== ============================================================
 """
 
@@ -193,6 +200,7 @@ class LeaderFollowerSpec:
     heading_noise: float
     latency: int
     terminate_on_collision: bool
+    neighbours: int = 0  #: neighbour slots in the observation (:mod:`formation_env.observation`)
 
     @property
     def agents(self) -> tuple[str, ...]:
@@ -238,6 +246,7 @@ class LeaderFollowerEnv(ParallelEnv):
         collision_penalty: float = 10.0,
         terminate_on_collision: bool = True,
         render_mode: str | None = None,
+        neighbours: int = 0,
     ) -> None:
         # --- validate every argument -----------------------------------------------
         if isinstance(formation, str):
@@ -268,6 +277,7 @@ class LeaderFollowerEnv(ParallelEnv):
         pose_noise = number("pose_noise", pose_noise, minimum=0.0, maximum=MAX_POSE_NOISE, unit=" m")
         heading_noise = number("heading_noise", heading_noise, minimum=0.0, maximum=MAX_HEADING_NOISE, unit=" rad")
         latency = integer("latency", latency, minimum=0, maximum=MAX_LATENCY)
+        neighbours = integer("neighbours", neighbours, minimum=0)
         weights = RewardWeights(error_scale, effort_weight, collision_penalty)
         terminate_on_collision = flag("terminate_on_collision", terminate_on_collision)
         check_init_name(init, formation)
@@ -298,6 +308,7 @@ class LeaderFollowerEnv(ParallelEnv):
             heading_noise=heading_noise,
             latency=latency,
             terminate_on_collision=terminate_on_collision,
+            neighbours=neighbours,
         )
         self.render_mode = render_mode
         self.init = init
@@ -310,7 +321,7 @@ class LeaderFollowerEnv(ParallelEnv):
 
         # --- the layers of the data path ---------------------------------------------
         bound = math.inf if arena is None else 2.0 * math.sqrt(2.0) * arena + 1.0
-        self._observer = ObservationModel(formation, robot, bound)
+        self._observer = ObservationModel(formation, robot, bound, neighbours)
         self._kernel = FrameKernel(formation, robot, weights, dt, self._observer, arena)
         self._drive = DriveModel(robot, self._n, dt)
         self._world = self._make_world()

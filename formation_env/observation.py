@@ -17,7 +17,26 @@ index name           unit    meaning
 7-13  slot 2         as 0-6  the same for parent 2, all zero when there is none
 14    last v         m/s     the forward speed the follower commanded at the previous step
 15    last ω         rad/s   the turn rate it commanded at the previous step
+16+   neighbours     m       with ``neighbours=K`` (K ≥ 0, default 0): K slots of
+                             :data:`NEIGHBOUR_SIZE` entries after the last action, nearest first
 ===== ============== ======= =================================================================
+
+The neighbour block (absent at ``K = 0``, the layout of ``leader_follower_v0``): slot ``i``
+(``i = 0 … K − 1``) starts at ``OBS_SIZE + 3 i`` and holds
+
+===== ============== ======= =================================================================
++0    mask           —       1: the slot holds a robot; 0: fewer than ``i + 1`` other robots
++1-2  ref x, y       m       that robot's reference point (leader: centre; follower: output
+                             point) relative to ``p``, in the follower's frame, clipped to
+                             ±bound like the parents' (all zero when the mask is 0)
+===== ============== ======= =================================================================
+
+The neighbours are the K other robots (the follower itself excluded) whose measured
+reference points are nearest to ``p`` (Euclidean distance), nearest first, ties to the
+lower robot index. Every robot counts, the leader and the parents included: a robot to
+avoid is one to avoid whether it is a parent or not, and the slot order does not depend
+on the formation's hierarchy. The block is built from the same measured poses as the
+rest (noise and latency alike); it carries no velocities.
 
 An analytic controller can compute its command from this vector alone: the
 charts of ``docs/navigation-function.md`` §2–§3 need only the parents' reference
@@ -45,6 +64,7 @@ from gymnasium import spaces
 from formation_env.formation import FormationSpec, parent_table
 from formation_env.geometry import FrameGeometry, batched, frame_of
 from formation_env.robot import RobotParams
+from formation_env.validation import integer
 
 SLOT_SIZE = 7
 #: parent slots of the observation (and rows of the infos' ``parent_velocities``): at most two parents
@@ -53,21 +73,35 @@ OBS_SIZE = MAX_PARENTS * SLOT_SIZE + 2
 #: index of each field's first entry
 MASK, REF, HEADING, GOAL = 0, 1, 3, 5
 LAST_ACTION = MAX_PARENTS * SLOT_SIZE
+#: entries per neighbour slot: mask, x, y
+NEIGHBOUR_SIZE = 3
+
+
+def observation_size(neighbours: int = 0) -> int:
+    """The length of the observation with ``neighbours`` neighbour slots."""
+    return OBS_SIZE + NEIGHBOUR_SIZE * neighbours
+
+
+def _valid_length(size: int) -> bool:
+    return size >= OBS_SIZE and (size - OBS_SIZE) % NEIGHBOUR_SIZE == 0
 
 
 def check_observation(agent: str, obs: Any) -> list[float]:
     """The entries of follower ``agent``'s observation ``obs`` as floats, for policies that read
-    it: ``ValueError`` naming the agent unless it is a numeric vector of :data:`OBS_SIZE` finite
-    entries (a policy must not turn a NaN observation into a NaN or a silent zero command)."""
-    if type(obs) is np.ndarray and obs.shape == (OBS_SIZE,) and obs.dtype.kind == "f":  # the usual case
+    it: ``ValueError`` naming the agent unless it is a numeric vector of
+    ``observation_size(K)`` finite entries for some ``K ≥ 0`` (:data:`OBS_SIZE` plus
+    :data:`NEIGHBOUR_SIZE` per neighbour slot); a policy must not turn a NaN observation
+    into a NaN or a silent zero command."""
+    if type(obs) is np.ndarray and obs.ndim == 1 and _valid_length(obs.size) and obs.dtype.kind == "f":
         values = obs.tolist()
-        total = sum(values)  # NaN or ±inf in, non-finite out (16 float32s cannot overflow a float64)
+        total = sum(values)  # NaN or ±inf in, non-finite out (float32s cannot overflow a float64 sum)
         if total - total == 0.0:
             return values
     arr = np.asarray(obs)
-    if arr.shape != (OBS_SIZE,) or arr.dtype.kind not in "fiu":
+    if arr.ndim != 1 or not _valid_length(arr.size) or arr.dtype.kind not in "fiu":
         raise ValueError(
-            f"observation of {agent} must be {OBS_SIZE} numbers, got shape {arr.shape} and dtype {arr.dtype}"
+            f"observation of {agent} must be {OBS_SIZE} numbers plus {NEIGHBOUR_SIZE} per neighbour slot, "
+            f"got shape {arr.shape} and dtype {arr.dtype}"
         )
     values = arr.tolist()
     if not all(math.isfinite(v) for v in values):
@@ -90,6 +124,7 @@ def observe(
     last_action: np.ndarray,
     d: float,
     bound: float,
+    neighbours: int = 0,
 ) -> np.ndarray:
     """The observation of every follower (reference; the table of the module docstring).
 
@@ -98,9 +133,11 @@ def observe(
     :class:`~formation_env.geometry.FrameGeometry` (``geometry.frame_geometry(poses, d)``,
     shared with other functions of the frame); ``last_action[..., n, 2]`` the
     commands ``(v, ω)`` (m/s, rad/s) of the step just taken, leader first; ``d`` the
-    output-point distance (m); ``bound`` (m) clips the relative positions. Returns
-    ``[..., n − 1, OBS_SIZE]`` float64, row ``k − 1`` for ``follower_k``.
+    output-point distance (m); ``bound`` (m) clips the relative positions;
+    ``neighbours`` (K ≥ 0) appends the neighbour block (:func:`neighbour_block`). Returns
+    ``[..., n − 1, observation_size(K)]`` float64, row ``k − 1`` for ``follower_k``.
     """
+    neighbours = integer("neighbours", neighbours, minimum=0)
     n = formation.n_robots
     g = frame_of("poses", poses, n, d)
     last_action = batched("last_action", last_action, n, 2)
@@ -111,7 +148,7 @@ def observe(
     c_j, s_j, x_j, y_j = g.rows[..., j]  # parent j: cos θ_j, sin θ_j, r_j
     dx, dy = x_j - x_k, y_j - y_k  # r_j − p_k (world, §1)
     lead = np.broadcast_shapes(g.poses.shape[:-2], last_action.shape[:-2])
-    obs = np.empty(lead + (n - 1, OBS_SIZE))
+    obs = np.empty(lead + (n - 1, observation_size(neighbours)))
     slots = obs[..., : MAX_PARENTS * SLOT_SIZE].reshape(lead + (n - 1, MAX_PARENTS, SLOT_SIZE))  # a view
     slots[..., MASK] = table.mask
     ref_x, ref_y = c_k * dx + s_k * dy, c_k * dy - s_k * dx  # R(θ_k)ᵀ (r_j − p_k), follower frame
@@ -121,8 +158,32 @@ def observe(
     slots[..., HEADING + 1] = s_j * c_k - c_j * s_k  # sin(θ_j − θ_k)
     slots[..., GOAL : GOAL + 2] = table.offsets  # o = p_des − r_j,des, a constant (§1 desired shape)
     slots[..., ~table.mask, :] = 0.0  # a missing second parent: all zero
-    obs[..., LAST_ACTION:] = last_action[..., 1:, :]  # then the follower's last (v, ω)
+    obs[..., LAST_ACTION:OBS_SIZE] = last_action[..., 1:, :]  # then the follower's last (v, ω)
+    if neighbours:
+        obs[..., OBS_SIZE:] = neighbour_block(g, neighbours, bound)
     return obs
+
+
+def neighbour_block(g: FrameGeometry, neighbours: int, bound: float) -> np.ndarray:
+    """The neighbour slots of every follower (the module docstring's second table):
+    ``[..., n − 1, NEIGHBOUR_SIZE · K]`` from the frame geometry ``g`` of the measured poses,
+    ``K = neighbours``, positions clipped to ``±bound`` (m)."""
+    c, s, rx, ry = g.rows  # [..., n] each
+    n = rx.shape[-1]
+    dx = rx[..., None, :] - rx[..., 1:, None]  # [..., n − 1, n]: r_j − p_k (world)
+    dy = ry[..., None, :] - ry[..., 1:, None]
+    dist2 = dx * dx + dy * dy  # |r_j − p_k|², the ordering key
+    follower = np.arange(n - 1)
+    dist2[..., follower, follower + 1] = np.inf  # a follower is not its own neighbour
+    found = min(neighbours, n - 1)  # n − 1 other robots at most
+    order = np.argsort(dist2, axis=-1, kind="stable")[..., :found]  # nearest first, ties to the lower index
+    dx, dy = np.take_along_axis(dx, order, -1), np.take_along_axis(dy, order, -1)
+    ck, sk = c[..., 1:, None], s[..., 1:, None]
+    block = np.zeros(rx.shape[:-1] + (n - 1, neighbours, NEIGHBOUR_SIZE))
+    block[..., :found, 0] = 1.0
+    block[..., :found, 1] = np.clip(ck * dx + sk * dy, -bound, bound)  # R(θ_k)ᵀ (r_j − p_k)
+    block[..., :found, 2] = np.clip(ck * dy - sk * dx, -bound, bound)
+    return block.reshape(block.shape[:-2] + (neighbours * NEIGHBOUR_SIZE,))
 
 
 def _slot_followers(n: int) -> np.ndarray:
@@ -146,11 +207,15 @@ class ObservationModel:
 
     ``position_bound`` (m) bounds the relative positions and offsets in the
     space; positions past it (only possible with pose noise at the arena's
-    edge) are clipped to it.
+    edge) are clipped to it. ``neighbours`` (K ≥ 0) is the number of neighbour slots.
     """
 
-    def __init__(self, formation: FormationSpec, robot: RobotParams, position_bound: float) -> None:
+    def __init__(
+        self, formation: FormationSpec, robot: RobotParams, position_bound: float, neighbours: int = 0
+    ) -> None:
         self.formation = formation
+        self.neighbours = integer("neighbours", neighbours, minimum=0)
+        self.size = observation_size(self.neighbours)
         self.d = robot.d
         self.n = formation.n_robots
         self.bound = float(position_bound)
@@ -158,7 +223,7 @@ class ObservationModel:
         self.plan: list[tuple[int, list[float], tuple[tuple[int, int], ...]]] = []
         for k in range(1, self.n):
             parents = formation.parents(k)
-            template = [0.0] * OBS_SIZE
+            template = [0.0] * self.size
             for slot, (ox, oy) in enumerate(formation.desired_offsets(k)):
                 base = slot * SLOT_SIZE
                 template[base + MASK] = 1.0
@@ -171,13 +236,16 @@ class ObservationModel:
                     )
             slots = tuple((slot * SLOT_SIZE, j) for slot, j in enumerate(parents))
             self.plan.append((k, template, slots))
-        low = np.full(OBS_SIZE, -1.0, dtype=np.float32)
-        high = np.full(OBS_SIZE, 1.0, dtype=np.float32)
+        low = np.full(self.size, -1.0, dtype=np.float32)
+        high = np.full(self.size, 1.0, dtype=np.float32)
         for base in (0, SLOT_SIZE):
             low[base + MASK] = 0.0
             for idx in (REF, REF + 1, GOAL, GOAL + 1):
                 low[base + idx], high[base + idx] = -self.bound, self.bound
         low[LAST_ACTION], high[LAST_ACTION] = -robot.v_max, robot.v_max
         low[LAST_ACTION + 1], high[LAST_ACTION + 1] = -robot.omega_max, robot.omega_max
+        for base in range(OBS_SIZE, self.size, NEIGHBOUR_SIZE):  # mask in [0, 1], positions in ±bound
+            low[base] = 0.0
+            low[base + 1 : base + 3], high[base + 1 : base + 3] = -self.bound, self.bound
         self.space = spaces.Box(low=low, high=high, dtype=np.float32)
 

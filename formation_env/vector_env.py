@@ -9,7 +9,8 @@ follower then have an **agent axis**, follower ``k`` at index ``k − 1``
 ====================== ================================ ========================================
 returned               shape                            meaning
 ====================== ================================ ========================================
-observations           ``(num_envs, n_followers, 16)``  float32, the single env's observation
+observations           ``(num_envs, n_followers, m)``   float32, the single env's observation
+                                                        (``m = 16 + 3 K``, ``K = neighbours``)
 rewards                ``(num_envs, n_followers)``      float64
 terminations           ``(num_envs,)``                  bool; the single env ends every agent
 truncations            ``(num_envs,)``                  bool; together (one flag per env)
@@ -95,6 +96,7 @@ class LeaderFollowerVectorEnv:
         self.observation_space = _batched_box(self.single_observation_space, (n_env, self.n_followers))
         self.action_space = _batched_box(self.single_action_space, (n_env, self.n_followers))
         self._bound = single._observer.bound
+        self._neighbours = single._observer.neighbours
         self._n = n = spec.formation.n_robots
         self._alpha = lag_factor(spec.robot, spec.dt)
         self._world = BatchedKinematicWorld(n_env, n, spec.dt)
@@ -331,7 +333,7 @@ class LeaderFollowerVectorEnv:
         last = self._last[envs]
         seen = frame_geometry(observed, robot.d)  # each frame's shared geometry, computed once
         true = frame_geometry(poses, robot.d) if observed is not poses else seen
-        obs = observe(formation, seen, last, robot.d, self._bound).astype(np.float32)
+        obs = observe(formation, seen, last, robot.d, self._bound, self._neighbours).astype(np.float32)
         errors, nearest = local_error(formation, true, robot.d), nearest_distances(true)
         rewards = reward(formation, true, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
         two_h = 2.0 * robot.body_radius
