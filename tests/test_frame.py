@@ -25,7 +25,15 @@ import formation_env.leader_follower_v0 as lf
 from formation_env import PRESETS, FollowerSpec, FormationSpec, RobotParams, preset
 from formation_env.frame import ONE_PARENT, TWO_PARENTS, FrameKernel, true_refs
 from formation_env.geometry import frame_geometry
-from formation_env.observation import OBS_SIZE, ObservationModel, observe, parent_velocities
+from formation_env.observation import (
+    NEIGHBOUR_SIZE,
+    OBS_SIZE,
+    ObservationModel,
+    neighbour_block,
+    observation_size,
+    observe,
+    parent_velocities,
+)
 from formation_env.reward import (
     RewardWeights,
     chart_error,
@@ -80,16 +88,41 @@ def _flag(kernel_flag, reference_flag, distance, threshold, what: str) -> None:
         assert bool(kernel_flag) == bool(reference_flag), what
 
 
-def _check_frame(spec, robot, weights, dt, arena, bound, frame, state) -> None:
+def _near_tie(observed, d, k: int, neighbours: int) -> bool:
+    """Follower ``k``'s K-th and (K+1)-th (or any two of its first K + 1) nearest other robots are
+    at distances within a few ulps: the two computations may honestly order them differently."""
+    g = frame_geometry(observed, d)
+    rx, ry = g.rows[2], g.rows[3]
+    dist = np.sort(np.delete(np.hypot(rx - rx[k], ry - ry[k]), k))[: neighbours + 1]
+    return bool(np.any(np.diff(dist) <= 1e-9 * (1.0 + dist[1:])))
+
+
+def _check_neighbours(kernel_obs, obs, observed, d, neighbours) -> None:
+    """The neighbour block: equal slot by slot, or as a set of slots at a near-tie of distances."""
+    n_other = kernel_obs.shape[0]  # n − 1 other robots for each follower
+    for k in range(kernel_obs.shape[0]):
+        a = kernel_obs[k, OBS_SIZE:].reshape(neighbours, NEIGHBOUR_SIZE)
+        b = obs[k, OBS_SIZE:].astype(np.float32).reshape(neighbours, NEIGHBOUR_SIZE)
+        found = min(neighbours, n_other)
+        assert (a[:, 0] == b[:, 0]).all() and (a[:found, 0] == 1.0).all() and not a[found:].any()
+        if _near_tie(observed, d, k + 1, neighbours):
+            a, b = a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])]
+        assert np.allclose(a, b, rtol=2e-7, atol=1e-9), (k, a, b)
+
+
+def _check_frame(spec, robot, weights, dt, arena, bound, frame, state, neighbours=0) -> None:
     """Every field of the kernel's ``frame`` against the reference on ``state``."""
     poses, observed, action, body, saturated, u0, t = state
     m = spec.n_followers
-    obs = observe(spec, observed, action, robot.d, bound)
-    assert obs.shape == (m, OBS_SIZE)
+    obs = observe(spec, observed, action, robot.d, bound, neighbours)
+    assert obs.shape == (m, observation_size(neighbours)) == (m, OBS_SIZE + NEIGHBOUR_SIZE * neighbours)
     kernel_obs = np.stack([frame.observations[a] for a in spec.agents])
     assert kernel_obs.dtype == np.float32
     # float32 rounding of values within TOL may differ by one float32 ulp: compare in float32 terms
-    assert np.allclose(kernel_obs, obs.astype(np.float32), rtol=2e-7, atol=TOL), (kernel_obs, obs)
+    assert np.allclose(kernel_obs[:, :OBS_SIZE], obs[:, :OBS_SIZE].astype(np.float32), rtol=2e-7, atol=TOL), (
+        kernel_obs, obs
+    )
+    _check_neighbours(kernel_obs, obs, observed, robot.d, neighbours)
     for k in range(m):  # the masks exactly, and the absent slot exactly zero
         assert kernel_obs[k, 0] == obs[k, 0] == 1.0 and kernel_obs[k, 7] == obs[k, 7]
         if obs[k, 7] == 0.0:
@@ -159,8 +192,11 @@ def _env_state(env, recorder):
     arena=st.sampled_from((None, 4.0, 8.0)),
     weights=st.tuples(st.floats(0.01, 1.0), st.floats(0.0, 5.0), st.floats(0.0, 100.0)),
     seed=st.integers(0, 2**31 - 1),
+    neighbours=st.sampled_from((0, 1, 3, 8)),
 )
-def test_the_kernel_is_the_twin_of_the_reference_in_both_worlds(spec, dynamics, noise, arena, weights, seed):
+def test_the_kernel_is_the_twin_of_the_reference_in_both_worlds(
+    spec, dynamics, noise, arena, weights, seed, neighbours
+):
     """Envs driven by random actions (random starts, noise and latency); after the reset and every
     step the kernel's frame equals the reference on the env's state."""
     pose_noise, heading_noise, latency = noise
@@ -180,6 +216,7 @@ def test_the_kernel_is_the_twin_of_the_reference_in_both_worlds(spec, dynamics, 
             error_scale=weights[0],
             effort_weight=weights[1],
             collision_penalty=weights[2],
+            neighbours=neighbours,
         )
     except ValueError as err:  # e.g. a random formation too large for the arena's random starts
         mp.undo()
@@ -189,12 +226,14 @@ def test_the_kernel_is_the_twin_of_the_reference_in_both_worlds(spec, dynamics, 
     try:
         args = (spec, env.spec.robot, env.spec.reward, env.spec.dt, arena, env._observer.bound)
         env.reset(seed=seed)
-        _check_frame(*args, env._frame, _env_state(env, recorder))
+        assert env.observation_space(spec.agents[0]).shape == (observation_size(neighbours),)
+        _check_frame(*args, env._frame, _env_state(env, recorder), neighbours)
         rng = np.random.default_rng(seed)
         while env.agents:
             actions = {a: rng.uniform(-1.0, 1.0, 2).astype(np.float32) * [0.6, 8.0] for a in env.agents}
             env.step(actions)
-            _check_frame(*args, env._frame, _env_state(env, recorder))
+            _check_frame(*args, env._frame, _env_state(env, recorder), neighbours)
+            assert all(env.observation_space(a).contains(o) for a, o in env._frame.observations.items())
         event(f"steps checked: {env._cycle}")
     finally:
         mp.undo()
@@ -221,9 +260,10 @@ def test_the_kernel_is_the_twin_of_the_batched_reference_at_random_states(spec, 
     robot = RobotParams()
     weights, dt, arena, bound = RewardWeights(0.1, 0.5, 7.0), 0.05, 20.0, 30.0
     count = 8
+    neighbours = data.draw(st.sampled_from((0, 1, 2, 3, 8)))
     poses, observed, action, body = data.draw(states(spec.n_robots, count))
-    kernel = FrameKernel(spec, robot, weights, dt, ObservationModel(spec, robot, bound), arena)
-    obs = observe(spec, observed, action, robot.d, bound)  # one call for the whole batch
+    kernel = FrameKernel(spec, robot, weights, dt, ObservationModel(spec, robot, bound, neighbours), arena)
+    obs = observe(spec, observed, action, robot.d, bound, neighbours)  # one call for the whole batch
     rewards = reward(spec, poses, action, robot, weights, dt)
     for b in range(count):
         x, y, th = (poses[b, :, i].tolist() for i in range(3))
@@ -234,9 +274,9 @@ def test_the_kernel_is_the_twin_of_the_batched_reference_at_random_states(spec, 
             body[b, :, 0].tolist(), body[b, :, 1].tolist(), (0.1, -0.2), 1.5, refs,
         )
         state = (poses[b], observed[b], action[b], body[b], saturated, (0.1, -0.2), 1.5)
-        _check_frame(spec, robot, weights, dt, arena, bound, frame, state)
+        _check_frame(spec, robot, weights, dt, arena, bound, frame, state, neighbours)
         # the batched call is the per-state call
-        assert np.array_equal(obs[b], observe(spec, observed[b], action[b], robot.d, bound))
+        assert np.array_equal(obs[b], observe(spec, observed[b], action[b], robot.d, bound, neighbours))
         assert np.array_equal(rewards[b], reward(spec, poses[b], action[b], robot, weights, dt))
 
 
