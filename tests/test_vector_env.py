@@ -103,11 +103,11 @@ def _same(vec, single, what: str) -> None:
 FOLLOWER_KEYS = ("local_error", "global_error", "chart_error", "min_center_distance", "collision",
                  "saturated", "parent_velocities", "parent_mask")
 #: what a row holds, entry by entry (for the failure message)
-def _labels(agents) -> list[str]:
+def _labels(agents, size: int = 16) -> list[str]:
     sizes = {"chart_error": 2, "parent_velocities": 4, "parent_mask": 2}
     labels = []
     for agent in agents:
-        labels += [f"{agent} obs[{j}]" for j in range(16)]
+        labels += [f"{agent} obs[{j}]" for j in range(size)]
         for key in FOLLOWER_KEYS:
             labels += [f"{agent} {key}"] * sizes.get(key, 1)
     return labels + ["leader_input v0", "leader_input w0", "time"]
@@ -149,7 +149,7 @@ def _run_twins(config: dict, seeds: list[int], steps: int, action_seed: int) -> 
     vec = leader_follower_v0.vector_env(n_env, **config)
     singles = [leader_follower_v0.parallel_env(dynamics="kinematic", **config) for _ in seeds]
     agents = singles[0].possible_agents
-    labels = _labels(agents)
+    labels = _labels(agents, vec.single_observation_space.shape[0])
     obs, infos = vec.reset(seed=seeds)
     vec_rows = [_vector_rows(obs, infos)]
     single_rows = [[_single_row(*env.reset(seed=seed), agents) for env, seed in zip(singles, seeds)]]
@@ -204,6 +204,17 @@ def test_the_twin_run_has_resets_noise_latency_and_contacts():
               "heading_noise": 0.05, "latency": 2, "max_cycles": 150, "terminate_on_collision": True}
     assert _run_twins(config, [3, 4, 5], 1000, 11) >= 3 * (1000 // 150)
     assert 1000 > 2 * NOISE_BLOCK
+
+
+@pytest.mark.parametrize("neighbours", [1, 3, 7])
+def test_the_batch_with_neighbours_is_the_single_env_with_them(neighbours):
+    """``neighbours=K`` passes through to the batch's observations: the single env's, resets and noise
+    included (K = 7 exceeds diamond's 4 other robots: masked slots)."""
+    config = {"formation": "diamond", "leader": "random", "init": "random", "pose_noise": 0.02,
+              "latency": 1, "max_cycles": 120, "neighbours": neighbours}
+    vec = leader_follower_v0.vector_env(2, **config)
+    assert vec.single_observation_space.shape == (16 + 3 * neighbours,)
+    assert _run_twins(config, [5, 6], 300, 2) >= 2
 
 
 def test_an_integer_seed_seeds_env_i_with_seed_plus_i_and_runs_repeat_bit_for_bit():
