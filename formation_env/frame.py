@@ -41,6 +41,11 @@ from formation_env.robot import RobotParams
 ONE_PARENT = (True, False)
 TWO_PARENTS = (True, True)
 
+#: robots from which the kernel finds neighbours with numpy rather than a sort on Python floats
+#: (the crossover measured on the search alone: 8.6 µs Python vs 35 µs numpy at 3 robots,
+#: 34 vs 28 µs at 9, 471 vs 87 µs at 51)
+NUMPY_NEIGHBOURS_FROM = 8
+
 #: reference points and heading cosines/sines of every robot: ``(rx, ry, c, s)``
 Refs = tuple[list[float], list[float], list[float], list[float]]
 
@@ -234,11 +239,40 @@ class FrameKernel:
         self, rx: Sequence[float], ry: Sequence[float], c: Sequence[float], s: Sequence[float]
     ) -> list[list[float]]:
         """observation.neighbour_block from measured reference points and headings: per follower
-        ``k`` (row ``k − 1``) its K slots (mask, R(θ_k)ᵀ (r_j − p_k)), nearest first.
+        ``k`` (row ``k − 1``) its K slots (mask, R(θ_k)ᵀ (r_j − p_k)), nearest first, ties to the
+        lower index. A sort on Python floats for small formations, one numpy pass from
+        :data:`NUMPY_NEIGHBOURS_FROM` robots on (where numpy's fixed cost pays); the two are the
+        same floating-point operations, so they agree bit for bit (``tests/test_neighbours.py``)."""
+        if self.n >= NUMPY_NEIGHBOURS_FROM:
+            return self._neighbour_rows_numpy(rx, ry, c, s)
+        return self._neighbour_rows_python(rx, ry, c, s)
 
-        One numpy pass over the ``(n − 1) × n`` separations and a stable argsort per row:
-        O(n² log n) in C, no Python loop over pairs, so the cost per follower stays flat for
-        the formation sizes of the benchmark (``benchmarks/neighbours.py``)."""
+    def _neighbour_rows_python(
+        self, rx: Sequence[float], ry: Sequence[float], c: Sequence[float], s: Sequence[float]
+    ) -> list[list[float]]:
+        """The search on Python floats: a stable sort of the other robots by squared distance."""
+        n, found, bound = self.n, self._found, self._bound
+        pad = [0.0] * (NEIGHBOUR_SIZE * (self._neighbours - found))
+        rows = []
+        for k in range(1, n):
+            px, py, ck, sk = rx[k], ry[k], c[k], s[k]
+            dxs = [xj - px for xj in rx]
+            dys = [yj - py for yj in ry]
+            dist2 = [dx * dx + dy * dy for dx, dy in zip(dxs, dys)]
+            dist2[k] = math.inf  # not its own neighbour
+            row: list[float] = []
+            for j in sorted(range(n), key=dist2.__getitem__)[:found]:  # sorted is stable
+                dx, dy = dxs[j], dys[j]
+                fx, fy = ck * dx + sk * dy, ck * dy - sk * dx
+                row += (1.0, min(bound, max(-bound, fx)), min(bound, max(-bound, fy)))
+            rows.append(row + pad)
+        return rows
+
+    def _neighbour_rows_numpy(
+        self, rx: Sequence[float], ry: Sequence[float], c: Sequence[float], s: Sequence[float]
+    ) -> list[list[float]]:
+        """The search in one numpy pass over the ``(n − 1) × n`` separations and a stable argsort
+        per row: no Python loop over pairs."""
         X, Y = np.array(rx), np.array(ry)
         dx = X[None, :] - X[1:, None]  # r_j − p_k, world frame
         dy = Y[None, :] - Y[1:, None]
@@ -251,6 +285,6 @@ class FrameKernel:
         bound = self._bound
         block = np.zeros((self.n - 1, self._neighbours, NEIGHBOUR_SIZE))
         block[:, :found, 0] = 1.0
-        block[:, :found, 1] = np.clip(ck * dx + sk * dy, -bound, bound)
-        block[:, :found, 2] = np.clip(ck * dy - sk * dx, -bound, bound)
+        block[:, :found, 1] = np.minimum(np.maximum(ck * dx + sk * dy, -bound), bound)
+        block[:, :found, 2] = np.minimum(np.maximum(ck * dy - sk * dx, -bound), bound)
         return block.reshape(self.n - 1, -1).tolist()

@@ -196,3 +196,33 @@ def test_the_decoder_takes_a_longer_observation_and_refuses_a_ragged_length():
     for size in (OBS_SIZE - 1, OBS_SIZE + 1, OBS_SIZE + 2, OBS_SIZE + 4):
         with pytest.raises(ValueError, match="follower_1.*per neighbour slot"):
             check_observation("follower_1", np.zeros(size, dtype=np.float32))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    n=st.integers(2, 20),
+    k_max=st.integers(1, 22),
+    scale=st.sampled_from((0.05, 1.0, 30.0)),
+    seed=st.integers(0, 2**31 - 1),
+    snap=st.booleans(),
+)
+def test_the_kernels_python_and_numpy_searches_agree_bit_for_bit(n, k_max, scale, seed, snap):
+    """Whichever search the kernel picks by formation size, the observation is the same bits
+    (same float operations, stable order); both equal the reference's block."""
+    from formation_env.frame import FrameKernel, true_refs
+    from formation_env.observation import ObservationModel
+    from formation_env.reward import RewardWeights
+    from formation_env import RobotParams
+
+    spec = FormationSpec(tuple(FollowerSpec((k,), (-0.3 * (k + 1), 0.0)) for k in range(n - 1)))  # a column
+    robot, bound = RobotParams(), 2.0
+    kernel = FrameKernel(spec, robot, RewardWeights(), 0.05, ObservationModel(spec, robot, bound, k_max), None)
+    rng = np.random.default_rng(seed)
+    poses = np.concatenate((rng.uniform(-scale, scale, (n, 2)), rng.uniform(-4, 4, (n, 1))), -1)
+    if snap:
+        poses[:, :2] = np.round(poses[:, :2] / scale * 2) * scale / 2
+    refs = true_refs(*(poses[:, i].tolist() for i in range(3)), robot.d)
+    python, numpy_ = kernel._neighbour_rows_python(*refs), kernel._neighbour_rows_numpy(*refs)
+    assert python == numpy_
+    reference = neighbour_block(frame_geometry(poses, robot.d), k_max, bound)
+    np.testing.assert_allclose(np.array(python), reference, rtol=1e-12, atol=1e-12)
