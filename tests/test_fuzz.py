@@ -123,9 +123,16 @@ def _assert_sane(env, obs, rewards=None, infos=None) -> None:
 @FUZZ
 @given(config=valid_configs(), seed=st.integers(0, 2**32 - 1), data=st.data())
 def test_valid_configurations_and_actions_never_crash_nan_or_leave_the_spaces(config, seed, data):
-    env = leader_follower_v0.parallel_env(**config)
+    neighbours = data.draw(st.sampled_from((0, 0, 1, 3, 9)), label="neighbours")
+    env = leader_follower_v0.parallel_env(**config, neighbours=neighbours)
     obs, infos = env.reset(seed=seed)
     _assert_sane(env, obs, infos=infos)
+    n_other = len(env.possible_agents)  # the other robots each follower can see: n − 1
+    for o in obs.values():  # slots filled up to the other robots there are, nearest first
+        assert o[16::3].tolist() == [1.0] * min(neighbours, n_other) + [0.0] * max(0, neighbours - n_other)
+        xs, ys = o[17::3][: min(neighbours, n_other)], o[18::3][: min(neighbours, n_other)]
+        if not (np.abs(np.concatenate((xs, ys))) >= env._observer.bound).any():  # none clipped
+            assert np.all(np.diff(np.hypot(xs, ys)) >= -1e-6), (xs, ys)  # rotation keeps distances
     steps = 0
     while env.agents:
         if config["leader"] == "external" and data.draw(st.booleans()):
@@ -214,6 +221,7 @@ BAD_KWARGS = {
     "pose_noise": [-0.1, math.nan, math.inf, "0", None, 1e308],
     "heading_noise": [-1e-9, math.inf, [0.1], 1e308],
     "latency": [-1, 0.5, "2", None, True, 10**12],
+    "neighbours": [-1, 2.0, "3", None, True, [3]],
     "error_scale": [0.0, -1.0, math.nan, None, 1e-160, 1e-200, 1e300],
     "effort_weight": [-1.0, math.inf, "x", 1e308],
     "collision_penalty": [-1.0, math.nan, math.inf, 1e308],
@@ -434,6 +442,7 @@ def extreme_configs(draw) -> dict:
     config["pose_noise"] = draw(st.one_of(st.just(0.0), _magnitudes(0.0, 10.0)))
     config["heading_noise"] = draw(st.one_of(st.just(0.0), _magnitudes(0.0, 7.0)))
     config["latency"] = draw(st.one_of(st.integers(0, 5), st.just(1000)))
+    config["neighbours"] = draw(st.sampled_from((0, 2, 50)))
     config["error_scale"] = draw(_magnitudes(1e-6, 1e3))
     config["effort_weight"] = draw(st.one_of(st.just(0.0), _magnitudes(0.0, 1e9)))
     config["collision_penalty"] = draw(st.one_of(st.just(0.0), _magnitudes(0.0, 1e9)))
