@@ -100,7 +100,7 @@ def report(result: dict) -> list[str]:
     for w in WORLDS:
         for k in KS:
             per = [1e6 * per_step[(w, n, k)] / n for n in SIZES]
-            lines.append(f"| {w} | {k} | " + " | ".join(f"{p:.1f}" for p in per) + f" | {per[-1] / per[0]:.2f} |")
+            lines.append(f"| {w} | {k} | " + " | ".join(f"{p:.1f}" for p in per) + f" | {ratio(per_step, w, k):.2f} |")
     lines += [
         "",
         "µs per step per follower (median over interleaved rounds). Neighbour search alone "
@@ -109,8 +109,22 @@ def report(result: dict) -> list[str]:
         + "; its share of a kinematic step at K = 3: "
         + ", ".join(f"{100 * search[n] / per_step[('kinematic', n, 3)]:.0f} % at {n}" for n in SIZES)
         + ".",
+        "",
+        f"Target: the ratio (µs per follower at {SIZES[-1]} over {SIZES[0]} followers) at most {TARGET_RATIO}: "
+        + ", ".join(
+            f"{w} K={k} {'met' if ratio(per_step, w, k) <= TARGET_RATIO else 'NOT met'}" for w in WORLDS for k in KS
+        )
+        + ". The cost per follower falls with size because a step's fixed cost (leader, drive model, "
+        "dicts) is shared; the neighbour search is a stable sort on Python floats below 8 robots and one "
+        "numpy pass (an (n − 1) × n separation matrix and a stable argsort per row) from 8 on, so it adds "
+        "no Python loop over pairs.",
     ]
     return lines
+
+
+def ratio(per_step: dict, world: str, k: int) -> float:
+    """µs per follower at the largest formation over the smallest."""
+    return (per_step[(world, SIZES[-1], k)] / SIZES[-1]) / (per_step[(world, SIZES[0], k)] / SIZES[0])
 
 
 def main(argv: list[str] | None = None) -> int:

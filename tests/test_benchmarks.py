@@ -45,3 +45,31 @@ def test_mpe_system_says_which_env_it_runs(step_throughput):
     _, name = step_throughput.load_spread()
     assert name in system.name and f"mpe2.{name}" in note
     assert system.block(3) > 0 and not system.ended()
+
+
+@pytest.fixture
+def neighbours_bench(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))
+    spec = importlib.util.spec_from_file_location("neighbours_bench", BENCH / "neighbours.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("n", [2, 5, 10, 50])
+def test_the_neighbours_benchmark_grid_is_a_valid_formation_of_n_followers(neighbours_bench, n):
+    spec = neighbours_bench.grid_formation(n)
+    assert spec.n_followers == n
+    assert all(max(spec.parents(k)) < k for k in range(1, n + 1))
+    env = neighbours_bench.make_env(n, 3, "kinematic")
+    assert env.observation_space("follower_1").shape == (16 + 9,)
+    assert neighbours_bench.time_steps(env, 3) > 0.0 and env.agents  # stopped leader, zero commands: no contact
+
+
+def test_the_neighbours_benchmark_reports_a_ratio_per_world_and_k(neighbours_bench):
+    per_step = {(w, n, k): 1e-6 * n * (2.0 if n == 2 else 1.0)
+                for w in neighbours_bench.WORLDS for n in neighbours_bench.SIZES for k in neighbours_bench.KS}
+    assert neighbours_bench.ratio(per_step, "kinematic", 3) == pytest.approx(0.5)
+    lines = neighbours_bench.report({"per_step": per_step, "search": {n: 1e-6 for n in neighbours_bench.SIZES}})
+    assert sum(line.startswith("| kinematic") or line.startswith("| pymunk") for line in lines) == 4
+    assert "NOT met" not in "\n".join(lines)
