@@ -226,3 +226,10 @@ def test_the_kernels_python_and_numpy_searches_agree_bit_for_bit(n, k_max, scale
     assert python == numpy_
     reference = neighbour_block(frame_geometry(poses, robot.d), k_max, bound)
     np.testing.assert_allclose(np.array(python), reference, rtol=1e-12, atol=1e-12)
+
+
+def test_the_learned_policy_trained_on_v0_refuses_v1_saying_the_lengths():
+    env = leader_follower_v1.parallel_env(formation="triangle", dynamics="kinematic")
+    with pytest.raises(ValueError, match="16 entries; this env's have 25"):
+        make_policy("learned", env)
+    assert make_policy("learned", leader_follower_v1.parallel_env(formation="triangle", neighbours=0)) is not None
