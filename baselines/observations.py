@@ -81,7 +81,7 @@ def _check_count(agent: str, n_parents: Any) -> None:
 def observed_parents(agent: str, obs: Any, n_parents: int) -> list[Parent]:
     """The ``n_parents`` parents follower ``agent`` sees in its observation ``obs``.
 
-    ``ValueError`` naming ``agent`` unless ``obs`` is 16 finite numbers
+    ``ValueError`` naming ``agent`` unless ``obs`` is 16 finite numbers (plus 3 per neighbour slot, ignored here)
     (:func:`formation_env.observation.check_observation`) whose mask entries say what the
     formation says: slot ``i`` marked (mask > 0.5) exactly when ``i < n_parents``.
     """
@@ -97,7 +97,8 @@ def decode_observation(agent: str, obs: Any, n_parents: int | None = None) -> Ob
     With ``n_parents`` (the formation's count), the masks are checked as in
     :func:`observed_parents`; without it, the parents are the marked slots, of which slot 1
     must be one (every follower has a parent) and slot 2 only with slot 1. ``ValueError``
-    naming ``agent`` otherwise, or unless ``obs`` is 16 finite numbers."""
+    naming ``agent`` otherwise, or unless ``obs`` is 16 finite numbers (plus 3 per neighbour slot,
+    ignored here)."""
     values = check_observation(agent, obs)
     masks = tuple(values[base + MASK] for base in SLOTS)
     if n_parents is None:
