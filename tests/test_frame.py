@@ -29,7 +29,6 @@ from formation_env.observation import (
     NEIGHBOUR_SIZE,
     OBS_SIZE,
     ObservationModel,
-    neighbour_block,
     observation_size,
     observe,
     parent_velocities,

@@ -19,16 +19,19 @@ from hypothesis import strategies as st
 
 from baselines import make_policy
 from baselines.observations import decode_observation
-from formation_env import FollowerSpec, FormationSpec, leader_follower_v0, leader_follower_v1
+from formation_env import FollowerSpec, FormationSpec, RobotParams, leader_follower_v0, leader_follower_v1
+from formation_env.frame import FrameKernel, true_refs
 from formation_env.geometry import frame_geometry
 from formation_env.observation import (
     NEIGHBOUR_SIZE,
     OBS_SIZE,
+    ObservationModel,
     check_observation,
     neighbour_block,
     observation_size,
     observe,
 )
+from formation_env.reward import RewardWeights
 
 D = 0.03  # output-point distance of the default robot (m)
 
@@ -131,7 +134,9 @@ V0_DIGESTS = {
 
 
 def _digest(module, dynamics, formation, init, seed, **kwargs) -> str:
-    env = module.parallel_env(formation=formation, leader="circle", init=init, dynamics=dynamics, max_cycles=60, **kwargs)
+    env = module.parallel_env(
+        formation=formation, leader="circle", init=init, dynamics=dynamics, max_cycles=60, **kwargs
+    )
     h = hashlib.sha256()
     obs, infos = env.reset(seed=seed)
     rng = np.random.default_rng(seed)
@@ -175,7 +180,9 @@ def test_policies_that_read_the_parent_slots_drive_v1_as_v0(policy):
     """The NF and Desai (l–l, l–ψ) policies decode slots 1–2 only: on v1 they give v0's commands exactly."""
     trajectories = []
     for module in (leader_follower_v0, leader_follower_v1):
-        env = module.parallel_env(formation="wedge", leader="circle", init="random", dynamics="kinematic", max_cycles=80)
+        env = module.parallel_env(
+            formation="wedge", leader="circle", init="random", dynamics="kinematic", max_cycles=80
+        )
         controller = make_policy(policy, env)
         obs, infos = env.reset(seed=4)
         commands = []
@@ -209,11 +216,6 @@ def test_the_decoder_takes_a_longer_observation_and_refuses_a_ragged_length():
 def test_the_kernels_python_and_numpy_searches_agree_bit_for_bit(n, k_max, scale, seed, snap):
     """Whichever search the kernel picks by formation size, the observation is the same bits
     (same float operations, stable order); both equal the reference's block."""
-    from formation_env.frame import FrameKernel, true_refs
-    from formation_env.observation import ObservationModel
-    from formation_env.reward import RewardWeights
-    from formation_env import RobotParams
-
     spec = FormationSpec(tuple(FollowerSpec((k,), (-0.3 * (k + 1), 0.0)) for k in range(n - 1)))  # a column
     robot, bound = RobotParams(), 2.0
     kernel = FrameKernel(spec, robot, RewardWeights(), 0.05, ObservationModel(spec, robot, bound, k_max), None)
