@@ -26,6 +26,7 @@ import numpy as np
 from _common import machine_facts, markers, section_head, write_section
 
 from formation_env import FollowerSpec, FormationSpec, leader_follower_v0
+from formation_env.frame import true_refs
 
 SIZES = (2, 5, 10, 20, 50)
 KS = (0, 3)
@@ -67,8 +68,6 @@ def time_steps(env, steps: int) -> float:
 def time_search(env, repeats: int) -> float:
     """Seconds per call of the neighbour search on the env's current poses."""
     kernel, w = env._kernel, env._world
-    from formation_env.frame import true_refs
-
     refs = true_refs(w.x, w.y, w.theta, env.spec.robot.d)
     clock = time.perf_counter
     t0 = clock()
