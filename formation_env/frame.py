@@ -24,7 +24,15 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from formation_env.formation import FormationSpec
-from formation_env.observation import HEADING, LAST_ACTION, REF, ObservationModel, reference_points
+from formation_env.observation import (
+    HEADING,
+    LAST_ACTION,
+    NEIGHBOUR_SIZE,
+    OBS_SIZE,
+    REF,
+    ObservationModel,
+    reference_points,
+)
 from formation_env.reward import RewardWeights
 from formation_env.robot import RobotParams
 
@@ -32,6 +40,11 @@ from formation_env.robot import RobotParams
 #: for every follower, so that stacking consumers such as TorchRL can stack them)
 ONE_PARENT = (True, False)
 TWO_PARENTS = (True, True)
+
+#: robots from which the kernel finds neighbours with numpy rather than a sort on Python floats
+#: (the crossover measured on the search alone: 8.6 µs Python vs 35 µs numpy at 3 robots,
+#: 34 vs 28 µs at 9, 471 vs 87 µs at 51)
+NUMPY_NEIGHBOURS_FROM = 8
 
 #: reference points and heading cosines/sines of every robot: ``(rx, ry, c, s)``
 Refs = tuple[list[float], list[float], list[float], list[float]]
@@ -83,6 +96,9 @@ class FrameKernel:
         self._k_w = dt * weights.effort_weight / (robot.omega_max * robot.omega_max)
         self._penalty = weights.collision_penalty
         self._bound = observation.bound
+        self._neighbours = observation.neighbours
+        self._found = min(self._neighbours, self.n - 1)  # neighbour slots that can hold a robot
+        self._self_pairs = (np.arange(self.n - 1), np.arange(1, self.n))  # (follower row, its own column)
         self._plan = []
         for (k, template, slots), agent in zip(observation.plan, self.agents):
             self._plan.append(
@@ -145,6 +161,7 @@ class FrameKernel:
         k_error, k_v, k_w, penalty = self._k_error, self._k_v, self._k_w, self._penalty
         c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
         array, float32 = np.array, np.float32
+        blocks = self._neighbour_rows(orx, ory, oc, os_) if self._neighbours else None
         observations: dict[str, np.ndarray] = {}
         rewards: dict[str, float] = {}
         infos: dict[str, dict[str, Any]] = {}
@@ -167,6 +184,8 @@ class FrameKernel:
             vk, wk = v_cmd[k], w_cmd[k]
             row[LAST_ACTION] = vk
             row[LAST_ACTION + 1] = wk
+            if blocks is not None:
+                row[OBS_SIZE:] = blocks[k - 1]
             observations[agent] = array(row, dtype=float32)
 
             # reward.local_goal and reward.chart_error from the true poses: charts (3) and (6)
@@ -215,3 +234,57 @@ class FrameKernel:
                 "time": t,
             }
         return Frame(observations, rewards, infos, contact, outside, local, desired, refs)
+
+    def _neighbour_rows(
+        self, rx: Sequence[float], ry: Sequence[float], c: Sequence[float], s: Sequence[float]
+    ) -> list[list[float]]:
+        """observation.neighbour_block from measured reference points and headings: per follower
+        ``k`` (row ``k − 1``) its K slots (mask, R(θ_k)ᵀ (r_j − p_k)), nearest first, ties to the
+        lower index. A sort on Python floats for small formations, one numpy pass from
+        :data:`NUMPY_NEIGHBOURS_FROM` robots on (where numpy's fixed cost pays); the two are the
+        same floating-point operations, so they agree bit for bit (``tests/test_neighbours.py``)."""
+        if self.n >= NUMPY_NEIGHBOURS_FROM:
+            return self._neighbour_rows_numpy(rx, ry, c, s)
+        return self._neighbour_rows_python(rx, ry, c, s)
+
+    def _neighbour_rows_python(
+        self, rx: Sequence[float], ry: Sequence[float], c: Sequence[float], s: Sequence[float]
+    ) -> list[list[float]]:
+        """The search on Python floats: a stable sort of the other robots by squared distance."""
+        n, found, bound = self.n, self._found, self._bound
+        pad = [0.0] * (NEIGHBOUR_SIZE * (self._neighbours - found))
+        rows = []
+        for k in range(1, n):
+            px, py, ck, sk = rx[k], ry[k], c[k], s[k]
+            dxs = [xj - px for xj in rx]
+            dys = [yj - py for yj in ry]
+            dist2 = [dx * dx + dy * dy for dx, dy in zip(dxs, dys)]
+            dist2[k] = math.inf  # not its own neighbour
+            row: list[float] = []
+            for j in sorted(range(n), key=dist2.__getitem__)[:found]:  # sorted is stable
+                dx, dy = dxs[j], dys[j]
+                fx, fy = ck * dx + sk * dy, ck * dy - sk * dx
+                row += (1.0, min(bound, max(-bound, fx)), min(bound, max(-bound, fy)))
+            rows.append(row + pad)
+        return rows
+
+    def _neighbour_rows_numpy(
+        self, rx: Sequence[float], ry: Sequence[float], c: Sequence[float], s: Sequence[float]
+    ) -> list[list[float]]:
+        """The search in one numpy pass over the ``(n − 1) × n`` separations and a stable argsort
+        per row: no Python loop over pairs."""
+        X, Y = np.array(rx), np.array(ry)
+        dx = X[None, :] - X[1:, None]  # r_j − p_k, world frame
+        dy = Y[None, :] - Y[1:, None]
+        dist2 = dx * dx + dy * dy
+        dist2[self._self_pairs] = np.inf  # not its own neighbour
+        found = self._found
+        order = np.argsort(dist2, axis=1, kind="stable")[:, :found]  # ties to the lower index
+        dx, dy = np.take_along_axis(dx, order, 1), np.take_along_axis(dy, order, 1)
+        ck, sk = np.array(c[1:])[:, None], np.array(s[1:])[:, None]
+        bound = self._bound
+        block = np.zeros((self.n - 1, self._neighbours, NEIGHBOUR_SIZE))
+        block[:, :found, 0] = 1.0
+        block[:, :found, 1] = np.minimum(np.maximum(ck * dx + sk * dy, -bound), bound)
+        block[:, :found, 2] = np.minimum(np.maximum(ck * dy - sk * dx, -bound), bound)
+        return block.reshape(self.n - 1, -1).tolist()
