@@ -1,7 +1,7 @@
 """One episode of the comparison, by name: what a worker process (local or Ray) runs.
 
-A :class:`Job` names everything an episode needs (policy, leader program, start, seed,
-length, world), so that any process builds the same env and policy from it and
+A :class:`Job` names everything an episode needs (policy, formation preset, leader program,
+start, seed, length, world), so that any process builds the same env and policy from it and
 :func:`run_job` returns the same :class:`Episode` wherever it runs. Units: metres, seconds.
 """
 
@@ -52,10 +52,12 @@ class Job:
     max_cycles: int
     dynamics: str
     keep_record: bool
+    #: preset name of :data:`~formation_env.formation.PRESETS`
+    formation: str = "triangle"
 
     def recipe(self) -> Recipe:
         """The :class:`~formation_env.recipe.Recipe` of this job's episode (see :func:`recipe`)."""
-        return recipe(self.leader, self.start, self.max_cycles, self.dynamics)
+        return recipe(self.leader, self.start, self.max_cycles, self.dynamics, self.formation)
 
 
 @dataclass
@@ -76,30 +78,35 @@ class Episode:
     record: Any = None
     #: ``‖x̃_g(t)‖`` (m), the leader-frame (global) error norm at the times ``t``
     global_error: np.ndarray | None = None
+    #: the formation preset the episode ran
+    formation: str = "triangle"
 
     def row(self) -> dict[str, Any]:
         """The CSV/JSON row: identification, then every metric."""
         out = {
-            "policy": self.policy, "privileged": self.privileged, "leader": self.leader, "start": self.start,
+            "policy": self.policy, "privileged": self.privileged, "formation": self.formation,
+            "leader": self.leader, "start": self.start,
             "seed": self.seed, "dynamics": self.dynamics, "steps": self.steps, "terminated": self.terminated,
         }
         out.update(self.metrics)
         return out
 
 
-def recipe(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk") -> Recipe:
-    """The comparison's recipe: the default env with the leader configuration ``leader`` of
-    :data:`LEADERS` and the start ``start``, contacts not ending the episode."""
+def recipe(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk",
+           formation: str = "triangle") -> Recipe:
+    """The comparison's recipe: the default env on the preset ``formation`` with the leader
+    configuration ``leader`` of :data:`LEADERS` and the start ``start``, contacts not ending the
+    episode. ``ValueError`` naming an unknown leader configuration or formation."""
 
     if leader not in LEADERS:
         raise ValueError(f"unknown leader program {leader!r}; known: {list(LEADERS)}")
-    return Recipe(leader=LEADERS[leader], init=start, max_cycles=max_cycles, world=dynamics,
+    return Recipe(formation=formation, leader=LEADERS[leader], init=start, max_cycles=max_cycles, world=dynamics,
                   terminate_on_collision=False)
 
 
-def make_env(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk"):
+def make_env(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk", formation: str = "triangle"):
     """The env of :func:`recipe` (a fresh leader program every call)."""
-    return recipe(leader, start, max_cycles, dynamics).make_env()
+    return recipe(leader, start, max_cycles, dynamics, formation).make_env()
 
 
 def run_job(job: Job) -> Episode:
@@ -115,7 +122,7 @@ def run_job(job: Job) -> Episode:
     return Episode(
         job.policy, job.privileged, job.leader, job.start, job.seed, job.dynamics, result.steps, result.terminated,
         metrics, trace.t, error_norm(trace.local_error), result.record if job.keep_record else None,
-        error_norm(trace.global_error),
+        error_norm(trace.global_error), job.formation,
     )
 
 

@@ -96,14 +96,17 @@ from formation_env.apps.compare.policies import (  # noqa: F401  (re-exported)
     parse_policy,
     policy_spec,
     resolve_policies,
+    resolve_runs,
 )
 from formation_env.apps.compare.suites import (  # noqa: F401  (re-exported)
     DEFAULT_OUT,
     DEFAULT_POLICIES,
     DEFAULT_WORKERS,
+    OTHER_GRID,
     OWNED_FILES,
     STARTS,
     SUITES,
+    Grid,
     Suite,
     default_workers,
 )
@@ -111,6 +114,7 @@ from formation_env.apps.compare.tables import (  # noqa: F401  (re-exported)
     TABLE_COLUMNS,
     TABLE_NOTES,
     aggregate,
+    formation_table,
     gamma_table,
     json_safe,
     markdown_table,
@@ -160,6 +164,12 @@ class CompareReport:
     episodes: list[Episode] = field(default_factory=list)
     by_policy: list[dict[str, Any]] = field(default_factory=list)
     by_policy_leader: list[dict[str, Any]] = field(default_factory=list)
+    #: aggregates per policy × formation (the per-formation table)
+    by_policy_formation: list[dict[str, Any]] = field(default_factory=list)
+    #: per policy label, the formations it was not run on and why (a learned policy's training formation)
+    not_run: dict[str, dict[str, str]] = field(default_factory=dict)
+    #: the per-formation table (Markdown)
+    formation_table: str = ""
     skipped: dict[str, str] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     table: str = ""
@@ -190,6 +200,7 @@ def run_compare(
     progress: bool = True,
     plots: bool = True,
     ray: bool | str = False,
+    formations: Sequence[str] | None = None,
 ) -> CompareReport:
     """Run ``policies`` (default :data:`DEFAULT_POLICIES`) on ``suite`` and write the results to ``out_dir``.
 
@@ -199,15 +210,23 @@ def run_compare(
     files an earlier comparison wrote there (:data:`OWNED_FILES`) are deleted
     before this one writes (listed in ``report.cleared``), so the folder holds
     one run's results only. ``workers`` (default: the cores) processes run the
-    episodes; the results do not depend on it. ``ValueError`` for an unknown
-    policy, suite, dynamics, an unusable ``out_dir`` or a bad number; a missing
-    shipped learned policy is skipped with a warning.
+    episodes; the results do not depend on it. ``formations`` (preset names)
+    restricts the suite to those formations, each on its grid. A learned policy
+    runs only on the formations its file records it was trained on; the others
+    are listed in ``report.not_run`` and marked in the per-formation table.
+    ``ValueError`` for an unknown policy, suite, formation, dynamics, an
+    unusable ``out_dir`` or a bad number; a missing shipped learned policy is
+    skipped with a warning.
     """
     started = time.perf_counter()
     if isinstance(suite, str):
         if suite not in SUITES:
             raise ValueError(f"unknown suite {suite!r}; choose from {list(SUITES)}")
         suite = SUITES[suite]
+    if formations is not None:
+        if isinstance(formations, str):
+            raise ValueError(f"formations must be a list of preset names, got the string {formations!r}")
+        suite = suite.select(formations)
     if not isinstance(dynamics, str) or dynamics not in WORLDS:
         raise ValueError(f"dynamics must be one of {WORLDS.names()}, got {dynamics!r}")
     n_seeds = suite.seeds if seeds is None else _check_int("seeds", seeds, 1)
@@ -217,23 +236,31 @@ def run_compare(
     names = list(DEFAULT_POLICIES if policies is None else policies)
     if not names:
         raise ValueError("give at least one policy")
-    resolved, skipped = resolve_policies(names, suite, dynamics)
+    resolved, skipped, not_run = resolve_runs(names, suite, dynamics)
     labels = [label for label, _, _ in resolved]
-    report = CompareReport(suite, labels, skipped=skipped, warnings=list(skipped.values()))
-    cells = suite.cells(dynamics, steps)  # every cell's recipe is checked before the first episode
+    report = CompareReport(suite, labels, skipped=skipped, warnings=list(skipped.values()), not_run=not_run)
+    report.warnings += [f"note: policy {label!r} not run on {', '.join(f'{f!r} ({why})' for f, why in where.items())}"
+                        for label, where in not_run.items()]
+    cells = suite.all_cells(dynamics, steps)  # every cell's recipe is checked before the first episode
     base = next(iter(cells.values()))
+    grids = {name: suite.grid(name, seeds) for name in suite.formations}
     report.settings = {
         "suite": suite.name, "leaders": list(suite.leaders), "starts": list(suite.starts), "seeds": n_seeds,
         "max_cycles": steps, "dt": base.dt, "duration_s": steps * base.dt, "dynamics": dynamics,
-        "formation": base.formation, "terminate_on_collision": base.terminate_on_collision, "policies": labels,
+        "formations": list(suite.formations),
+        "grids": {name: {"leaders": list(g.leaders), "starts": list(g.starts), "seeds": g.seeds}
+                  for name, g in grids.items()},
+        "terminate_on_collision": base.terminate_on_collision, "policies": labels,
         "privileged": [label for label, _, priv in resolved if priv],
+        "not_run": not_run,
     }
-    keep = set(suite.representative)
+    keep = {(suite.main, lead, start) for lead, start in suite.representative}
     jobs = [
-        Job(label, spec, priv, lead, start, seed, steps, dynamics, (lead, start) in keep and seed == 0)
+        Job(label, spec, priv, lead, start, seed, steps, dynamics, (name, lead, start) in keep and seed == 0, name)
         for label, spec, priv in resolved
-        for lead, start in cells
-        for seed in range(n_seeds)
+        for name, lead, start in cells
+        if name not in not_run.get(label, {})
+        for seed in range(grids[name].seeds)
     ]
     phases = 1 + (out is not None) + (out is not None and plots)
     label = "compare" if ray is False else "compare (ray)"
@@ -248,9 +275,11 @@ def run_compare(
         report.settings["executor"] = report.executor
     bar.phase("aggregating")
     report.by_policy = aggregate(report.episodes, ("policy",))
-    report.by_policy_leader = aggregate(report.episodes, ("policy", "leader"))
+    report.by_policy_formation = aggregate(report.episodes, ("policy", "formation"))
+    report.by_policy_leader = aggregate(report.episodes, ("policy", "formation", "leader"))
     report.table = markdown_table(report.by_policy)
-    report.gamma = gamma_table(report.by_policy_leader, labels, suite.leaders)
+    report.formation_table = formation_table(report.by_policy_formation, labels, suite.formations, not_run)
+    report.gamma = gamma_table(_main_rows(report), labels, suite.leaders)
     if out is not None:
         bar.phase(f"writing tables to {out}")
         out.mkdir(parents=True, exist_ok=True)
@@ -270,16 +299,21 @@ def _write_outputs(report: CompareReport, out: Path) -> list[Path]:
     text = [
         "# Formation control: policies on the benchmark suite",
         "",
-        f"Suite `{s['suite']}`: {len(s['leaders'])} leader programs × {len(s['starts'])} starts × {s['seeds']} "
-        f"seed(s), {s['duration_s']:g} s episodes, triangle formation, {s['dynamics']} dynamics.",
+        f"Suite `{s['suite']}`, {s['duration_s']:g} s episodes, {s['dynamics']} dynamics: {_grid_text(s)}.",
         "",
         *report.warnings,
         *([""] if report.warnings else []),
+        "## All formations",
+        "",
         report.table,
+        "",
+        "## Per formation",
+        "",
+        report.formation_table,
         "",
         TABLE_NOTES,
         "",
-        "## γ̂ per leader program (median over starts and seeds)",
+        f"## γ̂ per leader program, {report.suite.main} formation (median over starts and seeds)",
         "",
         report.gamma,
         "",
@@ -289,13 +323,15 @@ def _write_outputs(report: CompareReport, out: Path) -> list[Path]:
     files.append(write_csv(out / "compare_episodes.csv", [ep.row() for ep in report.episodes]))
     files.append(write_csv(out / "compare_policies.csv", report.by_policy))
     files.append(write_csv(out / "compare_policy_leader.csv", report.by_policy_leader))
+    files.append(write_csv(out / "compare_policy_formation.csv", report.by_policy_formation))
     data = {
         "settings": s,
         "warnings": report.warnings,
         "skipped": report.skipped,
         "metrics": {key: {"unit": unit, "description": desc} for key, unit, desc in (*METRICS, *GLOBAL_METRICS)},
         "episodes": [ep.row() for ep in report.episodes],
-        "aggregate": {"policy": report.by_policy, "policy_leader": report.by_policy_leader},
+        "aggregate": {"policy": report.by_policy, "policy_formation": report.by_policy_formation,
+                      "policy_leader": report.by_policy_leader},
     }
     js = out / "compare_results.json"
     js.write_text(json.dumps(json_safe(data), indent=1, allow_nan=False) + "\n")
@@ -303,17 +339,33 @@ def _write_outputs(report: CompareReport, out: Path) -> list[Path]:
     return files
 
 
+def _main_rows(report: CompareReport) -> list[dict[str, Any]]:
+    """The policy × leader aggregates of the suite's main formation (the full leader grid)."""
+    return [row for row in report.by_policy_leader if row["formation"] == report.suite.main]
+
+
+def _grid_text(settings: dict[str, Any]) -> str:
+    """``triangle: 8 leader programs × 4 starts × 2 seed(s); line: …``."""
+    return "; ".join(f"{name}: {len(g['leaders'])} leader programs × {len(g['starts'])} starts × {g['seeds']} seed(s)"
+                     for name, g in settings["grids"].items())
+
+
 def _write_plots(report: CompareReport, out: Path) -> list[Path]:
     suite, labels, privileged = report.suite, report.policies, report.settings["privileged"]
-    files = [plot_gamma(report.by_policy_leader, labels, suite.leaders, out / "gamma_hat.png", privileged)]
-    start = "paper_outside" if "paper_outside" in suite.starts else suite.starts[0]
-    files.append(plot_errors(report.episodes, labels, suite.leaders, start, 0, out / f"errors_{start}.png",
-                             privileged))
+    files = [plot_gamma(_main_rows(report), labels, suite.leaders, out / "gamma_hat.png", privileged)]
+    for name in suite.formations:  # one figure of error curves per formation
+        grid = suite.grid(name)
+        start = "paper_outside" if "paper_outside" in grid.starts else grid.starts[0]
+        absent = {label: why[name] for label, why in report.not_run.items() if name in why}
+        episodes = [ep for ep in report.episodes if ep.formation == name]
+        files.append(plot_errors(episodes, labels, grid.leaders, start, 0, out / f"errors_{name}_{start}.png",
+                                 privileged, formation=name, not_run=absent))
+    main = [ep for ep in report.episodes if ep.formation == suite.main]
     pairs = [p for p in suite.representative if p[0] in suite.leaders and p[1] in suite.starts]
     for leader, start in pairs:
-        if not any(ep.record is not None and ep.leader == leader and ep.start == start for ep in report.episodes):
+        if not any(ep.record is not None and ep.leader == leader and ep.start == start for ep in main):
             continue
-        files.append(plot_paths(report.episodes, labels, leader, start,
+        files.append(plot_paths(main, labels, leader, start,
                                 out / f"trajectories_{leader}_{start}.png", privileged))
     return files
 
@@ -328,7 +380,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         report = run_compare(
             policies=args.policy, suite=args.suite, seeds=args.seeds, max_cycles=max_cycles,
             dynamics=args.dynamics, out_dir=args.out, workers=args.workers, progress=not args.quiet,
-            plots=not args.no_plots, ray=args.ray,
+            plots=not args.no_plots, ray=args.ray, formations=args.formation,
         )
     except (ValueError, ImportError) as err:
         print(f"formation-env compare: error: {err}", file=sys.stderr)
@@ -337,14 +389,16 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(line)
     s = report.settings
     print(f"suite {s['suite']}: {len(report.episodes)} episodes of {s['duration_s']:g} s "
-          f"({len(s['leaders'])} leader programs × {len(s['starts'])} starts × {s['seeds']} seed(s) × "
-          f"{len(report.policies)} policies), {s['dynamics']} dynamics")
+          f"({_grid_text(s)}; {len(report.policies)} policies), {s['dynamics']} dynamics")
     print()
     print(report.table)
     print()
+    print("per formation:")
+    print(report.formation_table)
+    print()
     print(TABLE_NOTES)
     print()
-    print("γ̂ per leader program (median):")
+    print(f"γ̂ per leader program, {report.suite.main} formation (median):")
     print(report.gamma)
     print()
     if report.cleared:
@@ -388,6 +442,10 @@ __all__ = [
     "plot_paths",
     "policy_spec",
     "resolve_policies",
+    "resolve_runs",
+    "formation_table",
+    "Grid",
+    "OTHER_GRID",
     "run_compare",
     "run_from_args",
 ]

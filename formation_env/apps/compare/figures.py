@@ -81,10 +81,14 @@ def plot_gamma(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders:
 
 
 def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: Sequence[str], start: str,
-                seed: int, path: Path, privileged: Sequence[str] = ()) -> Path:
+                seed: int, path: Path, privileged: Sequence[str] = (), formation: str | None = None,
+                not_run: dict[str, str] | None = None) -> Path:
     """``‖x̃‖`` (local, solid) and ``‖x̃_g‖`` (leader frame, dashed) against time for every policy, one
-    panel per leader program (one start and seed)."""
+    panel per leader program (one start and seed) of one ``formation`` (``None``: the episodes'
+    only one). ``not_run`` (policy: reason) is named in the title instead of a silent gap."""
 
+    if formation is not None:
+        episodes = [ep for ep in episodes if ep.formation == formation]
     chosen = {(ep.policy, ep.leader): ep for ep in episodes if ep.start == start and ep.seed == seed}
     cols = min(4, len(leaders))
     rows = math.ceil(len(leaders) / cols)
@@ -111,8 +115,10 @@ def plot_errors(episodes: Sequence[Episode], policies: Sequence[str], leaders: S
     axes[0].set_ylim(1e-4, None)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=len(policies), fontsize=9)
-    fig.suptitle(f"formation error against time, start {start}, seed {seed}: local ‖x̃‖ solid, leader-frame "
-                 "(global) ‖x̃_g‖ dashed (log scale, floor 1e-4 m)", fontsize=10)
+    where = "" if formation is None else f"{formation} formation, "
+    absent = "".join(f"\n{policy}: not run ({why})" for policy, why in (not_run or {}).items())
+    fig.suptitle(f"formation error against time, {where}start {start}, seed {seed}: local ‖x̃‖ solid, "
+                 f"leader-frame (global) ‖x̃_g‖ dashed (log scale, floor 1e-4 m){absent}", fontsize=10)
     fig.savefig(path, dpi=110)
     return path
 

@@ -10,6 +10,7 @@ from formation_env.apps.compare.suites import (
     DEFAULT_WORKERS,
     SUITES,
 )
+from formation_env.formation import PRESETS
 from formation_env.apps.options import add_world_option, int_option, positive_float
 
 
@@ -24,6 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                              "stem, or its folder when stems clash")
     parser.add_argument("--suite", default="default", choices=list(SUITES),
                         help="leader programs × starts (default: all; quick: a tiny suite for tests)")
+    parser.add_argument("--formation", action="append", metavar="NAME", choices=list(PRESETS.names()),
+                        help="formation preset to compare on (repeatable; default: every preset of the suite, "
+                             f"of {', '.join(PRESETS.names())}); the suite's main formation runs the full grid, "
+                             "the others a smaller one")
     parser.add_argument("--seeds", type=int_option(1), default=None,
                         help="seeds per leader program and start (default: 2, quick suite 1)")
     length = parser.add_mutually_exclusive_group()

@@ -5,13 +5,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+import warnings
 from typing import Any
 
 import baselines
+from baselines.learned import OtherFormationWarning
 from formation_env.apps.compare.suites import (
     Suite,
 )
 from formation_env.apps.jobs import make_env
+from formation_env.formation import preset
 
 # --- policies --------------------------------------------------------------------------------------
 _LABEL_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_+-.")
@@ -93,7 +96,34 @@ def resolve_policies(
     """``(label, make_policy spec, privileged)`` of every policy that can run, and a warning line for
     each policy skipped (by name). Each name is ``NAME_OR_PATH`` or ``LABEL=NAME_OR_PATH``; a ``.npz``
     file is labelled by its stem, or by its folder when stems clash. ``ValueError`` for an unknown
-    policy, a policy file that cannot be loaded or two policies with one label."""
+    policy, a policy file that cannot be loaded or two policies with one label. The formations each
+    runs on: :func:`resolve_runs`."""
+    resolved, skipped, _ = resolve_runs(names, suite, dynamics)
+    return resolved, skipped
+
+
+def _formation_refusal(policy: Any, formation: str) -> str | None:
+    """Why ``policy`` must not run on the preset ``formation`` (a learned policy whose file records
+    another training formation, :meth:`baselines.learned.NumpyMLPPolicy.check_formation`), or ``None``."""
+    check = getattr(policy, "check_formation", None)
+    if check is None:
+        return None
+    try:
+        with warnings.catch_warnings():  # a file that records no formation cannot be checked: it runs
+            warnings.simplefilter("ignore", OtherFormationWarning)
+            check(preset(formation))
+    except ValueError:
+        trained = getattr(policy, "trained_formation", None)
+        return f"trained on {trained.name!r}" if trained is not None else "trained on another formation"
+    return None
+
+
+def resolve_runs(
+    names: Sequence[str | PolicyChoice], suite: Suite, dynamics: str
+) -> tuple[list[tuple[str, str, bool]], dict[str, str], dict[str, dict[str, str]]]:
+    """:func:`resolve_policies` and, per label, the formations of ``suite`` the policy does *not*
+    run on, each with the reason (a learned policy runs only on the formation its file records it
+    was trained on). ``ValueError`` for a policy that runs on none of the suite's formations."""
     choices = [n if isinstance(n, PolicyChoice) else parse_policy(n) for n in names]
     labels = _default_labels(choices)
     seen: dict[str, str] = {}
@@ -104,17 +134,56 @@ def resolve_policies(
         seen[label] = choice.spec
     resolved: list[tuple[str, str, bool]] = []
     skipped: dict[str, str] = {}
-    env = make_env(suite.leaders[0], suite.starts[0], 1, dynamics)
-    try:
-        for choice, label in zip(choices, labels):
-            spec, warning = policy_spec(choice.spec)
-            if spec is None:
-                skipped[label] = str(warning)
-                continue
-            policy = load_policy(spec, env, seed=0, name=label)
-            resolved.append((label, spec, bool(getattr(policy, "privileged", False))))
-    finally:
-        env.close()
+    not_run: dict[str, dict[str, str]] = {}
+    for choice, label in zip(choices, labels):
+        spec, warning = policy_spec(choice.spec)
+        if spec is None:
+            skipped[label] = str(warning)
+            continue
+        privileged, refused = _runs_of(spec, label, suite, dynamics)
+        resolved.append((label, spec, privileged))
+        if refused:
+            not_run[label] = refused
     if not resolved:
         raise ValueError("no policy left to compare" + (f" ({'; '.join(skipped.values())})" if skipped else ""))
-    return resolved, skipped
+    return resolved, skipped, not_run
+
+
+def _runs_of(spec: str, label: str, suite: Suite, dynamics: str) -> tuple[bool, dict[str, str]]:
+    """``(privileged, {formation: reason})`` of one policy: loaded on every formation of ``suite``
+    it may run on; ``ValueError`` if it cannot be loaded or runs on none of them."""
+    refused: dict[str, str] = {}
+    privileged: bool | None = None
+    first_error: ValueError | None = None
+    for formation in suite.formations:
+        grid = suite.grid(formation)
+        env = make_env(grid.leaders[0], grid.starts[0], 1, dynamics, formation)
+        try:
+            try:
+                policy = load_policy(spec, env, seed=0, name=label)
+            except ValueError as err:
+                loose = _load_loosely(spec, env)
+                reason = None if loose is None else _formation_refusal(loose, formation)
+                if reason is None:
+                    raise
+                refused[formation] = reason
+                first_error = first_error or err
+                continue
+            privileged = bool(getattr(policy, "privileged", False))
+        finally:
+            env.close()
+    if privileged is None:
+        raise ValueError(f"policy {label!r} runs on none of the formations {list(suite.formations)}: "
+                         f"{first_error}")
+    return privileged, refused
+
+
+def _load_loosely(spec: str, env: Any) -> Any:
+    """The policy of ``spec`` bound to ``env`` despite another training formation (to ask it which
+    formation it was trained on), or ``None`` if it cannot be loaded that way either."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", OtherFormationWarning)
+            return baselines.make_policy(spec, env, seed=0, allow_other_formation=True)
+    except (ValueError, TypeError, ImportError, OSError):
+        return None

@@ -99,6 +99,28 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def formation_table(rows: Sequence[dict[str, Any]], policies: Sequence[str], formations: Sequence[str],
+                    not_run: dict[str, dict[str, str]] | None = None) -> str:
+    """The per-policy × formation table (rows of :func:`aggregate` by policy and formation), policy by
+    policy in ``policies`` order, formations in ``formations`` order. A policy that was not run on a
+    formation gets a row saying so and why (``not_run[policy][formation]``), never a silent gap."""
+    cells = {(r["policy"], r["formation"]): r for r in rows}
+    skipped = not_run or {}
+    header = ["policy", "formation", "episodes", *[title for _, title, _, _ in TABLE_COLUMNS]]
+    lines = ["| " + " | ".join(header) + " |", "|---|---|" + "---:|" * (len(header) - 2)]
+    for policy in policies:
+        for formation in formations:
+            row = cells.get((policy, formation))
+            if row is None:
+                why = skipped.get(policy, {}).get(formation, "no episodes")
+                cells_ = [policy, formation, f"not run ({why})", *["–"] * len(TABLE_COLUMNS)]
+            else:
+                cells_ = [_label(row), formation, str(row["n_episodes"])]
+                cells_ += [_cell(row, key, how, fmt) for key, _, how, fmt in TABLE_COLUMNS]
+            lines.append("| " + " | ".join(cells_) + " |")
+    return "\n".join(lines)
+
+
 def gamma_table(rows: Sequence[dict[str, Any]], policies: Sequence[str], leaders: Sequence[str]) -> str:
     """Median γ̂ per policy (rows) and leader program (columns), from :func:`aggregate` by policy × leader."""
     cells = {(r["policy"], r["leader"]): r for r in rows}
@@ -121,7 +143,11 @@ TABLE_NOTES = (
     "fitted [fitted/episodes]. Collisions: episodes with any contact. Min separation: smallest centre "
     f"distance over all episodes (contact below 2h = {2 * RobotParams().body_radius:g} m). "
     "Effort: mean (v/v_max)² + (ω/ω_max)². "
-    "*Privileged* policies read the parents' velocities, which the followers cannot observe."
+    "*Privileged* policies read the parents' velocities, which the followers cannot observe. "
+    "The overall table pools every formation a policy ran on (the main formation on the full grid, the "
+    "others on a smaller one); a learned policy runs only on the formation its file records it was "
+    "trained on, so compare policies formation by formation in the per-formation table, where "
+    "'not run' marks what was left out and why."
 )
 
 
