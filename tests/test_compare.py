@@ -58,7 +58,7 @@ def test_csv_json_and_png_files_are_written(report):
     report, out = report
     names = {p.name for p in report.files}
     assert {"compare_table.md", "compare_episodes.csv", "compare_policies.csv", "compare_policy_leader.csv",
-            "compare_results.json", "gamma_hat.png", "errors_paper_outside.png",
+            "compare_results.json", "gamma_hat.png", "errors_triangle_paper_outside.png", "compare_policy_formation.csv",
             "trajectories_circle_0.1_paper_outside.png"} <= names
     assert all(p.exists() and p.parent == out for p in report.files)
     episodes = list(csv.DictReader(open(out / "compare_episodes.csv")))
@@ -196,10 +196,10 @@ def test_a_rerun_clears_the_earlier_results_and_nothing_else(tmp_path, capsys):
     assert "cleared" not in first and (tmp_path / "gamma_hat.png").exists()
     assert main([*base, "--no-plots"]) == 0
     second = capsys.readouterr().out
-    assert f"cleared 8 file(s) of an earlier comparison from {tmp_path}" in second
+    assert f"cleared 9 file(s) of an earlier comparison from {tmp_path}" in second
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         ["notes.md", "compare_table.md", "compare_episodes.csv", "compare_policies.csv",
-         "compare_policy_leader.csv", "compare_results.json"])
+         "compare_policy_leader.csv", "compare_policy_formation.csv", "compare_results.json"])
 
 
 def test_the_progress_bar_covers_the_phases_after_the_episodes(tmp_path, capsys):
