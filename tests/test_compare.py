@@ -7,6 +7,8 @@ import os
 import shutil
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import pytest
 from PIL import Image
 
@@ -264,3 +266,134 @@ def test_the_timing_benchmark_runs_serial_and_parallel_alike(capsys, monkeypatch
     assert "| episode tables identical | yes |" in text and "speed-up serial / parallel" in text
     with pytest.raises(SystemExit):
         module.main(["--quick", "--workers", "1"])
+
+
+# --- formations -------------------------------------------------------------------------------------
+def test_the_default_suite_covers_every_preset():
+    from formation_env.formation import PRESETS
+
+    suite = compare.SUITES["default"]
+    assert set(suite.formations) == set(PRESETS.names()) and suite.main == "triangle"
+    cells = suite.all_cells()
+    assert {name for name, _, _ in cells} == set(PRESETS.names())
+    # the main formation runs the full grid, the others the smaller one
+    assert {(lead, s) for name, lead, s in cells if name == "triangle"} == {
+        (lead, s) for lead in compare.LEADERS for s in compare.STARTS}
+    for name in PRESETS.names():
+        cell = next(c for (f, _, _), c in cells.items() if f == name)
+        assert cell.make_env().formation.name == name
+
+
+def _jobs_of(monkeypatch, suite, policies, **kwargs):
+    """The jobs ``run_compare`` would run (captured instead of run)."""
+    seen = []
+
+    def fake(jobs, workers, progress):
+        seen.extend(jobs)
+        return [compare.run_job(j) for j in jobs[:0]]
+
+    monkeypatch.setattr(compare, "_run_all", fake)
+    report = compare.run_compare(policies, suite=suite, out_dir=None, progress=False, plots=False, **kwargs)
+    return seen, report
+
+
+def test_every_preset_appears_in_the_default_suites_jobs_and_learned_only_on_its_own(monkeypatch):
+    from formation_env.formation import PRESETS
+
+    jobs, report = _jobs_of(monkeypatch, "default", ["nf", "learned"])
+    assert {j.formation for j in jobs if j.policy == "nf"} == set(PRESETS.names())
+    assert {j.formation for j in jobs if j.policy == "learned"} == {"triangle"}
+    assert set(report.not_run["learned"]) == set(PRESETS.names()) - {"triangle"}
+    assert all("trained on 'triangle'" in why for why in report.not_run["learned"].values())
+    assert "nf" not in report.not_run
+    triangle = [j for j in jobs if j.policy == "nf" and j.formation == "triangle"]
+    assert len(triangle) == len(compare.LEADERS) * len(compare.STARTS) * 2
+    column = [j for j in jobs if j.policy == "nf" and j.formation == "column"]
+    assert len(column) == len(compare.OTHER_GRID.leaders) * len(compare.OTHER_GRID.starts) * compare.OTHER_GRID.seeds
+    assert all(j.recipe().make_env().formation.name == j.formation for j in jobs[:: max(1, len(jobs) // 7)])
+
+
+def test_formation_option_selects_formations(monkeypatch):
+    jobs, report = _jobs_of(monkeypatch, "default", ["nf"], formations=["diamond", "column"])
+    assert {j.formation for j in jobs} == {"column", "diamond"}
+    assert report.settings["formations"] == ["column", "diamond"]  # the suite's order
+    with pytest.raises(ValueError, match="unknown formation 'hexagon'.*triangle"):
+        compare.run_compare(["nf"], formations=["hexagon"], out_dir=None, progress=False)
+    with pytest.raises(ValueError, match="no formation 'column'.*triangle"):
+        compare.run_compare(["nf"], suite="quick", formations=["column"], out_dir=None, progress=False)
+    with pytest.raises(ValueError, match="list of preset names"):
+        compare.run_compare(["nf"], formations="column", out_dir=None, progress=False)
+
+
+def test_a_learned_policy_on_none_of_its_formations_is_a_clear_error():
+    with pytest.raises(ValueError, match="'learned' runs on none of the formations.*'triangle'"):
+        compare.run_compare(["learned"], formations=["wedge"], out_dir=None, progress=False)
+
+
+def _tiny_suite():
+    return compare.Suite("tiny", ("stop",), ("formation",), 1, 20, (), ("triangle", "column"),
+                         compare.Grid(("circle_0.1",), ("random",), 1))
+
+
+def test_the_per_formation_table_marks_where_learned_was_not_run(tmp_path, capsys):
+    report = compare.run_compare(["nf", "learned"], suite=_tiny_suite(), out_dir=tmp_path, workers=1,
+                                 progress=False)
+    assert [(e.policy, e.formation) for e in report.episodes] == [
+        ("nf", "triangle"), ("nf", "column"), ("learned", "triangle")]
+    lines = {tuple(c.strip() for c in line.split("|")[1:3]): line for line in _rows(report.formation_table)}
+    assert set(lines) == {("nf", "triangle"), ("nf", "column"), ("learned", "triangle"), ("learned", "column")}
+    assert "not run (trained on 'triangle')" in lines[("learned", "column")]
+    assert "not run" not in lines[("nf", "column")]
+    text = (tmp_path / "compare_table.md").read_text()
+    assert "not run (trained on 'triangle')" in text and "## Per formation" in text
+    rows = list(csv.DictReader(open(tmp_path / "compare_episodes.csv")))
+    assert [(r["policy"], r["formation"], r["leader"]) for r in rows] == [
+        ("nf", "triangle", "stop"), ("nf", "column", "circle_0.1"), ("learned", "triangle", "stop")]
+    per = list(csv.DictReader(open(tmp_path / "compare_policy_formation.csv")))
+    assert [(r["policy"], r["formation"], r["n_episodes"]) for r in per] == [
+        ("nf", "triangle", "1"), ("nf", "column", "1"), ("learned", "triangle", "1")]
+    data = json.loads((tmp_path / "compare_results.json").read_text())
+    assert data["settings"]["not_run"] == {"learned": {"column": "trained on 'triangle'"}}
+    assert data["settings"]["grids"]["column"] == {"leaders": ["circle_0.1"], "starts": ["random"], "seeds": 1}
+    assert {ep["formation"] for ep in data["episodes"]} == {"triangle", "column"}
+    assert (tmp_path / "errors_triangle_formation.png").exists() and (tmp_path / "errors_column_random.png").exists()
+    assert all("formation" in r for r in report.by_policy_leader)
+
+
+def test_the_cli_selects_formations_and_reports_them(tmp_path, capsys):
+    base = ["compare", "--policy", "nf", "--policy", "learned", "--formation", "line", "--formation", "triangle",
+            "--seconds", "0.5", "--seeds", "1", "--out", str(tmp_path), "--quiet", "--no-plots", "--workers", "1"]
+    assert main(base) == 0
+    out = capsys.readouterr().out
+    assert "per formation:" in out and "| learned | line | not run (trained on 'triangle')" in out
+    assert "triangle: 8 leader programs × 4 starts × 1 seed(s); line: 3 leader programs × 2 starts × 1 seed(s)" in out
+    with pytest.raises(SystemExit) as exit_info:
+        main([*base, "--formation", "hexagon"])
+    assert exit_info.value.code == 2 and "invalid choice: 'hexagon'" in capsys.readouterr().err
+
+
+def test_serial_equals_parallel_across_formations(tmp_path):
+    kwargs = dict(suite=_tiny_suite(), progress=False, plots=False)
+    one = compare.run_compare(["nf", "random"], out_dir=tmp_path / "one", workers=1, **kwargs)
+    two = compare.run_compare(["nf", "random"], out_dir=tmp_path / "two", workers=2, **kwargs)
+    assert [(e.policy, e.formation, e.leader) for e in one.episodes] == [
+        (e.policy, e.formation, e.leader) for e in two.episodes]
+    for a, b in zip(one.episodes, two.episodes):
+        np.testing.assert_array_equal(a.error, b.error)
+        np.testing.assert_array_equal(a.global_error, b.global_error)
+    for name in ("compare_episodes.csv", "compare_policy_formation.csv", "compare_results.json"):
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+    assert one.formation_table == two.formation_table
+
+
+@given(st.lists(st.sampled_from(("triangle", "line", "column", "wedge", "diamond")), min_size=1, max_size=5,
+                unique=True))
+@settings(max_examples=25, deadline=None)
+def test_select_keeps_every_chosen_formation_on_its_grid(chosen):
+    suite = compare.SUITES["default"]
+    picked = suite.select(chosen)
+    assert set(picked.formations) == set(chosen)
+    assert list(picked.formations) == [f for f in suite.formations if f in chosen]
+    for name in chosen:
+        assert picked.grid(name) == suite.grid(name)
+    assert {f for f, _, _ in picked.all_cells()} == set(chosen)

@@ -1,9 +1,10 @@
 """``formation-env compare``: the baselines and the learned policy on one benchmark suite.
 
-Every policy drives the followers of the default env (``triangle`` formation,
-3pi robots, ``dynamics="pymunk"``, ``dt = 0.05`` s) for every leader program ×
-start × seed of a suite; the metrics of :mod:`formation_env.metrics` are taken
-per episode and aggregated per policy and per policy × leader program. Contacts
+Every policy drives the followers of the default env (3pi robots,
+``dynamics="pymunk"``, ``dt = 0.05`` s) on every formation preset × leader
+program × start × seed of a suite; the metrics of :mod:`formation_env.metrics`
+are taken per episode and aggregated per policy, per policy × formation and per
+policy × formation × leader program. Contacts
 do not end an episode (``terminate_on_collision=False``): every episode lasts
 its full length and the steps in contact are counted. Units: metres, seconds,
 radians.
@@ -23,9 +24,19 @@ Leader programs (:data:`LEADERS`):
 
 Starts: ``formation`` (followers at their goals), ``paper_outside`` and
 ``paper_inside`` (the paper's Fig. 12 and Fig. 13 starts), ``random`` (within
-0.5 m of the goals, seeded). Suites (:data:`SUITES`): ``default`` is all of them
-× 2 seeds × 60 s; ``quick`` (for tests) is ``stop`` and ``circle_0.1`` ×
-``formation`` and ``paper_outside`` × 1 seed × 12 s.
+0.5 m of the goals, seeded). Suites (:data:`SUITES`): ``default`` runs every
+leader program × every start × 2 seeds on the ``triangle`` (its main formation,
+where the paper's starts apply) and, on every other preset of
+:data:`~formation_env.formation.PRESETS`, the smaller grid :data:`OTHER_GRID`
+(``stop``, ``circle_0.1``, ``random`` × ``formation``, ``random`` × 2 seeds), all
+of 60 s; ``quick`` (for tests) is the triangle with ``stop`` and ``circle_0.1``
+× ``formation`` and ``paper_outside`` × 1 seed × 12 s. ``formations=`` (the
+command line's ``--formation``, repeatable) keeps some formations only.
+
+A learned policy (``learned``, a ``.npz``) runs only on the formations its file
+records it was trained on (:meth:`baselines.learned.NumpyMLPPolicy.check_formation`);
+the others are in ``report.not_run`` and the per-formation table says "not run"
+with the reason, and a note says so above the tables.
 
 Policies (default :data:`DEFAULT_POLICIES`): ``nf`` (navigation functions),
 ``ll``, ``ll+ff`` (l–l with *privileged* feed-forward of the parents' velocities,
@@ -50,11 +61,14 @@ minimum separation: the smallest over all episodes. The CSV files also hold
 mean, median, min and max of every metric.
 
 Outputs in ``out_dir`` (default ``compare_results/``): ``compare_table.md``,
-``compare_episodes.csv`` (one row per episode), ``compare_policies.csv`` and
-``compare_policy_leader.csv`` (aggregates), ``compare_results.json`` (all of
-it), ``gamma_hat.png`` (γ̂ per policy and leader program), ``errors_<start>.png``
-(``‖x̃‖`` against time, one panel per leader program) and
-``trajectories_<leader>_<start>.png`` (paths of a few representative episodes).
+``compare_episodes.csv`` (one row per episode, with its formation),
+``compare_policies.csv``, ``compare_policy_formation.csv`` and
+``compare_policy_leader.csv`` (aggregates; per policy × formation × leader),
+``compare_results.json`` (all of it), ``gamma_hat.png`` (γ̂ per policy and
+leader program on the main formation), ``errors_<formation>_<start>.png``
+(``‖x̃‖`` against time, one figure per formation, one panel per leader program)
+and ``trajectories_<leader>_<start>.png`` (paths of a few representative
+episodes of the main formation).
 
 Episodes run in a pool of ``workers`` processes (default: the cores); each
 builds its own env and policy from the job's names and seeds, so results do not
