@@ -281,7 +281,7 @@ def test_the_default_suite_covers_every_preset():
         (lead, s) for lead in compare.LEADERS for s in compare.STARTS}
     for name in PRESETS.names():
         cell = next(c for (f, _, _), c in cells.items() if f == name)
-        assert cell.make_env().formation.name == name
+        assert cell.make_env().spec.formation.name == name
 
 
 def _jobs_of(monkeypatch, suite, policies, **kwargs):
@@ -310,7 +310,7 @@ def test_every_preset_appears_in_the_default_suites_jobs_and_learned_only_on_its
     assert len(triangle) == len(compare.LEADERS) * len(compare.STARTS) * 2
     column = [j for j in jobs if j.policy == "nf" and j.formation == "column"]
     assert len(column) == len(compare.OTHER_GRID.leaders) * len(compare.OTHER_GRID.starts) * compare.OTHER_GRID.seeds
-    assert all(j.recipe().make_env().formation.name == j.formation for j in jobs[:: max(1, len(jobs) // 7)])
+    assert all(j.recipe().make_env().spec.formation.name == j.formation for j in jobs[:: max(1, len(jobs) // 7)])
 
 
 def test_formation_option_selects_formations(monkeypatch):

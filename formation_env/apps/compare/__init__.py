@@ -28,7 +28,7 @@ Starts: ``formation`` (followers at their goals), ``paper_outside`` and
 leader program × every start × 2 seeds on the ``triangle`` (its main formation,
 where the paper's starts apply) and, on every other preset of
 :data:`~formation_env.formation.PRESETS`, the smaller grid :data:`OTHER_GRID`
-(``stop``, ``circle_0.1``, ``random`` × ``formation``, ``random`` × 2 seeds), all
+(``stop``, ``circle_0.1``, ``random`` × ``formation``, ``random`` × 1 seed), all
 of 60 s; ``quick`` (for tests) is the triangle with ``stop`` and ``circle_0.1``
 × ``formation`` and ``paper_outside`` × 1 seed × 12 s. ``formations=`` (the
 command line's ``--formation``, repeatable) keeps some formations only.

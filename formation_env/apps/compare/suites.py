@@ -131,7 +131,7 @@ class Suite:
 
 #: the smaller grid of the default suite's other presets: the leader standing (shape from random
 #: starts), the paper's circle and the random leader, from the formation and a random start
-OTHER_GRID = Grid(("stop", "circle_0.1", "random"), ("formation", "random"), 2)
+OTHER_GRID = Grid(("stop", "circle_0.1", "random"), ("formation", "random"), 1)
 
 SUITES: dict[str, Suite] = {
     "default": Suite("default", tuple(LEADERS), STARTS, 2, 1200,
