@@ -369,7 +369,9 @@ def _write_plots(report: CompareReport, out: Path) -> list[Path]:
     files = [plot_gamma(_main_rows(report), labels, suite.leaders, out / "gamma_hat.png", privileged)]
     for name in suite.formations:  # one figure of error curves per formation
         grid = suite.grid(name)
-        start = "paper_outside" if "paper_outside" in grid.starts else grid.starts[0]
+        # the paper's start where it applies, else a random one (a formation start with the leader
+        # stopped shows nothing)
+        start = next((s for s in ("paper_outside", "random") if s in grid.starts), grid.starts[0])
         absent = {label: why[name] for label, why in report.not_run.items() if name in why}
         episodes = [ep for ep in report.episodes if ep.formation == name]
         files.append(plot_errors(episodes, labels, grid.leaders, start, 0, out / f"errors_{name}_{start}.png",
