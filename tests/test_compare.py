@@ -7,9 +7,9 @@ import os
 import shutil
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-import pytest
 from PIL import Image
 
 import baselines
@@ -60,7 +60,8 @@ def test_csv_json_and_png_files_are_written(report):
     report, out = report
     names = {p.name for p in report.files}
     assert {"compare_table.md", "compare_episodes.csv", "compare_policies.csv", "compare_policy_leader.csv",
-            "compare_results.json", "gamma_hat.png", "errors_triangle_paper_outside.png", "compare_policy_formation.csv",
+            "compare_results.json", "gamma_hat.png", "errors_triangle_paper_outside.png",
+            "compare_policy_formation.csv",
             "trajectories_circle_0.1_paper_outside.png"} <= names
     assert all(p.exists() and p.parent == out for p in report.files)
     episodes = list(csv.DictReader(open(out / "compare_episodes.csv")))

@@ -10,8 +10,8 @@ from formation_env.apps.compare.suites import (
     DEFAULT_WORKERS,
     SUITES,
 )
-from formation_env.formation import PRESETS
 from formation_env.apps.options import add_world_option, int_option, positive_float
+from formation_env.formation import PRESETS
 
 
 # --- command line -----------------------------------------------------------------------------------
