@@ -398,3 +398,29 @@ def test_select_keeps_every_chosen_formation_on_its_grid(chosen):
     for name in chosen:
         assert picked.grid(name) == suite.grid(name)
     assert {f for f, _, _ in picked.all_cells()} == set(chosen)
+
+
+def _relabelled(tmp_path, formation):
+    """The shipped policy's file, recording ``formation`` as the one it was trained on."""
+    import numpy as _np
+
+    with _np.load(baselines.SHIPPED_POLICY) as z:
+        arrays = {k: z[k] for k in z.files}
+    env = json.loads(str(arrays["env_json"]))
+    env["formation"] = formation
+    arrays["env_json"] = _np.array(json.dumps(env))
+    path = tmp_path / f"on_{formation}.npz"
+    _np.savez(path, **arrays)
+    return str(path)
+
+
+@pytest.mark.parametrize("formation", ["wedge", "line"])
+def test_a_policy_file_runs_only_on_the_formation_it_records(tmp_path, monkeypatch, formation):
+    # a file of another size (wedge: 4 followers) is told apart from a broken one by what it records
+    path = _relabelled(tmp_path, formation)
+    resolved, skipped, not_run = compare.resolve_runs([f"mine={path}"], compare.SUITES["default"], "pymunk")
+    assert [label for label, _, _ in resolved] == ["mine"] and not skipped
+    assert set(not_run["mine"]) == set(compare.SUITES["default"].formations) - {formation}
+    assert all(why == f"trained on {formation!r}" for why in not_run["mine"].values())
+    with pytest.raises(ValueError, match=f"runs on none of the formations.*trained on {formation!r}"):
+        compare.resolve_runs([path], compare.SUITES["quick"], "pymunk")

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import baselines
-from baselines.learned import OtherFormationWarning
+from baselines.learned import NumpyMLPPolicy, OtherFormationWarning
 from formation_env.apps.compare.suites import (
     Suite,
 )
@@ -152,10 +152,12 @@ def resolve_runs(
 def _runs_of(spec: str, label: str, suite: Suite, dynamics: str) -> tuple[bool, dict[str, str]]:
     """``(privileged, {formation: reason})`` of one policy: loaded on every formation of ``suite``
     it may run on; ``ValueError`` if it cannot be loaded or runs on none of them."""
-    refused: dict[str, str] = {}
+    refused = _file_refusals(spec, suite)
     privileged: bool | None = None
     first_error: ValueError | None = None
     for formation in suite.formations:
+        if formation in refused:
+            continue
         grid = suite.grid(formation)
         env = make_env(grid.leaders[0], grid.starts[0], 1, dynamics, formation)
         try:
@@ -173,9 +175,28 @@ def _runs_of(spec: str, label: str, suite: Suite, dynamics: str) -> tuple[bool, 
         finally:
             env.close()
     if privileged is None:
-        raise ValueError(f"policy {label!r} runs on none of the formations {list(suite.formations)}: "
-                         f"{first_error}")
+        why = first_error or "; ".join(f"{name}: {reason}" for name, reason in refused.items())
+        raise ValueError(f"policy {label!r} runs on none of the formations {list(suite.formations)}: {why}")
     return privileged, refused
+
+
+def _file_refusals(spec: str, suite: Suite) -> dict[str, str]:
+    """For a ``.npz`` policy file: the formations of ``suite`` it was not trained on (by what the
+    file records, read without an env, so a file trained on a formation of another size is told
+    apart from a broken one); ``{}`` for other policies or a file that cannot be read (its loading
+    error comes when it is loaded)."""
+    if not spec.endswith(".npz"):
+        return {}
+    try:
+        policy = NumpyMLPPolicy.load(spec)
+    except (ValueError, OSError):
+        return {}
+    refused = {}
+    for formation in suite.formations:
+        reason = _formation_refusal(policy, formation)
+        if reason is not None:
+            refused[formation] = reason
+    return refused
 
 
 def _load_loosely(spec: str, env: Any) -> Any:
