@@ -72,6 +72,8 @@ class Recipe:
     effort_weight: float = 0.01
     collision_penalty: float = 10.0
     terminate_on_collision: bool = True
+    #: the K nearest other robots in every observation (``leader_follower_v1``'s block); 0: v0's layout
+    neighbours: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.formation, str):
@@ -94,6 +96,7 @@ class Recipe:
         integer("recipe max_cycles", self.max_cycles, minimum=1)
         integer("recipe physics_substeps", self.physics_substeps, minimum=1)
         integer("recipe latency", self.latency, minimum=0)
+        integer("recipe neighbours", self.neighbours, minimum=0)
         number("recipe dt", self.dt, positive=True, unit=" s")
         if self.arena is not None:
             number("recipe arena", self.arena, positive=True, unit=" m")
@@ -130,6 +133,8 @@ class Recipe:
             "effort_weight": self.effort_weight,
             "collision_penalty": self.collision_penalty,
             "terminate_on_collision": self.terminate_on_collision,
+            # only when asked for, so that recipes of v0's layout give the very keywords they always gave
+            **({"neighbours": self.neighbours} if self.neighbours else {}),
         }
 
     def _leader(self, formation: FormationSpec) -> Any:

@@ -171,3 +171,14 @@ def test_registering_then_unregistering_leaves_every_registry_as_it_was(names):
                 registry.register(n, object())
             registry.unregister(n)
         assert registry.items() == before
+
+
+def test_a_recipe_builds_envs_with_neighbours_in_the_observation():
+    from formation_env.recipe import Recipe
+
+    plain, with_three = Recipe(world="kinematic"), Recipe(world="kinematic", neighbours=3)
+    assert "neighbours" not in plain.env_kwargs()  # v0's layout: the keywords recipes always gave
+    obs, _ = with_three.make_env().reset(seed=0)
+    assert all(o.shape == (16 + 3 * 3,) for o in obs.values())
+    with pytest.raises(ValueError, match="recipe neighbours"):
+        Recipe(neighbours=-1)
