@@ -55,6 +55,11 @@ def section_head(name: str, title: str, machine: list[tuple[str, str]]) -> list[
     ]
 
 
+def section_foot(name: str, command: str) -> list[str]:
+    """The last lines of benchmark ``name``'s section: the ``command`` that reproduces it and its end marker."""
+    return ["Reproduce (from the repository root):", "", "```", command, "```", markers(name)[1]]
+
+
 def markers(name: str) -> tuple[str, str]:
     """The start and end markers of benchmark ``name``'s section."""
     return f"<!-- {name}:start -->", f"<!-- {name}:end -->"

@@ -28,11 +28,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import RESULTS, machine_facts, markers, section_head, write_section
+from _common import RESULTS, machine_facts, section_foot, section_head, write_section
 
 from formation_env.apps import compare
-
-END_MARK = markers("compare_time")[1]
 
 
 def timed_run(workers: int, out: Path, suite: str, seeds: int | None, max_cycles: int | None) -> tuple[float, bytes]:
@@ -97,12 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             "",
             *lines,
             "",
-            "Reproduce (from the repository root):",
-            "",
-            "```",
-            command,
-            "```",
-            END_MARK,
+            *section_foot("compare_time", command),
             "",
         ])
         write_section("compare_time", section)

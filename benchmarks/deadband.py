@@ -28,7 +28,7 @@ import tempfile
 import time
 
 import numpy as np
-from _common import machine_facts, section_head, write_section
+from _common import machine_facts, section_foot, section_head, write_section
 
 from baselines import POLICIES, NavigationFunctionPolicy
 from baselines.policy import factory
@@ -173,12 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Wall time: {elapsed:.0f} s.",
         "",
-        "Reproduce (from the repository root):",
-        "",
-        "```",
-        command,
-        "```",
-        "<!-- deadband:end -->",
+        *section_foot("deadband", command),
     ]
     text = "\n".join(lines) + "\n"
     if args.no_write:

@@ -42,7 +42,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from _common import RESULTS, machine_facts, markers, section_head, write_section
+from _common import RESULTS, machine_facts, section_foot, section_head, write_section
 
 from formation_env import FollowerSpec, FormationSpec, RobotParams
 from formation_env.frame import FrameKernel, true_refs
@@ -60,7 +60,6 @@ from formation_env.reward import (
 )
 
 NAME = "kernel_twin"
-END_MARK = markers(NAME)[1]
 SIZES = (3, 5, 10, 50)
 ROBOT = RobotParams()
 WEIGHTS = RewardWeights()
@@ -222,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         "|---:|---:|---:|---:|---:|---:|",
     ]
     md += [f"| {n} | {k:.1f} | {r:.1f} | {b:.2f} | {rk:.2f}× | {bk:.3f}× |" for n, k, r, b, rk, bk in rows]
-    md += ["", "Reproduce (from the repository root):", "", "```", command, "```", END_MARK]
+    md += ["", *section_foot(NAME, command)]
     if not (args.quick or args.no_write):
         write_section(NAME, "\n".join(md) + "\n")
         print(f"wrote {RESULTS}")

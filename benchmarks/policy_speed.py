@@ -39,12 +39,10 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from _common import RESULTS, machine_facts, markers, section_head, write_section
+from _common import RESULTS, machine_facts, section_foot, section_head, write_section
 
 from baselines import NavigationFunctionPolicy
 from formation_env import leader_follower_v0
-
-END_MARK = markers("policy_speed")[1]
 
 TARGET_RATIO = 0.5  # policy call < 0.5 × env step (default env: triangle, substeps=5)
 SEED = 0
@@ -228,7 +226,7 @@ def build_report(args, rows, ratios, notes, elapsed, command) -> tuple[str, str]
     md += [f"| {d} | {v} | {t} | {ok} |" for d, v, t, ok in ratios]
     if notes:
         md += ["", *notes]
-    md += ["", "Reproduce (from the repository root):", "", "```", command, "```", END_MARK]
+    md += ["", *section_foot("policy_speed", command)]
     return text, "\n".join(md) + "\n"
 
 

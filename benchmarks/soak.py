@@ -77,12 +77,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _common import RESULTS, machine_facts, markers, section_head, write_section
+from _common import RESULTS, machine_facts, section_foot, section_head, write_section
 
 from formation_env import leader_follower_v0
 from formation_env.apps.rollout import ProgressBar
 
-END_MARK = markers("soak")[1]
 PLOT = RESULTS.parent / "soak.png"
 ROOT = RESULTS.parent.parent
 
@@ -644,7 +643,7 @@ def build_report(args, runners, rows, heap, checks, elapsed, loads, plot_name, c
     md += [f"- {n}" for n in notes]
     if plot_name:
         md += ["", f"![steps/s and RSS against env steps]({plot_name})"]
-    md += ["", "Reproduce (from the repository root):", "", "```", command, "```", END_MARK]
+    md += ["", *section_foot("soak", command)]
     return text, "\n".join(md) + "\n"
 
 

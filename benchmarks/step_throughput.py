@@ -41,11 +41,9 @@ from collections.abc import Callable
 
 import numpy as np
 import pymunk
-from _common import RESULTS, machine_facts, markers, section_head, version, write_section
+from _common import RESULTS, machine_facts, section_foot, section_head, version, write_section
 
 from formation_env import leader_follower_v0
-
-END_MARK = markers("step_throughput")[1]
 
 DT = 0.05  # control period of the env (s)
 FOLLOWER_ACTION = (0.05, 0.1)  # (v m/s, ω rad/s): slow, never collides or leaves the arena
@@ -364,7 +362,7 @@ def build_report(args, systems, keys, mpe_note, elapsed, command) -> tuple[str, 
     md += [f"| {d} | {v} | {t} | {ok} |" for d, v, t, ok in ratios]
     if mpe_note:
         md += ["", mpe_note]
-    md += ["", "Reproduce (from the repository root):", "", "```", command, "```", END_MARK]
+    md += ["", *section_foot("step_throughput", command)]
     return text, "\n".join(md) + "\n"
 
 

@@ -38,9 +38,7 @@ import shlex
 import sys
 import time
 
-from _common import RESULTS, machine_facts, markers, section_head, write_section
-
-END_MARK = markers("train_throughput")[1]
+from _common import RESULTS, machine_facts, section_foot, section_head, write_section
 
 TARGET_ENV_SHARE = 0.15  # env time / learn time
 TARGET_SPEEDUP = 5.0  # vector trainer's timesteps/s over today's
@@ -325,7 +323,7 @@ def build_report(m: dict, command: str, reference: dict | None = None,
         vtext, vmd = vector_report(m, vector)
         text += vtext
         md += vmd
-    md += ["", "Reproduce (from the repository root):", "", "```", command, "```", END_MARK]
+    md += ["", *section_foot("train_throughput", command)]
     return "\n".join(text), "\n".join(md) + "\n"
 
 

@@ -32,7 +32,7 @@ import warnings
 from collections.abc import Callable
 
 import numpy as np
-from _common import RESULTS, machine_facts, markers, section_head, version, write_section
+from _common import RESULTS, machine_facts, section_foot, section_head, version, write_section
 
 from formation_env import leader_follower_v0
 
@@ -167,12 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *rows,
         "",
-        "Reproduce (from the repository root):",
-        "",
-        "```",
-        command,
-        "```",
-        markers(NAME)[1],
+        *section_foot(NAME, command),
     ]
     write_section(NAME, "\n".join(md) + "\n")
     return 0
