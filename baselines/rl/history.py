@@ -19,6 +19,8 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
+from formation_env.validation import integer
+
 
 def stacked_space(space: spaces.Box, history: int) -> spaces.Box:
     """The ``Box`` of ``history`` stacked observations of ``space`` (the same space for 1)."""
@@ -38,8 +40,7 @@ class ObservationHistory:
     """
 
     def __init__(self, rows: int, obs_size: int, history: int = 1, dtype: type = np.float32) -> None:
-        if isinstance(history, bool) or not isinstance(history, (int, np.integer)) or history < 1:
-            raise ValueError(f"history must be an integer ≥ 1, got {history!r}")
+        integer("history", history, minimum=1)
         self.rows, self.obs_size, self.history = int(rows), int(obs_size), int(history)
         self.buffer = np.zeros((self.rows, self.history * self.obs_size), dtype=dtype)
 

@@ -47,6 +47,7 @@ from stable_baselines3.common.vec_env.base_vec_env import tile_images
 
 from baselines.rl.history import ObservationHistory, stacked_space
 from formation_env import leader_follower_v0
+from formation_env.validation import integer
 
 #: the learner's action space: (v, ω) normalised to [−1, 1]
 NORMALISED_ACTIONS = spaces.Box(low=-1.0, high=1.0, shape=(2,), dtype=np.float32)
@@ -125,8 +126,7 @@ class FollowerVecEnv(_EnvFollowerLayout, VecEnv):
         history: int = 1,
         env_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
-            raise ValueError(f"n_envs must be an integer ≥ 1, got {n_envs!r}")
+        integer("n_envs", n_envs, minimum=1)
         if make_env is None:
 
             kwargs = dict(env_kwargs or {})
@@ -305,8 +305,7 @@ class VectorFollowerVecEnv(_EnvFollowerLayout, VecEnv):
         history: int = 1,
         env_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
-            raise ValueError(f"n_envs must be an integer ≥ 1, got {n_envs!r}")
+        integer("n_envs", n_envs, minimum=1)
         if task is not None and env_kwargs:
             raise ValueError("give either task or env_kwargs, not both")
         if task is not None:

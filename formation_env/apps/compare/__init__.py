@@ -94,8 +94,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from formation_env.apps.compare.figures import (  # noqa: F401  (re-exported)
     plot_errors,
     plot_gamma,
@@ -138,6 +136,7 @@ from formation_env.apps.compare_ray import describe, run_jobs
 from formation_env.apps.jobs import GLOBAL_METRICS, LEADERS, Episode, Job, make_env, run_job  # noqa: F401
 from formation_env.apps.rollout import ProgressBar, check_output_dir, clear_owned
 from formation_env.metrics import METRICS
+from formation_env.validation import integer
 from formation_env.worlds import WORLDS
 
 
@@ -197,12 +196,6 @@ class CompareReport:
     executor: dict[str, Any] = field(default_factory=dict)
 
 
-def _check_int(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer ≥ {minimum}, got {value!r}")
-    return int(value)
-
-
 def run_compare(
     policies: Sequence[str] | None = None,
     suite: str | Suite = "default",
@@ -243,9 +236,9 @@ def run_compare(
         suite = suite.select(formations)
     if not isinstance(dynamics, str) or dynamics not in WORLDS:
         raise ValueError(f"dynamics must be one of {WORLDS.names()}, got {dynamics!r}")
-    n_seeds = suite.seeds if seeds is None else _check_int("seeds", seeds, 1)
-    steps = suite.max_cycles if max_cycles is None else _check_int("max_cycles", max_cycles, 1)
-    workers = default_workers() if workers is None else _check_int("workers", workers, 1)
+    n_seeds = suite.seeds if seeds is None else integer("seeds", seeds, minimum=1)
+    steps = suite.max_cycles if max_cycles is None else integer("max_cycles", max_cycles, minimum=1)
+    workers = default_workers() if workers is None else integer("workers", workers, minimum=1)
     out = None if out_dir is None else check_output_dir(out_dir)
     names = list(DEFAULT_POLICIES if policies is None else policies)
     if not names:
