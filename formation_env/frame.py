@@ -27,8 +27,10 @@ from formation_env.formation import FormationSpec
 from formation_env.observation import (
     HEADING,
     LAST_ACTION,
+    LEADER_FRAME,
+    LEADER_FRAME_SIZE,
+    LEADER_SELF,
     NEIGHBOUR_SIZE,
-    OBS_SIZE,
     REF,
     ObservationModel,
     reference_points,
@@ -48,6 +50,9 @@ NUMPY_NEIGHBOURS_FROM = 8
 
 #: reference points and heading cosines/sines of every robot: ``(rx, ry, c, s)``
 Refs = tuple[list[float], list[float], list[float], list[float]]
+#: every robot's estimate of the leader's pose in its own frame, ``(x, y, cos φ, sin φ)`` per robot,
+#: leader first (:func:`formation_env.observation.leader_estimates`)
+Estimates = list[tuple[float, float, float, float]]
 
 
 class Frame(NamedTuple):
@@ -61,6 +66,9 @@ class Frame(NamedTuple):
     local_errors: list[float]  #: m
     desired: list[tuple[float, float]]  #: leader-anchored desired output points, world frame (m)
     refs: Refs  #: every robot's reference point and heading cosine/sine (true poses)
+    #: ``shape="leader"``: every robot's relayed estimate of the leader's pose (what it sends its
+    #: children); ``None`` in ``"parent"``
+    estimates: Estimates | None = None
 
 
 def true_refs(x: Sequence[float], y: Sequence[float], theta: Sequence[float], d: float) -> Refs:
@@ -97,6 +105,8 @@ class FrameKernel:
         self._penalty = weights.collision_penalty
         self._bound = observation.bound
         self._neighbours = observation.neighbours
+        self._neighbour_start = observation.layout.neighbour_start
+        self._leader_shape = observation.shape == "leader"
         self._found = min(self._neighbours, self.n - 1)  # neighbour slots that can hold a robot
         self._self_pairs = (np.arange(self.n - 1), np.arange(1, self.n))  # (follower row, its own column)
         self._plan = []
@@ -127,6 +137,7 @@ class FrameKernel:
         u0: tuple[float, float],
         t: float,
         observed: Refs | None = None,
+        received: Estimates | None = None,
     ) -> Frame:
         """The frame of robots at true poses ``(x, y, θ)`` (leader first).
 
@@ -137,6 +148,9 @@ class FrameKernel:
         input and ``t`` the time (s). Observations are built from
         ``observed`` reference points (noisy or delayed measurements) when
         given, else from the true ones; errors and rewards always use the truth.
+        With ``shape="leader"``, ``received`` are the estimates each robot sent
+        ``relay_latency`` steps ago (``None``: no relay latency), and the frame's
+        ``estimates`` this step's (:func:`formation_env.observation.leader_estimates`).
         """
         hypot, atan2, remainder, cos, sin = math.hypot, math.atan2, math.remainder, math.cos, math.sin
         pi, two_pi, d = math.pi, 2.0 * math.pi, self.d
@@ -162,6 +176,10 @@ class FrameKernel:
         c0, s0, x0, y0 = c[0], s[0], rx[0], ry[0]
         array, float32 = np.array, np.float32
         blocks = self._neighbour_rows(orx, ory, oc, os_) if self._neighbours else None
+        leader_shape = self._leader_shape
+        estimates: Estimates | None = [LEADER_SELF] if leader_shape else None
+        sent = estimates if received is None else received
+        neighbour_start = self._neighbour_start
         observations: dict[str, np.ndarray] = {}
         rewards: dict[str, float] = {}
         infos: dict[str, dict[str, Any]] = {}
@@ -184,8 +202,23 @@ class FrameKernel:
             vk, wk = v_cmd[k], w_cmd[k]
             row[LAST_ACTION] = vk
             row[LAST_ACTION + 1] = wk
+            if leader_shape:  # observation.leader_estimates and leader_frame_block: E_k = M ∘ E_j
+                j = parents[0]
+                dx, dy = orx[j] - px, ory[j] - py
+                mx, my = ck * dx + sk * dy, ck * dy - sk * dx  # R(θ_k)ᵀ (r_j − p_k), unclipped
+                cj, sj = oc[j], os_[j]
+                mc, ms = cj * ck + sj * sk, sj * ck - cj * sk  # cos, sin(θ_j − θ_k)
+                ex, ey, ec, es = sent[j]
+                ex, ey = mx + (mc * ex - ms * ey), my + (ms * ex + mc * ey)
+                ec, es = mc * ec - ms * es, ms * ec + mc * es
+                estimates.append((ex, ey, ec, es))
+                fx, fy = ex + (ec * gx - es * gy), ey + (es * gx + ec * gy)  # ĝ_k − p_k = (x, y)_k + R(φ_k) p_des
+                row[LEADER_FRAME] = min(bound, max(-bound, fx))
+                row[LEADER_FRAME + 1] = min(bound, max(-bound, fy))
+                row[LEADER_FRAME + 2] = ec
+                row[LEADER_FRAME + 3] = es
             if blocks is not None:
-                row[OBS_SIZE:] = blocks[k - 1]
+                row[neighbour_start:] = blocks[k - 1]
             observations[agent] = array(row, dtype=float32)
 
             # reward.local_goal and reward.chart_error from the true poses: charts (3) and (6)
@@ -211,10 +244,16 @@ class FrameKernel:
                 parent_velocities = ((v_body[a], w_body[a]), (v_body[b], w_body[b]))
                 parent_mask = TWO_PARENTS
             ex, ey = px - bx, py - by
-            error = hypot(px - goal_x, py - goal_y)
-            psi_error = remainder(atan2(ey, ex) - base_angle - psi_des, two_pi)
-            # reward.global_goal: c0 + R(θ0) p_des
-            goal_x, goal_y = x0 + c0 * gx - s0 * gy, y0 + s0 * gx + c0 * gy
+            if leader_shape:  # reward.local_goal and chart_error of shape="leader": the slot g_k
+                goal_x, goal_y = x0 + c0 * gx - s0 * gy, y0 + s0 * gx + c0 * gy
+                error = hypot(px - goal_x, py - goal_y)
+                l_des = hypot(goal_x - bx, goal_y - by)
+                psi_error = remainder(atan2(ey, ex) - atan2(goal_y - by, goal_x - bx), two_pi)
+            else:
+                error = hypot(px - goal_x, py - goal_y)
+                psi_error = remainder(atan2(ey, ex) - base_angle - psi_des, two_pi)
+                # reward.global_goal: c0 + R(θ0) p_des
+                goal_x, goal_y = x0 + c0 * gx - s0 * gy, y0 + s0 * gx + c0 * gy
             local.append(error)
             desired.append((goal_x, goal_y))
 
@@ -233,7 +272,7 @@ class FrameKernel:
                 "parent_mask": parent_mask,
                 "time": t,
             }
-        return Frame(observations, rewards, infos, contact, outside, local, desired, refs)
+        return Frame(observations, rewards, infos, contact, outside, local, desired, refs, estimates)
 
     def _neighbour_rows(
         self, rx: Sequence[float], ry: Sequence[float], c: Sequence[float], s: Sequence[float]

@@ -155,7 +155,7 @@ from pettingzoo.utils.wrappers import BaseWrapper
 from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.frame import Frame, FrameKernel, true_refs
 from formation_env.leaders import External, LeaderProgram, make_leader
-from formation_env.observation import ObservationModel
+from formation_env.observation import ObservationModel, check_shape
 from formation_env.render import Renderer, Scene
 from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
@@ -201,6 +201,10 @@ class LeaderFollowerSpec:
     latency: int
     terminate_on_collision: bool
     neighbours: int = 0  #: neighbour slots in the observation (:mod:`formation_env.observation`)
+    #: ``"parent"`` (goals attached to the parents' actual poses) or ``"leader"`` (slots in the leader's frame)
+    shape: str = "parent"
+    #: control steps an estimate of the leader frame takes per hop down the hierarchy (``shape="leader"``)
+    relay_latency: int = 1
 
     @property
     def agents(self) -> tuple[str, ...]:
@@ -247,6 +251,8 @@ class LeaderFollowerEnv(ParallelEnv):
         terminate_on_collision: bool = True,
         render_mode: str | None = None,
         neighbours: int = 0,
+        shape: str = "parent",
+        relay_latency: int = 1,
     ) -> None:
         # --- validate every argument -----------------------------------------------
         if isinstance(formation, str):
@@ -278,6 +284,8 @@ class LeaderFollowerEnv(ParallelEnv):
         heading_noise = number("heading_noise", heading_noise, minimum=0.0, maximum=MAX_HEADING_NOISE, unit=" rad")
         latency = integer("latency", latency, minimum=0, maximum=MAX_LATENCY)
         neighbours = integer("neighbours", neighbours, minimum=0)
+        shape = check_shape(shape)
+        relay_latency = integer("relay_latency", relay_latency, minimum=0, maximum=MAX_LATENCY)
         weights = RewardWeights(error_scale, effort_weight, collision_penalty)
         terminate_on_collision = flag("terminate_on_collision", terminate_on_collision)
         check_init_name(init, formation)
@@ -309,6 +317,8 @@ class LeaderFollowerEnv(ParallelEnv):
             latency=latency,
             terminate_on_collision=terminate_on_collision,
             neighbours=neighbours,
+            shape=shape,
+            relay_latency=relay_latency,
         )
         self.render_mode = render_mode
         self.init = init
@@ -321,7 +331,7 @@ class LeaderFollowerEnv(ParallelEnv):
 
         # --- the layers of the data path ---------------------------------------------
         bound = math.inf if arena is None else 2.0 * math.sqrt(2.0) * arena + 1.0
-        self._observer = ObservationModel(formation, robot, bound, neighbours)
+        self._observer = ObservationModel(formation, robot, bound, neighbours, shape)
         self._kernel = FrameKernel(formation, robot, weights, dt, self._observer, arena)
         self._drive = DriveModel(robot, self._n, dt)
         self._world = self._make_world()
@@ -345,6 +355,9 @@ class LeaderFollowerEnv(ParallelEnv):
         self._max_cycles, self._stop_on_contact = max_cycles, terminate_on_collision
         #: observations come from noisy or delayed measurements rather than the true poses
         self._measured = pose_noise > 0 or heading_noise > 0 or latency > 0
+        #: shape="leader": the estimates of the leader frame each robot sent in the last
+        #: ``relay_latency`` steps, oldest first (what its children receive now is the oldest)
+        self._relay: deque | None = None
 
         #: the env's stream: drawn from entropy at the first ``reset(seed=None)``, so that copies of an
         #: env made before its first reset do not share one stream
@@ -418,6 +431,7 @@ class LeaderFollowerEnv(ParallelEnv):
         self._live = frozenset(self.agents)
         if self._measured:
             self._history = deque([self._measure()] * (self.spec.latency + 1), maxlen=self.spec.latency + 1)
+        self._relay = None  # the reset's estimates are relayed without latency, then fill the history
         self._frame = frame = self._compute_frame()
         observations, infos = frame.observations, frame.infos
         if self.render_mode == "human":
@@ -443,8 +457,11 @@ class LeaderFollowerEnv(ParallelEnv):
         else:  # the hot path: observations from the true poses
             w = self._world
             self._frame = frame = self._kernel(
-                w.x, w.y, w.theta, v_cmd, w_cmd, self._drive.saturated, v_body, w_body, u0, self._cycle * self._dt
+                w.x, w.y, w.theta, v_cmd, w_cmd, self._drive.saturated, v_body, w_body, u0, self._cycle * self._dt,
+                None, self._received(),
             )
+            if frame.estimates is not None:
+                self._send(frame.estimates)
         agents = self.agents
         terminated = (self._stop_on_contact and frame.contact) or frame.outside
         truncated = self._cycle >= self._max_cycles
@@ -644,10 +661,31 @@ class LeaderFollowerEnv(ParallelEnv):
         if self._measured:
             self._history.append(self._measure())
             observed = self._history[0]
-        return self._kernel(
+        frame = self._kernel(
             w.x, w.y, w.theta, self._last_v, self._last_w, self._drive.saturated, self._v_body, self._w_body,
-            self._u0, self._cycle * self._dt, observed,
+            self._u0, self._cycle * self._dt, observed, self._received(),
         )
+        if frame.estimates is not None:
+            self._send(frame.estimates)
+        return frame
+
+    def _received(self) -> list | None:
+        """What every robot's children receive of it now (``shape="leader"``): its estimate of
+        the leader frame of ``relay_latency`` steps ago; ``None`` (relay now) with no latency or
+        at a reset."""
+        relay = self._relay
+        return relay[0] if relay else None
+
+    def _send(self, estimates: list) -> None:
+        """Every robot sends its estimate of this step (kept for ``relay_latency`` steps); the
+        reset's estimates fill the history, as if the robots had stood there."""
+        latency = self.spec.relay_latency
+        if not latency:
+            return
+        if self._relay is None:
+            self._relay = deque([estimates] * latency, maxlen=latency)
+        else:
+            self._relay.append(estimates)
 
     def _measure(self) -> tuple:
         """Reference points as a camera sees them: the true poses plus noise (if any)."""

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -76,21 +77,89 @@ LAST_ACTION = MAX_PARENTS * SLOT_SIZE
 #: entries per neighbour slot: mask, x, y
 NEIGHBOUR_SIZE = 3
 
+#: the env's ``shape`` modes: ``"parent"`` (each follower's goal attached to its parents' actual
+#: poses, the paper's; ``leader_follower_v0``) and ``"leader"`` (its slot in the leader's frame,
+#: ``g_k = c0 + R(θ0) p_k``; ``leader_follower_v1``)
+SHAPE_MODES = ("parent", "leader")
+#: index of the relayed leader frame's first entry (``shape="leader"``): right after the last action
+LEADER_FRAME = OBS_SIZE
+#: entries of the relayed leader frame: the estimated slot ``g_k − p`` (x, y) and cos, sin of the
+#: estimated leader heading minus the follower's
+LEADER_FRAME_SIZE = 4
+#: offsets inside the block: the slot estimate ``(x, y)`` (m), the relative heading ``(cos, sin)``
+SLOT_ESTIMATE, LEADER_HEADING = 0, 2
 
-def observation_size(neighbours: int = 0) -> int:
-    """The length of the observation with ``neighbours`` neighbour slots."""
-    return OBS_SIZE + NEIGHBOUR_SIZE * neighbours
+
+def check_shape(shape: object) -> str:
+    """``shape`` if it is one of :data:`SHAPE_MODES`, else ``ValueError`` saying what is allowed."""
+    if not isinstance(shape, str) or shape not in SHAPE_MODES:
+        raise ValueError(f"shape must be one of {list(SHAPE_MODES)}, got {shape!r}")
+    return shape
+
+
+def leader_frame_size(shape: str = "parent") -> int:
+    """Entries of the relayed leader frame in the ``shape`` mode: 4 (``"leader"``) or 0."""
+    return LEADER_FRAME_SIZE if check_shape(shape) == "leader" else 0
+
+
+def neighbour_start(shape: str = "parent") -> int:
+    """Index of the first neighbour slot's first entry: after the last action, and after the
+    relayed leader frame when ``shape="leader"``."""
+    return OBS_SIZE + leader_frame_size(shape)
+
+
+def observation_size(neighbours: int = 0, shape: str = "parent") -> int:
+    """The length of the observation with ``neighbours`` neighbour slots in the ``shape`` mode."""
+    return neighbour_start(shape) + NEIGHBOUR_SIZE * neighbours
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Where each block of an observation sits (indices into the vector)."""
+
+    shape: str  #: the env's shape mode
+    neighbours: int  #: K, the neighbour slots
+    leader_frame: int | None  #: first index of the relayed leader frame, ``None`` in ``"parent"``
+    neighbour_start: int  #: first index of neighbour slot 0 (slot ``i`` at ``+ NEIGHBOUR_SIZE i``)
+    size: int  #: the observation's length
+
+
+def observation_layout(neighbours: int = 0, shape: str = "parent") -> ObservationLayout:
+    """The :class:`ObservationLayout` of an env with ``neighbours`` slots in the ``shape`` mode."""
+    neighbours = integer("neighbours", neighbours, minimum=0)
+    start = neighbour_start(shape)
+    return ObservationLayout(
+        shape, neighbours, LEADER_FRAME if shape == "leader" else None, start, start + NEIGHBOUR_SIZE * neighbours
+    )
+
+
+def layout_of_size(size: int) -> ObservationLayout:
+    """The layout of an observation of ``size`` entries: ``16 + 3 K`` is ``"parent"``, ``20 + 3 K``
+    ``"leader"`` (the two never coincide: they differ modulo 3). ``ValueError`` for another length."""
+    for shape in SHAPE_MODES:
+        rest = size - neighbour_start(shape)
+        if rest >= 0 and rest % NEIGHBOUR_SIZE == 0:
+            return observation_layout(rest // NEIGHBOUR_SIZE, shape)
+    raise ValueError(
+        f"an observation has {OBS_SIZE} entries (plus {LEADER_FRAME_SIZE} for the leader frame) plus "
+        f"{NEIGHBOUR_SIZE} per neighbour slot, got {size}"
+    )
 
 
 def _valid_length(size: int) -> bool:
-    return size >= OBS_SIZE and (size - OBS_SIZE) % NEIGHBOUR_SIZE == 0
+    """``16 + 3 K`` (``"parent"``) or ``20 + 3 K`` (``"leader"``): remainder 0 or 1 modulo 3."""
+    rest = (size - OBS_SIZE) % NEIGHBOUR_SIZE
+    if rest == 0:
+        return size >= OBS_SIZE
+    return rest == LEADER_FRAME_SIZE % NEIGHBOUR_SIZE and size >= LEADER_FRAME + LEADER_FRAME_SIZE
 
 
 def check_observation(agent: str, obs: Any) -> list[float]:
     """The entries of follower ``agent``'s observation ``obs`` as floats, for policies that read
     it: ``ValueError`` naming the agent unless it is a numeric vector of
-    ``observation_size(K)`` finite entries for some ``K ≥ 0`` (:data:`OBS_SIZE` plus
-    :data:`NEIGHBOUR_SIZE` per neighbour slot); a policy must not turn a NaN observation
+    ``observation_size(K, shape)`` finite entries for some ``K ≥ 0`` and shape mode
+    (:data:`OBS_SIZE`, plus :data:`LEADER_FRAME_SIZE` in ``"leader"``, plus :data:`NEIGHBOUR_SIZE`
+    per neighbour slot); a policy must not turn a NaN observation
     into a NaN or a silent zero command."""
     if type(obs) is np.ndarray and obs.ndim == 1 and _valid_length(obs.size) and obs.dtype.kind == "f":
         values = obs.tolist()
@@ -100,7 +169,8 @@ def check_observation(agent: str, obs: Any) -> list[float]:
     arr = np.asarray(obs)
     if arr.ndim != 1 or not _valid_length(arr.size) or arr.dtype.kind not in "fiu":
         raise ValueError(
-            f"observation of {agent} must be {OBS_SIZE} numbers plus {NEIGHBOUR_SIZE} per neighbour slot, "
+            f"observation of {agent} must be {OBS_SIZE} numbers (plus {LEADER_FRAME_SIZE} for the leader frame) "
+            f"plus {NEIGHBOUR_SIZE} per neighbour slot, "
             f"got shape {arr.shape} and dtype {arr.dtype}"
         )
     values = arr.tolist()
@@ -125,6 +195,8 @@ def observe(
     d: float,
     bound: float,
     neighbours: int = 0,
+    shape: str = "parent",
+    estimates: np.ndarray | None = None,
 ) -> np.ndarray:
     """The observation of every follower (reference; the table of the module docstring).
 
@@ -134,10 +206,15 @@ def observe(
     shared with other functions of the frame); ``last_action[..., n, 2]`` the
     commands ``(v, ω)`` (m/s, rad/s) of the step just taken, leader first; ``d`` the
     output-point distance (m); ``bound`` (m) clips the relative positions;
-    ``neighbours`` (K ≥ 0) appends the neighbour block (:func:`neighbour_block`). Returns
-    ``[..., n − 1, observation_size(K)]`` float64, row ``k − 1`` for ``follower_k``.
+    ``neighbours`` (K ≥ 0) appends the neighbour block (:func:`neighbour_block`). With
+    ``shape="leader"`` the relayed leader frame (:func:`leader_frame_block`) sits between the
+    last action and the neighbours, built from ``estimates[..., n, 4]``, every robot's estimate
+    of the leader's pose in its own frame (:func:`leader_estimates`; default: relayed with no
+    latency from these poses). Returns ``[..., n − 1, observation_size(K, shape)]`` float64, row
+    ``k − 1`` for ``follower_k``.
     """
     neighbours = integer("neighbours", neighbours, minimum=0)
+    layout = observation_layout(neighbours, shape)
     n = formation.n_robots
     g = frame_of("poses", poses, n, d)
     last_action = batched("last_action", last_action, n, 2)
@@ -148,7 +225,7 @@ def observe(
     c_j, s_j, x_j, y_j = g.rows[..., j]  # parent j: cos θ_j, sin θ_j, r_j
     dx, dy = x_j - x_k, y_j - y_k  # r_j − p_k (world, §1)
     lead = np.broadcast_shapes(g.poses.shape[:-2], last_action.shape[:-2])
-    obs = np.empty(lead + (n - 1, observation_size(neighbours)))
+    obs = np.empty(lead + (n - 1, layout.size))
     slots = obs[..., : MAX_PARENTS * SLOT_SIZE].reshape(lead + (n - 1, MAX_PARENTS, SLOT_SIZE))  # a view
     slots[..., MASK] = table.mask
     ref_x, ref_y = c_k * dx + s_k * dy, c_k * dy - s_k * dx  # R(θ_k)ᵀ (r_j − p_k), follower frame
@@ -159,9 +236,72 @@ def observe(
     slots[..., GOAL : GOAL + 2] = table.offsets  # o = p_des − r_j,des, a constant (§1 desired shape)
     slots[..., ~table.mask, :] = 0.0  # a missing second parent: all zero
     obs[..., LAST_ACTION:OBS_SIZE] = last_action[..., 1:, :]  # then the follower's last (v, ω)
+    if layout.leader_frame is not None:
+        if estimates is None:
+            estimates = leader_estimates(formation, g)
+        block = leader_frame_block(formation, batched("estimates", estimates, n, LEADER_FRAME_SIZE), bound)
+        obs[..., LEADER_FRAME : LEADER_FRAME + LEADER_FRAME_SIZE] = block
     if neighbours:
-        obs[..., OBS_SIZE:] = neighbour_block(g, neighbours, bound)
+        obs[..., layout.neighbour_start :] = neighbour_block(g, neighbours, bound)
     return obs
+
+
+#: the leader's estimate of its own pose in its own frame: ``(x, y, cos, sin) = (0, 0, 1, 0)``
+LEADER_SELF = (0.0, 0.0, 1.0, 0.0)
+
+
+def leader_estimates(
+    formation: FormationSpec, seen: FrameGeometry, received: np.ndarray | None = None
+) -> np.ndarray:
+    """Every robot's estimate of the leader's pose in its own frame, relayed down the hierarchy:
+    ``[..., n, 4]`` rows ``(x, y, cos φ, sin φ)``: the leader's centre (m) relative to the robot's
+    reference point in the robot's body frame, and ``φ`` the leader's heading minus the robot's.
+
+    The leader knows its own pose: row 0 is :data:`LEADER_SELF`. Follower ``k`` composes its
+    measurement of its first parent ``j`` (``seen``: the measured poses' geometry, noisy and
+    delayed as the observation's) with ``j``'s estimate ``E_j`` as ``j`` sent it::
+
+        M = (R(θ_k)ᵀ (r_j − p_k), θ_j − θ_k),     E_k = M ∘ E_j:
+        (x, y)_k = M_xy + R(M_θ) (x, y)_j,         φ_k = M_θ + φ_j.
+
+    ``received[..., n, 4]`` holds the estimates each robot sent ``relay_latency`` steps ago (the
+    env's relay history); ``None``: no relay latency, each parent's estimate of this same frame
+    (computed in rank order, parents first). With true, current poses and no latency the
+    estimate is exact: ``E_k = (R(θ_k)ᵀ (c0 − p_k), θ0 − θ_k)``.
+    """
+    n = formation.n_robots
+    c, s, rx, ry = seen.rows
+    out = np.empty(c.shape + (LEADER_FRAME_SIZE,))
+    out[..., 0, :] = LEADER_SELF
+    source = out if received is None else batched("received", received, n, LEADER_FRAME_SIZE)
+    for k in range(1, n):
+        j = formation.parents(k)[0]
+        ck, sk = c[..., k], s[..., k]
+        dx, dy = rx[..., j] - rx[..., k], ry[..., j] - ry[..., k]  # r_j − p_k (world)
+        mx, my = ck * dx + sk * dy, ck * dy - sk * dx  # R(θ_k)ᵀ (r_j − p_k)
+        mc, ms = c[..., j] * ck + s[..., j] * sk, s[..., j] * ck - c[..., j] * sk  # cos, sin(θ_j − θ_k)
+        ex, ey, ec, es = np.moveaxis(source[..., j, :], -1, 0)
+        out[..., k, 0] = mx + (mc * ex - ms * ey)
+        out[..., k, 1] = my + (ms * ex + mc * ey)
+        out[..., k, 2] = mc * ec - ms * es  # cos(M_θ + φ_j)
+        out[..., k, 3] = ms * ec + mc * es  # sin(M_θ + φ_j)
+    return out
+
+
+def leader_frame_block(formation: FormationSpec, estimates: np.ndarray, bound: float) -> np.ndarray:
+    """The relayed leader frame of every follower, ``[..., n − 1, 4]``, from the robots'
+    :func:`leader_estimates` ``[..., n, 4]``: the estimated slot ``ĝ_k − p_k = (x, y)_k +
+    R(φ_k) p_k,des`` (m, follower frame, clipped to ``±bound``; ``p_k,des`` the desired output
+    point in the leader's frame) and ``(cos φ_k, sin φ_k)``. Exact estimates give the true slot
+    ``R(θ_k)ᵀ (c0 + R(θ0) p_k,des − p_k)``."""
+    px, py = parent_table(formation).desired.T
+    ex, ey, ec, es = np.moveaxis(estimates[..., 1:, :], -1, 0)
+    block = np.empty(ex.shape + (LEADER_FRAME_SIZE,))
+    block[..., SLOT_ESTIMATE] = np.clip(ex + (ec * px - es * py), -bound, bound)
+    block[..., SLOT_ESTIMATE + 1] = np.clip(ey + (es * px + ec * py), -bound, bound)
+    block[..., LEADER_HEADING] = ec
+    block[..., LEADER_HEADING + 1] = es
+    return block
 
 
 def neighbour_block(g: FrameGeometry, neighbours: int, bound: float) -> np.ndarray:
@@ -207,15 +347,23 @@ class ObservationModel:
 
     ``position_bound`` (m) bounds the relative positions and offsets in the
     space; positions past it (only possible with pose noise at the arena's
-    edge) are clipped to it. ``neighbours`` (K ≥ 0) is the number of neighbour slots.
+    edge) are clipped to it. ``neighbours`` (K ≥ 0) is the number of neighbour slots,
+    ``shape`` the env's shape mode (:data:`SHAPE_MODES`; ``"leader"`` adds the relayed leader frame).
     """
 
     def __init__(
-        self, formation: FormationSpec, robot: RobotParams, position_bound: float, neighbours: int = 0
+        self,
+        formation: FormationSpec,
+        robot: RobotParams,
+        position_bound: float,
+        neighbours: int = 0,
+        shape: str = "parent",
     ) -> None:
         self.formation = formation
         self.neighbours = integer("neighbours", neighbours, minimum=0)
-        self.size = observation_size(self.neighbours)
+        self.shape = check_shape(shape)
+        self.layout = observation_layout(self.neighbours, self.shape)
+        self.size = self.layout.size
         self.d = robot.d
         self.n = formation.n_robots
         self.bound = float(position_bound)
@@ -244,7 +392,10 @@ class ObservationModel:
                 low[base + idx], high[base + idx] = -self.bound, self.bound
         low[LAST_ACTION], high[LAST_ACTION] = -robot.v_max, robot.v_max
         low[LAST_ACTION + 1], high[LAST_ACTION + 1] = -robot.omega_max, robot.omega_max
-        for base in range(OBS_SIZE, self.size, NEIGHBOUR_SIZE):  # mask in [0, 1], positions in ±bound
+        if self.layout.leader_frame is not None:  # slot estimate in ±bound, cos and sin in [-1, 1]
+            base = self.layout.leader_frame + SLOT_ESTIMATE
+            low[base : base + 2], high[base : base + 2] = -self.bound, self.bound
+        for base in range(self.layout.neighbour_start, self.size, NEIGHBOUR_SIZE):  # mask in [0, 1], positions in ±bound
             low[base] = 0.0
             low[base + 1 : base + 3], high[base + 1 : base + 3] = -self.bound, self.bound
         self.space = spaces.Box(low=low, high=high, dtype=np.float32)

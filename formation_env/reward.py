@@ -34,6 +34,7 @@ import numpy as np
 
 from formation_env.formation import FormationSpec, parent_table
 from formation_env.geometry import FrameGeometry, batched, frame_of, last_axis_max, last_axis_min, wrap_angles
+from formation_env.observation import check_shape
 from formation_env.robot import RobotParams
 from formation_env.validation import number
 
@@ -114,19 +115,34 @@ def _local_goal_xy(formation: FormationSpec, g: FrameGeometry) -> tuple[np.ndarr
     return g.rx[..., b] + (c * ox - s * oy), g.ry[..., b] + (s * ox + c * oy)  # r_b + R o_b
 
 
-def local_goal(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float) -> np.ndarray:
+def _goal_xy(formation: FormationSpec, g: FrameGeometry, shape: str) -> tuple[np.ndarray, np.ndarray]:
+    """The local goal of the ``shape`` mode: the parents' (``"parent"``) or the slot ``g_k``
+    (``"leader"``), ``x`` and ``y`` components ``[..., n − 1]`` (m, world)."""
+    if check_shape(shape) == "leader":
+        return _global_goal_xy(formation, g)
+    return _local_goal_xy(formation, g)
+
+
+def local_goal(
+    formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float, shape: str = "parent"
+) -> np.ndarray:
     """Desired output point ``[..., n − 1, 2]`` (m, world) of every follower from its parents'
     actual poses (or their :class:`~formation_env.geometry.FrameGeometry`): the desired offset
     from its last parent ``b``, turned onto the parents' frame and attached at ``r_b`` (goals of
-    charts (3) and (6); ``geometry.desired_one_parent``, ``geometry.desired_two_parents``)."""
+    charts (3) and (6); ``geometry.desired_one_parent``, ``geometry.desired_two_parents``).
+    With ``shape="leader"`` it is the follower's slot in the leader's frame,
+    ``g_k = c0 + R(θ0) p_des`` (:func:`global_goal`): local and global goals coincide."""
     g = frame_of("poses", poses, formation.n_robots, d)
-    return np.stack(_local_goal_xy(formation, g), axis=-1)
+    return np.stack(_goal_xy(formation, g, shape), axis=-1)
 
 
-def local_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float) -> np.ndarray:
-    """``e_k = |p_k − local goal|`` (m) of every follower: ``[..., n − 1]``."""
+def local_error(
+    formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float, shape: str = "parent"
+) -> np.ndarray:
+    """``e_k = |p_k − local goal|`` (m) of every follower: ``[..., n − 1]`` (``shape`` as in
+    :func:`local_goal`: with ``"leader"`` it is :func:`global_error` by definition)."""
     g = frame_of("poses", poses, formation.n_robots, d)
-    gx, gy = _local_goal_xy(formation, g)
+    gx, gy = _goal_xy(formation, g, shape)
     return np.hypot(g.rx[..., 1:] - gx, g.ry[..., 1:] - gy)
 
 
@@ -150,16 +166,28 @@ def global_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d:
     return np.hypot(g.rx[..., 1:] - gx, g.ry[..., 1:] - gy)
 
 
-def chart_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float) -> np.ndarray:
+def chart_error(
+    formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float, shape: str = "parent"
+) -> np.ndarray:
     """``(l − l_des, wrap(ψ − ψ_des))`` (m, rad) of every follower: ``[..., n − 1, 2]``.
 
     One parent, eq. (3): ``l = |p − r|``, ``ψ = arg(p − r) − θ_r``. Two parents, eq. (6):
     ``l21 = |p − r_b|``, ``ψ21 = arg(p − r_b) − arg(r_b − r_a)``; wrap into ``(−π, π]`` (§5).
+    With ``shape="leader"`` the desired chart is the slot's: ``l_des = |g_k − r_b|`` and
+    ``ψ_des`` the same angle of ``g_k − r_b`` (``r_b`` the last parent, ``g_k`` :func:`global_goal`),
+    so ``(l̃, ψ̃) = (|p − r_b| − |g_k − r_b|, wrap(arg(p − r_b) − arg(g_k − r_b)))``.
     """
     g = frame_of("poses", poses, formation.n_robots, d)
     table = parent_table(formation)
     a, b = table.parents[:, 0], table.parents[:, 1]
     fx, fy = g.rx[..., 1:] - g.rx[..., b], g.ry[..., 1:] - g.ry[..., b]  # p − r_b
+    if check_shape(shape) == "leader":
+        gx, gy = _global_goal_xy(formation, g)
+        gx, gy = gx - g.rx[..., b], gy - g.ry[..., b]  # g_k − r_b
+        out = np.empty(fx.shape + (2,))
+        np.subtract(np.hypot(fx, fy), np.hypot(gx, gy), out=out[..., 0])
+        out[..., 1] = wrap_angles(np.arctan2(fy, fx) - np.arctan2(gy, gx))
+        return out
     base = g.poses[..., a, 2]  # one parent: θ_r
     two = table.mask[:, 1]
     base[..., two] = np.arctan2(g.ry[..., b[two]] - g.ry[..., a[two]], g.rx[..., b[two]] - g.rx[..., a[two]])
@@ -223,6 +251,7 @@ def reward(
     *,
     errors: np.ndarray | None = None,
     nearest: np.ndarray | None = None,
+    shape: str = "parent",
 ) -> np.ndarray:
     """Reward ``[..., n − 1]`` of every follower for one control step of ``dt`` seconds.
 
@@ -234,11 +263,12 @@ def reward(
               − collision_penalty · [follower k touches another robot]
 
     A caller that has already computed ``local_error(formation, poses, robot.d)`` and
-    ``nearest_distances(poses)`` passes them as ``errors`` and ``nearest``.
+    ``nearest_distances(poses)`` passes them as ``errors`` and ``nearest``. ``shape`` is the env's
+    mode (:func:`local_error`: with ``"leader"``, ``e_k`` is the distance from the slot ``g_k``).
     """
     g = frame_of("poses", poses, formation.n_robots, robot.d)
     action = batched("action", action, formation.n_robots, 2)
-    e = local_error(formation, g, robot.d) if errors is None else errors
+    e = local_error(formation, g, robot.d, shape) if errors is None else errors
     v, w = action[..., 1:, 0], action[..., 1:, 1]
     effort = (v / robot.v_max) ** 2 + (w / robot.omega_max) ** 2
     cost = ((e / weights.error_scale) ** 2 + weights.effort_weight * effort) * dt

@@ -10,7 +10,8 @@ follower then have an **agent axis**, follower ``k`` at index ``k − 1``
 returned               shape                            meaning
 ====================== ================================ ========================================
 observations           ``(num_envs, n_followers, m)``   float32, the single env's observation
-                                                        (``m = 16 + 3 K``, ``K = neighbours``)
+                                                        (``m = 16 [+ 4] + 3 K``, ``K = neighbours``;
+                                                        + 4: the leader frame of ``shape="leader"``)
 rewards                ``(num_envs, n_followers)``      float64
 terminations           ``(num_envs,)``                  bool; the single env ends every agent
 truncations            ``(num_envs,)``                  bool; together (one flag per env)
@@ -56,7 +57,7 @@ from gymnasium.vector import AutoresetMode
 
 from formation_env.geometry import frame_geometry, last_axis_min
 from formation_env.leaders import BatchedLeader, External
-from formation_env.observation import observe, parent_velocities
+from formation_env.observation import LEADER_FRAME_SIZE, leader_estimates, observe, parent_velocities
 from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
 from formation_env.robot import drive_step_array, lag_factor
 from formation_env.starts import make_start
@@ -111,6 +112,11 @@ class LeaderFollowerVectorEnv:
         self._noise_pos = np.zeros(n_env, dtype=np.intp)
         self._history = np.zeros((spec.latency + 1, n_env, n, 3))
         self._head = 0
+        # shape="leader": the relay ring, each robot's estimates of the last relay_latency steps
+        self._shape = spec.shape
+        self._relaying = spec.shape == "leader" and spec.relay_latency > 0
+        self._relay = np.zeros((spec.relay_latency if self._relaying else 0, n_env, n, LEADER_FRAME_SIZE))
+        self._relay_head = 0  # the oldest slot: what the children receive now
         self._lim = self.single_action_space.high.astype(float)
         self._mask = np.broadcast_to(
             np.array([len(spec.formation.parents(k)) == 2 for k in range(1, n)])[:, None]
@@ -131,6 +137,7 @@ class LeaderFollowerVectorEnv:
         self._reset_envs(envs, seeds)
         self._started = True
         frame = self._frame(self._world.poses(), self._measure_reset(envs), envs)
+        self._relay_reset(envs, frame[5])
         self._obs, self._figures = frame[0], frame[4]
         return frame[0], dict(frame[4])
 
@@ -156,7 +163,8 @@ class LeaderFollowerVectorEnv:
         self._u0 = np.stack((v0, w0), axis=-1)
         poses = w.poses()
         observed = self._measure_step(poses) if self._measured else poses
-        obs, rewards, contact, out, figures = self._frame(poses, observed)
+        obs, rewards, contact, out, figures, estimates = self._frame(poses, observed, received=self._relay_out())
+        self._relay_in(estimates)
         terminated = out | (contact if spec.terminate_on_collision else False)
         truncated = (self._cycle >= spec.max_cycles) & ~terminated
         done = terminated | truncated
@@ -168,6 +176,7 @@ class LeaderFollowerVectorEnv:
             final_info = {key: value.copy() for key, value in figures.items()}
             self._reset_envs(envs, [None] * len(envs))
             new = self._frame(w.poses()[envs], self._measure_reset(envs), envs)
+            self._relay_reset(envs, new[5])
             obs = obs.copy()
             obs[envs] = new[0]
             for key, value in new[4].items():
@@ -322,26 +331,51 @@ class LeaderFollowerVectorEnv:
         self._history[self._head, envs] = self._measured_poses(poses, envs)
         return self._history[(self._head + 1) % size, envs]
 
+    # --- the relay of the leader frame (shape="leader"; the single env's _received, _send) ---------
+    def _relay_out(self) -> np.ndarray | None:
+        """What the children receive now: every robot's estimate of ``relay_latency`` steps ago."""
+        return self._relay[self._relay_head] if self._relaying else None
+
+    def _relay_in(self, estimates: np.ndarray | None) -> None:
+        """This step's estimates replace the oldest."""
+        if self._relaying:
+            self._relay[self._relay_head] = estimates
+            self._relay_head = (self._relay_head + 1) % len(self._relay)
+
+    def _relay_reset(self, envs: np.ndarray, estimates: np.ndarray | None) -> None:
+        """The reset's estimates fill the history of the envs ``envs``."""
+        if self._relaying:
+            self._relay[:, envs] = estimates
+
     def _frame(
-        self, poses: np.ndarray, observed: np.ndarray, envs: np.ndarray | slice = slice(None)
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-        """Observations, rewards, contact and outside flags and the infos' figures of the envs
-        ``envs`` (all by default) from their true ``poses`` and ``observed`` ones (the reference
-        functions of :mod:`formation_env.observation` and :mod:`formation_env.reward`)."""
+        self,
+        poses: np.ndarray,
+        observed: np.ndarray,
+        envs: np.ndarray | slice = slice(None),
+        received: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
+        """Observations, rewards, contact and outside flags, the infos' figures and (``shape="leader"``)
+        the robots' estimates of the leader frame of the envs ``envs`` (all by default) from their
+        true ``poses`` and ``observed`` ones, ``received`` the relayed estimates (``None``: relayed
+        without latency) (the reference functions of :mod:`formation_env.observation` and
+        :mod:`formation_env.reward`)."""
         spec = self.spec
-        formation, robot = spec.formation, spec.robot
+        formation, robot, shape = spec.formation, spec.robot, self._shape
         last = self._last[envs]
         seen = frame_geometry(observed, robot.d)  # each frame's shared geometry, computed once
         true = frame_geometry(poses, robot.d) if observed is not poses else seen
-        obs = observe(formation, seen, last, robot.d, self._bound, self._neighbours).astype(np.float32)
-        errors, nearest = local_error(formation, true, robot.d), nearest_distances(true)
+        estimates = leader_estimates(formation, seen, received) if shape == "leader" else None
+        obs = observe(
+            formation, seen, last, robot.d, self._bound, self._neighbours, shape, estimates
+        ).astype(np.float32)
+        errors, nearest = local_error(formation, true, robot.d, shape), nearest_distances(true)
         rewards = reward(formation, true, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
         two_h = 2.0 * robot.body_radius
         contact = last_axis_min(nearest) < two_h
         figures = {
             "local_error": errors,
             "global_error": global_error(formation, true, robot.d),
-            "chart_error": chart_error(formation, true, robot.d),
+            "chart_error": chart_error(formation, true, robot.d, shape),
             "min_center_distance": nearest[:, 1:],
             "collision": nearest[:, 1:] < two_h,
             "saturated": self._saturated[envs, 1:].copy(),
@@ -350,7 +384,7 @@ class LeaderFollowerVectorEnv:
             "parent_mask": self._mask[envs],
             "time": self._cycle[envs] * spec.dt,
         }
-        return obs, rewards, contact, outside(true, spec.arena), figures
+        return obs, rewards, contact, outside(true, spec.arena), figures, estimates
 
 
 def _batched_box(box: spaces.Box, lead: tuple[int, ...]) -> spaces.Box:

@@ -29,6 +29,8 @@ from formation_env.observation import (
     NEIGHBOUR_SIZE,
     OBS_SIZE,
     ObservationModel,
+    leader_estimates,
+    observation_layout,
     observation_size,
     observe,
     parent_velocities,
@@ -96,12 +98,12 @@ def _near_tie(observed, d, k: int, neighbours: int) -> bool:
     return bool(np.any(np.diff(dist) <= 1e-9 * (1.0 + dist[1:])))
 
 
-def _check_neighbours(kernel_obs, obs, observed, d, neighbours) -> None:
+def _check_neighbours(kernel_obs, obs, observed, d, neighbours, start=OBS_SIZE) -> None:
     """The neighbour block: equal slot by slot, or as a set of slots at a near-tie of distances."""
     n_other = kernel_obs.shape[0]  # n − 1 other robots for each follower
     for k in range(kernel_obs.shape[0]):
-        a = kernel_obs[k, OBS_SIZE:].reshape(neighbours, NEIGHBOUR_SIZE)
-        b = obs[k, OBS_SIZE:].astype(np.float32).reshape(neighbours, NEIGHBOUR_SIZE)
+        a = kernel_obs[k, start:].reshape(neighbours, NEIGHBOUR_SIZE)
+        b = obs[k, start:].astype(np.float32).reshape(neighbours, NEIGHBOUR_SIZE)
         found = min(neighbours, n_other)
         assert (a[:, 0] == b[:, 0]).all() and (a[:found, 0] == 1.0).all() and not a[found:].any()
         if _near_tie(observed, d, k + 1, neighbours):
@@ -109,28 +111,39 @@ def _check_neighbours(kernel_obs, obs, observed, d, neighbours) -> None:
         assert np.allclose(a, b, rtol=2e-7, atol=1e-9), (k, a, b)
 
 
-def _check_frame(spec, robot, weights, dt, arena, bound, frame, state, neighbours=0) -> None:
-    """Every field of the kernel's ``frame`` against the reference on ``state``."""
+def _check_frame(
+    spec, robot, weights, dt, arena, bound, frame, state, neighbours=0, shape="parent", received=None
+) -> None:
+    """Every field of the kernel's ``frame`` against the reference on ``state``; with
+    ``shape="leader"`` also the relayed estimates (``received``: what the kernel was handed)."""
     poses, observed, action, body, saturated, u0, t = state
     m = spec.n_followers
-    obs = observe(spec, observed, action, robot.d, bound, neighbours)
-    assert obs.shape == (m, observation_size(neighbours)) == (m, OBS_SIZE + NEIGHBOUR_SIZE * neighbours)
+    layout = observation_layout(neighbours, shape)
+    estimates = None
+    if shape == "leader":
+        estimates = leader_estimates(spec, frame_geometry(np.asarray(observed, dtype=float), robot.d), received)
+        _close(frame.estimates, estimates, "the relayed estimates of the leader frame")
+    else:
+        assert frame.estimates is None
+    obs = observe(spec, observed, action, robot.d, bound, neighbours, shape, estimates)
+    assert obs.shape == (m, observation_size(neighbours, shape)) == (m, layout.neighbour_start + NEIGHBOUR_SIZE * neighbours)
     kernel_obs = np.stack([frame.observations[a] for a in spec.agents])
     assert kernel_obs.dtype == np.float32
     # float32 rounding of values within TOL may differ by one float32 ulp: compare in float32 terms
-    assert np.allclose(kernel_obs[:, :OBS_SIZE], obs[:, :OBS_SIZE].astype(np.float32), rtol=2e-7, atol=TOL), (
+    start = layout.neighbour_start
+    assert np.allclose(kernel_obs[:, :start], obs[:, :start].astype(np.float32), rtol=2e-7, atol=TOL), (
         kernel_obs, obs
     )
-    _check_neighbours(kernel_obs, obs, observed, robot.d, neighbours)
+    _check_neighbours(kernel_obs, obs, observed, robot.d, neighbours, start)
     for k in range(m):  # the masks exactly, and the absent slot exactly zero
         assert kernel_obs[k, 0] == obs[k, 0] == 1.0 and kernel_obs[k, 7] == obs[k, 7]
         if obs[k, 7] == 0.0:
             assert not kernel_obs[k, 7:14].any()
-    rewards = reward(spec, poses, action, robot, weights, dt)
+    rewards = reward(spec, poses, action, robot, weights, dt, shape=shape)
     nearest = nearest_distances(poses)
     two_h = 2.0 * robot.body_radius
-    local, glob, chart = local_error(spec, poses, robot.d), global_error(spec, poses, robot.d), chart_error(
-        spec, poses, robot.d
+    local, glob, chart = local_error(spec, poses, robot.d, shape), global_error(spec, poses, robot.d), chart_error(
+        spec, poses, robot.d, shape
     )
     velocities = parent_velocities(spec, body)
     assert list(frame.observations) == list(frame.rewards) == list(frame.infos) == list(spec.agents)
@@ -192,12 +205,15 @@ def _env_state(env, recorder):
     weights=st.tuples(st.floats(0.01, 1.0), st.floats(0.0, 5.0), st.floats(0.0, 100.0)),
     seed=st.integers(0, 2**31 - 1),
     neighbours=st.sampled_from((0, 1, 3, 8)),
+    shape=st.sampled_from(("parent", "leader")),
+    relay_latency=st.integers(0, 3),
 )
 def test_the_kernel_is_the_twin_of_the_reference_in_both_worlds(
-    spec, dynamics, noise, arena, weights, seed, neighbours
+    spec, dynamics, noise, arena, weights, seed, neighbours, shape, relay_latency
 ):
-    """Envs driven by random actions (random starts, noise and latency); after the reset and every
-    step the kernel's frame equals the reference on the env's state."""
+    """Envs driven by random actions (random starts, noise and latency, both shape modes, every relay
+    latency); after the reset and every step the kernel's frame equals the reference on the env's
+    state, the relayed estimates the reference's from what the kernel received."""
     pose_noise, heading_noise, latency = noise
     recorder = Recorder()
     mp = pytest.MonkeyPatch()
@@ -216,6 +232,8 @@ def test_the_kernel_is_the_twin_of_the_reference_in_both_worlds(
             effort_weight=weights[1],
             collision_penalty=weights[2],
             neighbours=neighbours,
+            shape=shape,
+            relay_latency=relay_latency,
         )
     except ValueError as err:  # e.g. a random formation too large for the arena's random starts
         mp.undo()
@@ -225,13 +243,14 @@ def test_the_kernel_is_the_twin_of_the_reference_in_both_worlds(
     try:
         args = (spec, env.spec.robot, env.spec.reward, env.spec.dt, arena, env._observer.bound)
         env.reset(seed=seed)
-        assert env.observation_space(spec.agents[0]).shape == (observation_size(neighbours),)
-        _check_frame(*args, env._frame, _env_state(env, recorder), neighbours)
+        assert env.observation_space(spec.agents[0]).shape == (observation_size(neighbours, shape),)
+        _check_frame(*args, env._frame, _env_state(env, recorder), neighbours, shape)
         rng = np.random.default_rng(seed)
         while env.agents:
             actions = {a: rng.uniform(-1.0, 1.0, 2).astype(np.float32) * [0.6, 8.0] for a in env.agents}
+            received = env._received()  # what the kernel receives in this step
             env.step(actions)
-            _check_frame(*args, env._frame, _env_state(env, recorder), neighbours)
+            _check_frame(*args, env._frame, _env_state(env, recorder), neighbours, shape, received)
             assert all(env.observation_space(a).contains(o) for a, o in env._frame.observations.items())
         event(f"steps checked: {env._cycle}")
     finally:
