@@ -8,6 +8,12 @@ per follower, the active navigation function, the branch of ``ψ̃``, whether
 it is recovering and whether it is at rest in the robot's dead band (§11);
 ``reset()`` clears them.
 
+In an env with ``shape="leader"`` (``leader_follower_v1``) the policy reads each follower's
+chart goal from its relayed leader frame at every step (:func:`baselines.observations.chart_goal`
+of :func:`~baselines.observations.observed_slot`) and hands it to the follower's controller,
+which keeps its barriers around the real parents (§12 of the docs); with ``shape="parent"``
+the goals are the formation's constants, as in the paper.
+
 Options (all validated; § are sections of ``docs/navigation-function.md``):
 
 ==================== ========================== ==================================================
@@ -56,8 +62,18 @@ from baselines.navigation import (
     recovery_direction,
     saturate,
 )
-from baselines.observations import Parent, observed_parents, parents_from_poses
+from baselines.observations import (
+    ChartGoal,
+    Parent,
+    chart_goal,
+    chart_goal_point,
+    observed_parents,
+    observed_slot,
+    parents_from_poses,
+    slot_from_poses,
+)
 from formation_env.formation import LEADER, FormationSpec
+from formation_env.observation import check_shape
 from formation_env.robot import RobotParams, wheel_speeds
 from formation_env.validation import number
 
@@ -65,6 +81,9 @@ from formation_env.validation import number
 SWITCH_HYSTERESIS = 1e-5
 #: only enter a function whose l is this share of its barrier gap away from its barriers (§3, §4)
 SWITCH_MARGIN = 0.1
+#: a one-parent chart goal from the leader frame keeps at least this share of the nominal gap
+#: ``l_des − a1`` above the barrier ``a1`` (§12): the barrier function needs ``l_des > a1``
+GOAL_FLOOR = 0.5
 
 _CHOICES = {
     "clearance": ("paper", "safe"),
@@ -138,10 +157,13 @@ class FollowerController:
         geometry: OneParentGeometry | TwoParentGeometry,
         robot: RobotParams,
         options: NFOptions,
+        first_parent_is_leader: bool = True,
     ) -> None:
         self.geometry = geometry
         self.two = isinstance(geometry, TwoParentGeometry)
         self.d = robot.d
+        self.h = robot.body_radius
+        self.first_parent_is_leader = first_parent_is_leader
         self.v_max, self.omega_max = robot.v_max, robot.omega_max
         self.wheel_base = robot.wheel_base
         self.band = robot.dead_band if options.dead_band == "lift" else 0.0
@@ -157,15 +179,50 @@ class FollowerController:
         self.resting = False
         self.last_lift: tuple[float, float] | None = None
 
-    def evaluate(self, parents: Sequence[Parent]) -> dict[str, Evaluation]:
-        """Every navigation function of this follower at the current relative poses."""
+    def goal_geometry(
+        self, parents: Sequence[Parent], goal: ChartGoal | None
+    ) -> tuple[OneParentGeometry | TwoParentGeometry, tuple[float, float] | None]:
+        """The chart constants for a per-call chart goal (§12) and the goal point (follower frame);
+        ``goal = None``: the formation's constants and no point.
+
+        One parent: ``(l_des, ψ_des) = goal``, ``l_des`` kept at least :data:`GOAL_FLOOR` of the
+        nominal gap above the barrier ``a1``. Two parents: the constants of §3 for the triangle of
+        the parents and the goal point, magnified by the scaling (12) ``s = l10des / l10`` (so
+        that ``l10des`` stays the formation's); where those constants are infeasible (a goal
+        too close to the parents' segment, or too near a parent) the formation's are kept."""
+        if goal is None:
+            return self.geometry, None
+        point = chart_goal_point(parents, goal)
+        g = self.geometry
+        if not self.two:
+            floor = g.a + GOAL_FLOOR * (g.l_des - g.a)
+            return OneParentGeometry(l_des=max(goal.l, floor), psi_des=goal.psi, a=g.a), point
+        (ax, ay, _, _), (bx, by, _, _) = parents
+        l10 = math.hypot(bx - ax, by - ay)
+        s = g.l10des / l10 if self.options.scaling and l10 > 1e-9 else 1.0
+        px, py = point
+        try:
+            geometry = two_parent_geometry(
+                (s * (px - ax), s * (py - ay)), (s * (px - bx), s * (py - by)), self.h, self.d,
+                self.first_parent_is_leader, self.options.clearance, self.options.a_in,
+            )
+        except ValueError:
+            geometry = g
+        return geometry, point
+
+    def evaluate(
+        self, parents: Sequence[Parent], geometry: OneParentGeometry | TwoParentGeometry | None = None
+    ) -> dict[str, Evaluation]:
+        """Every navigation function of this follower at the current relative poses (``geometry``:
+        per-call constants, :meth:`goal_geometry`; default the formation's)."""
         o = self.options
+        geometry = self.geometry if geometry is None else geometry
         if self.two:
             (ax, ay, _, _), (bx, by, _, _) = parents
-            outside, inside = evaluate_two_parents(ax, ay, bx, by, self.geometry, o.gains, o.scaling, o.inside_rate)
+            outside, inside = evaluate_two_parents(ax, ay, bx, by, geometry, o.gains, o.scaling, o.inside_rate)
             return {"outside": outside, "inside": inside}
         rx, ry, c, s = parents[0]
-        return {"one": evaluate_one_parent(rx, ry, c, s, self.geometry, o.gains)}
+        return {"one": evaluate_one_parent(rx, ry, c, s, geometry, o.gains)}
 
     def _choose(self, evals: dict[str, Evaluation]) -> str | None:
         """The function to act with, or ``None`` to recover (§3 switching, §4)."""
@@ -185,10 +242,14 @@ class FollowerController:
                 best = name
         return best
 
-    def command(self, parents: Sequence[Parent]) -> tuple[float, float, Diagnostics]:
-        """``(v, ω)`` (m/s, rad/s) for parents seen at ``parents`` (follower frame), and diagnostics."""
+    def command(
+        self, parents: Sequence[Parent], goal: ChartGoal | None = None
+    ) -> tuple[float, float, Diagnostics]:
+        """``(v, ω)`` (m/s, rad/s) for parents seen at ``parents`` (follower frame), and diagnostics;
+        ``goal`` is this call's chart goal (``shape="leader"``, §12), ``None`` the formation's."""
         o = self.options
-        evals = self.evaluate(parents)
+        geometry, point = self.goal_geometry(parents, goal)
+        evals = self.evaluate(parents, geometry)
         choice = self._choose(evals)
         diag = Diagnostics(V={name: e.V for name, e in evals.items()})
         u = None
@@ -212,19 +273,20 @@ class FollowerController:
         v, w, factor = saturate(u[0], u[1], self.v_max, self.omega_max, o.saturation)
         diag.commanded, diag.saturation, diag.switches = u, factor, self.switches
         if self.band > 0.0 and diag.mode == "nf":
-            v, w = self._compensate(v, w, parents, diag)
+            error = goal_distance(parents, geometry) if point is None else math.hypot(*point)
+            v, w = self._compensate(v, w, error, diag)
         else:  # no dead band, or recovering at its own speed: nothing to lift, no rest to keep
             self.resting, self.last_lift = False, None
         return v, w, diag
 
-    def _compensate(self, v: float, w: float, parents: Sequence[Parent], diag: Diagnostics) -> tuple[float, float]:
+    def _compensate(self, v: float, w: float, error: float, diag: Diagnostics) -> tuple[float, float]:
         """Dead-band compensation (§11): lift a wanted command below the band by one factor λ ≥ 1,
         unless the follower is at rest. It comes to rest within ``rest_within`` (m) of its local
         goal, or within ``wake_beyond`` (m) when the law's faster wheel is below ``rest_share`` of
         the band or a lifted command reverses the previous one (the goal was crossed); it wakes
-        beyond ``wake_beyond``. At rest the command is the law's own."""
+        beyond ``wake_beyond``. At rest the command is the law's own. ``error`` is the distance (m)
+        from the goal."""
         o = self.options
-        error = goal_distance(parents, self.geometry)
         if self.resting:
             self.resting = not error > o.wake_beyond
         else:
@@ -266,7 +328,7 @@ class NavigationFunctionPolicy:
 
     label = "nf"
 
-    def __init__(self, formation: FormationSpec, robot: RobotParams, **options: Any) -> None:
+    def __init__(self, formation: FormationSpec, robot: RobotParams, shape: str = "parent", **options: Any) -> None:
         gains = {name: options.pop(name) for name in ("k1", "k2", "ka", "kb") if name in options}
         try:
             self.options = NFOptions(gains=Gains(**gains), **options)
@@ -274,9 +336,13 @@ class NavigationFunctionPolicy:
             raise TypeError(f"NavigationFunctionPolicy: {err}") from None
         self.formation = formation
         self.robot = robot
+        self.shape = check_shape(shape)  #: "leader": chart goals from the relayed leader frame (§12)
         self.agents = list(formation.agents)
         self.controllers = {
-            agent: FollowerController(follower_geometry(formation, k, robot, self.options), robot, self.options)
+            agent: FollowerController(
+                follower_geometry(formation, k, robot, self.options), robot, self.options,
+                formation.parents(k)[0] == LEADER,
+            )
             for k, agent in enumerate(self.agents, start=1)
         }
         self._n_parents = {agent: len(formation.parents(k)) for k, agent in enumerate(self.agents, start=1)}
@@ -284,11 +350,12 @@ class NavigationFunctionPolicy:
 
     @classmethod
     def for_env(cls, env: Any, **options: Any) -> NavigationFunctionPolicy:
-        """The policy for ``env`` (a ``leader_follower_v0`` env, any wrapper); with pose noise
-        in the env, the ridge hysteresis defaults to 0.05 rad (§5)."""
+        """The policy for ``env`` (a ``leader_follower_v0`` or ``v1`` env, any wrapper), in the env's
+        shape mode; with pose noise in the env, the ridge hysteresis defaults to 0.05 rad (§5)."""
         spec = env.unwrapped.spec
         if spec.pose_noise > 0 or spec.heading_noise > 0:
             options.setdefault("ridge_delta", 0.05)
+        options.setdefault("shape", spec.shape)
         return cls(spec.formation, spec.robot, **options)
 
     def reset(self, seed: int | None = None) -> None:
@@ -305,17 +372,25 @@ class NavigationFunctionPolicy:
         (:func:`baselines.observations.observed_parents`); nothing is changed then."""
         check_agents(self.agents, observations, "the navigation-function policy")
         seen = {agent: observed_parents(agent, obs, self._n_parents[agent]) for agent, obs in observations.items()}
+        goals = dict.fromkeys(seen)
+        if self.shape == "leader":  # every observation checked before any state changes
+            goals = {agent: chart_goal(seen[agent], observed_slot(agent, obs)) for agent, obs in observations.items()}
         actions = {}
         for agent, parents in seen.items():
-            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents)
+            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents, goals[agent])
             actions[agent] = np.array((v, w), dtype=np.float32)
         return actions
 
     def act_from_poses(self, poses: Sequence[tuple[float, float, float]]) -> dict[str, np.ndarray]:
-        """The same law fed from true poses instead of observations (for checks and the real robots)."""
+        """The same law fed from true poses instead of observations (for checks and the real robots;
+        with ``shape="leader"`` the slots come from the poses too, as a host seeing every robot
+        computes them)."""
         actions = {}
         for k, agent in enumerate(self.agents, start=1):
             parents = parents_from_poses(poses, self.formation, self.robot.d, k)
-            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents)
+            goal = None
+            if self.shape == "leader":
+                goal = chart_goal(parents, slot_from_poses(poses, self.formation, self.robot.d, k))
+            v, w, self.diagnostics[agent] = self.controllers[agent].command(parents, goal)
             actions[agent] = np.array((v, w), dtype=np.float32)
         return actions

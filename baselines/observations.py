@@ -15,7 +15,13 @@ the goal (the desired offset from that parent, m, leader frame); then the last c
   path every policy call takes);
 * :func:`decode_observation` — every field, as an :class:`Observation` record;
 * :func:`parents_from_poses` — the same :class:`Parent` records from true poses (the check on the
-  decoder, and what the real robots feed the law).
+  decoder, and what the real robots feed the law);
+* :func:`observed_slot`, :func:`slot_from_poses` — the follower's slot in the leader's frame,
+  ``g_k − p`` (m, follower frame), as the relayed leader frame of ``shape="leader"`` estimates it
+  and as true poses give it;
+* :func:`chart_goal`, :func:`chart_goal_point` — a slot as the chart goal of the follower's law
+  and back: ``(l_des, ψ_des)`` for one parent, ``(l21des, ψ21des)`` for two (pure functions of
+  the parents and the slot, for per-call goals).
 """
 
 from __future__ import annotations
@@ -25,7 +31,21 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.observation import GOAL, HEADING, LAST_ACTION, MASK, MAX_PARENTS, REF, SLOT_SIZE, check_observation
+from formation_env.geometry import wrap_angle
+from formation_env.observation import (
+    GOAL,
+    HEADING,
+    LAST_ACTION,
+    LEADER_FRAME,
+    LEADER_FRAME_SIZE,
+    MASK,
+    MAX_PARENTS,
+    REF,
+    SLOT_ESTIMATE,
+    SLOT_SIZE,
+    check_observation,
+    layout_of_size,
+)
 
 #: a mask entry above this marks its slot as a parent (the env writes exactly 0 or 1)
 MASK_THRESHOLD = 0.5
@@ -143,3 +163,68 @@ def parents_from_poses(
         rel = poses[j][2] - th
         out.append(Parent(c * dx + s * dy, -s * dx + c * dy, math.cos(rel), math.sin(rel)))
     return out
+
+
+class ChartGoal(NamedTuple):
+    """A chart goal of the law: ``(l_des, ψ_des)`` of chart (3) for one parent (m, rad: distance
+    from the parent's reference point, bearing from the parent's heading), ``(l21des, ψ21des)``
+    of chart (6) for two (distance from parent b, bearing from the direction ``a → b``)."""
+
+    l: float
+    psi: float
+
+
+def observed_slot(agent: str, obs: Any) -> tuple[float, float]:
+    """The slot ``ĝ_k − p`` (m, follower frame) that follower ``agent``'s relayed leader frame
+    estimates; ``ValueError`` naming the agent unless ``obs`` is a finite observation with the
+    block (``shape="leader"``, ``20 + 3 K`` entries)."""
+    values = check_observation(agent, obs)
+    if layout_of_size(len(values)).leader_frame is None:
+        raise ValueError(
+            f"observation of {agent} has {len(values)} entries, no relayed leader frame: an env with "
+            f"shape='leader' gives {LEADER_FRAME + LEADER_FRAME_SIZE} + 3 K"
+        )
+    base = LEADER_FRAME + SLOT_ESTIMATE
+    return values[base], values[base + 1]
+
+
+def slot_from_poses(
+    poses: Sequence[tuple[float, float, float]], formation: FormationSpec, d: float, k: int
+) -> tuple[float, float]:
+    """Follower ``k``'s true slot ``g_k − p_k = R(θ_k)ᵀ (c0 + R(θ0) p_k,des − p_k)`` (m, its frame)
+    from every robot's pose ``(x, y, θ)`` (leader first): what a host that sees every robot (the
+    ceiling camera) computes centrally instead of the relay."""
+    x0, y0, th0 = poses[0]
+    gx, gy = formation.followers[k - 1].desired
+    c0, s0 = math.cos(th0), math.sin(th0)
+    x, y, th = poses[k]
+    c, s = math.cos(th), math.sin(th)
+    dx, dy = x0 + c0 * gx - s0 * gy - (x + d * c), y0 + s0 * gx + c0 * gy - (y + d * s)
+    return c * dx + s * dy, c * dy - s * dx
+
+
+def chart_goal(parents: Sequence[Parent], slot: tuple[float, float]) -> ChartGoal:
+    """The chart goal that puts the follower's output point at ``slot`` (m, follower frame, as the
+    parents): one parent ``r``, heading ``θ_r``: ``(|ĝ − r|, arg(ĝ − r) − θ_r)`` (eq. (3)); two
+    parents ``a, b``: ``(|ĝ − r_b|, arg(ĝ − r_b) − arg(r_b − r_a))`` (eq. (6)); angles wrapped
+    into ``(−π, π]``. The inverse of :func:`chart_goal_point`."""
+    gx, gy = slot
+    if len(parents) == 1:
+        rx, ry, c, s = parents[0]
+        return ChartGoal(math.hypot(gx - rx, gy - ry), wrap_angle(math.atan2(gy - ry, gx - rx) - math.atan2(s, c)))
+    (ax, ay, _, _), (bx, by, _, _) = parents
+    return ChartGoal(
+        math.hypot(gx - bx, gy - by), wrap_angle(math.atan2(gy - by, gx - bx) - math.atan2(by - ay, bx - ax))
+    )
+
+
+def chart_goal_point(parents: Sequence[Parent], goal: ChartGoal) -> tuple[float, float]:
+    """The point (m, follower frame) that the chart goal ``goal`` asks for, seen from ``parents``:
+    ``r + l (cos, sin)(θ_r + ψ)`` for one parent, ``r_b + l (cos, sin)(arg(r_b − r_a) + ψ)`` for two."""
+    if len(parents) == 1:
+        rx, ry, c, s = parents[0]
+        angle = math.atan2(s, c) + goal.psi
+    else:
+        (ax, ay, _, _), (rx, ry, _, _) = parents
+        angle = math.atan2(ry - ay, rx - ax) + goal.psi
+    return rx + goal.l * math.cos(angle), ry + goal.l * math.sin(angle)
