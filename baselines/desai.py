@@ -17,6 +17,11 @@ motion the followers cannot observe. With ``feedforward="none"`` it is dropped;
 (``infos[agent]["parent_velocities"]``) — results made so must say so
 (:attr:`ConventionalPolicy.label` does). Commands are saturated by one common
 factor; the unsaturated peak is kept as a diagnostic. Units: SI.
+
+With ``shape="leader"`` (``leader_follower_v1``) the desired distances and bearing are read at
+every call from the relayed leader frame's slot estimate ``ĝ`` (l–ψ: ``(|ĝ − r|, arg(ĝ − r) −
+θ_r)``; l–l: ``|ĝ − r_a|``, ``|ĝ − r_b|``); the feed-forward stays the parents' motion, an
+approximation of the slot's.
 """
 
 from __future__ import annotations
@@ -30,8 +35,9 @@ import numpy as np
 
 from baselines.checks import check_agents, parent_velocities
 from baselines.navigation import one_parent_chart, saturate, solve_output
-from baselines.observations import Parent, observed_parents
+from baselines.observations import Parent, chart_goal, observed_parents, observed_slot
 from formation_env.formation import LEADER, FormationSpec
+from formation_env.observation import check_shape
 from formation_env.geometry import wrap_angle
 from formation_env.robot import RobotParams
 from formation_env.validation import number
@@ -132,6 +138,7 @@ class ConventionalPolicy:
         a_l: float = 3.0,
         a_psi: float = 3.0,
         a: float = 3.0,
+        shape: str = "parent",
     ) -> None:
         if feedforward not in FEEDFORWARD:
             raise ValueError(f"feedforward must be one of {list(FEEDFORWARD)}, got {feedforward!r}")
@@ -140,6 +147,8 @@ class ConventionalPolicy:
         for name, value in (("a_l", a_l), ("a_psi", a_psi), ("a", a)):
             number(f"gain {name}", value, positive=True)
         self.formation, self.robot = formation, robot
+        #: "leader": every call's desired distances and bearing from the relayed leader frame's slot
+        self.shape = check_shape(shape)
         self.feedforward, self.two_parent_law = feedforward, two_parent_law
         self.a_l, self.a_psi, self.a = float(a_l), float(a_psi), float(a)
         self.agents = list(formation.agents)
@@ -165,7 +174,9 @@ class ConventionalPolicy:
 
     @classmethod
     def for_env(cls, env: Any, **options: Any) -> ConventionalPolicy:
+        """The policy for ``env`` in the env's shape mode."""
         spec = env.unwrapped.spec
+        options.setdefault("shape", spec.shape)
         return cls(spec.formation, spec.robot, **options)
 
     def reset(self, seed: int | None = None) -> None:
@@ -174,10 +185,10 @@ class ConventionalPolicy:
 
     def _inputs(
         self, observations: dict[str, np.ndarray], infos: dict | None
-    ) -> dict[str, tuple[list[Parent], tuple[tuple[float, float], ...] | None]]:
-        """Every observed follower's parents and (privileged) parent velocities, all checked
-        before any state changes: ``ValueError`` naming the follower (:mod:`baselines.observations`,
-        :mod:`baselines.checks`)."""
+    ) -> dict[str, tuple[list[Parent], tuple[tuple[float, float], ...] | None, tuple[float, float] | None]]:
+        """Every observed follower's parents, (privileged) parent velocities and (``shape="leader"``)
+        slot estimate, all checked before any state changes: ``ValueError`` naming the follower
+        (:mod:`baselines.observations`, :mod:`baselines.checks`)."""
         check_agents(self.agents, observations, f"the {self.label} policy")
         if self.privileged and infos is None:
             raise ValueError("feedforward='privileged' needs the env's infos: call policy(obs, infos)")
@@ -185,7 +196,8 @@ class ConventionalPolicy:
         for agent, _, parents, _ in self._plan:
             if agent in observations:
                 seen = observed_parents(agent, observations[agent], len(parents))
-                out[agent] = (seen, parent_velocities(agent, infos, len(parents)) if self.privileged else None)
+                slot = observed_slot(agent, observations[agent]) if self.shape == "leader" else None
+                out[agent] = (seen, parent_velocities(agent, infos, len(parents)) if self.privileged else None, slot)
         return out
 
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
@@ -198,17 +210,22 @@ class ConventionalPolicy:
         for agent, law, parents, offsets in self._plan:
             if agent not in inputs:
                 continue
-            seen, velocities = inputs[agent]
+            seen, velocities, slot = inputs[agent]
             det = math.nan
             if law == "l-l":
+                if slot is None:
+                    l_a, l_b = math.hypot(*offsets[0]), math.hypot(*offsets[1])
+                else:  # the slot's distances from the parents (follower frame)
+                    l_a = math.hypot(slot[0] - seen[0][0], slot[1] - seen[0][1])
+                    l_b = math.hypot(slot[0] - seen[1][0], slot[1] - seen[1][1])
                 (v, w), det = separation_separation(
-                    seen[0], seen[1], math.hypot(*offsets[0]), math.hypot(*offsets[1]), self.a, d,
-                    velocities, parents[0] == LEADER,
+                    seen[0], seen[1], l_a, l_b, self.a, d, velocities, parents[0] == LEADER,
                 )
             else:
                 ox, oy = offsets[0]
+                l_des, psi_des = (math.hypot(ox, oy), math.atan2(oy, ox)) if slot is None else chart_goal(seen[:1], slot)
                 v, w = separation_bearing(
-                    seen[0], math.hypot(ox, oy), math.atan2(oy, ox), self.a_l, self.a_psi, d,
+                    seen[0], l_des, psi_des, self.a_l, self.a_psi, d,
                     None if velocities is None else velocities[0], parents[0] == LEADER,
                 )
             sv, sw, factor = saturate(v, w, robot.v_max, robot.omega_max, "scale")
