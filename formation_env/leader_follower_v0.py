@@ -53,6 +53,9 @@ index name           unit    meaning
 7-13  slot 2         as 0-6  the same for parent 2; all zero (mask 0) with one parent
 14    last v         m/s     the follower's previous (clipped) command
 15    last ω         rad/s
+16-19 leader frame   m, —    ``shape="leader"`` only: the relayed estimate of the follower's slot
+                             ``g_k − p`` (x, y) and cos, sin of the leader's heading minus its own
+                             (:mod:`formation_env.observation`); the neighbours then start at 20
 16+   neighbours     m       K slots (mask, x, y): the K other robots (parents and leader
                              included) whose reference points are nearest to the follower's
                              output point, nearest first, in its frame; mask 0 and zeros
@@ -67,7 +70,7 @@ from. Rewards and infos always use the true poses.
 Rewards
 -------
 Per follower and step (see :mod:`formation_env.reward` for the relation to
-Leader-to-Formation Stability)::
+Leader-to-Formation Stability; ``e_local`` is relative to the slot with ``shape="leader"``)::
 
     r = −[(e_local / error_scale)² + effort_weight ((v/v_max)² + (ω/ω_max)²)] · dt
         − collision_penalty · [in contact]
@@ -133,6 +136,13 @@ Arguments
 ``render_mode``             ``None``, ``"human"`` or ``"rgb_array"``
 ``neighbours``              K ≥ 0 neighbour slots in the observation (default 0, the 16-entry
                             layout of the shipped policy)
+``shape``                   ``"parent"`` (default: each follower's goal is the point its parents'
+                            actual poses ask for, the paper's) or ``"leader"`` (its slot in the
+                            leader's frame ``c0 + R(θ0) p_des``; the observation carries the
+                            relayed leader frame, and ``local_error``, the reward and
+                            ``chart_error`` are measured against the slot: local = global)
+``relay_latency``           control steps each hop of the relayed leader frame takes (default 1;
+                            0 allowed; ``shape="leader"``)
 =========================== ============================================================
 """
 

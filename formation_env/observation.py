@@ -17,9 +17,26 @@ index name           unit    meaning
 7-13  slot 2         as 0-6  the same for parent 2, all zero when there is none
 14    last v         m/s     the forward speed the follower commanded at the previous step
 15    last ω         rad/s   the turn rate it commanded at the previous step
-16+   neighbours     m       with ``neighbours=K`` (K ≥ 0, default 0): K slots of
-                             :data:`NEIGHBOUR_SIZE` entries after the last action, nearest first
+16-17 slot estimate  m       ``shape="leader"`` only (:data:`LEADER_FRAME`): the relayed estimate
+                             of the follower's slot ``g_k − p``, in its frame
+18-19 leader heading —       ``shape="leader"`` only: cos, sin of the estimated leader heading
+                             minus the follower's
+s+    neighbours     m       with ``neighbours=K`` (K ≥ 0, default 0): K slots of
+                             :data:`NEIGHBOUR_SIZE` entries from ``s = neighbour_start(shape)``
+                             (16, or 20 with the leader frame), nearest first
 ===== ============== ======= =================================================================
+
+Where each block sits is :func:`observation_layout` (``ObservationLayout``: ``leader_frame``,
+``neighbour_start``, ``size``); :func:`layout_of_size` finds it from a length
+(``16 + 3 K`` and ``20 + 3 K`` never coincide).
+
+The relayed leader frame (``shape="leader"``, :func:`leader_estimates`,
+:func:`leader_frame_block`): every robot keeps an estimate of the leader's pose in its own
+frame; the leader knows its own, and follower ``k`` composes its measurement of its first
+parent (the same noisy, delayed one as entries 1–4) with the estimate that parent sent
+``relay_latency`` control steps ago. The block is the slot that estimate puts the follower at,
+``ĝ_k − p = x_k + R(φ_k) p_k,des``, and ``(cos φ_k, sin φ_k)``. No privileged state: what a
+real robot must send its children each period is its estimate ``(x, y, φ)``, three floats.
 
 The neighbour block (absent at ``K = 0``, the layout of ``leader_follower_v0``): slot ``i``
 (``i = 0 … K − 1``) starts at ``OBS_SIZE + 3 i`` and holds

@@ -155,8 +155,10 @@ def _digest(module, dynamics, formation, init, seed, **kwargs) -> str:
 def test_v0_by_default_is_bit_for_bit_the_env_before_the_keyword(key):
     dynamics, formation, init, seed, extra = key
     assert _digest(leader_follower_v0, dynamics, formation, init, seed, **dict(extra)) == V0_DIGESTS[key]
-    # and v1 with neighbours=0 is v0
-    assert _digest(leader_follower_v1, dynamics, formation, init, seed, neighbours=0, **dict(extra)) == V0_DIGESTS[key]
+    # and v1 with neighbours=0 and the parents' goals (shape="parent") is v0
+    assert _digest(
+        leader_follower_v1, dynamics, formation, init, seed, neighbours=0, shape="parent", **dict(extra)
+    ) == V0_DIGESTS[key]
 
 
 def test_v1_defaults_to_k_default_neighbours_and_names_itself():
@@ -164,7 +166,7 @@ def test_v1_defaults_to_k_default_neighbours_and_names_itself():
     assert env.metadata["name"] == "leader_follower_v1" and leader_follower_v0.parallel_env().metadata["name"] == (
         "leader_follower_v0"
     )
-    size = observation_size(leader_follower_v1.K_DEFAULT)
+    size = observation_size(leader_follower_v1.K_DEFAULT, leader_follower_v1.SHAPE_DEFAULT)
     assert env.spec.neighbours == leader_follower_v1.K_DEFAULT == 3
     obs, _ = env.reset(seed=0)
     assert env.observation_space("follower_1").shape == (size,)
@@ -177,11 +179,12 @@ def test_v1_defaults_to_k_default_neighbours_and_names_itself():
 
 @pytest.mark.parametrize("policy", ["nf", "ll", "lpsi"])
 def test_policies_that_read_the_parent_slots_drive_v1_as_v0(policy):
-    """The NF and Desai (l–l, l–ψ) policies decode slots 1–2 only: on v1 they give v0's commands exactly."""
+    """The NF and Desai (l–l, l–ψ) policies decode slots 1–2 only: on v1 with the parents' goals
+    (``shape="parent"``) they give v0's commands exactly, the neighbour block notwithstanding."""
     trajectories = []
-    for module in (leader_follower_v0, leader_follower_v1):
+    for module, shape in ((leader_follower_v0, {}), (leader_follower_v1, {"shape": "parent"})):
         env = module.parallel_env(
-            formation="wedge", leader="circle", init="random", dynamics="kinematic", max_cycles=80
+            formation="wedge", leader="circle", init="random", dynamics="kinematic", max_cycles=80, **shape
         )
         controller = make_policy(policy, env)
         obs, infos = env.reset(seed=4)
@@ -195,12 +198,12 @@ def test_policies_that_read_the_parent_slots_drive_v1_as_v0(policy):
 
 
 def test_the_decoder_takes_a_longer_observation_and_refuses_a_ragged_length():
-    env = leader_follower_v1.parallel_env(formation="triangle", dynamics="kinematic", neighbours=2)
+    env = leader_follower_v1.parallel_env(formation="triangle", dynamics="kinematic", neighbours=2, shape="parent")
     obs, _ = env.reset(seed=0)
     decoded = decode_observation("follower_1", obs["follower_1"])
     assert decoded == decode_observation("follower_1", obs["follower_1"][:OBS_SIZE])
     assert len(check_observation("follower_1", obs["follower_1"])) == OBS_SIZE + 2 * NEIGHBOUR_SIZE
-    for size in (OBS_SIZE - 1, OBS_SIZE + 1, OBS_SIZE + 2, OBS_SIZE + 4):
+    for size in (OBS_SIZE - 1, OBS_SIZE + 1, OBS_SIZE + 2, OBS_SIZE + 5):  # OBS_SIZE + 4: the leader frame
         with pytest.raises(ValueError, match="follower_1.*per neighbour slot"):
             check_observation("follower_1", np.zeros(size, dtype=np.float32))
 
@@ -232,6 +235,8 @@ def test_the_kernels_python_and_numpy_searches_agree_bit_for_bit(n, k_max, scale
 
 def test_the_learned_policy_trained_on_v0_refuses_v1_saying_the_lengths():
     env = leader_follower_v1.parallel_env(formation="triangle", dynamics="kinematic")
-    with pytest.raises(ValueError, match="16 entries; this env's have 25"):
+    with pytest.raises(ValueError, match="16 entries; this env's have 29"):
         make_policy("learned", env)
-    assert make_policy("learned", leader_follower_v1.parallel_env(formation="triangle", neighbours=0)) is not None
+    assert make_policy(
+        "learned", leader_follower_v1.parallel_env(formation="triangle", neighbours=0, shape="parent")
+    ) is not None
