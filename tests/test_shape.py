@@ -439,3 +439,73 @@ def test_act_from_poses_in_leader_mode_is_the_policy_on_exact_observations():
     poses = env.unwrapped.poses()
     seen = parents_from_poses(poses, env.spec.formation, env.spec.robot.d, 3)
     assert np.allclose(seen[0][:2], obs["follower_3"][1:3], atol=1e-5)
+
+
+# --- fuzz: arbitrary observations, random formations ---------------------------------------------
+
+FUZZ = settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", "60")), deadline=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+
+
+@FUZZ
+@given(name=st.sampled_from(PRESETS.names()), policy=st.sampled_from(["nf", "ll", "lpsi"]), data=st.data())
+def test_leader_mode_policies_answer_any_observation_inside_the_space(name, policy, data):
+    """Any v1 observation with the formation's masks, its slot estimate anywhere inside the space
+    (on a parent, between two parents, at the bound, on the follower): a finite command inside
+    the action box for every follower, never a NaN or a raise (the infeasible goals take the rule
+    of docs §12)."""
+    env = leader_follower_v1.parallel_env(formation=name, dynamics="kinematic", neighbours=0)
+    obs, _ = env.reset(seed=0)
+    controller = make_policy(policy, env)
+    bound = float(env.observation_space("follower_1").high[1])
+    special = st.sampled_from((0.0, bound, -bound, 1e-9))
+    for agent, o in obs.items():
+        o = o.copy()
+        for i in (1, 2, 8, 9, LEADER_FRAME, LEADER_FRAME + 1):
+            o[i] = data.draw(st.one_of(special, st.floats(-bound, bound, width=32)), label=f"{agent}[{i}]")
+        if data.draw(st.booleans(), label="slot on a parent"):
+            o[LEADER_FRAME:LEADER_FRAME + 2] = o[1:3]
+        if data.draw(st.booleans(), label="parents coincide") and o[7] == 1.0:
+            o[8:10] = o[1:3]
+        angle = data.draw(st.floats(-math.pi, math.pi), label="heading")
+        o[3:5] = (math.cos(angle), math.sin(angle))
+        obs[agent] = o
+        assert env.observation_space(agent).contains(o)
+    actions = controller(obs)
+    for agent, a in actions.items():
+        assert np.all(np.isfinite(a)) and env.action_space(agent).contains(a), (agent, a)
+
+
+@st.composite
+def served_formations(draw):
+    """Random formations (``test_frame.formations``) that the NF policy serves, spread enough that a
+    random start stays inside the arena."""
+    formation = draw(formations)
+    try:
+        NavigationFunctionPolicy(formation, ROBOT)
+    except ValueError:
+        from hypothesis import reject
+
+        reject()
+    return formation
+
+
+@settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", "12")), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(formation=served_formations(), seed=st.integers(0, 2**31 - 1), latency=st.integers(0, 2))
+def test_random_formations_keep_their_shape_in_the_leader_frame(formation, seed, latency):
+    """The class of the defect: any hierarchy (chains of one-parent followers, two parents that are
+    followers), leader stopped, a random start: v1 ends with every follower's leader-frame error
+    below 1 cm — v0 on such chains ends turned by up to metres."""
+    try:
+        env = leader_follower_v1.parallel_env(formation=formation, leader="stop", init="random", dynamics="kinematic",
+                                              max_cycles=800, terminate_on_collision=False, relay_latency=latency,
+                                              arena=20.0)
+    except ValueError:  # random starts the formation cannot have (goals too close)
+        return
+    policy = make_policy("nf", env)
+    obs, infos = env.reset(seed=seed)
+    while env.agents:
+        obs, _, _, _, infos = env.step(policy(obs))
+    worst = max(i["global_error"] for i in infos.values())
+    assert worst < 0.01, f"{formation}: final global error {worst:.4f} m"
