@@ -37,8 +37,8 @@ from baselines.checks import check_agents, parent_velocities
 from baselines.navigation import one_parent_chart, saturate, solve_output
 from baselines.observations import Parent, chart_goal, observed_parents, observed_slot
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.observation import check_shape
 from formation_env.geometry import wrap_angle
+from formation_env.observation import check_shape
 from formation_env.robot import RobotParams
 from formation_env.validation import number
 
@@ -223,7 +223,9 @@ class ConventionalPolicy:
                 )
             else:
                 ox, oy = offsets[0]
-                l_des, psi_des = (math.hypot(ox, oy), math.atan2(oy, ox)) if slot is None else chart_goal(seen[:1], slot)
+                l_des, psi_des = math.hypot(ox, oy), math.atan2(oy, ox)
+                if slot is not None:  # the slot's distance and bearing from the first parent
+                    l_des, psi_des = chart_goal(seen[:1], slot)
                 v, w = separation_bearing(
                     seen[0], l_des, psi_des, self.a_l, self.a_psi, d,
                     None if velocities is None else velocities[0], parents[0] == LEADER,

@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - started
     command = "python benchmarks/shape.py"
     if (args.stop_seeds, args.pymunk_seeds, args.moving_seeds) != (100, 10, 3):
-        command += f" --stop-seeds {args.stop_seeds} --pymunk-seeds {args.pymunk_seeds} --moving-seeds {args.moving_seeds}"
+        command += (f" --stop-seeds {args.stop_seeds} --pymunk-seeds {args.pymunk_seeds}"
+                    f" --moving-seeds {args.moving_seeds}")
     lines = [
         *section_head("shape", "Shape in the leader's frame (`benchmarks/shape.py`)", machine_facts("pymunk", "numpy")),
         "",

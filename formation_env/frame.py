@@ -28,7 +28,6 @@ from formation_env.observation import (
     HEADING,
     LAST_ACTION,
     LEADER_FRAME,
-    LEADER_FRAME_SIZE,
     LEADER_SELF,
     NEIGHBOUR_SIZE,
     REF,

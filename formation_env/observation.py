@@ -412,7 +412,8 @@ class ObservationModel:
         if self.layout.leader_frame is not None:  # slot estimate in ±bound, cos and sin in [-1, 1]
             base = self.layout.leader_frame + SLOT_ESTIMATE
             low[base : base + 2], high[base : base + 2] = -self.bound, self.bound
-        for base in range(self.layout.neighbour_start, self.size, NEIGHBOUR_SIZE):  # mask in [0, 1], positions in ±bound
+        # neighbours: mask in [0, 1], positions in ±bound
+        for base in range(self.layout.neighbour_start, self.size, NEIGHBOUR_SIZE):
             low[base] = 0.0
             low[base + 1 : base + 3], high[base + 1 : base + 3] = -self.bound, self.bound
         self.space = spaces.Box(low=low, high=high, dtype=np.float32)

@@ -126,7 +126,8 @@ def _check_frame(
     else:
         assert frame.estimates is None
     obs = observe(spec, observed, action, robot.d, bound, neighbours, shape, estimates)
-    assert obs.shape == (m, observation_size(neighbours, shape)) == (m, layout.neighbour_start + NEIGHBOUR_SIZE * neighbours)
+    assert obs.shape == (m, observation_size(neighbours, shape))
+    assert obs.shape == (m, layout.neighbour_start + NEIGHBOUR_SIZE * neighbours)
     kernel_obs = np.stack([frame.observations[a] for a in spec.agents])
     assert kernel_obs.dtype == np.float32
     # float32 rounding of values within TOL may differ by one float32 ulp: compare in float32 terms

@@ -13,12 +13,13 @@
 from __future__ import annotations
 
 import math
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given, reject, settings
 from hypothesis import strategies as st
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -137,7 +138,8 @@ def test_with_no_latency_and_true_poses_the_block_is_the_true_slot(formation, se
     assert np.allclose(estimates[0], (0.0, 0.0, 1.0, 0.0))
     obs = observe(formation, g, np.zeros((formation.n_robots, 2)), ROBOT.d, 1e9, 2, "leader")
     assert np.array_equal(obs[:, LEADER_FRAME:LEADER_FRAME + 4], block)
-    assert np.array_equal(obs[:, :OBS_SIZE], observe(formation, g, np.zeros((formation.n_robots, 2)), ROBOT.d, 1e9)[:, :16])
+    parent_mode = observe(formation, g, np.zeros((formation.n_robots, 2)), ROBOT.d, 1e9)
+    assert np.array_equal(obs[:, :OBS_SIZE], parent_mode[:, :OBS_SIZE])
     for k in range(1, formation.n_robots):  # the policies' own true slot
         pose_list = [tuple(p) for p in poses]
         assert np.allclose(slot_from_poses(pose_list, formation, ROBOT.d, k), block[k - 1, :2], atol=1e-9)
@@ -443,7 +445,7 @@ def test_act_from_poses_in_leader_mode_is_the_policy_on_exact_observations():
 
 # --- fuzz: arbitrary observations, random formations ---------------------------------------------
 
-FUZZ = settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", "60")), deadline=None,
+FUZZ = settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 
 
@@ -484,13 +486,11 @@ def served_formations(draw):
     try:
         NavigationFunctionPolicy(formation, ROBOT)
     except ValueError:
-        from hypothesis import reject
-
         reject()
     return formation
 
 
-@settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", "12")), deadline=None,
+@settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", "12")), deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(formation=served_formations(), seed=st.integers(0, 2**31 - 1), latency=st.integers(0, 2))
 def test_random_formations_keep_their_shape_in_the_leader_frame(formation, seed, latency):
