@@ -37,6 +37,10 @@ same numbers as one call per step); that per-env loop is the cost of matching th
 single env. ``tests/test_vector_env.py`` holds every env of the batch equal to a single
 kinematic env (within 1e-9) over random configurations, seeds and actions.
 
+With ``shape="leader"`` every env keeps the single env's relay history (``relay_latency`` steps
+of every robot's estimate of the leader frame, :func:`formation_env.observation.leader_estimates`),
+filled at each env's reset with the reset's estimates.
+
 The math is not copied: observations are :func:`formation_env.observation.observe`,
 rewards :func:`formation_env.reward.reward`, the errors and flags the other reference
 functions of :mod:`formation_env.reward`, all handed one
