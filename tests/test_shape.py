@@ -509,3 +509,44 @@ def test_random_formations_keep_their_shape_in_the_leader_frame(formation, seed,
         obs, _, _, _, infos = env.step(policy(obs))
     worst = max(i["global_error"] for i in infos.values())
     assert worst < 0.01, f"{formation}: final global error {worst:.4f} m"
+
+
+def test_the_real_robot_env_keeps_the_shape_in_leader_mode():
+    """The hardware env is v0's class: ``shape="leader"`` passes through to it, the observation has
+    the block, and NF forms the column in the leader's frame through emulated robots."""
+    pytest.importorskip("serial")
+    from formation_env.hardware.harness import emulated_run
+
+    with emulated_run(formation="column", leader="stop", init="random", seed=1, max_cycles=400,
+                      shape="leader") as run:
+        env = run.env
+        assert env.spec.shape == "leader" and env.observation_space("follower_1").shape == (20,)
+        policy = NavigationFunctionPolicy.for_env(env)
+        obs, infos = env.reset(seed=1)
+        while env.agents:
+            obs, _, _, _, infos = env.step(policy(obs))
+        worst = max(i["global_error"] for i in infos.values())
+        assert worst < 0.02, worst
+
+
+def test_leader_mode_is_deterministic_and_a_copy_continues_bit_for_bit():
+    """Same seed, same trajectory; a deep copy mid-episode carries the relay history with it."""
+    import copy
+
+    def run(env, steps, seed=None):
+        if seed is not None:
+            env.reset(seed=seed)
+        rng = np.random.default_rng(9)
+        out = []
+        for _ in range(steps):
+            obs, r, *_ = env.step({a: rng.uniform(-0.3, 0.3, 2).astype(np.float32) for a in env.agents})
+            out.append(np.concatenate(list(obs.values()) + [list(r.values())]))
+        return np.array(out)
+
+    make = lambda: leader_follower_v1.parallel_env(formation="diamond", leader="random", init="random",  # noqa: E731
+                                                   pose_noise=0.01, latency=1, relay_latency=2, max_cycles=500,
+                                                   dynamics="kinematic")
+    a, b = make(), make()
+    assert np.array_equal(run(a, 50, seed=4), run(b, 50, seed=4))
+    twin = copy.deepcopy(a)
+    assert np.array_equal(run(a, 30), run(twin, 30))
