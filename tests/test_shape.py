@@ -399,6 +399,22 @@ def test_leader_stopped_every_preset_keeps_its_shape_from_100_random_starts(name
     assert worst < 0.01, f"{name}: final global error {worst:.4f} m"
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name", PRESETS.names())
+def test_leader_stopped_every_preset_keeps_its_shape_in_pymunk(name):
+    """The same in the pymunk world, 20 random starts per preset, 30 s (contacts push, not stop)."""
+    worst = 0.0
+    for seed in range(20):
+        env = leader_follower_v1.parallel_env(formation=name, leader="stop", init="random", max_cycles=600,
+                                              terminate_on_collision=False)
+        policy = make_policy("nf", env)
+        obs, infos = env.reset(seed=seed)
+        while env.agents:
+            obs, _, _, _, infos = env.step(policy(obs))
+        worst = max(worst, max(i["global_error"] for i in infos.values()))
+    assert worst < 0.01, f"{name}: final global error {worst:.4f} m"
+
+
 def test_v0_leaves_the_column_rotated_where_v1_does_not():
     """The defect this mode removes: a one-parent follower whose parent is a follower."""
     _, g0 = _final_global(leader_follower_v0, "column", "stop", 1, 400)
