@@ -274,29 +274,42 @@ def states(draw, n: int, count: int):
 @TWIN
 @given(spec=formations, data=st.data())
 def test_the_kernel_is_the_twin_of_the_batched_reference_at_random_states(spec, data):
-    """Random poses anywhere (headings far outside (−π, π]), observed refs, commands: the reference
+    """Random poses anywhere (headings far outside (−π, π]), observed refs, commands, both shape modes
+    with random received estimates of the leader frame (or none: no relay latency): the reference
     evaluated once on the batch equals the kernel called on each state."""
     robot = RobotParams()
     weights, dt, arena, bound = RewardWeights(0.1, 0.5, 7.0), 0.05, 20.0, 30.0
     count = 8
     neighbours = data.draw(st.sampled_from((0, 1, 2, 3, 8)))
+    shape = data.draw(st.sampled_from(("parent", "leader")))
     poses, observed, action, body = data.draw(states(spec.n_robots, count))
-    kernel = FrameKernel(spec, robot, weights, dt, ObservationModel(spec, robot, bound, neighbours), arena)
-    obs = observe(spec, observed, action, robot.d, bound, neighbours)  # one call for the whole batch
-    rewards = reward(spec, poses, action, robot, weights, dt)
+    received = None
+    if shape == "leader" and data.draw(st.booleans()):  # estimates as sent some steps ago: any pose
+        angle = np.random.default_rng(count).uniform(-9.0, 9.0, (count, spec.n_robots))
+        offset = np.random.default_rng(count + 1).uniform(-3.0, 3.0, (count, spec.n_robots, 2))
+        received = np.concatenate((offset, np.cos(angle)[..., None], np.sin(angle)[..., None]), axis=-1)
+        received[:, 0] = (0.0, 0.0, 1.0, 0.0)
+    model = ObservationModel(spec, robot, bound, neighbours, shape)
+    kernel = FrameKernel(spec, robot, weights, dt, model, arena)
+    seen = frame_geometry(observed, robot.d)
+    estimates = leader_estimates(spec, seen, received) if shape == "leader" else None
+    obs = observe(spec, observed, action, robot.d, bound, neighbours, shape, estimates)  # one call for the batch
+    rewards = reward(spec, poses, action, robot, weights, dt, shape=shape)
     for b in range(count):
         x, y, th = (poses[b, :, i].tolist() for i in range(3))
         refs = true_refs(*(observed[b, :, i].tolist() for i in range(3)), robot.d)
         saturated = [bool(i % 2) for i in range(spec.n_robots)]
+        sent = None if received is None else [tuple(row) for row in received[b].tolist()]
         frame = kernel(
             x, y, th, action[b, :, 0].tolist(), action[b, :, 1].tolist(), saturated,
-            body[b, :, 0].tolist(), body[b, :, 1].tolist(), (0.1, -0.2), 1.5, refs,
+            body[b, :, 0].tolist(), body[b, :, 1].tolist(), (0.1, -0.2), 1.5, refs, sent,
         )
         state = (poses[b], observed[b], action[b], body[b], saturated, (0.1, -0.2), 1.5)
-        _check_frame(spec, robot, weights, dt, arena, bound, frame, state, neighbours)
+        _check_frame(spec, robot, weights, dt, arena, bound, frame, state, neighbours, shape, sent)
         # the batched call is the per-state call
-        assert np.array_equal(obs[b], observe(spec, observed[b], action[b], robot.d, bound, neighbours))
-        assert np.array_equal(rewards[b], reward(spec, poses[b], action[b], robot, weights, dt))
+        single = None if estimates is None else estimates[b]
+        assert np.array_equal(obs[b], observe(spec, observed[b], action[b], robot.d, bound, neighbours, shape, single))
+        assert np.array_equal(rewards[b], reward(spec, poses[b], action[b], robot, weights, dt, shape=shape))
 
 
 def test_the_reference_reward_is_the_formula():
