@@ -194,7 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         "global error against what one link of the law achieves in the paper's frame (target ≤ 1.20); "
         "*v0 global / local*: the accumulation down the hierarchy without the leader frame; *relay*: the distance "
         "between v1's true slot and the block's estimate of it (the latency of one step per hop while the "
-        "leader moves).",
+        "leader moves; on a steady circle the formation moves rigidly, the leader's pose in every robot's frame "
+        "is constant and the one-step-old estimate is exact).",
         "",
         "| formation | leader | world | v0 local | v0 global | v1 global | v1 / v0 local | v0 global / local "
         "| relay error | contact episodes |",

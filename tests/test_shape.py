@@ -566,3 +566,29 @@ def test_leader_mode_is_deterministic_and_a_copy_continues_bit_for_bit():
     assert np.array_equal(run(a, 50, seed=4), run(b, 50, seed=4))
     twin = copy.deepcopy(a)
     assert np.array_equal(run(a, 30), run(twin, 30))
+
+
+def test_infeasible_per_call_goals_take_the_documented_rule():
+    """docs §12: a one-parent goal on top of its parent keeps l_des half the nominal gap above the
+    barrier; a two-parent goal on the parents' segment (outside function infeasible) keeps the
+    formation's constants for that call; a feasible one gets the triangle's, l10des the formation's."""
+    formation = preset("triangle")
+    opts = NFOptions()
+    one = FollowerController(follower_geometry(formation, 1, ROBOT, opts), ROBOT, opts, True)
+    parent = [Parent(0.4, 0.1, 1.0, 0.0)]
+    geometry, point = one.goal_geometry(parent, chart_goal(parent, (0.4, 0.1)))
+    nominal = one.geometry
+    assert geometry.l_des == pytest.approx(nominal.a + 0.5 * (nominal.l_des - nominal.a))
+    assert geometry.a == nominal.a and point == pytest.approx((0.4, 0.1))
+    two = FollowerController(follower_geometry(formation, 2, ROBOT, opts), ROBOT, opts, True)
+    parents = [Parent(0.5, 0.2, 1.0, 0.0), Parent(0.5, -0.3, 1.0, 0.0)]
+    on_segment = chart_goal(parents, (0.5, 0.0))
+    assert two.goal_geometry(parents, on_segment)[0] is two.geometry
+    parents = [Parent(0.5, 0.2, 1.0, 0.0), Parent(0.5, -0.6, 1.0, 0.0)]  # 0.8 m apart: scaled by 0.5 / 0.8
+    feasible = chart_goal(parents, (0.0, -0.2))
+    geometry, _ = two.goal_geometry(parents, feasible)
+    assert geometry.l21des == pytest.approx(0.5 / 0.8 * feasible.l)
+    assert geometry is not two.geometry and geometry.l10des == pytest.approx(two.geometry.l10des)
+    assert geometry.psi21des == pytest.approx(feasible.psi)
+    v, w, diag = two.command(parents, on_segment)  # and the law answers with the nominal constants
+    assert math.isfinite(v) and math.isfinite(w)
