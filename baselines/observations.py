@@ -21,7 +21,8 @@ the goal (the desired offset from that parent, m, leader frame); then the last c
   and as true poses give it;
 * :func:`chart_goal`, :func:`chart_goal_point` — a slot as the chart goal of the follower's law
   and back: ``(l_des, ψ_des)`` for one parent, ``(l21des, ψ21des)`` for two (pure functions of
-  the parents and the slot, for per-call goals).
+  the parents and the slot, for per-call goals); :func:`observed_chart_goal` both steps from one
+  observation, :func:`chart_goals` the same on rows of observations at once (numpy).
 """
 
 from __future__ import annotations
@@ -30,8 +31,10 @@ import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.geometry import wrap_angle
+from formation_env.geometry import wrap_angle, wrap_angles
 from formation_env.observation import (
     GOAL,
     HEADING,
@@ -228,3 +231,24 @@ def chart_goal_point(parents: Sequence[Parent], goal: ChartGoal) -> tuple[float,
         (ax, ay, _, _), (rx, ry, _, _) = parents
         angle = math.atan2(ry - ay, rx - ax) + goal.psi
     return rx + goal.l * math.cos(angle), ry + goal.l * math.sin(angle)
+
+
+def observed_chart_goal(agent: str, obs: Any, n_parents: int) -> ChartGoal:
+    """Follower ``agent``'s chart goal read from its observation: :func:`chart_goal` of its observed
+    parents and its relayed slot (``ValueError`` naming the agent as :func:`observed_parents` and
+    :func:`observed_slot`)."""
+    return chart_goal(observed_parents(agent, obs, n_parents), observed_slot(agent, obs))
+
+
+def chart_goals(observations: np.ndarray, two_parents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`chart_goal` on rows of observations at once: ``observations[..., m]`` (``shape="leader"``
+    layouts, already checked), ``two_parents[...]`` whether each row's follower has two parents;
+    returns ``(l, ψ)`` arrays ``[...]`` (m, rad, ``ψ`` wrapped into ``(−π, π]``)."""
+    obs = np.asarray(observations, dtype=np.float64)
+    two = np.asarray(two_parents, dtype=bool)
+    gx, gy = obs[..., LEADER_FRAME + SLOT_ESTIMATE], obs[..., LEADER_FRAME + SLOT_ESTIMATE + 1]
+    ax, ay = obs[..., REF], obs[..., REF + 1]  # the first parent
+    bx, by = obs[..., SLOT_SIZE + REF], obs[..., SLOT_SIZE + REF + 1]
+    rx, ry = np.where(two, bx, ax), np.where(two, by, ay)  # the parent the goal is measured from
+    base = np.where(two, np.arctan2(by - ay, bx - ax), np.arctan2(obs[..., HEADING + 1], obs[..., HEADING]))
+    return np.hypot(gx - rx, gy - ry), wrap_angles(np.arctan2(gy - ry, gx - rx) - base)

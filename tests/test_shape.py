@@ -592,3 +592,33 @@ def test_infeasible_per_call_goals_take_the_documented_rule():
     assert geometry.psi21des == pytest.approx(feasible.psi)
     v, w, diag = two.command(parents, on_segment)  # and the law answers with the nominal constants
     assert math.isfinite(v) and math.isfinite(w)
+
+
+@PROPERTY
+@given(name=st.sampled_from(PRESETS.names()), seed=st.integers(0, 2**31 - 1))
+def test_the_row_chart_goals_are_the_per_follower_ones(name, seed):
+    """``chart_goals`` on rows of observations (for batched policies) is ``observed_chart_goal``
+    follower by follower, within 1e-12, on visited and on random observations."""
+    from baselines.observations import chart_goals, observed_chart_goal
+
+    env = leader_follower_v1.parallel_env(formation=name, leader="random", init="random", dynamics="kinematic",
+                                          pose_noise=0.01, max_cycles=30)
+    obs, _ = env.reset(seed=seed % 1000)
+    rng = np.random.default_rng(seed)
+    rows, two, expected = [], [], []
+    for step in range(30):
+        for k, agent in enumerate(env.possible_agents, start=1):
+            o = obs[agent].copy()
+            if step % 2:  # a random observation with the formation's masks
+                o[1:3], o[8:10], o[LEADER_FRAME:LEADER_FRAME + 2] = rng.uniform(-2, 2, (3, 2))
+                angle = rng.uniform(-4, 4)
+                o[3:5] = (math.cos(angle), math.sin(angle))
+            n_parents = len(env.spec.formation.parents(k))
+            rows.append(o)
+            two.append(n_parents == 2)
+            expected.append(observed_chart_goal(agent, o, n_parents))
+        obs, *_ = env.step({a: rng.uniform(-0.3, 0.3, 2).astype(np.float32) for a in env.agents})
+    l, psi = chart_goals(np.array(rows), np.array(two))
+    assert np.allclose(l, [g.l for g in expected], rtol=0, atol=1e-12)
+    diff = np.abs(psi - [g.psi for g in expected])
+    assert np.all((diff <= 1e-12) | (np.abs(diff - 2 * math.pi) <= 1e-12))
