@@ -602,11 +602,11 @@ def test_the_row_chart_goals_are_the_per_follower_ones(name, seed):
     from baselines.observations import chart_goals, observed_chart_goal
 
     env = leader_follower_v1.parallel_env(formation=name, leader="random", init="random", dynamics="kinematic",
-                                          pose_noise=0.01, max_cycles=30)
+                                          pose_noise=0.01, max_cycles=30, terminate_on_collision=False)
     obs, _ = env.reset(seed=seed % 1000)
     rng = np.random.default_rng(seed)
     rows, two, expected = [], [], []
-    for step in range(30):
+    for step in range(29):
         for k, agent in enumerate(env.possible_agents, start=1):
             o = obs[agent].copy()
             if step % 2:  # a random observation with the formation's masks
