@@ -5,7 +5,9 @@ observations, their formation errors, rewards and infos, and the contacts
 between robots. The simulated env and the real-robot env call it alike.
 
 It is the fast scalar twin of the readable reference: :func:`formation_env.observation.observe`
-(observations), :func:`formation_env.reward.reward`, ``local_error``,
+(observations; with ``shape="leader"`` also ``leader_estimates`` and ``leader_frame_block``, the
+relayed leader frame, whose estimates the frame returns for the env to send on),
+:func:`formation_env.reward.reward`, ``local_error``,
 ``global_error``, ``chart_error``, ``nearest_distances``, ``in_contact`` and
 ``outside`` of :mod:`formation_env.reward` (errors, rewards, flags) and
 :func:`formation_env.observation.parent_velocities` (infos). The reference is
