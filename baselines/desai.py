@@ -195,7 +195,7 @@ class ConventionalPolicy:
         out = {}
         for agent, _, parents, _ in self._plan:
             if agent in observations:
-                seen = observed_parents(agent, observations[agent], len(parents))
+                seen = observed_parents(agent, observations[agent], len(parents), self.shape)
                 slot = observed_slot(agent, observations[agent]) if self.shape == "leader" else None
                 out[agent] = (seen, parent_velocities(agent, infos, len(parents)) if self.privileged else None, slot)
         return out

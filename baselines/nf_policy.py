@@ -371,7 +371,8 @@ class NavigationFunctionPolicy:
         observation that is not 16 finite numbers or whose mask entries contradict the formation
         (:func:`baselines.observations.observed_parents`); nothing is changed then."""
         check_agents(self.agents, observations, "the navigation-function policy")
-        seen = {agent: observed_parents(agent, obs, self._n_parents[agent]) for agent, obs in observations.items()}
+        n_parents, shape = self._n_parents, self.shape
+        seen = {agent: observed_parents(agent, obs, n_parents[agent], shape) for agent, obs in observations.items()}
         goals = dict.fromkeys(seen)
         if self.shape == "leader":  # every observation checked before any state changes
             goals = {agent: chart_goal(seen[agent], observed_slot(agent, obs)) for agent, obs in observations.items()}

@@ -101,14 +101,15 @@ def _check_count(agent: str, n_parents: Any) -> None:
         raise ValueError(f"{agent} must have 1 to {MAX_PARENTS} parents (an integer), got {n_parents!r}")
 
 
-def observed_parents(agent: str, obs: Any, n_parents: int) -> list[Parent]:
+def observed_parents(agent: str, obs: Any, n_parents: int, shape: str | None = None) -> list[Parent]:
     """The ``n_parents`` parents follower ``agent`` sees in its observation ``obs``.
 
     ``ValueError`` naming ``agent`` unless ``obs`` is 16 finite numbers (plus 3 per neighbour slot, ignored here)
     (:func:`formation_env.observation.check_observation`) whose mask entries say what the
-    formation says: slot ``i`` marked (mask > 0.5) exactly when ``i < n_parents``.
+    formation says: slot ``i`` marked (mask > 0.5) exactly when ``i < n_parents``; with ``shape``,
+    of that mode's layout (``"parent"``: ``16 + 3 K`` entries, ``"leader"``: ``20 + 3 K``).
     """
-    values = check_observation(agent, obs)
+    values = check_observation(agent, obs, shape)
     _check_count(agent, n_parents)
     _check_masks(agent, [values[base + MASK] for base in SLOTS], n_parents)
     return [_parent(values, base) for base in SLOTS[:n_parents]]

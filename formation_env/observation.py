@@ -171,17 +171,19 @@ def _valid_length(size: int) -> bool:
     return rest == LEADER_FRAME_SIZE % NEIGHBOUR_SIZE and size >= LEADER_FRAME + LEADER_FRAME_SIZE
 
 
-def check_observation(agent: str, obs: Any) -> list[float]:
+def check_observation(agent: str, obs: Any, shape: str | None = None) -> list[float]:
     """The entries of follower ``agent``'s observation ``obs`` as floats, for policies that read
     it: ``ValueError`` naming the agent unless it is a numeric vector of
     ``observation_size(K, shape)`` finite entries for some ``K ≥ 0`` and shape mode
     (:data:`OBS_SIZE`, plus :data:`LEADER_FRAME_SIZE` in ``"leader"``, plus :data:`NEIGHBOUR_SIZE`
-    per neighbour slot); a policy must not turn a NaN observation
-    into a NaN or a silent zero command."""
+    per neighbour slot) — of the mode ``shape`` when given; a policy must not turn a NaN
+    observation into a NaN or a silent zero command."""
     if type(obs) is np.ndarray and obs.ndim == 1 and _valid_length(obs.size) and obs.dtype.kind == "f":
         values = obs.tolist()
         total = sum(values)  # NaN or ±inf in, non-finite out (float32s cannot overflow a float64 sum)
         if total - total == 0.0:
+            if shape is not None:
+                _check_mode(agent, len(values), shape)
             return values
     arr = np.asarray(obs)
     if arr.ndim != 1 or not _valid_length(arr.size) or arr.dtype.kind not in "fiu":
@@ -193,7 +195,20 @@ def check_observation(agent: str, obs: Any) -> list[float]:
     values = arr.tolist()
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"observation of {agent} is not finite: {arr!r}")
+    if shape is not None:
+        _check_mode(agent, len(values), shape)
     return values
+
+
+def _check_mode(agent: str, size: int, shape: str) -> None:
+    """``ValueError`` naming ``agent`` unless a valid length ``size`` is a layout of the mode ``shape``."""
+    found = "leader" if (size - OBS_SIZE) % NEIGHBOUR_SIZE else "parent"
+    if found != shape:
+        start = neighbour_start(shape)
+        raise ValueError(
+            f"observation of {agent} has {size} entries, the layout of shape={found!r}; a policy for "
+            f"shape={shape!r} reads {start} + {NEIGHBOUR_SIZE} K entries"
+        )
 
 
 def reference_points(

@@ -368,12 +368,31 @@ def test_nf_in_leader_mode_refuses_an_observation_without_the_block():
     env = leader_follower_v0.parallel_env(formation="column")
     obs, _ = env.reset(seed=0)
     policy = NavigationFunctionPolicy(env.spec.formation, env.spec.robot, shape="leader")
-    with pytest.raises(ValueError, match="follower_1.*no relayed leader frame"):
+    with pytest.raises(ValueError, match="follower_1 has 16 entries, the layout of shape='parent'"):
         policy(obs)
     with pytest.raises(ValueError, match="shape must be one of"):
         NavigationFunctionPolicy(env.spec.formation, env.spec.robot, shape="slot")
-    with pytest.raises(ValueError, match="follower_2"):
+    with pytest.raises(ValueError, match="follower_2.*no relayed leader frame"):
         observed_slot("follower_2", obs["follower_2"])
+
+
+@pytest.mark.parametrize("policy", ["nf", "ll", "lpsi"])
+def test_a_policy_reads_only_its_own_modes_layout(policy):
+    """A parent-mode policy given a leader-mode observation (or a vector of a leader-mode length,
+    such as two v0 observations end to end: 32 = 20 + 3·4) refuses it naming the follower, rather
+    than reading the block as neighbours; and the other way round."""
+    v0 = leader_follower_v0.parallel_env(formation="triangle", dynamics="kinematic")
+    v1 = leader_follower_v1.parallel_env(formation="triangle", dynamics="kinematic")
+    obs0, _ = v0.reset(seed=0)
+    obs1, _ = v1.reset(seed=0)
+    parent_mode, leader_mode = make_policy(policy, v0), make_policy(policy, v1)
+    with pytest.raises(ValueError, match="follower_1 has 29 entries, the layout of shape='leader'"):
+        parent_mode({**obs0, "follower_1": obs1["follower_1"]})
+    with pytest.raises(ValueError, match="follower_2 has 32 entries"):
+        parent_mode({**obs0, "follower_2": np.concatenate([obs0["follower_2"]] * 2)})
+    with pytest.raises(ValueError, match="follower_1 has 16 entries, the layout of shape='parent'"):
+        leader_mode({**obs1, "follower_1": obs0["follower_1"]})
+    assert set(parent_mode(obs0)) == set(leader_mode(obs1)) == {"follower_1", "follower_2"}
 
 
 def _final_global(module, formation, leader, seed, steps, policy="nf", **kwargs):
