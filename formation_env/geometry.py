@@ -301,18 +301,47 @@ def norm(vector: np.ndarray) -> np.ndarray:
 
 
 def unicycle_arcs(
-    x: np.ndarray, y: np.ndarray, theta: np.ndarray, v: np.ndarray, omega: np.ndarray, dt: float
+    x: np.ndarray,
+    y: np.ndarray,
+    theta: np.ndarray,
+    v: np.ndarray,
+    omega: np.ndarray,
+    dt: float,
+    out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    heading: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`unicycle_arc` of every entry (same shapes; m, rad, m/s, rad/s; ``dt`` in s): the
     chord ``v dt sinc(ω dt / 2)`` along the mid-step heading, the series ``1 − h²/6`` for
-    ``|h| ≤ 1e-9`` as in the scalar form."""
-    half = 0.5 * omega * dt
+    ``|h| ≤ 1e-9`` as in the scalar form.
+
+    ``out``: three arrays for the new ``x, y, θ`` (they may be ``x, y, theta`` themselves: the
+    step in place). ``heading``: ``(cos θ, sin θ)`` if the caller has them (the frame's
+    geometry); then the mid-step direction is ``R(h) (cos θ, sin θ)`` with ``h = ω dt / 2``
+    (angle addition: ``cos(θ + h) = cos θ cos h − sin θ sin h``, ``sin(θ + h) = sin θ cos h +
+    cos θ sin h``), trigonometry of the small ``h`` only, equal to the direct form to rounding.
+    """
+    half = np.asarray(0.5 * omega * dt)  # h = ω dt / 2, an array (written in place below)
+    sin_half = np.sin(half)
     small = np.abs(half) <= 1e-9
     if small.any():
         safe = np.where(small, 1.0, half)  # no 0/0 where the series is used
-        sinc = np.where(small, 1.0 - half * half / 6.0, np.sin(safe) / safe)
+        sinc = np.where(small, 1.0 - half * half / 6.0, sin_half / safe)  # sin_half = sin(safe) there
     else:  # the usual case: no series needed
-        sinc = np.sin(half) / half
-    chord = v * dt * sinc
-    mid = theta + half
-    return x + chord * np.cos(mid), y + chord * np.sin(mid), theta + omega * dt
+        sinc = np.divide(sin_half, half)
+    chord = v * dt
+    chord *= sinc  # v dt sinc(h)
+    if heading is None:
+        mid = np.add(theta, half)  # the mid-step heading θ + h
+        cos_mid, sin_mid = np.cos(mid), np.sin(mid)
+    else:
+        c, s = heading
+        cos_half = np.cos(half)
+        cos_mid = c * cos_half
+        cos_mid -= s * sin_half  # cos(θ + h)
+        sin_mid = s * cos_half
+        sin_mid += c * sin_half  # sin(θ + h)
+    cos_mid *= chord
+    sin_mid *= chord
+    x_out, y_out, theta_out = out if out is not None else (None, None, None)
+    turn = np.multiply(omega, dt, out=half)  # ω dt (h is not needed any more)
+    return np.add(x, cos_mid, out=x_out), np.add(y, sin_mid, out=y_out), np.add(theta, turn, out=theta_out)

@@ -60,10 +60,16 @@ from formation_env.observation import observe, parent_velocities
 from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
 from formation_env.robot import drive_step_array, lag_factor
 from formation_env.starts import make_start
+from formation_env.validation import integer
 from formation_env.worlds.batched import BatchedKinematicWorld
 
-#: steps of measurement noise drawn per env and generator call
-NOISE_BLOCK = 64
+#: most steps of measurement noise drawn per env and generator call
+NOISE_BLOCK = 256
+#: most noise numbers kept drawn ahead (all envs): the block shrinks for large batches to stay
+#: within it (8 Mi float64, 64 MiB), down to :data:`MIN_NOISE_BLOCK` steps
+NOISE_BUDGET = 1 << 23
+#: fewest steps of a noise block
+MIN_NOISE_BLOCK = 16
 #: most envs in one vector env
 MAX_ENVS = 1 << 20
 
@@ -77,8 +83,7 @@ class LeaderFollowerVectorEnv:
         """``num_envs`` copies of the single env ``single`` (a kinematic
         :class:`~formation_env.leader_follower_v0.LeaderFollowerEnv`, which has validated every
         keyword): use :func:`formation_env.leader_follower_v0.vector_env`."""
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or not 1 <= num_envs <= MAX_ENVS:
-            raise ValueError(f"num_envs must be an integer in [1, {MAX_ENVS}], got {num_envs!r}")
+        num_envs = integer("num_envs", num_envs, minimum=1, maximum=MAX_ENVS)
         if single.spec.dynamics != "kinematic":
             raise ValueError(
                 f"vector_env steps the kinematic world only: dynamics must be 'kinematic', got {single.spec.dynamics!r}"
@@ -105,13 +110,22 @@ class LeaderFollowerVectorEnv:
         self._noisy = spec.pose_noise > 0 or spec.heading_noise > 0
         self._rngs: list[np.random.Generator | None] = [None] * n_env
         self._noise_rngs: list[np.random.Generator] = [np.random.default_rng(0)] * n_env
-        # standard normal draws as each env's generator gives them: (env, step, x y θ, robot)
-        self._noise = np.zeros((n_env if self._noisy else 0, NOISE_BLOCK, 3, n))
+        #: steps of noise drawn per env and generator call (:func:`noise_block`)
+        self.noise_block = block = noise_block(n_env, n)
+        # each env's standard normal draws as its generator gives them, times (σ_p, σ_p, σ_θ):
+        # (env, step, x y θ, robot)
+        self._noise = np.zeros((n_env if self._noisy else 0, block, 3, n))
+        self._noise_rows = self._noise.reshape(-1, 3, n)  # (env · block + step, x y θ, robot)
+        self._first_row = np.arange(n_env) * block  # each env's first row of _noise_rows
         self._scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])[:, None]
         self._noise_pos = np.zeros(n_env, dtype=np.intp)
-        self._history = np.zeros((spec.latency + 1, n_env, n, 3))
+        self._every = np.arange(n_env)
+        self._history = np.zeros((spec.latency + 1, n_env, n, 3))  # the latency ring (slot, env, robot, x y θ)
         self._head = 0
         self._lim = self.single_action_space.high.astype(float)
+        self._commands = np.zeros((n_env, n, 2))  # this step's commands, leader first (reused)
+        # cos θ, sin θ of the true headings, from the last frame: the world's next arcs use them
+        self._heading = (np.ones((n_env, n)), np.zeros((n_env, n)))
         self._mask = np.broadcast_to(
             np.array([len(spec.formation.parents(k)) == 2 for k in range(1, n)])[:, None]
             | np.array([True, False]), (n_env, n - 1, 2)
@@ -150,11 +164,11 @@ class LeaderFollowerVectorEnv:
         self._right, self._left, v_body, w_body, self._saturated = drive_step_array(
             spec.robot, self._alpha, self._right, self._left, commands[..., 0], commands[..., 1]
         )
-        w.step(v_body, w_body)
+        w.step(v_body, w_body, self._heading)
         self._cycle += 1
         self._last, self._body = commands, np.stack((v_body, w_body), axis=-1)
         self._u0 = np.stack((v0, w0), axis=-1)
-        poses = w.poses()
+        poses = w.array  # read only below: the frame's functions return new arrays
         observed = self._measure_step(poses) if self._measured else poses
         obs, rewards, contact, out, figures = self._frame(poses, observed)
         terminated = out | (contact if spec.terminate_on_collision else False)
@@ -167,7 +181,7 @@ class LeaderFollowerVectorEnv:
             final_obs[envs] = obs[envs]
             final_info = {key: value.copy() for key, value in figures.items()}
             self._reset_envs(envs, [None] * len(envs))
-            new = self._frame(w.poses()[envs], self._measure_reset(envs), envs)
+            new = self._frame(w.array[envs], self._measure_reset(envs), envs)
             obs = obs.copy()
             obs[envs] = new[0]
             for key, value in new[4].items():
@@ -235,7 +249,7 @@ class LeaderFollowerVectorEnv:
             i = envs[np.flatnonzero((np.abs(poses[..., :2]) > spec.arena).any(axis=(-2, -1)))[0]]
             raise ValueError(f"start of env {i} is outside the arena (half-width {spec.arena} m)")
         self._leader.reset(envs, leader_rngs)
-        self._noise_pos[envs] = NOISE_BLOCK  # the block is drawn at the first measurement
+        self._noise_pos[envs] = self.noise_block  # the block is drawn at the first measurement
         self._world.reset(envs, poses)
         self._state_zero(envs)
 
@@ -259,13 +273,14 @@ class LeaderFollowerVectorEnv:
             raise ValueError(f"actions must be numeric, got dtype {arr.dtype}")
         if arr.shape != shape:
             raise ValueError(f"actions must have shape {shape} = (num_envs, n_followers, (v, ω)), got {arr.shape}")
-        arr = arr.astype(np.float64)
-        if not np.isfinite(arr).all():
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
             bad = ~np.isfinite(arr).all(axis=-1)
             i, k = np.argwhere(bad)[0]
             raise ValueError(f"action of {self.possible_agents[k]} in env {i} is not finite: {tuple(arr[i, k])}")
-        commands = np.zeros((self.num_envs, self._n, 2))
-        np.clip(arr, -self._lim, self._lim, out=commands[:, 1:])
+        commands = self._commands  # the last step's are not needed any more: overwritten in place
+        followers = commands[:, 1:]
+        np.maximum(arr, -self._lim, out=followers)  # np.clip(arr, −lim, lim) as float64, in place
+        np.minimum(followers, self._lim, out=followers)
         return commands
 
     def _check_leader(self, v0: np.ndarray, w0: np.ndarray, t: np.ndarray) -> None:
@@ -291,18 +306,30 @@ class LeaderFollowerVectorEnv:
             out[...] = poses
             return out
         everyone = envs is None
-        envs = np.arange(self.num_envs) if envs is None else envs
-        pos = self._noise_pos
-        for i in envs[pos[envs] >= NOISE_BLOCK]:  # refill: NOISE_BLOCK single-env draws in one call
-            self._noise_rngs[i].standard_normal(out=self._noise[i])  # (step, x y θ, robot)
-            pos[i] = 0
-        if everyone and (pos == pos[0]).all():  # in step: a slice, not a gather
-            draws = self._noise[:, pos[0]]
+        envs = self._every if envs is None else envs
+        pos, noise, block = self._noise_pos, self._noise, self.noise_block
+        empty = envs[pos[envs] >= block]
+        if len(empty):
+            self._refill(empty)
+        if everyone and pos[0] == pos[-1] and (pos == pos[0]).all():  # in step, in phase: a slice
+            draws = noise[:, pos[0]]
         else:
-            draws = self._noise[envs, pos[envs]]  # (len(envs), 3, n)
+            draws = self._noise_rows.take(self._first_row[envs] + pos[envs], axis=0)  # (len(envs), 3, n)
         pos[envs] += 1
-        noise = (draws * self._scale).swapaxes(-1, -2)  # (σ_p, σ_p, σ_θ) · N(0, 1), per robot
-        return np.add(poses, noise, out=out)
+        return np.add(poses, draws.swapaxes(-1, -2), out=out)  # poses + (σ_p, σ_p, σ_θ) · N(0, 1)
+
+    def _refill(self, envs: np.ndarray) -> None:
+        """Draw the next block of the envs ``envs``: one generator call per env gives the numbers
+        of ``noise_block`` single-env calls (the generator fills ``out`` in order); scaled by
+        ``(σ_p, σ_p, σ_θ)`` once per block, as the single env scales every step's draw."""
+        noise, rngs = self._noise, self._noise_rngs
+        for i in envs.tolist():
+            rngs[i].standard_normal(out=noise[i])  # (step, x y θ, robot)
+        if len(envs) == self.num_envs:
+            noise *= self._scale
+        else:
+            noise[envs] *= self._scale
+        self._noise_pos[envs] = 0
 
     def _measure_step(self, poses: np.ndarray) -> np.ndarray:
         """This step's measurement into the latency ring; the one ``latency`` steps old out."""
@@ -333,6 +360,7 @@ class LeaderFollowerVectorEnv:
         last = self._last[envs]
         seen = frame_geometry(observed, robot.d)  # each frame's shared geometry, computed once
         true = frame_geometry(poses, robot.d) if observed is not poses else seen
+        self._heading[0][envs], self._heading[1][envs] = true.cos, true.sin  # for the next step's arcs
         obs = observe(formation, seen, last, robot.d, self._bound, self._neighbours).astype(np.float32)
         errors, nearest = local_error(formation, true, robot.d), nearest_distances(true)
         rewards = reward(formation, true, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
@@ -353,10 +381,17 @@ class LeaderFollowerVectorEnv:
         return obs, rewards, contact, outside(true, spec.arena), figures
 
 
+def noise_block(num_envs: int, n_robots: int) -> int:
+    """Steps of noise drawn ahead per env: :data:`NOISE_BLOCK`, fewer where ``num_envs`` envs of
+    ``n_robots`` robots would keep more than :data:`NOISE_BUDGET` numbers, at least
+    :data:`MIN_NOISE_BLOCK`. Any block gives the same numbers; a longer one fewer generator calls."""
+    return max(MIN_NOISE_BLOCK, min(NOISE_BLOCK, NOISE_BUDGET // (3 * n_robots * num_envs)))
+
+
 def _batched_box(box: spaces.Box, lead: tuple[int, ...]) -> spaces.Box:
     """``box`` with leading dimensions ``lead`` (the env and agent axes)."""
     shape = lead + box.shape
     return spaces.Box(np.broadcast_to(box.low, shape), np.broadcast_to(box.high, shape), dtype=box.dtype)
 
 
-__all__ = ["LeaderFollowerVectorEnv", "NOISE_BLOCK"]
+__all__ = ["LeaderFollowerVectorEnv", "NOISE_BLOCK", "noise_block"]

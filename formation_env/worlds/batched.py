@@ -17,7 +17,8 @@ class BatchedKinematicWorld:
     """``num_envs`` kinematic worlds of ``n`` robots each, control period ``dt`` (s).
 
     The poses live in one ``(num_envs, n, 3)`` array; :attr:`x`, :attr:`y`, :attr:`theta`
-    are views of it, and :meth:`step` writes the new poses in place.
+    are views of it (one stride each, so that numpy runs every elementwise step as one loop),
+    and :meth:`step` writes the new poses in place.
     """
 
     def __init__(self, num_envs: int, n: int, dt: float) -> None:
@@ -30,10 +31,13 @@ class BatchedKinematicWorld:
         """Place the robots of the envs ``envs`` (indices) at ``poses[len(envs), n, 3]`` (m, rad)."""
         self.array[envs] = poses
 
-    def step(self, v: np.ndarray, omega: np.ndarray) -> None:
-        """Move every robot for one period at body velocities ``v, ω[num_envs, n]`` (m/s, rad/s)."""
-        x, y, theta = unicycle_arcs(self.x, self.y, self.theta, v, omega, self.dt)
-        self.x[...], self.y[...], self.theta[...] = x, y, theta
+    def step(
+        self, v: np.ndarray, omega: np.ndarray, heading: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> None:
+        """Move every robot for one period at body velocities ``v, ω[num_envs, n]`` (m/s, rad/s).
+        ``heading``: ``(cos θ, sin θ)`` of the current poses, if known (the env's last frame):
+        :func:`~formation_env.geometry.unicycle_arcs` then needs no trigonometry of ``θ``."""
+        unicycle_arcs(self.x, self.y, self.theta, v, omega, self.dt, out=(self.x, self.y, self.theta), heading=heading)
 
     def poses(self) -> np.ndarray:
         """``(num_envs, n, 3)`` poses ``(x, y, θ)`` (m, rad), a copy."""
