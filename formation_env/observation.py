@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -150,13 +151,12 @@ def observe(
     lead = np.broadcast_shapes(g.poses.shape[:-2], last_action.shape[:-2])
     obs = np.empty(lead + (n - 1, observation_size(neighbours)))
     slots = obs[..., : MAX_PARENTS * SLOT_SIZE].reshape(lead + (n - 1, MAX_PARENTS, SLOT_SIZE))  # a view
-    slots[..., MASK] = table.mask
+    slots[...] = _slot_template(formation)  # the masks and goals, o = p_des − r_j,des (§1 desired shape)
     ref_x, ref_y = c_k * dx + s_k * dy, c_k * dy - s_k * dx  # R(θ_k)ᵀ (r_j − p_k), follower frame
     np.minimum(np.maximum(ref_x, -bound, out=ref_x), bound, out=slots[..., REF])  # clipped to ±bound
     np.minimum(np.maximum(ref_y, -bound, out=ref_y), bound, out=slots[..., REF + 1])
     slots[..., HEADING] = c_j * c_k + s_j * s_k  # cos(θ_j − θ_k)
     slots[..., HEADING + 1] = s_j * c_k - c_j * s_k  # sin(θ_j − θ_k)
-    slots[..., GOAL : GOAL + 2] = table.offsets  # o = p_des − r_j,des, a constant (§1 desired shape)
     slots[..., ~table.mask, :] = 0.0  # a missing second parent: all zero
     obs[..., LAST_ACTION:OBS_SIZE] = last_action[..., 1:, :]  # then the follower's last (v, ω)
     if neighbours:
@@ -184,6 +184,18 @@ def neighbour_block(g: FrameGeometry, neighbours: int, bound: float) -> np.ndarr
     block[..., :found, 1] = np.clip(ck * dx + sk * dy, -bound, bound)  # R(θ_k)ᵀ (r_j − p_k)
     block[..., :found, 2] = np.clip(ck * dy - sk * dx, -bound, bound)
     return block.reshape(block.shape[:-2] + (neighbours * NEIGHBOUR_SIZE,))
+
+
+@lru_cache(maxsize=64)
+def _slot_template(formation: FormationSpec) -> np.ndarray:
+    """``[n − 1, MAX_PARENTS, SLOT_SIZE]``: the constant part of every parent slot, the mask and
+    the desired offset ``o = p_des − r_j,des`` (leader frame, m), the rest zero (read-only, cached)."""
+    table = parent_table(formation)
+    template = np.zeros(table.mask.shape + (SLOT_SIZE,))
+    template[..., MASK] = table.mask
+    template[..., GOAL : GOAL + 2] = table.offsets
+    template.flags.writeable = False
+    return template
 
 
 def _slot_followers(n: int) -> np.ndarray:

@@ -250,12 +250,26 @@ def drive_step_array(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:meth:`DriveModel.step` on arrays: wheels ``right, left`` (m/s, actual rim speeds) under
     commands ``(v, ω)`` (m/s, rad/s), all of one shape. Returns the new ``(right, left)``, the
-    body velocity ``(v, ω)`` they produce and the saturation flags (steps 1–5 of the module docstring)."""
-    cmd_right, cmd_left = wheel_speeds_array(v, omega, robot.wheel_base)
-    cmd_right, cmd_left, saturated = saturate_common_array(cmd_right, cmd_left, robot.wheel_speed_max)
-    cmd_right = dead_band_array(cmd_right, robot.dead_band)
-    cmd_left = dead_band_array(cmd_left, robot.dead_band)
-    right = motor_lag_array(right, cmd_right, alpha)
-    left = motor_lag_array(left, cmd_left, alpha)
-    v_body, w_body = body_velocity_array(right, left, robot.wheel_base)
-    return right, left, v_body, w_body, saturated
+    body velocity ``(v, ω)`` they produce and the saturation flags (steps 1–5 of the module
+    docstring; the formulas of the ``*_array`` functions above, fused: each step writes into
+    the arrays of the one before, and a saturation or dead band that acts nowhere costs one test)."""
+    cmd_right, cmd_left = wheel_speeds_array(v, omega, robot.wheel_base)  # 1. wheel speeds
+    limit = robot.wheel_speed_max
+    peak = np.maximum(np.abs(cmd_right), np.abs(cmd_left))
+    saturated = peak > limit
+    if saturated.any():  # 2. one common factor limit / peak where the peak exceeds the limit
+        factor = np.divide(limit, peak, out=peak, where=saturated)
+        np.multiply(cmd_right, factor, out=cmd_right, where=saturated)
+        np.multiply(cmd_left, factor, out=cmd_left, where=saturated)
+    band = robot.dead_band
+    if band > 0.0:  # 3. a wheel commanded inside (−band, band) does not turn
+        for wheel in (cmd_right, cmd_left):
+            np.copyto(wheel, 0.0, where=np.abs(wheel) < band)
+    cmd_right -= right  # 4. x ← x + α (u − x)
+    cmd_right *= alpha
+    cmd_right += right
+    cmd_left -= left
+    cmd_left *= alpha
+    cmd_left += left
+    v_body, w_body = body_velocity_array(cmd_right, cmd_left, robot.wheel_base)  # 5. body velocity
+    return cmd_right, cmd_left, v_body, w_body, saturated

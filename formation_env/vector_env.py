@@ -124,6 +124,9 @@ class LeaderFollowerVectorEnv:
         self._head = 0
         self._lim = self.single_action_space.high.astype(float)
         self._commands = np.zeros((n_env, n, 2))  # this step's commands, leader first (reused)
+        self._clipped = np.zeros((n_env, n - 1, 2))  # the followers' clipped actions (reused)
+        self._high = np.ascontiguousarray(np.broadcast_to(self._lim, self._clipped.shape))  # the box, full size
+        self._low = -self._high
         # cos θ, sin θ of the true headings, from the last frame: the world's next arcs use them
         self._heading = (np.ones((n_env, n)), np.zeros((n_env, n)))
         self._mask = np.broadcast_to(
@@ -277,10 +280,11 @@ class LeaderFollowerVectorEnv:
             bad = ~np.isfinite(arr).all(axis=-1)
             i, k = np.argwhere(bad)[0]
             raise ValueError(f"action of {self.possible_agents[k]} in env {i} is not finite: {tuple(arr[i, k])}")
+        clipped = self._clipped
+        np.copyto(clipped, arr)  # as float64, then clipped to the box (np.clip without its broadcasting)
+        np.minimum(np.maximum(clipped, self._low, out=clipped), self._high, out=clipped)
         commands = self._commands  # the last step's are not needed any more: overwritten in place
-        followers = commands[:, 1:]
-        np.maximum(arr, -self._lim, out=followers)  # np.clip(arr, −lim, lim) as float64, in place
-        np.minimum(followers, self._lim, out=followers)
+        commands[:, 1:] = clipped
         return commands
 
     def _check_leader(self, v0: np.ndarray, w0: np.ndarray, t: np.ndarray) -> None:
