@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from formation_env.geometry import wrap_angles
 from formation_env.registry import Registry
 from formation_env.validation import integer, number
 
@@ -402,56 +403,159 @@ class BatchedLeader:
     generator per env (the one the single env would hand its program) and :meth:`__call__`
     returns ``(v0[N], ω0[N])`` (m/s, rad/s) at times ``t[N]`` (s) and leader poses ``pose[N, 3]``.
 
-    Closed-form programs (``stop``, ``straight``, ``circle``, ``figure8``, ``stop_and_go``) and
-    ``random`` (its phases, frequencies and weights gathered into ``(N, 2, modes)`` arrays) are
-    evaluated in numpy. Stateful or opaque ones (``waypoints``, ``external``, callables,
-    user subclasses) keep one copy per env and are called env by env.
+    Every program of this module runs in numpy, without a loop over envs: the closed forms
+    (``stop``, ``straight``, ``circle``, ``arc``, ``figure8``, ``stop_and_go``), ``random`` (its
+    weights, frequencies and phases gathered into ``(modes, 2, N)`` arrays), ``waypoints`` (each
+    env's target index an array, the scalar program's lap of reached waypoints one array pass per
+    waypoint), ``external`` (the inputs an ``(N, 2)`` array, :meth:`set_inputs`) and ``mixed``
+    (one batched member per program, each evaluated on the envs that drew it). Opaque
+    programs (callables, user subclasses) keep one copy per env and are called env by env.
+    Each env keeps a copy of the program (:attr:`copies`) that draws its parameters at
+    :meth:`reset` exactly as the single env's program does; the arrays are read from it.
     """
 
-    def __init__(self, program: LeaderProgram, num_envs: int) -> None:
+    def __init__(self, program: LeaderProgram, num_envs: int, copies: Sequence[LeaderProgram] | None = None) -> None:
         self.program = program
         self.num_envs = num_envs
         self.v_bound, self.omega_bound = program.v_bound, program.omega_bound
         self._kind = type(program) if type(program) in _VECTORISED else None
-        self.copies: list[LeaderProgram] = [copy.deepcopy(program) for _ in range(num_envs)]
+        #: each env's own copy of the program (drawn at reset as the single env's)
+        self.copies: list[LeaderProgram] = (
+            list(copies) if copies is not None else [copy.deepcopy(program) for _ in range(num_envs)]
+        )
         self._amp = self._omega = self._phase = np.zeros((0, 2, num_envs))
+        self._target = np.zeros(num_envs, dtype=np.intp)  # waypoints: each env's next waypoint
+        self._input = np.zeros((num_envs, 2))  # external: each env's (v0, ω0)
+        self._index = np.zeros(num_envs, dtype=np.intp)  # mixed: each env's program
+        self._members: list[BatchedLeader] = []
+        if self._kind is MixedLeader:
+            self._members = [
+                BatchedLeader(member, num_envs, [c.programs[m] for c in self.copies])  # type: ignore[attr-defined]
+                for m, member in enumerate(program.programs)  # type: ignore[attr-defined]
+            ]
+        if self._kind is Waypoints:
+            self._points = np.array(program.points, dtype=float)  # type: ignore[attr-defined]
 
     def reset(self, envs: np.ndarray, rngs: Sequence[np.random.Generator]) -> None:
         """Start the programs of the envs ``envs`` (indices) again, drawing from ``rngs`` (one each)."""
         for i, rng in zip(envs, rngs):
             self.copies[i].reset(rng)
+        self._load(np.asarray(envs, dtype=np.intp))
+
+    def _load(self, envs: np.ndarray) -> None:
+        """Read the state the copies of the envs ``envs`` drew at their reset into the arrays."""
+        copies = self.copies
+        if not len(envs):
+            return
         if self._kind is RandomSmooth:
-            if self._amp.shape[0] != self.program.modes:  # (modes, 2, N): each mode's terms contiguous
-                shape = (self.program.modes, 2, self.num_envs)
+            modes = self.program.modes  # type: ignore[attr-defined]
+            if self._amp.shape[0] != modes:  # (modes, 2, N): each mode's terms contiguous
+                shape = (modes, 2, self.num_envs)
                 self._amp, self._omega, self._phase = np.zeros(shape), np.zeros(shape), np.zeros(shape)
-            modes = self.program.modes
-            terms = np.array([self.copies[i]._terms for i in envs], dtype=float).reshape(len(envs), 2, modes, 3)
+            terms = np.array([copies[i]._terms for i in envs], dtype=float).reshape(len(envs), 2, modes, 3)
             terms = terms.transpose(3, 2, 1, 0)  # (a_k, 2π f_k, φ_k), mode, v|ω, env
             self._amp[..., envs], self._omega[..., envs], self._phase[..., envs] = terms
+        elif self._kind is Waypoints:
+            self._target[envs] = [copies[i]._target for i in envs]
+        elif self._kind is External:
+            self._input[envs] = [copies[i]._u for i in envs]
+        elif self._kind is MixedLeader:
+            self._index[envs] = [copies[i].index for i in envs]
+            for m, member in enumerate(self._members):
+                member._load(envs[self._index[envs] == m])
+
+    def set_inputs(self, v: np.ndarray, omega: np.ndarray) -> None:
+        """``external``: every env's input ``(v[i], ω[i])`` (m/s, rad/s) from now on; ``ValueError``
+        naming the env (the message of :meth:`External.set_input`), nothing set, if one is refused."""
+        for i in range(self.num_envs):  # check all before setting any
+            try:
+                External(self.program.v_bound, self.program.omega_bound).set_input(v[i], omega[i])
+            except ValueError as err:
+                raise ValueError(f"env {i}: {err}") from None
+        for i, program in enumerate(self.copies):
+            program.set_input(v[i], omega[i])  # type: ignore[attr-defined]
+        self._input[:, 0], self._input[:, 1] = v, omega
 
     def __call__(self, t: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._evaluate(t, pose, slice(None))
+
+    def _evaluate(self, t: np.ndarray, pose: np.ndarray, envs: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
+        """``(v0, ω0)`` of the envs ``envs`` (indices, or all) at their times ``t`` and poses ``pose``."""
         p, kind = self.program, self._kind
         zero = np.zeros_like(t)
         if kind is Stop:
             return zero, zero.copy()
         if kind is Straight:
-            return zero + p.v, zero
-        if kind is Circle:
-            return zero + p.v, zero + p.omega
+            return zero + p.v, zero  # type: ignore[attr-defined]
+        if kind is Circle or kind is Arc:
+            return zero + p.v, zero + p.omega  # type: ignore[attr-defined]
         if kind is FigureEight:  # int(t // lap) % 2 == 0: left
-            left = np.floor_divide(t, p.lap) % 2.0 == 0.0
-            return zero + p.v, np.where(left, p.omega_bound, -p.omega_bound)
+            left = np.floor_divide(t, p.lap) % 2.0 == 0.0  # type: ignore[attr-defined]
+            return zero + p.v, np.where(left, p.omega_bound, -p.omega_bound)  # type: ignore[attr-defined]
         if kind is StopAndGo:
-            going = np.remainder(t, p.go + p.stop) < p.go
-            return np.where(going, p.v, 0.0), np.where(going, p.omega_bound, 0.0)
+            going = np.remainder(t, p.go + p.stop) < p.go  # type: ignore[attr-defined]
+            return np.where(going, p.v, 0.0), np.where(going, p.omega_bound, 0.0)  # type: ignore[attr-defined]
         if kind is RandomSmooth:  # v_mean + v_amp Σ a_k sin(2π f_k t + φ_k), summed in the scalar order
-            terms = self._amp * np.sin(self._omega * t + self._phase)  # (modes, 2, N)
-            s = np.zeros((2, len(t)))
-            for term in terms:
-                s = s + term
-            return p.v_mean + p.v_amp * s[0], p.omega_amp * s[1]
-        out = np.array([prog(float(ti), tuple(map(float, q))) for prog, ti, q in zip(self.copies, t, pose)])
+            terms = np.multiply(self._omega[..., envs], t)  # (modes, 2, N)
+            terms += self._phase[..., envs]
+            np.sin(terms, out=terms)
+            terms *= self._amp[..., envs]
+            s = terms[0].copy()
+            for term in terms[1:]:
+                s += term
+            return p.v_mean + p.v_amp * s[0], p.omega_amp * s[1]  # type: ignore[attr-defined]
+        if kind is Waypoints:
+            return self._waypoints(pose, envs)
+        if kind is External:
+            inputs = self._input[envs]
+            return inputs[:, 0].copy(), inputs[:, 1].copy()
+        if kind is MixedLeader:
+            return self._mixed(t, pose, envs)
+        copies = self.copies if isinstance(envs, slice) else [self.copies[i] for i in envs]
+        out = np.array([prog(float(ti), tuple(map(float, q))) for prog, ti, q in zip(copies, t, pose)])
         return out[:, 0].copy(), out[:, 1].copy()
 
+    def _mixed(self, t: np.ndarray, pose: np.ndarray, envs: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
+        """:class:`MixedLeader`: each member program on the envs that drew it."""
+        index = self._index[envs]
+        every = np.arange(self.num_envs)[envs]  # env numbers of the rows
+        v, w = np.zeros_like(t), np.zeros_like(t)
+        for m, member in enumerate(self._members):
+            rows = np.flatnonzero(index == m)
+            if len(rows):
+                v[rows], w[rows] = member._evaluate(t[rows], pose[rows], every[rows])
+        return v, w
 
-_VECTORISED = (Stop, Straight, Circle, FigureEight, StopAndGo, RandomSmooth)
+    def _waypoints(self, pose: np.ndarray, envs: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`Waypoints.__call__` of every env: at most one lap of reached waypoints per call
+        (one array pass per waypoint), then pure pursuit of the target, or ``(0, 0)`` with no
+        target left or every waypoint reached. Each env's target index is the program's state."""
+        p: Waypoints = self.program  # type: ignore[assignment]
+        points, count = self._points, len(self._points)
+        x, y, theta = pose[:, 0], pose[:, 1], pose[:, 2]
+        target = self._target[envs]
+        searching = np.ones(len(x), dtype=bool)  # still passing reached waypoints
+        hold = np.zeros(len(x), dtype=bool)  # (0, 0): no target left, or a whole lap reached
+        for _ in range(count + 1):
+            ended = searching & (target >= count)  # past the last point without loop
+            hold |= ended
+            searching &= ~ended
+            goal = points[np.minimum(target, count - 1)]
+            far = np.hypot(goal[:, 0] - x, goal[:, 1] - y) > p.tolerance
+            searching &= ~far
+            if not searching.any():
+                break
+            target[searching] += 1
+            if p.loop:
+                target[searching & (target == count)] = 0
+        hold |= searching  # every waypoint within tolerance: hold still
+        self._target[envs] = target
+        goal = points[np.minimum(target, count - 1)]
+        dx, dy = goal[:, 0] - x, goal[:, 1] - y
+        alpha = wrap_angles(np.arctan2(dy, dx) - theta)  # math.remainder(·, 2π)
+        omega = 2.0 * p.v * np.sin(alpha) / np.maximum(np.hypot(dx, dy), p.tolerance)
+        omega = np.minimum(p.omega_bound, np.maximum(-p.omega_bound, omega))
+        return np.where(hold, 0.0, p.v), np.where(hold, 0.0, omega)
+
+
+_VECTORISED = (Stop, Straight, Circle, Arc, FigureEight, StopAndGo, RandomSmooth, Waypoints, External, MixedLeader)

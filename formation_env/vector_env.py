@@ -112,12 +112,16 @@ class LeaderFollowerVectorEnv:
         self._noise_rngs: list[np.random.Generator] = [np.random.default_rng(0)] * n_env
         #: steps of noise drawn per env and generator call (:func:`noise_block`)
         self.noise_block = block = noise_block(n_env, n)
-        # each env's standard normal draws as its generator gives them, times (σ_p, σ_p, σ_θ):
-        # (env, step, x y θ, robot)
+        # each env's standard normal draws as its generator gives them: (env, step, x y θ, robot),
+        # flat; a step gathers its (x y θ, robot) numbers in the poses' (robot, x y θ) order
         self._noise = np.zeros((n_env if self._noisy else 0, block, 3, n))
-        self._noise_rows = self._noise.reshape(-1, 3, n)  # (env · block + step, x y θ, robot)
-        self._first_row = np.arange(n_env) * block  # each env's first row of _noise_rows
-        self._scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])[:, None]
+        self._noise_flat = self._noise.reshape(-1)
+        turn = (np.arange(3)[None, :] * n + np.arange(n)[:, None]).reshape(-1)  # (robot, x y θ) ← (x y θ, robot)
+        # per env, where in _noise_flat its block's first step keeps each robot's x, y, θ numbers
+        self._numbers = (np.arange(n_env) * (block * 3 * n))[:, None] + turn
+        self._scale = np.ascontiguousarray(  # (σ_p, σ_p, σ_θ) for every robot of every env
+            np.broadcast_to([spec.pose_noise, spec.pose_noise, spec.heading_noise], (n_env, n, 3))
+        )
         self._noise_pos = np.zeros(n_env, dtype=np.intp)
         self._every = np.arange(n_env)
         self._history = np.zeros((spec.latency + 1, n_env, n, 3))  # the latency ring (slot, env, robot, x y θ)
@@ -203,14 +207,7 @@ class LeaderFollowerVectorEnv:
         env's, naming the env, for a value not finite or outside the program's bounds."""
         if not isinstance(self.spec.leader, External):
             raise RuntimeError(f"set_leader_input needs leader='external'; this env's leader is {self.spec.leader!r}")
-        v, omega = np.broadcast_to(v, (self.num_envs,)), np.broadcast_to(omega, (self.num_envs,))
-        for i, program in enumerate(self._leader.copies):  # check all before setting any
-            try:
-                External(program.v_bound, program.omega_bound).set_input(v[i], omega[i])
-            except ValueError as err:
-                raise ValueError(f"env {i}: {err}") from None
-        for i, program in enumerate(self._leader.copies):
-            program.set_input(v[i], omega[i])
+        self._leader.set_inputs(np.broadcast_to(v, (self.num_envs,)), np.broadcast_to(omega, (self.num_envs,)))
 
     def poses(self) -> np.ndarray:
         """True poses ``(num_envs, n_robots, 3)`` ``(x, y, θ)`` (m, rad), leader first."""
@@ -309,30 +306,28 @@ class LeaderFollowerVectorEnv:
                 return poses
             out[...] = poses
             return out
-        everyone = envs is None
-        envs = self._every if envs is None else envs
-        pos, noise, block = self._noise_pos, self._noise, self.noise_block
-        empty = envs[pos[envs] >= block]
-        if len(empty):
-            self._refill(empty)
-        if everyone and pos[0] == pos[-1] and (pos == pos[0]).all():  # in step, in phase: a slice
-            draws = noise[:, pos[0]]
+        pos, block, size = self._noise_pos, self.noise_block, 3 * self._n
+        if envs is None:  # every env (a step): slices, no gathers of env indices
+            if pos.max() >= block:
+                self._refill(np.flatnonzero(pos >= block))
+            where = np.add(self._numbers, np.multiply(pos, size)[:, None])  # (env, robot · x y θ) indices
+            pos += 1
         else:
-            draws = self._noise_rows.take(self._first_row[envs] + pos[envs], axis=0)  # (len(envs), 3, n)
-        pos[envs] += 1
-        return np.add(poses, draws.swapaxes(-1, -2), out=out)  # poses + (σ_p, σ_p, σ_θ) · N(0, 1)
+            empty = envs[pos[envs] >= block]
+            if len(empty):
+                self._refill(empty)
+            where = self._numbers[envs] + pos[envs, None] * size
+            pos[envs] += 1
+        draws = self._noise_flat.take(where).reshape(poses.shape)  # N(0, 1) in the poses' (robot, x y θ) order
+        draws *= self._scale[: len(draws)]  # (σ_p, σ_p, σ_θ) · N(0, 1)
+        return np.add(poses, draws, out=out)
 
     def _refill(self, envs: np.ndarray) -> None:
         """Draw the next block of the envs ``envs``: one generator call per env gives the numbers
-        of ``noise_block`` single-env calls (the generator fills ``out`` in order); scaled by
-        ``(σ_p, σ_p, σ_θ)`` once per block, as the single env scales every step's draw."""
+        of ``noise_block`` single-env calls (the generator fills ``out`` in order)."""
         noise, rngs = self._noise, self._noise_rngs
         for i in envs.tolist():
-            rngs[i].standard_normal(out=noise[i])  # (step, x y θ, robot)
-        if len(envs) == self.num_envs:
-            noise *= self._scale
-        else:
-            noise[envs] *= self._scale
+            rngs[i].standard_normal(out=noise[i])  # (step, x y θ, robot), as the single env's calls
         self._noise_pos[envs] = 0
 
     def _measure_step(self, poses: np.ndarray) -> np.ndarray:

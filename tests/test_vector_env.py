@@ -23,9 +23,12 @@ from test_frame import formations
 from formation_env import RobotParams, leader_follower_v0
 from formation_env.geometry import unicycle_arc, unicycle_arcs
 from formation_env.leaders import (
+    Arc,
     BatchedLeader,
     Circle,
+    External,
     FigureEight,
+    MixedLeader,
     RandomSmooth,
     StopAndGo,
     Waypoints,
@@ -46,16 +49,37 @@ LEADERS = ("stop", "straight", "circle", "figure8", "stop_and_go", "random", "wa
 INITS = STARTS.names()  # every registered start
 
 
-def _programs():
-    """Leader programs by name, as instances with other parameters, and as a callable."""
+def _members():
+    """Leader programs as instances with other parameters, and as a callable."""
     return st.one_of(
-        st.sampled_from(LEADERS),
         st.builds(FigureEight, v=st.floats(0.05, 0.2), radius=st.floats(0.2, 1.0)),
         st.builds(StopAndGo, go=st.floats(0.1, 3.0), stop=st.floats(0.1, 3.0)),
         st.builds(RandomSmooth, modes=st.integers(1, 6), f_max=st.floats(0.05, 1.0), omega_amp=st.floats(0.0, 1.0)),
-        st.builds(Waypoints, points=st.just(((0.5, 0.0), (0.5, 0.5), (0.0, 0.2))), tolerance=st.floats(0.05, 0.3)),
+        st.builds(
+            Waypoints,
+            points=st.sampled_from((((0.5, 0.0), (0.5, 0.5), (0.0, 0.2)), ((0.0, 0.0),), ((0.3, 0.0), (0.31, 0.0)))),
+            tolerance=st.floats(0.05, 0.3), loop=st.booleans(), omega_max=st.floats(0.1, 2.0),
+        ),
+        st.builds(Arc, v=st.floats(-0.2, 0.2), omega=st.floats(-1.0, 1.0)),
+    )
+
+
+def _programs():
+    """Leader programs by name, as instances, mixtures of them (``MixedLeader``, nested once),
+    and a callable."""
+    members = st.one_of(st.sampled_from(LEADERS[:-1]).map(make_leader_named), _members())
+    mixed = st.builds(MixedLeader, st.lists(members, min_size=1, max_size=4))
+    return st.one_of(
+        st.sampled_from(LEADERS),
+        _members(),
+        mixed,
+        st.builds(MixedLeader, st.lists(st.one_of(members, mixed), min_size=1, max_size=3)),
         st.just(lambda t: (0.1, 0.3 * math.sin(t))),
     )
+
+
+def make_leader_named(name: str):
+    return make_leader(name, 0.5, 6.0)
 
 
 @st.composite
@@ -339,6 +363,77 @@ def test_batched_leader_is_the_program_in_every_env(program, seed, times):
     v, w = batched(np.array(times), pose)
     for i in range(3):
         _same((v[i], w[i]), copies[i](times[i], tuple(pose[i])), f"env {i} of {program!r}")
+
+
+@settings(max_examples=60, deadline=None)
+@given(program=_programs(), seed=st.integers(0, 2**32), n_env=st.integers(1, 5))
+def test_batched_leader_is_the_program_over_a_trajectory_with_resets(program, seed, n_env):
+    """Stateful programs (waypoints, mixtures of them) over 300 calls of a leader that drives
+    through the waypoints (some reached, laps of reached points held), envs reset at random
+    times: every env's input is its own copy's, as the single env's program gives it."""
+    program = make_leader(program, 0.5, 6.0)
+    batched = BatchedLeader(program, n_env)
+    rng = np.random.default_rng(seed)
+    twins = [copy.deepcopy(program) for _ in range(n_env)]
+    envs = np.arange(n_env)
+    seeds = rng.integers(0, 2**32, n_env)
+    batched.reset(envs, [np.random.default_rng(s) for s in seeds])
+    for twin, s in zip(twins, seeds):
+        twin.reset(np.random.default_rng(s))
+    pose = np.zeros((n_env, 3))
+    t = np.zeros(n_env)
+    for step in range(300):
+        v, w = batched(t, pose)
+        for i, twin in enumerate(twins):
+            _same((v[i], w[i]), twin(float(t[i]), tuple(map(float, pose[i]))), f"env {i} at step {step}: {program!r}")
+        pose[:, 0] += 0.1 * np.cos(pose[:, 2])  # drive with the input: waypoints get reached
+        pose[:, 1] += 0.1 * np.sin(pose[:, 2])
+        pose[:, 2] += 0.5 * w
+        pose[:, :2] += rng.normal(scale=0.02, size=(n_env, 2))
+        t += 0.05
+        again = np.flatnonzero(rng.random(n_env) < 0.02)
+        if len(again):
+            seeds = rng.integers(0, 2**32, len(again))
+            batched.reset(again, [np.random.default_rng(s) for s in seeds])
+            for i, s in zip(again, seeds):
+                twins[i].reset(np.random.default_rng(s))
+            t[again] = 0.0
+
+
+def test_an_external_leader_in_the_batch_holds_each_envs_input():
+    batched = BatchedLeader(External(0.3, 1.5), 3)
+    batched.reset(np.arange(3), [np.random.default_rng(i) for i in range(3)])
+    v, w = batched(np.zeros(3), np.zeros((3, 3)))
+    assert v.tolist() == w.tolist() == [0.0, 0.0, 0.0]
+    batched.set_inputs(np.array([0.1, 0.2, 0.3]), np.array([1.0, -1.0, 0.0]))
+    v, w = batched(np.ones(3), np.zeros((3, 3)))
+    assert v.tolist() == [0.1, 0.2, 0.3] and w.tolist() == [1.0, -1.0, 0.0]
+    with pytest.raises(ValueError, match="env 2"):
+        batched.set_inputs(np.array([0.1, 0.2, 0.4]), np.zeros(3))
+    assert batched(np.ones(3), np.zeros((3, 3)))[0].tolist() == [0.1, 0.2, 0.3]  # nothing set
+    batched.reset(np.array([1]), [np.random.default_rng(0)])  # a reset starts at (0, 0)
+    assert batched(np.ones(3), np.zeros((3, 3)))[0].tolist() == [0.1, 0.0, 0.3]
+
+
+def test_no_program_of_the_module_is_called_env_by_env(monkeypatch):
+    """Every program of ``leaders`` (and mixtures of them) runs in numpy: no program's
+    ``__call__`` runs per env; a callable's does."""
+    from formation_env import leaders
+
+    calls = []
+    for cls in (leaders.LeaderProgram, *(cls for _, cls in leaders.LEADERS.items()), MixedLeader):
+        if "__call__" in vars(cls):
+            monkeypatch.setattr(cls, "__call__", lambda self, t, pose: calls.append(self) or (0.0, 0.0))
+    programs = [make_leader_named(name) for name in LEADERS]
+    programs += [Arc(), MixedLeader([Circle(), Waypoints(), RandomSmooth(), MixedLeader([Waypoints(), External()])])]
+    for program in programs:
+        batched = BatchedLeader(program, 4)
+        batched.reset(np.arange(4), [np.random.default_rng(i) for i in range(4)])
+        batched(np.ones(4), np.zeros((4, 3)))
+        assert not calls, f"{program!r} was called env by env"
+    monkeypatch.undo()
+    callable_leader = BatchedLeader(make_leader(lambda t: (0.1, 0.0), 0.5, 6.0), 3)
+    assert callable_leader(np.ones(3), np.zeros((3, 3)))[0].tolist() == [0.1] * 3
 
 
 def test_circle_in_the_batch_is_constant():
