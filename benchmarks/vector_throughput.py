@@ -14,6 +14,14 @@ every system at every N, and the figure of a system is the median over rounds. E
 block is timed in wall time and in this process's CPU time; on a shared, loaded
 machine the CPU-time ratios are the steadier ones.
 
+The profile (``PROFILE_ENVS`` envs, every feature on) splits one vector step into its parts
+two ways, both in this process's CPU time (``time.process_time``, which other processes'
+preemption does not inflate) over ``PROFILE_STEPS`` steps: cProfile's cumulative time of each
+part's function, and a timer around each call of each part's function with no profiler
+running (its total over the steps' total); the rest is the step's own Python (infos,
+autoreset bookkeeping), by difference. Autoreset counts the starts, leader resets and first
+measurements of the envs that ended; their first frames are in the frame's parts.
+
 Run from the repository root::
 
     python benchmarks/vector_throughput.py            # full run, writes benchmarks/RESULTS.md
@@ -23,7 +31,9 @@ Run from the repository root::
 from __future__ import annotations
 
 import argparse
+import cProfile
 import os
+import pstats
 import shlex
 import statistics
 import sys
@@ -34,7 +44,9 @@ from collections.abc import Callable
 import numpy as np
 from _common import RESULTS, machine_facts, section_foot, section_head, version, write_section
 
-from formation_env import leader_follower_v0
+from formation_env import leader_follower_v0, vector_env
+from formation_env.leaders import BatchedLeader
+from formation_env.worlds.batched import BatchedKinematicWorld
 
 NAME = "vector_throughput"
 SIZES = (1, 64, 1024, 4096)
@@ -47,6 +59,28 @@ ACTION = (0.05, 0.1)  # (v m/s, ω rad/s) of every follower
 BLOCK = 20000
 #: ... or as many as fit in this many seconds (s), whichever comes first
 SPAN = 0.5
+#: envs and steps of the profile
+PROFILE_ENVS, PROFILE_STEPS = 1024, 300
+#: the parts of a vector step: (label, owner, attribute) of the function that does each
+PARTS = (
+    ("actions: check and clip", vector_env.LeaderFollowerVectorEnv, "_parse"),
+    ("leader programs", BatchedLeader, "__call__"),
+    ("leader bounds check", vector_env.LeaderFollowerVectorEnv, "_check_leader"),
+    ("drive model (saturation, dead band, lag)", vector_env, "drive_step_array"),
+    ("world: exact arcs", BatchedKinematicWorld, "step"),
+    ("measurement: noise and latency ring", vector_env.LeaderFollowerVectorEnv, "_measure_step"),
+    ("frame geometry (cos, sin, reference points)", vector_env, "frame_geometry"),
+    ("observation", vector_env, "observe"),
+    ("local error", vector_env, "local_error"),
+    ("global error", vector_env, "global_error"),
+    ("chart error", vector_env, "chart_error"),
+    ("separations and contact", vector_env, "nearest_distances"),
+    ("reward", vector_env, "reward"),
+    ("parent velocities (infos)", vector_env, "parent_velocities"),
+    ("arena check", vector_env, "outside"),
+    ("autoreset: starts, leader resets, noise", vector_env.LeaderFollowerVectorEnv, "_reset_envs"),
+    ("autoreset: first measurements", vector_env.LeaderFollowerVectorEnv, "_measure_reset"),
+)
 
 
 def _rates(env_steps: int, start: float, cpu: float) -> tuple[float, float]:
@@ -115,11 +149,83 @@ def vmas_block(n_env: int) -> Callable[[], tuple[float, float]] | None:
     return block
 
 
+def _profiled_env() -> tuple[object, np.ndarray]:
+    env = leader_follower_v0.vector_env(PROFILE_ENVS, **CONFIG)
+    env.reset(seed=0)
+    actions = np.broadcast_to(np.array(ACTION, dtype=np.float32), env.action_space.shape).copy()
+    for _ in range(50):  # warm-up
+        env.step(actions)
+    return env, actions
+
+
+def profile_parts() -> tuple[list[tuple[str, float, float, float]], float, float]:
+    """Per part of a step: ``(label, cProfile share, timed share, timed µs per step)``, the step's
+    CPU µs with the timers and with cProfile."""
+    env, actions = _profiled_env()
+    profiler = cProfile.Profile(time.process_time)
+    start = time.process_time()
+    profiler.enable()
+    for _ in range(PROFILE_STEPS):
+        env.step(actions)
+    profiler.disable()
+    profiled_step = (time.process_time() - start) / PROFILE_STEPS
+    stats = pstats.Stats(profiler).stats  # {(file, line, name): (cc, nc, tottime, cumtime, callers)}
+    cumulative = {}
+    for label, owner, name in PARTS:
+        code = getattr(getattr(owner, name), "__code__", None)
+        key = (code.co_filename, code.co_firstlineno, code.co_name) if code else None
+        cumulative[label] = stats[key][3] if key in stats else 0.0
+    step_code = vector_env.LeaderFollowerVectorEnv.step.__code__
+    total = stats[(step_code.co_filename, step_code.co_firstlineno, step_code.co_name)][3]
+
+    env, actions = _profiled_env()  # timed: the CPU time of every call of every part
+    clock = time.process_time
+    calls: dict[str, list[float]] = {label: [] for label, _, _ in PARTS}
+    originals = []
+    for label, owner, name in PARTS:
+        original = getattr(owner, name)
+        originals.append((owner, name, original))
+
+        def timed(*args, _f=original, _calls=calls[label], **kwargs):
+            begin = clock()
+            out = _f(*args, **kwargs)
+            _calls.append(clock() - begin)
+            return out
+
+        setattr(owner, name, timed)
+    try:
+        begin = clock()
+        for _ in range(PROFILE_STEPS):
+            env.step(actions)
+        step = (clock() - begin) / PROFILE_STEPS
+    finally:
+        for owner, name, original in originals:
+            setattr(owner, name, original)
+    rows = []
+    for label, _, _ in PARTS:
+        per_step = sum(calls[label]) / PROFILE_STEPS
+        rows.append((label, cumulative[label] / total, per_step / step, per_step * 1e6))
+    return rows, step * 1e6, profiled_step * 1e6
+
+
+def profile_table(rows: list[tuple[str, float, float, float]], step_us: float, profiled_us: float) -> list[str]:
+    lines = ["| part of a step | cProfile share | timed share | timed µs per step |", "|---|---:|---:|---:|"]
+    for label, profiled, timed, us in sorted(rows, key=lambda r: -r[2]):
+        lines.append(f"| {label} | {profiled:.1%} | {timed:.1%} | {us:.0f} |")
+    rest_profiled = 1.0 - sum(r[1] for r in rows)
+    rest_timed = 1.0 - sum(r[2] for r in rows)
+    lines.append(f"| the step's own Python (infos, glue), by difference | {rest_profiled:.1%} | {rest_timed:.1%} "
+                 f"| {rest_timed * step_us:.0f} |")
+    lines.append(f"| whole step (CPU time; under cProfile {profiled_us:.0f} µs) | 100 % | 100 % | {step_us:.0f} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--rounds", type=int, default=None, help="timed rounds (default 5; quick: 1)")
     p.add_argument("--quick", action="store_true", help="smoke run: one round, N ≤ 64, does not write RESULTS.md")
     p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
+    p.add_argument("--no-profile", action="store_true", help="skip the profile of a step")
     args = p.parse_args(argv)
     rounds = args.rounds or (1 if args.quick else 5)
     sizes = tuple(n for n in SIZES if n <= 64) if args.quick else SIZES
@@ -151,6 +257,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     rows.append(f"| single env | {wall['single']:,.0f} | | 1.0× | | 1.0× | |")
     print("\n".join(rows))
+    profile: list[str] = []
+    if not args.no_profile:
+        profile = profile_table(*profile_parts())
+        print("\n".join(profile))
     if args.quick or args.no_write:
         return 0
     command = "python " + " ".join(shlex.quote(a) for a in ["benchmarks/vector_throughput.py", *sys.argv[1:]])
@@ -167,6 +277,11 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *rows,
         "",
+        *(
+            [f"Profile of one step at {PROFILE_ENVS} envs, the same configuration, {PROFILE_STEPS} steps "
+             "(method: the module docstring of the script):", "", *profile, ""]
+            if profile else []
+        ),
         *section_foot(NAME, command),
     ]
     write_section(NAME, "\n".join(md) + "\n")
