@@ -242,24 +242,34 @@ class FrameGeometry:
     sin: np.ndarray  #: ``sin θ_i``, ``[..., n]``
     rx: np.ndarray  #: reference points' ``x`` (m, world), ``[..., n]``
     ry: np.ndarray  #: reference points' ``y`` (m, world), ``[..., n]``
-    points: np.ndarray  #: reference points ``r_i = (rx, ry)`` (m, world), ``[..., n, 2]``
     rows: np.ndarray  #: ``[4, ..., n]``: ``cos``, ``sin``, ``rx``, ``ry`` stacked (they are its rows)
 
+    @property
+    def points(self) -> np.ndarray:
+        """Reference points ``r_i = (rx, ry)`` (m, world), ``[..., n, 2]`` (a new array)."""
+        return np.stack((self.rx, self.ry), axis=-1)
 
-def frame_geometry(poses: np.ndarray, d: float) -> FrameGeometry:
+
+def frame_geometry(
+    poses: np.ndarray, d: float, heading: tuple[np.ndarray, np.ndarray] | None = None
+) -> FrameGeometry:
     """The :class:`FrameGeometry` of ``poses[..., n, 3]`` (float, already checked, e.g. by
-    :func:`batched`) for output-point distance ``d`` (m): one ``cos`` and one ``sin`` per robot.
-    ``cos``, ``sin``, ``rx``, ``ry`` are the rows of one ``[4, ..., n]`` array (:attr:`FrameGeometry.rows`),
-    so that one gather picks all four for a set of robots."""
+    :func:`batched`) for output-point distance ``d`` (m): one ``cos`` and one ``sin`` per robot,
+    or the ``heading = (cos θ, sin θ)`` a caller already has (``[..., n]`` each, e.g. from
+    :func:`unicycle_arcs`). ``cos``, ``sin``, ``rx``, ``ry`` are the rows of one ``[4, ..., n]``
+    array (:attr:`FrameGeometry.rows`), so that one gather picks all four for a set of robots."""
     theta = poses[..., 2]
     rows = np.empty((4,) + theta.shape)
     c, s, rx, ry = rows
-    np.cos(theta, out=c)
-    np.sin(theta, out=s)
+    if heading is None:
+        np.cos(theta, out=c)
+        np.sin(theta, out=s)
+    else:
+        c[...], s[...] = heading
     np.add(poses[..., 0], np.multiply(c, d, out=rx), out=rx)  # p_i = c_i + d (cos θ_i, sin θ_i)
     np.add(poses[..., 1], np.multiply(s, d, out=ry), out=ry)
     rx[..., 0], ry[..., 0] = poses[..., 0, 0], poses[..., 0, 1]  # the leader is referenced by its centre
-    return FrameGeometry(poses, float(d), c, s, rx, ry, np.stack((rx, ry), axis=-1), rows)
+    return FrameGeometry(poses, float(d), c, s, rx, ry, rows)
 
 
 def frame_of(name: str, poses: object, n: int, d: float | None) -> FrameGeometry:
@@ -309,6 +319,7 @@ def unicycle_arcs(
     dt: float,
     out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     heading: tuple[np.ndarray, np.ndarray] | None = None,
+    new_heading: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`unicycle_arc` of every entry (same shapes; m, rad, m/s, rad/s; ``dt`` in s): the
     chord ``v dt sinc(ω dt / 2)`` along the mid-step heading, the series ``1 − h²/6`` for
@@ -319,6 +330,9 @@ def unicycle_arcs(
     geometry); then the mid-step direction is ``R(h) (cos θ, sin θ)`` with ``h = ω dt / 2``
     (angle addition: ``cos(θ + h) = cos θ cos h − sin θ sin h``, ``sin(θ + h) = sin θ cos h +
     cos θ sin h``), trigonometry of the small ``h`` only, equal to the direct form to rounding.
+    ``new_heading`` (with ``heading``): two arrays that receive ``(cos, sin)`` of the new heading
+    ``θ + 2h``, one more turn by ``h`` of the mid-step direction (no trigonometry at all; each
+    step's rounding adds to the last, so a caller refreshes them from ``θ`` now and then).
     """
     half = np.asarray(0.5 * omega * dt)  # h = ω dt / 2, an array (written in place below)
     sin_half = np.sin(half)
@@ -340,6 +354,10 @@ def unicycle_arcs(
         cos_mid -= s * sin_half  # cos(θ + h)
         sin_mid = s * cos_half
         sin_mid += c * sin_half  # sin(θ + h)
+        if new_heading is not None:  # (cos, sin)(θ + 2h) = R(h) (cos, sin)(θ + h)
+            c_new, s_new = new_heading
+            np.subtract(cos_mid * cos_half, sin_mid * sin_half, out=c_new)
+            np.add(sin_mid * cos_half, cos_mid * sin_half, out=s_new)
     cos_mid *= chord
     sin_mid *= chord
     x_out, y_out, theta_out = out if out is not None else (None, None, None)

@@ -72,6 +72,9 @@ NOISE_BUDGET = 1 << 23
 MIN_NOISE_BLOCK = 16
 #: most envs in one vector env
 MAX_ENVS = 1 << 20
+#: steps the true headings' cos/sin are carried by the arcs' angle addition (each step adds its
+#: rounding, ~1e-16) before they are computed from θ again
+HEADING_REFRESH = 64
 
 
 class LeaderFollowerVectorEnv:
@@ -131,8 +134,10 @@ class LeaderFollowerVectorEnv:
         self._clipped = np.zeros((n_env, n - 1, 2))  # the followers' clipped actions (reused)
         self._high = np.ascontiguousarray(np.broadcast_to(self._lim, self._clipped.shape))  # the box, full size
         self._low = -self._high
-        # cos θ, sin θ of the true headings, from the last frame: the world's next arcs use them
+        # cos θ, sin θ of the true headings of the last frame: the world's next arcs turn them
+        # on (and the frame takes the turned ones) for HEADING_REFRESH steps, then θ's are taken
         self._heading = (np.ones((n_env, n)), np.zeros((n_env, n)))
+        self._carried = 0  # steps since the headings' cos/sin were computed from θ
         self._mask = np.broadcast_to(
             np.array([len(spec.formation.parents(k)) == 2 for k in range(1, n)])[:, None]
             | np.array([True, False]), (n_env, n - 1, 2)
@@ -171,13 +176,15 @@ class LeaderFollowerVectorEnv:
         self._right, self._left, v_body, w_body, self._saturated = drive_step_array(
             spec.robot, self._alpha, self._right, self._left, commands[..., 0], commands[..., 1]
         )
-        w.step(v_body, w_body, self._heading)
+        carry = self._carried < HEADING_REFRESH
+        w.step(v_body, w_body, self._heading, self._heading if carry else None)
+        self._carried = self._carried + 1 if carry else 0
         self._cycle += 1
         self._last, self._body = commands, np.stack((v_body, w_body), axis=-1)
         self._u0 = np.stack((v0, w0), axis=-1)
         poses = w.array  # read only below: the frame's functions return new arrays
         observed = self._measure_step(poses) if self._measured else poses
-        obs, rewards, contact, out, figures = self._frame(poses, observed)
+        obs, rewards, contact, out, figures = self._frame(poses, observed, carried=carry)
         terminated = out | (contact if spec.terminate_on_collision else False)
         truncated = (self._cycle >= spec.max_cycles) & ~terminated
         done = terminated | truncated
@@ -349,17 +356,20 @@ class LeaderFollowerVectorEnv:
         return self._history[(self._head + 1) % size, envs]
 
     def _frame(
-        self, poses: np.ndarray, observed: np.ndarray, envs: np.ndarray | slice = slice(None)
+        self, poses: np.ndarray, observed: np.ndarray, envs: np.ndarray | slice = slice(None), carried: bool = False
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Observations, rewards, contact and outside flags and the infos' figures of the envs
         ``envs`` (all by default) from their true ``poses`` and ``observed`` ones (the reference
-        functions of :mod:`formation_env.observation` and :mod:`formation_env.reward`)."""
+        functions of :mod:`formation_env.observation` and :mod:`formation_env.reward`).
+        ``carried``: the true headings' cos/sin are the world's (all envs)."""
         spec = self.spec
         formation, robot = spec.formation, spec.robot
         last = self._last[envs]
-        seen = frame_geometry(observed, robot.d)  # each frame's shared geometry, computed once
-        true = frame_geometry(poses, robot.d) if observed is not poses else seen
-        self._heading[0][envs], self._heading[1][envs] = true.cos, true.sin  # for the next step's arcs
+        # each frame's shared geometry, computed once
+        true = frame_geometry(poses, robot.d, self._heading if carried else None)
+        seen = frame_geometry(observed, robot.d) if observed is not poses else true
+        if not carried:  # for the next step's arcs
+            self._heading[0][envs], self._heading[1][envs] = true.cos, true.sin
         obs = observe(formation, seen, last, robot.d, self._bound, self._neighbours).astype(np.float32)
         errors, nearest = local_error(formation, true, robot.d), nearest_distances(true)
         rewards = reward(formation, true, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)

@@ -37,7 +37,7 @@ from formation_env.leaders import (
 from formation_env.robot import DriveModel, drive_step_array, lag_factor
 from formation_env.starts import INITS as STARTS
 from formation_env.starts import check_init_name, check_random_start
-from formation_env.vector_env import NOISE_BLOCK
+from formation_env.vector_env import HEADING_REFRESH, MIN_NOISE_BLOCK, NOISE_BLOCK, NOISE_BUDGET, noise_block
 
 TOL = 1e-9
 #: examples of the twin test: each runs a batch for 1000 steps beside as many single envs
@@ -347,6 +347,48 @@ def test_unicycle_arcs_are_unicycle_arc(pose, v, w, dt):
     single = unicycle_arc(*pose, v, w, dt)
     batched = unicycle_arcs(*(np.array([p]) for p in pose), np.array([v]), np.array([w]), dt)
     assert np.allclose([b[0] for b in batched], single, rtol=0.0, atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    pose=st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-50, 50)),
+    v=st.floats(-1, 1),
+    w=st.one_of(st.floats(-10, 10), st.floats(-1e-7, 1e-7), st.just(0.0)),
+    dt=st.floats(1e-4, 1.0),
+)
+def test_unicycle_arcs_from_a_known_heading_are_unicycle_arc(pose, v, w, dt):
+    """Given ``(cos θ, sin θ)``, the arc by angle addition is the direct one to rounding, and the
+    new heading's cos/sin it hands back are those of ``θ + ω dt``."""
+    single = unicycle_arc(*pose, v, w, dt)
+    theta = np.array([pose[2]])
+    turned = (np.zeros(1), np.zeros(1))
+    batched = unicycle_arcs(np.array([pose[0]]), np.array([pose[1]]), theta, np.array([v]), np.array([w]), dt,
+                            heading=(np.cos(theta), np.sin(theta)), new_heading=turned)
+    assert np.allclose([b[0] for b in batched], single, rtol=0.0, atol=1e-12)
+    assert abs(turned[0][0] - math.cos(single[2])) < 1e-12 and abs(turned[1][0] - math.sin(single[2])) < 1e-12
+
+
+def test_the_carried_headings_stay_those_of_the_poses_and_are_refreshed():
+    """The true headings' cos/sin that the world turns on step by step stay within 1e-13 of
+    cos θ, sin θ over many refresh periods, and are computed from θ again every HEADING_REFRESH steps."""
+    vec = leader_follower_v0.vector_env(8, formation="wedge", leader="random", init="random", max_cycles=10**6)
+    vec.reset(seed=3)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for step in range(1, 5 * HEADING_REFRESH + 3):
+        vec.step(rng.uniform(-1.0, 1.0, vec.action_space.shape) * vec.single_action_space.high)
+        theta = vec.poses()[..., 2]
+        worst = max(worst, np.abs(vec._heading[0] - np.cos(theta)).max(), np.abs(vec._heading[1] - np.sin(theta)).max())
+        if step % (HEADING_REFRESH + 1) == 0:  # the refresh step: exactly cos θ, sin θ
+            assert np.array_equal(vec._heading[0], np.cos(theta)) and np.array_equal(vec._heading[1], np.sin(theta))
+    assert 0.0 < worst < 1e-13
+
+
+@pytest.mark.parametrize("num_envs, n", [(1, 3), (3, 5), (1024, 3), (4096, 3), (1 << 20, 50)])
+def test_the_noise_block_keeps_to_its_budget(num_envs, n):
+    block = noise_block(num_envs, n)
+    assert MIN_NOISE_BLOCK <= block <= NOISE_BLOCK
+    assert block * 3 * n * num_envs <= NOISE_BUDGET or block == MIN_NOISE_BLOCK
 
 
 @settings(max_examples=100, deadline=None)

@@ -32,12 +32,20 @@ class BatchedKinematicWorld:
         self.array[envs] = poses
 
     def step(
-        self, v: np.ndarray, omega: np.ndarray, heading: tuple[np.ndarray, np.ndarray] | None = None
+        self,
+        v: np.ndarray,
+        omega: np.ndarray,
+        heading: tuple[np.ndarray, np.ndarray] | None = None,
+        new_heading: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         """Move every robot for one period at body velocities ``v, ω[num_envs, n]`` (m/s, rad/s).
         ``heading``: ``(cos θ, sin θ)`` of the current poses, if known (the env's last frame):
-        :func:`~formation_env.geometry.unicycle_arcs` then needs no trigonometry of ``θ``."""
-        unicycle_arcs(self.x, self.y, self.theta, v, omega, self.dt, out=(self.x, self.y, self.theta), heading=heading)
+        :func:`~formation_env.geometry.unicycle_arcs` then needs no trigonometry of ``θ``, and
+        writes those of the new poses into ``new_heading`` if given."""
+        unicycle_arcs(
+            self.x, self.y, self.theta, v, omega, self.dt,
+            out=(self.x, self.y, self.theta), heading=heading, new_heading=new_heading,
+        )
 
     def poses(self) -> np.ndarray:
         """``(num_envs, n, 3)`` poses ``(x, y, θ)`` (m, rad), a copy."""
