@@ -310,6 +310,14 @@ def norm(vector: np.ndarray) -> np.ndarray:
     return np.hypot(vector[..., 0], vector[..., 1])
 
 
+def lengths(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """``|(dx, dy)| = √(dx² + dy²)`` of every entry (m): :func:`math.hypot` to an ulp for the
+    lengths an env meets (no overflow below 1e150 m), several times faster than ``np.hypot``."""
+    out = np.multiply(dx, dx)
+    out += dy * dy
+    return np.sqrt(out, out=out)
+
+
 def unicycle_arcs(
     x: np.ndarray,
     y: np.ndarray,

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from formation_env.formation import FormationSpec, parent_table
-from formation_env.geometry import FrameGeometry, batched, frame_of, last_axis_max, last_axis_min, wrap_angles
+from formation_env.geometry import FrameGeometry, batched, frame_of, last_axis_max, last_axis_min, lengths, wrap_angles
 from formation_env.robot import RobotParams
 from formation_env.validation import number
 
@@ -92,16 +92,19 @@ def _robot_poses(poses: np.ndarray | FrameGeometry) -> np.ndarray:
 def _base_turn(formation: FormationSpec, g: FrameGeometry) -> tuple[np.ndarray, np.ndarray]:
     """Per follower, ``(cos, sin)`` ``[..., n − 1]`` of the angle that carries the leader frame
     onto its parents' actual frame: the parent's heading ``θ_j`` for one parent (§2), for two
-    the turn of the desired base ``o_a − o_b`` onto the actual one ``r_b − r_a`` (§3; none if
-    the parents coincide)."""
+    the turn of the desired base ``w = o_a − o_b`` onto the actual one ``u = r_b − r_a`` (§3),
+    ``(u·w, w×u) / (|u| |w|)`` as ``geometry.desired_two_parents`` (none if the parents coincide)."""
     table = parent_table(formation)
     a, b = table.parents[:, 0], table.parents[:, 1]
     two = table.mask[:, 1]
     ux, uy = g.rx[..., b[two]] - g.rx[..., a[two]], g.ry[..., b[two]] - g.ry[..., a[two]]  # r_b − r_a
     wx, wy = (table.offsets[two, 0] - table.offsets[two, 1]).T  # o_a − o_b = r_b,des − r_a,des
-    turn = np.where((ux != 0.0) | (uy != 0.0), np.arctan2(uy, ux) - np.arctan2(wy, wx), 0.0)
+    norm = lengths(ux, uy) * np.hypot(wx, wy)
+    apart = norm != 0.0
+    norm[~apart] = 1.0
     c, s = g.cos[..., a], g.sin[..., a]  # one parent: cos θ_j, sin θ_j (gathered: new arrays)
-    c[..., two], s[..., two] = np.cos(turn), np.sin(turn)
+    c[..., two] = np.where(apart, (ux * wx + uy * wy) / norm, 1.0)
+    s[..., two] = np.where(apart, (wx * uy - wy * ux) / norm, 0.0)
     return c, s
 
 
@@ -127,7 +130,7 @@ def local_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: 
     """``e_k = |p_k − local goal|`` (m) of every follower: ``[..., n − 1]``."""
     g = frame_of("poses", poses, formation.n_robots, d)
     gx, gy = _local_goal_xy(formation, g)
-    return np.hypot(g.rx[..., 1:] - gx, g.ry[..., 1:] - gy)
+    return lengths(g.rx[..., 1:] - gx, g.ry[..., 1:] - gy)
 
 
 def _global_goal_xy(formation: FormationSpec, g: FrameGeometry) -> tuple[np.ndarray, np.ndarray]:
@@ -147,7 +150,7 @@ def global_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d:
     """``|p_k − (c0 + R(θ0) p_des)|`` (m) of every follower: ``[..., n − 1]``."""
     g = frame_of("poses", poses, formation.n_robots, d)
     gx, gy = _global_goal_xy(formation, g)
-    return np.hypot(g.rx[..., 1:] - gx, g.ry[..., 1:] - gy)
+    return lengths(g.rx[..., 1:] - gx, g.ry[..., 1:] - gy)
 
 
 def chart_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: float) -> np.ndarray:
@@ -165,7 +168,7 @@ def chart_error(formation: FormationSpec, poses: np.ndarray | FrameGeometry, d: 
     base[..., two] = np.arctan2(g.ry[..., b[two]] - g.ry[..., a[two]], g.rx[..., b[two]] - g.rx[..., a[two]])
     l_des, psi_des = table.chart_goals[:, 0], table.chart_goals[:, 1]
     out = np.empty(fx.shape + (2,))
-    np.subtract(np.hypot(fx, fy), l_des, out=out[..., 0])
+    np.subtract(lengths(fx, fy), l_des, out=out[..., 0])
     out[..., 1] = wrap_angles(np.arctan2(fy, fx) - base - psi_des)
     return out
 
