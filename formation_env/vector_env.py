@@ -196,8 +196,7 @@ class LeaderFollowerVectorEnv:
             final_info = {key: value.copy() for key, value in figures.items()}
             self._reset_envs(envs, [None] * len(envs))
             new = self._frame(w.array[envs], self._measure_reset(envs), envs)
-            obs = obs.copy()
-            obs[envs] = new[0]
+            obs[envs] = new[0]  # obs is the frame's own new array
             for key, value in new[4].items():
                 infos[key] = infos[key].copy()
                 infos[key][envs] = value
@@ -293,10 +292,10 @@ class LeaderFollowerVectorEnv:
 
     def _check_leader(self, v0: np.ndarray, w0: np.ndarray, t: np.ndarray) -> None:
         program = self.spec.leader
-        bad = ~(np.isfinite(v0) & np.isfinite(w0))
-        bad |= (np.abs(v0) > program.v_bound + 1e-9) | (np.abs(w0) > program.omega_bound + 1e-9)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
+        good = np.abs(v0) <= program.v_bound + 1e-9  # False for NaN: not finite or out of bounds is bad
+        good &= np.abs(w0) <= program.omega_bound + 1e-9
+        if not good.all():
+            i = int(np.flatnonzero(~good)[0])
             raise ValueError(
                 f"leader program {program!r} returned ({v0[i]}, {w0[i]}) at t = {t[i]} s in env {i}: "
                 "not finite or outside its declared bounds"

@@ -549,3 +549,16 @@ def test_an_external_leader_takes_per_env_inputs_as_the_single_env():
     assert vec._leader.copies[0]._u == (0.1, 0.5)  # nothing set by the refused call
     with pytest.raises(RuntimeError, match="external"):
         leader_follower_v0.vector_env(1).set_leader_input(0.1, 0.0)
+
+
+@pytest.mark.parametrize("bad", [(float("nan"), 0.0), (0.0, float("inf")), (0.9, 0.0), (0.1, -7.0)])
+def test_a_leader_input_not_finite_or_out_of_bounds_raises_naming_the_env(bad):
+    """As the single env: a program that breaks its declared bounds (or returns a non-finite
+    input) raises ``ValueError`` at the step it does, naming the env and the time."""
+    vec = leader_follower_v0.vector_env(2, leader=lambda t: bad if t > 0.12 else (0.1, 0.0))
+    vec.reset(seed=0)
+    zero = np.zeros(vec.action_space.shape)
+    for _ in range(3):
+        vec.step(zero)
+    with pytest.raises(ValueError, match=r"in env 0: not finite or outside its declared bounds"):
+        vec.step(zero)
