@@ -31,9 +31,11 @@ Seeding: ``reset(seed=s)`` seeds env ``i`` with ``s + i``; ``reset(seed=[s_0, �
 seed per env (``None`` entries: from entropy). Env ``i`` then draws exactly what a single
 env reset with its seed draws: each env owns the single env's generators (start,
 leader program, measurement noise). Noise is drawn per env in blocks of
-:data:`NOISE_BLOCK` steps (one generator call per env every ``NOISE_BLOCK`` steps, the
-same numbers as one call per step); that per-env loop is the cost of matching the
-single env. ``tests/test_vector_env.py`` holds every env of the batch equal to a single
+:func:`noise_block` steps (up to :data:`NOISE_BLOCK`; one generator call per env per block,
+the same numbers as one call per step, gathered by index each step in the poses' order);
+that per-env call, and drawing the normals themselves, is the cost of matching the single
+env. Leader programs run batched without per-env Python (:class:`~formation_env.leaders.BatchedLeader`;
+callables excepted). ``tests/test_vector_env.py`` holds every env of the batch equal to a single
 kinematic env (within 1e-9) over random configurations, seeds and actions.
 
 The math is not copied: observations are :func:`formation_env.observation.observe`,
@@ -42,7 +44,13 @@ functions of :mod:`formation_env.reward`, all handed one
 :func:`formation_env.geometry.frame_geometry` per frame (headings' cos/sin and reference
 points computed once for the true and once for the measured poses), the drive model
 :func:`formation_env.robot.drive_step_array`, the world
-:class:`formation_env.worlds.batched.BatchedKinematicWorld`. Units: m, s, rad.
+:class:`formation_env.worlds.batched.BatchedKinematicWorld`. One ``cos``/``sin`` per heading
+and step at most: the world's arcs turn the true headings' cos/sin on by angle addition
+(trigonometry of the half turn ``ω dt / 2`` only) and the true frame takes them, computed
+from ``θ`` again every :data:`HEADING_REFRESH` steps so that rounding cannot build up
+(they stay within 1e-13 of ``cos θ``, ``sin θ``); the measured frame's noisy headings get
+their own. The latency ring is an index into preallocated slots, the commands a reused
+buffer. Units: m, s, rad.
 """
 
 from __future__ import annotations
