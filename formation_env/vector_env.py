@@ -136,6 +136,8 @@ class LeaderFollowerVectorEnv:
         self._noise_pos = np.zeros(n_env, dtype=np.intp)
         self._every = np.arange(n_env)
         self._history = np.zeros((spec.latency + 1, n_env, n, 3))  # the latency ring (slot, env, robot, x y θ)
+        # cos, sin of every slot's measured headings (slot, cos | sin, env, robot): the measured frame's
+        self._seen_heading = np.zeros((spec.latency + 1, 2, n_env, n))
         self._head = 0
         self._lim = self.single_action_space.high.astype(float)
         self._commands = np.zeros((n_env, n, 2))  # this step's commands, leader first (reused)
@@ -187,12 +189,15 @@ class LeaderFollowerVectorEnv:
         carry = self._carried < HEADING_REFRESH
         w.step(v_body, w_body, self._heading, self._heading if carry else None)
         self._carried = self._carried + 1 if carry else 0
+        if not carry:  # the true headings' cos/sin from θ again
+            np.cos(w.theta, out=self._heading[0])
+            np.sin(w.theta, out=self._heading[1])
         self._cycle += 1
         self._last, self._body = commands, np.stack((v_body, w_body), axis=-1)
         self._u0 = np.stack((v0, w0), axis=-1)
         poses = w.array  # read only below: the frame's functions return new arrays
         observed = self._measure_step(poses) if self._measured else poses
-        obs, rewards, contact, out, figures = self._frame(poses, observed, carried=carry)
+        obs, rewards, contact, out, figures = self._frame(poses, observed, known=True)
         terminated = out | (contact if spec.terminate_on_collision else False)
         truncated = (self._cycle >= spec.max_cycles) & ~terminated
         done = terminated | truncated
@@ -310,16 +315,17 @@ class LeaderFollowerVectorEnv:
             )
 
     def _measured_poses(
-        self, poses: np.ndarray, envs: np.ndarray | None = None, out: np.ndarray | None = None
-    ) -> np.ndarray:
+        self, poses: np.ndarray, envs: np.ndarray | None = None, out: np.ndarray | None = None, turns: bool = False
+    ) -> np.ndarray | None:
         """Poses as the camera sees them: ``poses + (σ_p, σ_p, σ_θ) · N(0, 1)`` from each env's
         own noise generator (the single env's ``_measure``), for all envs or those in ``envs``;
-        written to ``out`` if given."""
+        written to ``out`` if given. ``turns``: return the heading noise ``σ_θ · N(0, 1)``
+        (``None`` without noise) instead of the poses."""
         if not self._noisy:
             if out is None:
-                return poses
+                return None if turns else poses
             out[...] = poses
-            return out
+            return None if turns else out
         pos, block, size = self._noise_pos, self.noise_block, 3 * self._n
         if envs is None:  # every env (a step): slices, no gathers of env indices
             if pos.max() >= block:
@@ -334,7 +340,8 @@ class LeaderFollowerVectorEnv:
             pos[envs] += 1
         draws = self._noise_flat.take(where).reshape(poses.shape)  # N(0, 1) in the poses' (robot, x y θ) order
         draws *= self._scale[: len(draws)]  # (σ_p, σ_p, σ_θ) · N(0, 1)
-        return np.add(poses, draws, out=out)
+        measured = np.add(poses, draws, out=out)
+        return draws[..., 2] if turns else measured
 
     def _refill(self, envs: np.ndarray) -> None:
         """Draw the next block of the envs ``envs``: one generator call per env gives the numbers
@@ -347,9 +354,18 @@ class LeaderFollowerVectorEnv:
     def _measure_step(self, poses: np.ndarray) -> np.ndarray:
         """This step's measurement into the latency ring; the one ``latency`` steps old out."""
         size = self.spec.latency + 1
-        self._head = (self._head + 1) % size
-        self._measured_poses(poses, out=self._history[self._head])
-        return self._history[(self._head + 1) % size]
+        self._head = head = (self._head + 1) % size
+        noise = self._measured_poses(poses, out=self._history[head], turns=True)
+        self._seen_heading[head] = self._heading  # cos θ, sin θ of the true headings ...
+        if noise is not None:  # ... turned by the heading noise ε: cos(θ + ε), sin(θ + ε) (angle addition)
+            c, s = self._seen_heading[head]
+            cos_e, sin_e = np.cos(noise), np.sin(noise)
+            c_new = c * cos_e
+            c_new -= s * sin_e
+            s *= cos_e
+            s += self._heading[0] * sin_e
+            c[...] = c_new
+        return self._history[(head + 1) % size]
 
     def _measure_reset(self, envs: np.ndarray) -> np.ndarray:
         """The single env's reset for the envs ``envs``: the ring filled with one measurement,
@@ -360,22 +376,29 @@ class LeaderFollowerVectorEnv:
         size = self.spec.latency + 1
         self._history[:, envs] = self._measured_poses(poses, envs)
         self._history[self._head, envs] = self._measured_poses(poses, envs)
+        theta = self._history[:, envs][..., 2]  # (slot, env, robot)
+        ring_cos, ring_sin = self._seen_heading[:, 0], self._seen_heading[:, 1]  # (slot, env, robot) views
+        ring_cos[:, envs], ring_sin[:, envs] = np.cos(theta), np.sin(theta)
         return self._history[(self._head + 1) % size, envs]
 
     def _frame(
-        self, poses: np.ndarray, observed: np.ndarray, envs: np.ndarray | slice = slice(None), carried: bool = False
+        self, poses: np.ndarray, observed: np.ndarray, envs: np.ndarray | slice = slice(None), known: bool = False
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Observations, rewards, contact and outside flags and the infos' figures of the envs
         ``envs`` (all by default) from their true ``poses`` and ``observed`` ones (the reference
         functions of :mod:`formation_env.observation` and :mod:`formation_env.reward`).
-        ``carried``: the true headings' cos/sin are the world's (all envs)."""
+        ``known`` (a step, all envs): the headings' cos/sin are those the step carried (true) and
+        measured (the latency ring's); otherwise computed from the poses' ``θ`` and kept."""
         spec = self.spec
         formation, robot = spec.formation, spec.robot
         last = self._last[envs]
         # each frame's shared geometry, computed once
-        true = frame_geometry(poses, robot.d, self._heading if carried else None)
-        seen = frame_geometry(observed, robot.d) if observed is not poses else true
-        if not carried:  # for the next step's arcs
+        true = frame_geometry(poses, robot.d, self._heading if known else None)
+        if observed is poses:
+            seen = true
+        else:
+            seen = frame_geometry(observed, robot.d, self._seen_heading[(self._head + 1) % len(self._history)] if known else None)
+        if not known:  # for the next step's arcs
             self._heading[0][envs], self._heading[1][envs] = true.cos, true.sin
         obs = observe(formation, seen, last, robot.d, self._bound, self._neighbours).astype(np.float32)
         errors, nearest = local_error(formation, true, robot.d), nearest_distances(true)
