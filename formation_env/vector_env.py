@@ -236,18 +236,16 @@ class LeaderFollowerVectorEnv:
     def _seeds(self, seed: Any) -> list[int | None]:
         if seed is None:
             return [None] * self.num_envs
-        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-            seeds: list[Any] = [int(seed) + i for i in range(self.num_envs)]
-        elif isinstance(seed, (list, tuple, np.ndarray)):
-            seeds = list(seed)
+        if isinstance(seed, (list, tuple, np.ndarray)):
+            seeds: list[Any] = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must list one seed per env ({self.num_envs}), got {len(seeds)}")
-        else:
+            # each None (from entropy) or an integer ≥ 0, ValueError naming the env
+            return [None if s is None else integer(f"seed of env {i}", s, minimum=0) for i, s in enumerate(seeds)]
+        if not isinstance(seed, (int, np.integer)) or isinstance(seed, (bool, np.bool_)):
             raise ValueError(f"seed must be None, an integer ≥ 0 or a list of {self.num_envs} of them, got {seed!r}")
-        for i, s in enumerate(seeds):
-            if s is not None and (isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0):
-                raise ValueError(f"seed of env {i} must be None or an integer ≥ 0, got {s!r}")
-        return seeds
+        first = integer("seed", seed, minimum=0)
+        return [first + i for i in range(self.num_envs)]
 
     def _reset_envs(self, envs: np.ndarray, seeds: Sequence[int | None]) -> None:
         """What the single env's ``reset(seed)`` does, for the envs ``envs``: the same generators,

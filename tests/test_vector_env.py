@@ -308,8 +308,17 @@ def test_bad_actions_and_seeds_name_what_is_wrong():
     assert np.array_equal(vec.poses(), before)  # nothing moved
     with pytest.raises(ValueError, match="one seed per env"):
         vec.reset(seed=[1, 2])
-    with pytest.raises(ValueError, match="env 2"):
+    with pytest.raises(ValueError, match="seed of env 2 must be an integer ≥ 0, got -3"):
         vec.reset(seed=[1, 2, -3])
+    with pytest.raises(ValueError, match="seed of env 1 must be an integer"):
+        vec.reset(seed=[1, 2.0, 3])
+    with pytest.raises(ValueError, match="seed of env 0 must be an integer"):
+        vec.reset(seed=(True, 2, 3))
+    with pytest.raises(ValueError, match="seed must be an integer ≥ 0, got -1"):
+        vec.reset(seed=-1)
+    with pytest.raises(ValueError, match="seed must be None, an integer"):
+        vec.reset(seed="7")
+    assert vec.reset(seed=[None, np.int64(5), 6])[0].shape == vec.observation_space.shape
 
 
 # --- the array twins of the scalar functions ---------------------------------------------
