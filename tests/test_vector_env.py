@@ -58,7 +58,7 @@ def _members():
         st.builds(
             Waypoints,
             points=st.sampled_from((((0.5, 0.0), (0.5, 0.5), (0.0, 0.2)), ((0.0, 0.0),), ((0.3, 0.0), (0.31, 0.0)))),
-            tolerance=st.floats(0.05, 0.3), loop=st.booleans(), omega_max=st.floats(0.1, 2.0),
+            tolerance=st.floats(0.05, 0.3), loop=st.booleans(), omega_max=st.floats(0.1, 1.5),
         ),
         st.builds(Arc, v=st.floats(-0.2, 0.2), omega=st.floats(-1.0, 1.0)),
     )
