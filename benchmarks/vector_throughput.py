@@ -55,6 +55,8 @@ CONFIG = {
     "pose_noise": 0.005, "heading_noise": 0.01, "latency": 2, "max_cycles": 1200,
 }
 ACTION = (0.05, 0.1)  # (v m/s, ω rad/s) of every follower
+#: the targets at TARGET_ENVS envs: vector env-steps/s over the single env's and over VMAS's
+TARGET_ENVS, TARGET_SINGLE, TARGET_VMAS = 1024, 20.0, 5.0
 #: env-steps per timed block (at least 3 steps of the batch) ...
 BLOCK = 20000
 #: ... or as many as fit in this many seconds (s), whichever comes first
@@ -147,6 +149,23 @@ def vmas_block(n_env: int) -> Callable[[], tuple[float, float]] | None:
         return _rates(done * n_env, start, cpu)
 
     return block
+
+
+def target_rows(wall: dict[str, float], cpu: dict[str, float]) -> list[str]:
+    """The targets at :data:`TARGET_ENVS` envs against the wall-time and CPU-time ratios of this run."""
+    rows = ["| target at 1024 envs | wall time | CPU time |", "|---|---:|---:|"]
+    vec = f"vector {TARGET_ENVS}"
+    pairs = [("single", TARGET_SINGLE, "the single kinematic env")]
+    if f"vmas {TARGET_ENVS}" in wall:
+        pairs.append((f"vmas {TARGET_ENVS}", TARGET_VMAS, "VMAS-CPU `navigation`"))
+    for peer, target, what in pairs:
+        cells = []
+        for rates in (wall, cpu):
+            ratio = rates[vec] / rates[peer]
+            verdict = "met" if ratio >= target else f"missed by {1 - ratio / target:.0%}"
+            cells.append(f"{ratio:.1f}× ({verdict})")
+        rows.append(f"| ≥ {target:g}× {what} | {cells[0]} | {cells[1]} |")
+    return rows
 
 
 def _profiled_env() -> tuple[object, np.ndarray]:
@@ -256,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
             f"| {cpu[f'vector {n}'] / cpu['single']:.1f}× | {cpu_peer} |"
         )
     rows.append(f"| single env | {wall['single']:,.0f} | | 1.0× | | 1.0× | |")
+    rows += ["", *target_rows(wall, cpu)] if f"vector {TARGET_ENVS}" in wall else []
     print("\n".join(rows))
     profile: list[str] = []
     if not args.no_profile:
