@@ -134,7 +134,6 @@ class LeaderFollowerVectorEnv:
             np.broadcast_to([spec.pose_noise, spec.pose_noise, spec.heading_noise], (n_env, n, 3))
         )
         self._noise_pos = np.zeros(n_env, dtype=np.intp)
-        self._every = np.arange(n_env)
         self._history = np.zeros((spec.latency + 1, n_env, n, 3))  # the latency ring (slot, env, robot, x y θ)
         # cos, sin of every slot's measured headings (slot, cos | sin, env, robot): the measured frame's
         self._seen_heading = np.zeros((spec.latency + 1, 2, n_env, n))
@@ -394,8 +393,9 @@ class LeaderFollowerVectorEnv:
         true = frame_geometry(poses, robot.d, self._heading if known else None)
         if observed is poses:
             seen = true
-        else:
-            seen = frame_geometry(observed, robot.d, self._seen_heading[(self._head + 1) % len(self._history)] if known else None)
+        else:  # the measured headings' cos/sin: the latency ring's slot read out with the poses
+            ring = self._seen_heading[(self._head + 1) % len(self._history)] if known else None
+            seen = frame_geometry(observed, robot.d, ring)
         if not known:  # for the next step's arcs
             self._heading[0][envs], self._heading[1][envs] = true.cos, true.sin
         obs = observe(formation, seen, last, robot.d, self._bound, self._neighbours).astype(np.float32)
