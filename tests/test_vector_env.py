@@ -23,9 +23,12 @@ from test_frame import formations
 from formation_env import RobotParams, leader_follower_v0
 from formation_env.geometry import unicycle_arc, unicycle_arcs
 from formation_env.leaders import (
+    Arc,
     BatchedLeader,
     Circle,
+    External,
     FigureEight,
+    MixedLeader,
     RandomSmooth,
     StopAndGo,
     Waypoints,
@@ -34,7 +37,7 @@ from formation_env.leaders import (
 from formation_env.robot import DriveModel, drive_step_array, lag_factor
 from formation_env.starts import INITS as STARTS
 from formation_env.starts import check_init_name, check_random_start
-from formation_env.vector_env import NOISE_BLOCK
+from formation_env.vector_env import HEADING_REFRESH, MIN_NOISE_BLOCK, NOISE_BLOCK, NOISE_BUDGET, noise_block
 
 TOL = 1e-9
 #: examples of the twin test: each runs a batch for 1000 steps beside as many single envs
@@ -46,16 +49,37 @@ LEADERS = ("stop", "straight", "circle", "figure8", "stop_and_go", "random", "wa
 INITS = STARTS.names()  # every registered start
 
 
-def _programs():
-    """Leader programs by name, as instances with other parameters, and as a callable."""
+def _members():
+    """Leader programs as instances with other parameters, and as a callable."""
     return st.one_of(
-        st.sampled_from(LEADERS),
         st.builds(FigureEight, v=st.floats(0.05, 0.2), radius=st.floats(0.2, 1.0)),
         st.builds(StopAndGo, go=st.floats(0.1, 3.0), stop=st.floats(0.1, 3.0)),
         st.builds(RandomSmooth, modes=st.integers(1, 6), f_max=st.floats(0.05, 1.0), omega_amp=st.floats(0.0, 1.0)),
-        st.builds(Waypoints, points=st.just(((0.5, 0.0), (0.5, 0.5), (0.0, 0.2))), tolerance=st.floats(0.05, 0.3)),
+        st.builds(
+            Waypoints,
+            points=st.sampled_from((((0.5, 0.0), (0.5, 0.5), (0.0, 0.2)), ((0.0, 0.0),), ((0.3, 0.0), (0.31, 0.0)))),
+            tolerance=st.floats(0.05, 0.3), loop=st.booleans(), omega_max=st.floats(0.1, 1.5),
+        ),
+        st.builds(Arc, v=st.floats(-0.2, 0.2), omega=st.floats(-1.0, 1.0)),
+    )
+
+
+def _programs():
+    """Leader programs by name, as instances, mixtures of them (``MixedLeader``, nested once),
+    and a callable."""
+    members = st.one_of(st.sampled_from(LEADERS[:-1]).map(make_leader_named), _members())
+    mixed = st.builds(MixedLeader, st.lists(members, min_size=1, max_size=4))
+    return st.one_of(
+        st.sampled_from(LEADERS),
+        _members(),
+        mixed,
+        st.builds(MixedLeader, st.lists(st.one_of(members, mixed), min_size=1, max_size=3)),
         st.just(lambda t: (0.1, 0.3 * math.sin(t))),
     )
+
+
+def make_leader_named(name: str):
+    return make_leader(name, 0.5, 6.0)
 
 
 @st.composite
@@ -284,8 +308,17 @@ def test_bad_actions_and_seeds_name_what_is_wrong():
     assert np.array_equal(vec.poses(), before)  # nothing moved
     with pytest.raises(ValueError, match="one seed per env"):
         vec.reset(seed=[1, 2])
-    with pytest.raises(ValueError, match="env 2"):
+    with pytest.raises(ValueError, match="seed of env 2 must be an integer ≥ 0, got -3"):
         vec.reset(seed=[1, 2, -3])
+    with pytest.raises(ValueError, match="seed of env 1 must be an integer"):
+        vec.reset(seed=[1, 2.0, 3])
+    with pytest.raises(ValueError, match="seed of env 0 must be an integer"):
+        vec.reset(seed=(True, 2, 3))
+    with pytest.raises(ValueError, match="seed must be an integer ≥ 0, got -1"):
+        vec.reset(seed=-1)
+    with pytest.raises(ValueError, match="seed must be None, an integer"):
+        vec.reset(seed="7")
+    assert vec.reset(seed=[None, np.int64(5), 6])[0].shape == vec.observation_space.shape
 
 
 # --- the array twins of the scalar functions ---------------------------------------------
@@ -325,6 +358,48 @@ def test_unicycle_arcs_are_unicycle_arc(pose, v, w, dt):
     assert np.allclose([b[0] for b in batched], single, rtol=0.0, atol=1e-12)
 
 
+@settings(max_examples=200, deadline=None)
+@given(
+    pose=st.tuples(st.floats(-5, 5), st.floats(-5, 5), st.floats(-50, 50)),
+    v=st.floats(-1, 1),
+    w=st.one_of(st.floats(-10, 10), st.floats(-1e-7, 1e-7), st.just(0.0)),
+    dt=st.floats(1e-4, 1.0),
+)
+def test_unicycle_arcs_from_a_known_heading_are_unicycle_arc(pose, v, w, dt):
+    """Given ``(cos θ, sin θ)``, the arc by angle addition is the direct one to rounding, and the
+    new heading's cos/sin it hands back are those of ``θ + ω dt``."""
+    single = unicycle_arc(*pose, v, w, dt)
+    theta = np.array([pose[2]])
+    turned = (np.zeros(1), np.zeros(1))
+    batched = unicycle_arcs(np.array([pose[0]]), np.array([pose[1]]), theta, np.array([v]), np.array([w]), dt,
+                            heading=(np.cos(theta), np.sin(theta)), new_heading=turned)
+    assert np.allclose([b[0] for b in batched], single, rtol=0.0, atol=1e-12)
+    assert abs(turned[0][0] - math.cos(single[2])) < 1e-12 and abs(turned[1][0] - math.sin(single[2])) < 1e-12
+
+
+def test_the_carried_headings_stay_those_of_the_poses_and_are_refreshed():
+    """The true headings' cos/sin that the world turns on step by step stay within 1e-13 of
+    cos θ, sin θ over many refresh periods, and are computed from θ again every HEADING_REFRESH steps."""
+    vec = leader_follower_v0.vector_env(8, formation="wedge", leader="random", init="random", max_cycles=10**6)
+    vec.reset(seed=3)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for step in range(1, 5 * HEADING_REFRESH + 3):
+        vec.step(rng.uniform(-1.0, 1.0, vec.action_space.shape) * vec.single_action_space.high)
+        theta = vec.poses()[..., 2]
+        worst = max(worst, np.abs(vec._heading[0] - np.cos(theta)).max(), np.abs(vec._heading[1] - np.sin(theta)).max())
+        if step % (HEADING_REFRESH + 1) == 0:  # the refresh step: exactly cos θ, sin θ
+            assert np.array_equal(vec._heading[0], np.cos(theta)) and np.array_equal(vec._heading[1], np.sin(theta))
+    assert 0.0 < worst < 1e-13
+
+
+@pytest.mark.parametrize("num_envs, n", [(1, 3), (3, 5), (1024, 3), (4096, 3), (1 << 20, 50)])
+def test_the_noise_block_keeps_to_its_budget(num_envs, n):
+    block = noise_block(num_envs, n)
+    assert MIN_NOISE_BLOCK <= block <= NOISE_BLOCK
+    assert block * 3 * n * num_envs <= NOISE_BUDGET or block == MIN_NOISE_BLOCK
+
+
 @settings(max_examples=100, deadline=None)
 @given(program=_programs(), seed=st.integers(0, 2**32), times=st.lists(st.floats(0.0, 200.0), min_size=3, max_size=3))
 def test_batched_leader_is_the_program_in_every_env(program, seed, times):
@@ -339,6 +414,77 @@ def test_batched_leader_is_the_program_in_every_env(program, seed, times):
     v, w = batched(np.array(times), pose)
     for i in range(3):
         _same((v[i], w[i]), copies[i](times[i], tuple(pose[i])), f"env {i} of {program!r}")
+
+
+@settings(max_examples=60, deadline=None)
+@given(program=_programs(), seed=st.integers(0, 2**32), n_env=st.integers(1, 5))
+def test_batched_leader_is_the_program_over_a_trajectory_with_resets(program, seed, n_env):
+    """Stateful programs (waypoints, mixtures of them) over 300 calls of a leader that drives
+    through the waypoints (some reached, laps of reached points held), envs reset at random
+    times: every env's input is its own copy's, as the single env's program gives it."""
+    program = make_leader(program, 0.5, 6.0)
+    batched = BatchedLeader(program, n_env)
+    rng = np.random.default_rng(seed)
+    twins = [copy.deepcopy(program) for _ in range(n_env)]
+    envs = np.arange(n_env)
+    seeds = rng.integers(0, 2**32, n_env)
+    batched.reset(envs, [np.random.default_rng(s) for s in seeds])
+    for twin, s in zip(twins, seeds):
+        twin.reset(np.random.default_rng(s))
+    pose = np.zeros((n_env, 3))
+    t = np.zeros(n_env)
+    for step in range(300):
+        v, w = batched(t, pose)
+        for i, twin in enumerate(twins):
+            _same((v[i], w[i]), twin(float(t[i]), tuple(map(float, pose[i]))), f"env {i} at step {step}: {program!r}")
+        pose[:, 0] += 0.1 * np.cos(pose[:, 2])  # drive with the input: waypoints get reached
+        pose[:, 1] += 0.1 * np.sin(pose[:, 2])
+        pose[:, 2] += 0.5 * w
+        pose[:, :2] += rng.normal(scale=0.02, size=(n_env, 2))
+        t += 0.05
+        again = np.flatnonzero(rng.random(n_env) < 0.02)
+        if len(again):
+            seeds = rng.integers(0, 2**32, len(again))
+            batched.reset(again, [np.random.default_rng(s) for s in seeds])
+            for i, s in zip(again, seeds):
+                twins[i].reset(np.random.default_rng(s))
+            t[again] = 0.0
+
+
+def test_an_external_leader_in_the_batch_holds_each_envs_input():
+    batched = BatchedLeader(External(0.3, 1.5), 3)
+    batched.reset(np.arange(3), [np.random.default_rng(i) for i in range(3)])
+    v, w = batched(np.zeros(3), np.zeros((3, 3)))
+    assert v.tolist() == w.tolist() == [0.0, 0.0, 0.0]
+    batched.set_inputs(np.array([0.1, 0.2, 0.3]), np.array([1.0, -1.0, 0.0]))
+    v, w = batched(np.ones(3), np.zeros((3, 3)))
+    assert v.tolist() == [0.1, 0.2, 0.3] and w.tolist() == [1.0, -1.0, 0.0]
+    with pytest.raises(ValueError, match="env 2"):
+        batched.set_inputs(np.array([0.1, 0.2, 0.4]), np.zeros(3))
+    assert batched(np.ones(3), np.zeros((3, 3)))[0].tolist() == [0.1, 0.2, 0.3]  # nothing set
+    batched.reset(np.array([1]), [np.random.default_rng(0)])  # a reset starts at (0, 0)
+    assert batched(np.ones(3), np.zeros((3, 3)))[0].tolist() == [0.1, 0.0, 0.3]
+
+
+def test_no_program_of_the_module_is_called_env_by_env(monkeypatch):
+    """Every program of ``leaders`` (and mixtures of them) runs in numpy: no program's
+    ``__call__`` runs per env; a callable's does."""
+    from formation_env import leaders
+
+    calls = []
+    for cls in (leaders.LeaderProgram, *(cls for _, cls in leaders.LEADERS.items()), MixedLeader):
+        if "__call__" in vars(cls):
+            monkeypatch.setattr(cls, "__call__", lambda self, t, pose: calls.append(self) or (0.0, 0.0))
+    programs = [make_leader_named(name) for name in LEADERS]
+    programs += [Arc(), MixedLeader([Circle(), Waypoints(), RandomSmooth(), MixedLeader([Waypoints(), External()])])]
+    for program in programs:
+        batched = BatchedLeader(program, 4)
+        batched.reset(np.arange(4), [np.random.default_rng(i) for i in range(4)])
+        batched(np.ones(4), np.zeros((4, 3)))
+        assert not calls, f"{program!r} was called env by env"
+    monkeypatch.undo()
+    callable_leader = BatchedLeader(make_leader(lambda t: (0.1, 0.0), 0.5, 6.0), 3)
+    assert callable_leader(np.ones(3), np.zeros((3, 3)))[0].tolist() == [0.1] * 3
 
 
 def test_circle_in_the_batch_is_constant():
@@ -412,3 +558,16 @@ def test_an_external_leader_takes_per_env_inputs_as_the_single_env():
     assert vec._leader.copies[0]._u == (0.1, 0.5)  # nothing set by the refused call
     with pytest.raises(RuntimeError, match="external"):
         leader_follower_v0.vector_env(1).set_leader_input(0.1, 0.0)
+
+
+@pytest.mark.parametrize("bad", [(float("nan"), 0.0), (0.0, float("inf")), (0.9, 0.0), (0.1, -7.0)])
+def test_a_leader_input_not_finite_or_out_of_bounds_raises_naming_the_env(bad):
+    """As the single env: a program that breaks its declared bounds (or returns a non-finite
+    input) raises ``ValueError`` at the step it does, naming the env and the time."""
+    vec = leader_follower_v0.vector_env(2, leader=lambda t: bad if t > 0.12 else (0.1, 0.0))
+    vec.reset(seed=0)
+    zero = np.zeros(vec.action_space.shape)
+    for _ in range(3):
+        vec.step(zero)
+    with pytest.raises(ValueError, match=r"in env 0: not finite or outside its declared bounds"):
+        vec.step(zero)
