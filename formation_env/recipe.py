@@ -23,6 +23,7 @@ from typing import Any
 from formation_env import leader_follower_v0
 from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.leaders import LEADERS, LeaderChoice
+from formation_env.observation import SHAPE_MODES
 from formation_env.robot import RobotParams
 from formation_env.starts import INITS, InitFn, check_init_name
 from formation_env.validation import integer, number
@@ -74,6 +75,10 @@ class Recipe:
     terminate_on_collision: bool = True
     #: the K nearest other robots in every observation (``leader_follower_v1``'s block); 0: v0's layout
     neighbours: int = 0
+    #: ``"parent"`` (v0's goals, the paper's) or ``"leader"`` (slots in the leader's frame, through the
+    #: relayed leader frame block of ``leader_follower_v1``); ``relay_latency`` steps per hop
+    shape: str = "parent"
+    relay_latency: int = 1
 
     def __post_init__(self) -> None:
         if isinstance(self.formation, str):
@@ -97,6 +102,9 @@ class Recipe:
         integer("recipe physics_substeps", self.physics_substeps, minimum=1)
         integer("recipe latency", self.latency, minimum=0)
         integer("recipe neighbours", self.neighbours, minimum=0)
+        integer("recipe relay_latency", self.relay_latency, minimum=0)
+        if not isinstance(self.shape, str) or self.shape not in SHAPE_MODES:
+            raise ValueError(f"recipe shape must be one of {list(SHAPE_MODES)}, got {self.shape!r}")
         number("recipe dt", self.dt, positive=True, unit=" s")
         if self.arena is not None:
             number("recipe arena", self.arena, positive=True, unit=" m")
@@ -135,6 +143,7 @@ class Recipe:
             "terminate_on_collision": self.terminate_on_collision,
             # only when asked for, so that recipes of v0's layout give the very keywords they always gave
             **({"neighbours": self.neighbours} if self.neighbours else {}),
+            **({"shape": self.shape, "relay_latency": self.relay_latency} if self.shape != "parent" else {}),
         }
 
     def _leader(self, formation: FormationSpec) -> Any:

@@ -42,6 +42,21 @@ def test_a_recipe_builds_the_env_its_keywords_build_bit_for_bit(world):
     assert _trajectory(recipe.make_env()) == _trajectory(direct)
 
 
+def test_a_leader_shape_recipe_builds_v1s_env_bit_for_bit():
+    from formation_env import leader_follower_v1
+
+    recipe = Recipe(formation="wedge", init="random", world="kinematic", max_cycles=40, pose_noise=0.005,
+                    latency=1, neighbours=3, shape="leader", relay_latency=2, terminate_on_collision=False)
+    direct = leader_follower_v1.parallel_env(formation="wedge", init="random", dynamics="kinematic", max_cycles=40,
+                                             pose_noise=0.005, latency=1, relay_latency=2,
+                                             terminate_on_collision=False)
+    built = recipe.make_env()
+    assert built.unwrapped.spec.shape == "leader" and built.unwrapped.spec.relay_latency == 2
+    assert _trajectory(built) == _trajectory(direct)
+    # a parent-shape recipe gives v0's keywords as before: no shape keyword at all
+    assert "shape" not in Recipe().env_kwargs() and "relay_latency" not in Recipe().env_kwargs()
+
+
 def test_the_training_task_builds_its_env_from_a_recipe_as_before():
     from baselines.rl.tasks import DEFAULT_TASK, mixed_leader, mixed_start
     from formation_env.formation import preset
@@ -103,6 +118,9 @@ BAD_FIELDS = {
     "collision_penalty": [-1.0, None],
     "walls": [1, "yes", None],
     "terminate_on_collision": [0, "no"],
+    "neighbours": [-1, 1.5, None],
+    "shape": ["global", None, 1, "Leader"],
+    "relay_latency": [-1, 0.5, None],
 }
 
 
