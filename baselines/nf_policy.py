@@ -43,7 +43,9 @@ from typing import Any
 import numpy as np
 
 from baselines.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
+from baselines import nf_batch as nfb
 from baselines.checks import check_agents
+from baselines.nf_batch import OneParentRows, TwoParentRows, one_parent_rows, two_parent_rows
 from baselines.navigation import (
     Evaluation,
     Gains,
@@ -56,8 +58,9 @@ from baselines.navigation import (
     recovery_direction,
     saturate,
 )
-from baselines.observations import Parent, observed_parents, parents_from_poses
+from baselines.observations import MASK_THRESHOLD, SLOTS, Parent, observed_parents, parents_from_poses
 from formation_env.formation import LEADER, FormationSpec
+from formation_env.observation import HEADING, MASK, NEIGHBOUR_SIZE, OBS_SIZE, REF
 from formation_env.robot import RobotParams, wheel_speeds
 from formation_env.validation import number
 
@@ -245,6 +248,173 @@ class FollowerController:
         return lv, lw
 
 
+#: the navigation functions of a follower with one parent, and with two, in the order the
+#: switching of :meth:`FollowerController._choose` visits them (the batch's function index)
+FUNCTIONS = {1: ("one",), 2: ("outside", "inside")}
+#: the batch's ``active`` entry of a follower that has no active function (``active is None``)
+NO_FUNCTION = -1
+
+
+@dataclass
+class BatchDiagnostics:
+    """:class:`Diagnostics` of one follower over a batch of envs: ``(num_envs,)`` arrays (``V``:
+    one per function of :data:`FUNCTIONS`; ``active``: index into them, :data:`NO_FUNCTION` for
+    none; ``commanded``: ``(num_envs, 2)``), and ``command``, the float64 ``(v, ω)`` sent."""
+
+    names: tuple[str, ...]
+    recovery: np.ndarray  #: the mode is "recovery" (else "nf")
+    active: np.ndarray
+    V: np.ndarray  #: ``(n_functions, num_envs)``
+    psi_error: np.ndarray
+    commanded: np.ndarray
+    saturation: np.ndarray
+    lift: np.ndarray
+    resting: np.ndarray
+    switches: np.ndarray
+    command: np.ndarray
+
+
+class BatchFollowerController:
+    """:class:`FollowerController` of one follower in every env of a batch, its state as
+    ``(num_envs,)`` arrays; the twin of that reference, on the math of :mod:`baselines.nf_batch`.
+
+    ``geometry`` is the follower's chart constants per row (:class:`~baselines.nf_batch.OneParentRows`
+    or :class:`~baselines.nf_batch.TwoParentRows`); today the formation's, repeated."""
+
+    def __init__(self, geometry: OneParentRows | TwoParentRows, robot: RobotParams, options: NFOptions) -> None:
+        self.geometry = geometry
+        self.two = isinstance(geometry, TwoParentRows)
+        self.names = FUNCTIONS[2 if self.two else 1]
+        self.n_env = len(geometry[0])
+        self.d = robot.d
+        self.v_max, self.omega_max = robot.v_max, robot.omega_max
+        self.wheel_base = robot.wheel_base
+        self.band = robot.dead_band if options.dead_band == "lift" else 0.0
+        self.lift_target = min(options.lift_margin * self.band, robot.wheel_speed_max)
+        self.options = options
+        n = self.n_env
+        self.active = np.full(n, NO_FUNCTION, dtype=np.intp)
+        self.recovering = np.zeros(n, dtype=bool)
+        self.previous_psi = np.full(n, np.nan)  #: NaN: no previous ψ̃ (``None`` in the reference)
+        self.switches = np.zeros(n, dtype=np.int64)
+        self.resting = np.zeros(n, dtype=bool)
+        self.last_lift = np.full((n, 2), np.nan)  #: NaN rows: no lifted command last step
+
+    def reset(self, rows: np.ndarray) -> None:
+        """:meth:`FollowerController.reset` of the envs ``rows`` (a ``(num_envs,)`` bool mask)."""
+        self.active[rows] = NO_FUNCTION
+        self.recovering[rows] = False
+        self.previous_psi[rows] = np.nan
+        self.switches[rows] = 0
+        self.resting[rows] = False
+        self.last_lift[rows] = np.nan
+
+    def evaluate(self, parents: list[nfb.Parents]) -> list[nfb.Evaluations]:
+        """Every navigation function of the follower, in the order of ``self.names``."""
+        o, g = self.options, self.geometry
+        if self.two:
+            (ax, ay, _, _), (bx, by, _, _) = parents
+            return list(nfb.evaluate_two_parents(ax, ay, bx, by, g, o.gains, o.scaling, o.inside_rate))
+        return [nfb.evaluate_one_parent(*parents[0], g, o.gains)]
+
+    def _choose(self, evals: list[nfb.Evaluations]) -> np.ndarray:
+        """The function index to act with per row, :data:`NO_FUNCTION` to recover (§3, §4; the
+        reference's :meth:`FollowerController._choose`)."""
+        V = np.stack([e.V for e in evals])
+        margin = np.stack([e.margin for e in evals])
+        usable = np.isfinite(V)
+        rows = np.arange(self.n_env)
+        active = self.active
+        kept = active != NO_FUNCTION
+        held = kept & usable[np.where(kept, active, 0), rows]
+        # entering: any domain from a fresh start, else only one we are well inside
+        need = np.where(self.recovering | kept, SWITCH_MARGIN, 0.0)
+        eligible = usable & (margin >= need)
+        entered = np.where(eligible.any(axis=0), np.argmin(np.where(eligible, V, math.inf), axis=0), NO_FUNCTION)
+        # held: switch only to a function smaller by more than the hysteresis
+        current = V[np.where(held, active, 0), rows]
+        best = active.copy()
+        for j in range(len(evals)):
+            better = (j != active) & usable[j] & (margin[j] >= SWITCH_MARGIN) & (V[j] < current - SWITCH_HYSTERESIS)
+            best = np.where(better, j, best)
+        return np.where(held, best, entered)
+
+    def command(self, parents: list[nfb.Parents]) -> BatchDiagnostics:
+        """The reference's :meth:`FollowerController.command` on every row: the diagnostics, whose
+        ``command`` is the ``(v, ω)`` (m/s, rad/s) to send."""
+        o = self.options
+        with np.errstate(all="ignore"):  # off-domain rows are computed, then not selected
+            evals = self.evaluate(parents)
+            choice = self._choose(evals)
+            acting = choice != NO_FUNCTION
+            pick = np.where(acting, choice, 0)
+
+            def chosen(values: list[np.ndarray]) -> np.ndarray:
+                return np.choose(pick, values)
+
+            psi_wrapped = chosen([e.psi_error for e in evals])
+            previous = np.where(choice == self.active, self.previous_psi, np.nan)
+            psi = nfb.branch(psi_wrapped, previous, o.ridge_delta)
+            e = nfb.Evaluations(
+                V=chosen([e.V for e in evals]), psi_error=psi,
+                grad_l=(chosen([e.grad_l[0] for e in evals]), chosen([e.grad_l[1] for e in evals])),
+                grad_psi=(chosen([e.grad_psi[0] for e in evals]), chosen([e.grad_psi[1] for e in evals])),
+                rate=chosen([e.rate for e in evals]), margin=chosen([e.margin for e in evals]),
+            )
+            v_nf, w_nf, solved = nfb.chart_command(e, psi, o.gains, self.d)
+            nf = acting & solved
+            self.switches += nf & (self.active != NO_FUNCTION) & (choice != self.active)
+            # outside every domain: move away from the parents through J⁻¹ (§4)
+            dx, dy = nfb.recovery_direction([(p[0], p[1]) for p in parents])
+            speed = o.recovery_speed
+            u_v = np.where(nf, v_nf, speed * dx)
+            u_w = np.where(nf, w_nf, speed * dy / self.d)
+            self.active = np.where(nf, choice, NO_FUNCTION)
+            self.recovering = ~nf
+            self.previous_psi = np.where(nf, psi, np.nan)
+            v, w, factor = nfb.saturate(u_v, u_w, self.v_max, self.omega_max, o.saturation)
+            lift = np.ones(self.n_env)
+            if self.band > 0.0:
+                v, w, lift = self._compensate(v, w, parents, nf)
+            else:
+                self.resting[:] = False
+                self.last_lift[:] = np.nan
+        return BatchDiagnostics(
+            names=self.names, recovery=~nf, active=self.active.copy(), V=np.stack([e.V for e in evals]),
+            psi_error=np.where(nf, psi, np.nan), commanded=np.stack((u_v, u_w), axis=-1), saturation=factor,
+            lift=lift, resting=self.resting.copy(), switches=self.switches.copy(), command=np.stack((v, w), axis=-1),
+        )
+
+    def _compensate(
+        self, v: np.ndarray, w: np.ndarray, parents: list[nfb.Parents], nf: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`FollowerController._compensate` (§11) on the rows ``nf`` (a navigation function
+        acts); recovering rows keep their command and neither rest nor remember a lift."""
+        o, g = self.options, self.geometry
+        if self.two:
+            (ax, ay, _, _), (bx, by, _, _) = parents
+            error = nfb.goal_distance_two(ax, ay, bx, by, g)
+        else:
+            error = nfb.goal_distance_one(*parents[0], g)
+        right, left = nfb.wheel_speeds(v, w, self.wheel_base)  # the law's own faster wheel, in bands
+        peak = np.maximum(np.abs(right), np.abs(left)) / self.band
+        settle = (error < o.rest_within) | ((error < o.wake_beyond) & (peak < o.rest_share))
+        resting = np.where(self.resting, ~(error > o.wake_beyond), settle)
+        lv, lw, lift = nfb.lift_dead_band(v, w, self.wheel_base, self.lift_target)
+        lv, lw, lift = np.where(resting, v, lv), np.where(resting, w, lw), np.where(resting, 1.0, lift)
+        pv = np.nan_to_num(self.last_lift[:, 0], nan=0.0)
+        pw = np.nan_to_num(self.last_lift[:, 1], nan=0.0)
+        # ṗ = (v, d ω) reversed near the goal: the goal was crossed, come to rest
+        crossed = (lift > 1.0) & (error < o.wake_beyond) & (pv * lv + self.d * self.d * pw * lw < 0.0)
+        resting |= crossed
+        lv, lw, lift = np.where(crossed, v, lv), np.where(crossed, w, lw), np.where(crossed, 1.0, lift)
+        lifted = nf & (lift > 1.0)
+        self.last_lift = np.where(lifted[:, None], np.stack((lv, lw), axis=-1), np.nan)
+        self.resting = nf & resting
+        sv, sw, _ = nfb.saturate(lv, lw, self.v_max, self.omega_max, "scale")
+        return np.where(lifted, sv, v), np.where(lifted, sw, w), np.where(nf, lift, 1.0)
+
+
 def follower_geometry(
     formation: FormationSpec, k: int, robot: RobotParams, options: NFOptions
 ) -> OneParentGeometry | TwoParentGeometry:
@@ -281,6 +451,9 @@ class NavigationFunctionPolicy:
         }
         self._n_parents = {agent: len(formation.parents(k)) for k, agent in enumerate(self.agents, start=1)}
         self.diagnostics: dict[str, Diagnostics] = {}
+        self._batch_controllers: dict[str, BatchFollowerController] = {}
+        #: per follower, what :meth:`batch` did at its last call
+        self.batch_diagnostics: dict[str, BatchDiagnostics] = {}
 
     @classmethod
     def for_env(cls, env: Any, **options: Any) -> NavigationFunctionPolicy:
@@ -310,6 +483,89 @@ class NavigationFunctionPolicy:
             v, w, self.diagnostics[agent] = self.controllers[agent].command(parents)
             actions[agent] = np.array((v, w), dtype=np.float32)
         return actions
+
+    def reset_batch(self) -> None:
+        """Forget the switching state of :meth:`batch`: its next call starts every env afresh."""
+        self._batch_controllers = {}
+        self.batch_diagnostics = {}
+
+    def batch(self, observations: Any, fresh: Any = None) -> np.ndarray:
+        """``(v, ω)`` (m/s, rad/s, float32) of shape ``(num_envs, n_followers, 2)`` for the
+        observations ``(num_envs, n_followers, m)`` of a batch of envs (the vector env's; follower
+        ``k`` at index ``k − 1``): each row what :meth:`__call__` answers for that env, with one
+        switching state per env and follower (:class:`BatchFollowerController`). ``fresh``:
+        ``(num_envs,)`` bool, the envs whose episode starts with these observations (their state
+        is cleared first); the first call, a batch of another size, or :meth:`reset_batch` starts
+        every env afresh. ``batch_diagnostics[agent]`` holds each follower's
+        :class:`BatchDiagnostics`. ``ValueError`` naming the env and follower for an observation
+        the dict interface refuses; nothing is changed then."""
+        obs = self._batch_observations(observations)
+        n_env = obs.shape[0]
+        controllers = self._batch_controllers
+        start = self._fresh_rows(fresh, n_env)
+        if not controllers or next(iter(controllers.values())).n_env != n_env:
+            controllers = self._batch_controllers = {
+                agent: BatchFollowerController(self._rows(k, n_env), self.robot, self.options)
+                for k, agent in enumerate(self.agents, start=1)
+            }
+        elif start.any():
+            for controller in controllers.values():
+                controller.reset(start)
+        actions = np.empty((n_env, len(self.agents), 2), dtype=np.float32)
+        self.batch_diagnostics = {}
+        for index, agent in enumerate(self.agents):
+            parents = [
+                tuple(obs[:, index, base + offset] for offset in (REF, REF + 1, HEADING, HEADING + 1))
+                for base in SLOTS[: self._n_parents[agent]]
+            ]
+            diag = self.batch_diagnostics[agent] = controllers[agent].command(parents)
+            actions[:, index] = diag.command
+        return actions
+
+    def _rows(self, k: int, n_env: int) -> OneParentRows | TwoParentRows:
+        """Follower ``k``'s chart constants on ``n_env`` rows: the formation's, repeated (a chart
+        goal read from each observation would be built here instead)."""
+        geometry = self.controllers[self.agents[k - 1]].geometry
+        if isinstance(geometry, TwoParentGeometry):
+            return two_parent_rows(geometry, n_env)
+        return one_parent_rows(geometry, n_env)
+
+    @staticmethod
+    def _fresh_rows(fresh: Any, n_env: int) -> np.ndarray:
+        """``fresh`` as a ``(num_envs,)`` bool mask (``None``: no env restarts)."""
+        if fresh is None:
+            return np.zeros(n_env, dtype=bool)
+        start = np.asarray(fresh)
+        if start.shape != (n_env,) or start.dtype.kind not in "biu":
+            raise ValueError(f"fresh must be {n_env} booleans (one per env), got shape {start.shape} and dtype {start.dtype}")
+        return start.astype(bool)
+
+    def _batch_observations(self, observations: Any) -> np.ndarray:
+        """``(num_envs, n_followers, m)`` float64 observations; ``ValueError`` for another shape or
+        dtype, and, naming the env and follower, for a row :func:`observed_parents` refuses (not
+        finite, or masks contradicting the formation)."""
+        obs = np.asarray(observations)
+        n_fol = len(self.agents)
+        if obs.dtype.kind not in "fiu" or obs.ndim != 3 or obs.shape[0] < 1 or obs.shape[1] != n_fol or not (
+            obs.shape[2] >= OBS_SIZE and (obs.shape[2] - OBS_SIZE) % NEIGHBOUR_SIZE == 0
+        ):
+            raise ValueError(
+                f"batch observations must be numeric of shape (num_envs, {n_fol}, {OBS_SIZE} + "
+                f"{NEIGHBOUR_SIZE} K), got shape {obs.shape} and dtype {obs.dtype}"
+            )
+        obs = obs.astype(np.float64, copy=False)
+        finite = np.isfinite(obs).all(axis=-1)
+        masks = obs[:, :, [base + MASK for base in SLOTS]] > MASK_THRESHOLD
+        expected = np.array([[slot < self._n_parents[a] for slot in range(len(SLOTS))] for a in self.agents])
+        bad = ~finite | (masks != expected).any(axis=-1)
+        if bad.any():
+            i, k = np.argwhere(bad)[0]
+            agent = self.agents[k]
+            try:
+                observed_parents(agent, obs[i, k], self._n_parents[agent])
+            except ValueError as err:
+                raise ValueError(f"env {i}: {err}") from None
+        return obs
 
     def act_from_poses(self, poses: Sequence[tuple[float, float, float]]) -> dict[str, np.ndarray]:
         """The same law fed from true poses instead of observations (for checks and the real robots)."""
