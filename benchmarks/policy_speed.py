@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 import shlex
 import statistics
 import sys
@@ -44,6 +45,8 @@ from _common import RESULTS, machine_facts, section_foot, section_head, write_se
 from baselines import NavigationFunctionPolicy
 from formation_env import leader_follower_v0
 
+#: batch sizes of the batched policy's rows (envs of the kinematic vector env)
+BATCH_ENVS = (1, 64, 1024, 4096)
 TARGET_RATIO = 0.5  # policy call < 0.5 × env step (default env: triangle, substeps=5)
 SEED = 0
 
@@ -79,10 +82,13 @@ class System:
     (fewer if its recording wrapped or the episode ended); ``reset()`` (untimed) is called
     whenever ``run`` stopped short."""
 
-    def __init__(self, name: str, run: Callable[[int], int], reset: Callable[[], object]) -> None:
+    def __init__(
+        self, name: str, run: Callable[[int], int], reset: Callable[[], object], calls: int | None = None
+    ) -> None:
         self.name = name
         self.run = run
         self.reset = reset
+        self.calls = calls  # calls per timed block, if not the run's --calls
         self.samples: list[float] = []  # seconds per call, one per timed block
 
     def block(self, n: int) -> float:
@@ -143,17 +149,54 @@ def step_system(name: str, env, actions: list[dict]) -> System:
     return System(name, run, reset)
 
 
+def batch_recording(num_envs: int, samples: int) -> list[np.ndarray]:
+    """The first ``samples`` observation batches ``(num_envs, n_followers, 16)`` of the kinematic
+    vector env (triangle, leader circle, every env seeded ``SEED + i``) driven by the batched
+    policy from ``reset(seed=SEED)``."""
+    env = leader_follower_v0.vector_env(num_envs, formation="triangle", leader="circle")
+    policy = NavigationFunctionPolicy.for_env(env.single_env)
+    obs, _ = env.reset(seed=SEED)
+    recorded = []
+    fresh = np.ones(num_envs, dtype=bool)
+    for _ in range(samples):
+        recorded.append(obs.copy())
+        obs, _, _, _, infos = env.step(policy.batch(obs, fresh=fresh))
+        fresh = infos.get("_final_obs", np.zeros(num_envs, dtype=bool))
+    return recorded
+
+
+def batch_system(name: str, policy, batches: list[np.ndarray], calls: int) -> System:
+    """``policy.batch`` on the recorded batches in order (its state carried; restarted at the wrap)."""
+    state = {"i": 0}
+
+    def run(n: int) -> int:
+        i = state["i"]
+        k = min(n, len(batches) - i)
+        for obs in batches[i:i + k]:
+            policy.batch(obs)
+        state["i"] = i + k
+        return k
+
+    def reset() -> None:
+        if state["i"] >= len(batches):
+            policy.reset_batch()
+            state["i"] = 0
+
+    policy.reset_batch()
+    return System(name, run, reset, calls)
+
+
 # --- measurement ------------------------------------------------------------------------
 
 
 def measure(systems: list[System], rounds: int, calls: int, warmup: int) -> None:
     for s in systems:
-        s.block(warmup)
+        s.block(min(warmup, s.calls) if s.calls else warmup)
     for r in range(rounds):
         shift = r % len(systems)
         for s in systems[shift:] + systems[:shift]:
             gc.collect()
-            s.samples.append(s.block(calls))
+            s.samples.append(s.block(s.calls or calls))
 
 
 def med_us(s: System) -> float:
@@ -214,7 +257,11 @@ def build_report(args, rows, ratios, notes, elapsed, command) -> tuple[str, str]
         "actions`, every follower) against one `env.step(actions)` of `leader_follower_v0.parallel_env("
         "formation=…, leader=\"circle\", physics_substeps=…)` (pymunk dynamics, other arguments "
         "default). Target, on the default env (triangle, 2 followers, 5 substeps): one policy call "
-        f"< {TARGET_RATIO:g} × one env step.",
+        f"< {TARGET_RATIO:g} × one env step. Beside them, `NavigationFunctionPolicy.batch(obs)` on "
+        "`(num_envs, 2, 16)` observation batches of the kinematic `leader_follower_v0.vector_env(num_envs, "
+        "formation=\"triangle\", leader=\"circle\")` driven by the batch itself (recorded first, fed in "
+        "order, its switching state carried), in µs per follower row, against the dict call's µs per "
+        "follower; its timed blocks hold about 2 000 follower rows (at least 2 calls).",
         "",
         f"Method: {method}",
         "",
@@ -287,7 +334,13 @@ def main(argv: list[str] | None = None) -> int:
                                    recordings["wedge5"][0]),
         "step_wedge5": step_system("env.step, wedge, substeps=5", envs["wedge5"], recordings["wedge5"][1]),
     }
-    systems = list(keys.values())
+    batched = {}
+    for n_env in BATCH_ENVS:  # about 2 000 follower-rows per timed block, at least 2 calls
+        block = max(2, -(-args.calls * 4 // n_env))
+        samples = min(args.samples, max(4, 2 * block))
+        batched[n_env] = batch_system(f"policy.batch, triangle, {n_env} envs", NavigationFunctionPolicy.for_env(
+            envs["tri5"]), batch_recording(n_env, samples), block)
+    systems = list(keys.values()) + list(batched.values())
     measure(systems, args.rounds, args.calls, args.warmup)
     elapsed = time.perf_counter() - t0
 
@@ -307,6 +360,13 @@ def main(argv: list[str] | None = None) -> int:
         ("policy µs per follower, triangle", f"{pol_tri / n_tri:.1f}", "—", "—"),
         ("policy µs per follower, wedge", f"{pol_wedge / n_wedge:.1f}", "—", "—"),
     ]
+    scalar = pol_tri / n_tri
+    for n_env, system in batched.items():
+        per = med_us(system) / (n_env * n_tri)
+        ratios.append((f"policy.batch µs per follower, triangle, {n_env} envs (scalar {scalar:.1f})",
+                       f"{per:.2f}", "—", f"{scalar / per:.1f}× faster" if per < scalar else
+                       f"{per / scalar:.1f}× slower"))
+    notes.append(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
     command = " ".join(["python benchmarks/policy_speed.py", *map(shlex.quote, argv)])
     text, section = build_report(args, rows, ratios, notes, elapsed, command)
