@@ -94,6 +94,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formation_env.apps.compare.batched import plan, run_group
 from formation_env.apps.compare.figures import (  # noqa: F401  (re-exported)
     plot_errors,
     plot_gamma,
@@ -140,17 +141,18 @@ from formation_env.validation import integer
 from formation_env.worlds import WORLDS
 
 
-def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar) -> list[Episode]:
+def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar, offset: int = 0) -> list[Episode]:
     """Run ``jobs`` serially (``workers == 1``) or in a pool of ``workers`` processes; the episodes come
     back in the order of ``jobs`` and are the same either way (each job seeds its own env and policy).
-    ``progress`` is a flag, or a bar to update and leave open for the phases that follow."""
+    ``progress`` is a flag, or a bar to update (``offset`` episodes already done) and leave open for
+    the phases that follow."""
     own_bar = not isinstance(progress, ProgressBar)
     bar = ProgressBar(len(jobs), "compare", enabled=bool(progress)) if own_bar else progress
     episodes: list[Episode] = []
     if workers == 1 or len(jobs) <= 1:
         for job in jobs:
             episodes.append(run_job(job))
-            bar.update(len(episodes))
+            bar.update(offset + len(episodes))
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -161,10 +163,29 @@ def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar) ->
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
             for episode in pool.map(run_job, jobs, chunksize=chunk):
                 episodes.append(episode)
-                bar.update(len(episodes))
+                bar.update(offset + len(episodes))
     if own_bar:
         bar.close(len(episodes))
     return episodes
+
+
+def _run_local(jobs: Sequence[Job], workers: int, bar: ProgressBar, batched: bool) -> list[Episode]:
+    """The episodes of ``jobs`` in their order: with ``batched``, the kinematic cells of the policies
+    that answer a batch through the vector env (:mod:`~formation_env.apps.compare.batched`, in
+    this process, the bar advancing with their steps), then the rest by :func:`_run_all`."""
+    groups, serial = plan(jobs) if batched else ([], list(range(len(jobs))))
+    results: dict[Job, Episode] = {}
+    done = 0
+    for group in groups:
+        size = len(group.jobs)
+        for episode, job in zip(run_group(group, lambda share: bar.update(done + int(share * size))), group.jobs):
+            results[job] = episode
+        done += size
+        bar.update(done)
+    rest = [jobs[i] for i in serial]
+    for job, episode in zip(rest, _run_all(rest, workers, bar, offset=done)):
+        results[job] = episode
+    return [results[job] for job in jobs]
 
 
 # --- the comparison ---------------------------------------------------------------------------------
@@ -208,6 +229,7 @@ def run_compare(
     plots: bool = True,
     ray: bool | str = False,
     formations: Sequence[str] | None = None,
+    batched: bool | None = None,
 ) -> CompareReport:
     """Run ``policies`` (default :data:`DEFAULT_POLICIES`) on ``suite`` and write the results to ``out_dir``.
 
@@ -221,6 +243,9 @@ def run_compare(
     restricts the suite to those formations, each on its grid. A learned policy
     runs only on the formations its file records it was trained on; the others
     are listed in ``report.not_run`` and marked in the per-formation table.
+    ``batched`` (default: on for ``dynamics="kinematic"`` without Ray) runs the kinematic cells
+    of the policies that answer a batch through the vector env
+    (:mod:`~formation_env.apps.compare.batched`): the same episodes, fewer Python calls.
     ``ValueError`` for an unknown policy, suite, formation, dynamics, an
     unusable ``out_dir`` or a bad number; a missing shipped learned policy is
     skipped with a warning.
@@ -272,8 +297,12 @@ def run_compare(
     phases = 1 + (out is not None) + (out is not None and plots)
     label = "compare" if ray is False else "compare (ray)"
     bar = ProgressBar(len(jobs), label, enabled=progress, phases=phases)
+    if batched is None:
+        batched = dynamics == "kinematic" and ray is False
+    elif not isinstance(batched, bool) or (batched and ray is not False):
+        raise ValueError(f"batched must be True, False or None (and not True with ray), got {batched!r}")
     if ray is False:
-        report.episodes = _run_all(jobs, workers, bar)
+        report.episodes = _run_local(jobs, workers, bar, batched)
         report.executor = {"backend": "local", "workers": min(workers, len(jobs))}
     else:  # extra 'ray': the same jobs as Ray tasks (formation_env/apps/compare_ray.py)
 

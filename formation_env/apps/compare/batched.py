@@ -1,0 +1,186 @@
+"""The kinematic cells of a comparison, run through the vector env with the policies' ``batch``.
+
+A comparison's episodes on the kinematic world whose policy answers a whole batch
+(``policy.batch(observations, fresh)``: the navigation functions, a learned ``.npz``) are run
+here instead of one episode at a time: every cell (formation × leader program × start) is one
+:func:`formation_env.leader_follower_v0.vector_env` of its seeds (env ``i`` reset with seed
+``seeds[i]``, which draws what the single env reset with that seed draws), and all the cells of
+one policy and formation step in lockstep, their observations stacked along the env axis so
+that one ``batch`` call per step answers every follower of every episode. Policies without
+``batch`` (Desai's, a user's), episodes that keep their full record (the plotted
+representative ones) and other worlds keep the per-episode path
+(:func:`formation_env.apps.jobs.run_job`).
+
+Each episode's :class:`~formation_env.apps.rollout.EpisodeTrace` is built from the vector env's
+infos exactly as the per-episode path builds it from the single env's, so the metrics are the
+same (``tests/test_compare.py`` holds the two paths equal within 1e-9 on every figure). An env
+that ends early (a robot leaves the arena) is autoreset by the vector env; its episode is read
+up to that step (``final_info``) and the rest of its rows are ignored. Units: m, s, rad.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from baselines import make_policy
+from formation_env import leader_follower_v0
+from formation_env.apps.jobs import Episode, Job, global_metrics
+from formation_env.apps.rollout import EpisodeTrace
+from formation_env.metrics import episode_metrics, error_norm
+
+#: the per-follower infos an episode's trace takes, ``(num_envs, n_followers)`` each
+FIGURES = ("local_error", "global_error", "min_center_distance", "collision", "saturated")
+#: lockstep steps between two updates of the progress bar
+PROGRESS_EVERY = 20
+
+
+@dataclass
+class Group:
+    """The jobs of one policy and formation that run batched, by cell (leader, start)."""
+
+    policy: object  #: one policy instance for the group (answers ``batch``)
+    cells: list[list[Job]]
+
+    @property
+    def jobs(self) -> list[Job]:
+        return [job for cell in self.cells for job in cell]
+
+
+def plan(jobs: Sequence[Job]) -> tuple[list[Group], list[int]]:
+    """Split ``jobs`` into the groups that run batched and the indices of those that keep the
+    per-episode path (not kinematic, a kept record, or a policy without ``batch``)."""
+    serial: list[int] = []
+    keyed: dict[tuple, dict[tuple, list[Job]]] = {}
+    policies: dict[tuple, object] = {}
+    for index, job in enumerate(jobs):
+        if job.dynamics != "kinematic" or job.keep_record:
+            serial.append(index)
+            continue
+        key = (job.policy, job.spec, job.formation, job.max_cycles)
+        if key not in policies:
+            env = job.recipe().make_env()
+            policy = make_policy(job.spec, env, seed=job.seed)
+            env.close()
+            policies[key] = policy if callable(getattr(policy, "batch", None)) else None
+        if policies[key] is None:
+            serial.append(index)
+            continue
+        keyed.setdefault(key, {}).setdefault((job.leader, job.start), []).append(job)
+    groups = [Group(policies[key], list(cells.values())) for key, cells in keyed.items()]
+    return groups, serial
+
+
+def run_group(group: Group, progress: Callable[[float], None] | None = None) -> list[Episode]:
+    """Every episode of ``group`` (in the order of ``group.jobs``); ``progress(share)`` is called
+    with the share of the group's steps done."""
+    envs = [leader_follower_v0.vector_env(len(cell), **cell[0].recipe().env_kwargs()) for cell in group.cells]
+    sizes = [len(cell) for cell in group.cells]
+    splits = np.cumsum(sizes)[:-1]
+    steps = group.cells[0][0].max_cycles
+    recorders = [_Recorder(env, steps) for env in envs]
+    observations = []
+    for env, cell, recorder in zip(envs, group.cells, recorders):
+        obs, infos = env.reset(seed=[job.seed for job in cell])
+        observations.append(obs)
+        recorder.sample(0, infos)
+    policy = group.policy
+    policy.reset_batch()
+    fresh = np.ones(sum(sizes), dtype=bool)
+    for step in range(1, steps + 1):
+        actions = policy.batch(np.concatenate(observations), fresh=fresh)
+        fresh = np.zeros_like(fresh)
+        restarted = []
+        for i, (env, recorder, part) in enumerate(zip(envs, recorders, np.split(actions, splits))):
+            obs, _, terminated, truncated, infos = env.step(part)
+            observations[i] = obs
+            recorder.action(step, part)
+            done = terminated | truncated
+            figures = infos["final_info"] if done.any() else infos
+            recorder.sample(step, figures, terminated, done)
+            restarted.append(done)
+        fresh = np.concatenate(restarted)  # a restarted env's next episode starts the policy afresh
+        if progress is not None and (step % PROGRESS_EVERY == 0 or step == steps):
+            progress(step / steps)
+        if all(recorder.finished for recorder in recorders):
+            break
+    episodes = []
+    for cell, recorder in zip(group.cells, recorders):
+        episodes += [recorder.episode(i, job) for i, job in enumerate(cell)]
+    return episodes
+
+
+class _Recorder:
+    """The trace data of every env of one vector env, each up to the end of its first episode."""
+
+    def __init__(self, env, steps: int) -> None:
+        n, F = env.num_envs, env.n_followers
+        self.dt = env.spec.dt
+        self.v_max, self.omega_max = (float(x) for x in env.single_action_space.high[:2])
+        self.figures = {key: np.zeros((steps + 1, n, F), dtype=bool if key in ("collision", "saturated") else float)
+                        for key in FIGURES}
+        self.leader_input = np.zeros((steps + 1, n, 2))
+        self.actions = np.zeros((steps, n, F, 2))
+        self.end = np.full(n, steps)  #: the step each env's first episode ended at
+        self.ended = np.zeros(n, dtype=bool)
+        self.terminated = np.zeros(n, dtype=bool)
+
+    @property
+    def finished(self) -> bool:
+        return bool(self.ended.all())
+
+    def sample(self, step: int, figures: dict, terminated: np.ndarray | None = None,
+               done: np.ndarray | None = None) -> None:
+        """Record the figures at ``step`` of the envs still in their first episode."""
+        live = ~self.ended
+        for key in FIGURES:
+            self.figures[key][step, live] = figures[key][live]
+        self.leader_input[step, live] = figures["leader_input"][live]
+        if done is not None:
+            ending = live & done
+            self.end[ending] = step
+            self.terminated |= ending & terminated
+            self.ended |= ending
+
+    def action(self, step: int, actions: np.ndarray) -> None:
+        live = ~self.ended
+        self.actions[step - 1, live] = actions[live]
+
+    def episode(self, i: int, job: Job) -> Episode:
+        """The :class:`~formation_env.apps.jobs.Episode` of env ``i`` (what ``run_job`` returns)."""
+        T = int(self.end[i]) + 1
+        u0 = self.leader_input[:T, i]
+        trace = EpisodeTrace(
+            t=np.arange(T) * self.dt,
+            local_error=self.figures["local_error"][:T, i],
+            global_error=self.figures["global_error"][:T, i],
+            actions=self.actions[: T - 1, i],
+            leader_input=u0,
+            min_center_distance=self.figures["min_center_distance"][:T, i],
+            collision=self.figures["collision"][:T, i],
+            saturated=self.figures["saturated"][:T, i],
+            v_max=self.v_max, omega_max=self.omega_max, dt=self.dt,
+            leader_input_sup=_input_sup(u0[1:]),
+        )
+        metrics = episode_metrics(trace)
+        metrics.update(global_metrics(trace))
+        return Episode(
+            job.policy, job.privileged, job.leader, job.start, job.seed, job.dynamics, T - 1,
+            bool(self.terminated[i]), metrics, trace.t, error_norm(trace.local_error), None,
+            error_norm(trace.global_error), job.formation,
+        )
+
+
+def _input_sup(u0: np.ndarray) -> dict[str, float]:
+    """Suprema of ``|v0|``, ``|ω0|`` and ``‖u0‖`` over the steps, updated step by step as the
+    single env's ``leader_input_sup`` is (so the same floats)."""
+    sup = [0.0, 0.0, 0.0]
+    for v0, w0 in u0.tolist():
+        sup[0] = max(sup[0], abs(v0))
+        sup[1] = max(sup[1], abs(w0))
+        if v0 * v0 + w0 * w0 > sup[2] * sup[2]:
+            sup[2] = math.hypot(v0, w0)
+    return dict(zip(("v", "omega", "norm"), sup))
