@@ -289,7 +289,7 @@ def _jobs_of(monkeypatch, suite, policies, **kwargs):
     """The jobs ``run_compare`` would run (captured instead of run)."""
     seen = []
 
-    def fake(jobs, workers, progress):
+    def fake(jobs, workers, progress, offset=0):
         seen.extend(jobs)
         return [compare.run_job(j) for j in jobs[:0]]
 
@@ -424,3 +424,107 @@ def test_a_policy_file_runs_only_on_the_formation_it_records(tmp_path, monkeypat
     assert all(why == f"trained on {formation!r}" for why in not_run["mine"].values())
     with pytest.raises(ValueError, match=f"runs on none of the formations.*trained on {formation!r}"):
         compare.resolve_runs([path], compare.SUITES["quick"], "pymunk")
+
+
+# --- the kinematic suite batched ------------------------------------------------------------------
+
+
+def _figures(rows):
+    """Every number of aggregate rows, by (row keys, column)."""
+    return {(tuple(str(r.get(k)) for k in ("policy", "formation", "leader")), key): value
+            for r in rows for key, value in r.items() if isinstance(value, (int, float)) and not isinstance(value, bool)}
+
+
+def _assert_same_report(a, b):
+    assert [(e.policy, e.formation, e.leader, e.start, e.seed, e.steps, e.terminated) for e in a.episodes] == \
+        [(e.policy, e.formation, e.leader, e.start, e.seed, e.steps, e.terminated) for e in b.episodes]
+    for x, y in zip(a.episodes, b.episodes):
+        assert x.metrics.keys() == y.metrics.keys()
+        for key in x.metrics:
+            np.testing.assert_allclose(x.metrics[key], y.metrics[key], rtol=1e-9, atol=1e-9, err_msg=key)
+        np.testing.assert_allclose(x.error, y.error, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(x.global_error, y.global_error, rtol=0, atol=1e-9)
+    for rows_a, rows_b in ((a.by_policy, b.by_policy), (a.by_policy_formation, b.by_policy_formation),
+                           (a.by_policy_leader, b.by_policy_leader)):
+        fa, fb = _figures(rows_a), _figures(rows_b)
+        assert fa.keys() == fb.keys() and fa
+        for key in fa:
+            np.testing.assert_allclose(fa[key], fb[key], rtol=1e-9, atol=1e-9, err_msg=str(key))
+
+
+def test_the_kinematic_suite_batched_gives_the_serial_results(monkeypatch):
+    """nf and the learned policy batched through the vector env (two formations, two seeds, the
+    learned one only on its triangle), ll and lpsi (Desai's laws, no batch form) per episode: every episode's metrics and
+    series and every aggregate figure within 1e-9 of the per-episode run."""
+    groups = []
+    real = compare.run_group
+    monkeypatch.setattr(compare, "run_group", lambda group, progress=None: groups.append(group) or real(group, progress))
+    suite = compare.Suite("small", ("stop", "random"), ("random", "paper_outside"), 2, 60,
+                          representative=(("random", "paper_outside"),), formations=("triangle", "wedge"),
+                          other=compare.Grid(("circle_0.1", "random"), ("random",), 2))
+    kwargs = dict(suite=suite, dynamics="kinematic", out_dir=None, workers=1, progress=False, plots=False)
+    policies = ["nf", "learned", "ll", "lpsi"]
+    batched = compare.run_compare(policies, batched=True, **kwargs)
+    assert {(g.jobs[0].policy, g.jobs[0].formation) for g in groups} == {("nf", "triangle"), ("nf", "wedge"),
+                                                                         ("learned", "triangle")}
+    # the representative episode keeps its record: seed 0 of that cell runs per episode
+    assert sorted(len(cell) for g in groups for cell in g.cells) == [1, 1] + [2] * 8
+    serial = compare.run_compare(policies, batched=False, **kwargs)
+    _assert_same_report(batched, serial)
+    assert batched.table == serial.table and batched.formation_table == serial.formation_table
+
+
+def test_the_automatic_choice_batches_only_cells_of_many_seeds():
+    jobs = [compare.Job("nf", "nf", False, "stop", "random", seed, 5, "kinematic", False) for seed in range(3)]
+    jobs += [compare.Job("nf", "nf", False, "straight", "random", seed, 5, "kinematic", False)
+             for seed in range(compare.AUTO_MIN_SEEDS)]
+    jobs += [compare.Job("nf", "nf", False, "straight", "formation", 0, 5, "kinematic", True)]  # keeps its record
+    jobs += [compare.Job("lpsi", "lpsi", False, "stop", "random", 0, 5, "kinematic", False)]  # no batch
+    jobs += [compare.Job("nf", "nf", False, "stop", "random", 0, 5, "pymunk", False)]
+    groups, serial = compare.plan(jobs, compare.AUTO_MIN_SEEDS)
+    assert [[job.leader for job in cell] for g in groups for cell in g.cells] == [["straight"] * compare.AUTO_MIN_SEEDS]
+    assert serial == [0, 1, 2, len(jobs) - 3, len(jobs) - 2, len(jobs) - 1]
+    groups, serial = compare.plan(jobs)
+    assert sorted(len(cell) for g in groups for cell in g.cells) == [3, compare.AUTO_MIN_SEEDS]
+    assert serial == [len(jobs) - 3, len(jobs) - 2, len(jobs) - 1]
+
+
+def test_the_progress_bar_advances_within_a_batched_group(monkeypatch):
+    seen = []
+    real = compare.ProgressBar.update
+
+    def update(self, done):
+        if self.units == 16:  # the comparison's bar, not an episode's
+            seen.append(done)
+        real(self, done)
+
+    monkeypatch.setattr(compare.ProgressBar, "update", update)
+    compare.run_compare(["nf"], suite="quick", seeds=4, max_cycles=100, dynamics="kinematic", out_dir=None,
+                        workers=1, progress=True, plots=False, batched=True)
+    episodes = seen[: seen.index(16) + 1]  # 4 cells × 4 seeds (the phases after them update it too)
+    assert episodes == sorted(episodes)
+    assert len(set(episodes)) > 4  # the 15 episodes of the one batched group are not reported all at once
+
+
+@pytest.mark.parametrize("bad, message", [("yes", "batched must be True, False or None"),
+                                          (1, "batched must be True, False or None")])
+def test_a_bad_batched_choice_is_a_value_error(bad, message):
+    with pytest.raises(ValueError, match=message):
+        compare.run_compare(["nf"], suite="quick", out_dir=None, progress=False, batched=bad)
+
+
+def test_batched_with_ray_is_a_value_error():
+    with pytest.raises(ValueError, match="cannot be combined with ray"):
+        compare.run_compare(["nf"], suite="quick", out_dir=None, progress=False, batched=True, ray="local")
+
+
+def test_the_cli_batch_option(tmp_path, capsys):
+    def run(choice):
+        return main(["compare", "--suite", "quick", "--policy", "nf", "--dynamics", "kinematic", "--max-cycles", "20",
+                     "--out", str(tmp_path / choice), "--no-plots", "--quiet", "--batch", choice])
+
+    assert run("on") == 0 and run("off") == 0
+    assert (tmp_path / "on" / "compare_table.md").read_text() == (tmp_path / "off" / "compare_table.md").read_text()
+    with pytest.raises(SystemExit):
+        run("sometimes")
+    assert "--batch" in capsys.readouterr().err

@@ -70,6 +70,12 @@ leader program on the main formation), ``errors_<formation>_<start>.png``
 and ``trajectories_<leader>_<start>.png`` (paths of a few representative
 episodes of the main formation).
 
+On the kinematic world, the cells of policies with a batch form (``nf``, a learned ``.npz``)
+can run through the vector env, every cell's seeds at once and one policy call per step for
+all cells of a formation (:mod:`~formation_env.apps.compare.batched`; ``batched=`` or
+``--batch``): the same episodes within 1e-9; by default only cells of at least
+:data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds, where it is faster.
+
 Episodes run in a pool of ``workers`` processes (default: the cores); each
 builds its own env and policy from the job's names and seeds, so results do not
 depend on the number of workers and are the same for the same seeds. The output
@@ -94,7 +100,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation_env.apps.compare.batched import plan, run_group
+from formation_env.apps.compare.batched import AUTO_MIN_SEEDS, plan, run_group
 from formation_env.apps.compare.figures import (  # noqa: F401  (re-exported)
     plot_errors,
     plot_gamma,
@@ -169,11 +175,17 @@ def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar, of
     return episodes
 
 
-def _run_local(jobs: Sequence[Job], workers: int, bar: ProgressBar, batched: bool) -> list[Episode]:
-    """The episodes of ``jobs`` in their order: with ``batched``, the kinematic cells of the policies
-    that answer a batch through the vector env (:mod:`~formation_env.apps.compare.batched`, in
-    this process, the bar advancing with their steps), then the rest by :func:`_run_all`."""
-    groups, serial = plan(jobs) if batched else ([], list(range(len(jobs))))
+def _run_local(jobs: Sequence[Job], workers: int, bar: ProgressBar, batched: bool | None) -> list[Episode]:
+    """The episodes of ``jobs`` in their order: unless ``batched`` is false, the kinematic cells of
+    the policies that answer a batch through the vector env (:mod:`~formation_env.apps.compare.batched`,
+    in this process, the bar advancing with their steps; with ``batched=None`` only cells of at least
+    :data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds), then the rest by :func:`_run_all`."""
+    if batched is False:
+        groups, serial = [], list(range(len(jobs)))
+    else:
+        groups, serial = plan(jobs, 1 if batched else AUTO_MIN_SEEDS)
+    if not groups:
+        return _run_all(jobs, workers, bar)
     results: dict[Job, Episode] = {}
     done = 0
     for group in groups:
@@ -243,9 +255,11 @@ def run_compare(
     restricts the suite to those formations, each on its grid. A learned policy
     runs only on the formations its file records it was trained on; the others
     are listed in ``report.not_run`` and marked in the per-formation table.
-    ``batched`` (default: on for ``dynamics="kinematic"`` without Ray) runs the kinematic cells
-    of the policies that answer a batch through the vector env
-    (:mod:`~formation_env.apps.compare.batched`): the same episodes, fewer Python calls.
+    ``batched=True`` runs the kinematic cells of the policies that answer a batch through the
+    vector env (:mod:`~formation_env.apps.compare.batched`): the same episodes (within 1e-9),
+    fewer Python calls; ``None`` (default) does so for cells of at least
+    :data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds, where it is faster; ``False``
+    never. Ray runs every episode on its own.
     ``ValueError`` for an unknown policy, suite, formation, dynamics, an
     unusable ``out_dir`` or a bad number; a missing shipped learned policy is
     skipped with a warning.
@@ -297,10 +311,10 @@ def run_compare(
     phases = 1 + (out is not None) + (out is not None and plots)
     label = "compare" if ray is False else "compare (ray)"
     bar = ProgressBar(len(jobs), label, enabled=progress, phases=phases)
-    if batched is None:
-        batched = dynamics == "kinematic" and ray is False
-    elif not isinstance(batched, bool) or (batched and ray is not False):
-        raise ValueError(f"batched must be True, False or None (and not True with ray), got {batched!r}")
+    if batched is not None and not isinstance(batched, bool):
+        raise ValueError(f"batched must be True, False or None (automatic), got {batched!r}")
+    if batched and ray is not False:
+        raise ValueError("batched=True runs in this process: it cannot be combined with ray")
     if ray is False:
         report.episodes = _run_local(jobs, workers, bar, batched)
         report.executor = {"backend": "local", "workers": min(workers, len(jobs))}
@@ -419,6 +433,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             policies=args.policy, suite=args.suite, seeds=args.seeds, max_cycles=max_cycles,
             dynamics=args.dynamics, out_dir=args.out, workers=args.workers, progress=not args.quiet,
             plots=not args.no_plots, ray=args.ray, formations=args.formation,
+            batched={"auto": None, "on": True, "off": False}[args.batch],
         )
     except (ValueError, ImportError) as err:
         print(f"formation-env compare: error: {err}", file=sys.stderr)

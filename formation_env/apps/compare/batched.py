@@ -36,6 +36,10 @@ from formation_env.metrics import episode_metrics, error_norm
 FIGURES = ("local_error", "global_error", "min_center_distance", "collision", "saturated")
 #: lockstep steps between two updates of the progress bar
 PROGRESS_EVERY = 20
+#: the fewest seeds of a cell that ``run_compare(batched=None)`` runs batched: a vector env step
+#: costs about ten single-env steps at one to a few envs (its fixed cost per step dominates),
+#: so small cells run faster one episode at a time (``benchmarks/compare_time.py`` measures both)
+AUTO_MIN_SEEDS = 16
 
 
 @dataclass
@@ -50,9 +54,10 @@ class Group:
         return [job for cell in self.cells for job in cell]
 
 
-def plan(jobs: Sequence[Job]) -> tuple[list[Group], list[int]]:
+def plan(jobs: Sequence[Job], min_seeds: int = 1) -> tuple[list[Group], list[int]]:
     """Split ``jobs`` into the groups that run batched and the indices of those that keep the
-    per-episode path (not kinematic, a kept record, or a policy without ``batch``)."""
+    per-episode path (not kinematic, a kept record, a policy without ``batch``, or a cell of fewer
+    than ``min_seeds`` batchable episodes)."""
     serial: list[int] = []
     keyed: dict[tuple, dict[tuple, list[Job]]] = {}
     policies: dict[tuple, object] = {}
@@ -70,8 +75,18 @@ def plan(jobs: Sequence[Job]) -> tuple[list[Group], list[int]]:
             serial.append(index)
             continue
         keyed.setdefault(key, {}).setdefault((job.leader, job.start), []).append(job)
-    groups = [Group(policies[key], list(cells.values())) for key, cells in keyed.items()]
-    return groups, serial
+    groups = []
+    for key, cells in keyed.items():
+        kept = [cell for cell in cells.values() if len(cell) >= min_seeds]
+        serial += [index for cell in cells.values() if len(cell) < min_seeds for index in map(_index(jobs), cell)]
+        if kept:
+            groups.append(Group(policies[key], kept))
+    return groups, sorted(serial)
+
+
+def _index(jobs: Sequence[Job]) -> Callable[[Job], int]:
+    where = {job: i for i, job in enumerate(jobs)}
+    return where.__getitem__
 
 
 def run_group(group: Group, progress: Callable[[float], None] | None = None) -> list[Episode]:

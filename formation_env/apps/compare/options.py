@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from formation_env.apps.compare.batched import AUTO_MIN_SEEDS
 from formation_env.apps.compare.suites import (
     DEFAULT_OUT,
     DEFAULT_POLICIES,
@@ -46,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="run the episodes as Ray tasks (extra 'ray'): on ADDRESS (auto, host:port, "
                              "ray://host:10001, local), or with no ADDRESS Ray's default (RAY_ADDRESS, else a "
                              "new local instance); results are the same as a local run")
+    parser.add_argument("--batch", choices=("auto", "on", "off"), default="auto",
+                        help="run the kinematic cells of policies with a batch form (nf, learned) through the "
+                             "vector env, the same episodes: on, off, or auto (default: cells of at least "
+                             f"{AUTO_MIN_SEEDS} seeds, where it is faster)")
     parser.add_argument("--no-plots", action="store_true", help="write the tables only")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
