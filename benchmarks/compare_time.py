@@ -8,6 +8,13 @@ scratch folder; checks that both runs give byte-identical episode tables, and
 reports the two wall times (s) and their ratio, with the machine's load average
 before the runs (other jobs on the machine slow both runs down).
 
+Then, on the kinematic world, the suite's cells run batched through the vector env
+(``run_compare(batched=True)``: ``nf`` and the learned policy, every cell's seeds in one
+vector env, one policy call per step for all cells of a formation) against the same
+comparison one episode at a time (``batched=False``), both in this one process, at each of
+``--batch-seeds`` seeds per cell (default 2, the suite's, and 32) on the ``quick`` suite
+(240-step episodes); every figure of the two is checked equal within 1e-9.
+
 Run from the repository root::
 
     python benchmarks/compare_time.py                    # full suite, writes benchmarks/RESULTS.md
@@ -42,6 +49,46 @@ def timed_run(workers: int, out: Path, suite: str, seeds: int | None, max_cycles
     return elapsed, (out / "compare_episodes.csv").read_bytes()
 
 
+BATCH_POLICIES = ["nf", "learned"]
+
+
+def timed_batch(batched: bool, seeds: int) -> tuple[float, object]:
+    """Wall time (s) of the kinematic ``quick`` comparison of :data:`BATCH_POLICIES` with ``seeds``
+    seeds per cell, batched or not (one process, nothing written), and its report."""
+    started = time.perf_counter()
+    report = compare.run_compare(BATCH_POLICIES, suite="quick", seeds=seeds, dynamics="kinematic", out_dir=None,
+                                 workers=1, progress=False, plots=False, batched=batched)
+    return time.perf_counter() - started, report
+
+
+def same_figures(a, b, tol: float = 1e-9) -> bool:
+    """Every metric of every episode of two reports within ``tol`` (NaN equal to NaN)."""
+    if [(e.policy, e.leader, e.start, e.seed) for e in a.episodes] != [(e.policy, e.leader, e.start, e.seed)
+                                                                       for e in b.episodes]:
+        return False
+    for x, y in zip(a.episodes, b.episodes):
+        for key, value in x.metrics.items():
+            other = y.metrics[key]
+            if not (value == other or (math.isnan(value) and math.isnan(other)) or abs(value - other) <= tol):
+                return False
+    return True
+
+
+def batch_rows(seed_counts: list[int]) -> tuple[list[str], bool]:
+    """The batched-against-serial table of the kinematic suite, and whether every run agreed."""
+    agreed = True
+    lines = ["| seeds per cell | episodes | per episode (s) | batched (s) | speed-up | figures within 1e-9 |",
+             "|---:|---:|---:|---:|---:|---|"]
+    for seeds in seed_counts:
+        serial, a = timed_batch(False, seeds)
+        batched, b = timed_batch(True, seeds)
+        same = same_figures(a, b)
+        agreed &= same
+        lines.append(f"| {seeds} | {len(a.episodes)} | {serial:.1f} | {batched:.1f} | {serial / batched:.2f}× | "
+                     f"{'yes' if same else 'NO'} |")
+    return lines, agreed
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -50,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-cycles", type=int, default=None, help="steps per episode (default: the suite's)")
     p.add_argument("--workers", type=int, default=compare.default_workers(),
                    help=f"processes of the parallel run (default: the cores, here {compare.default_workers()})")
+    p.add_argument("--batch-seeds", type=int, nargs="+", default=None,
+                   help="seeds per cell of the batched-vs-serial kinematic runs (default: 2 32; quick: 2)")
     p.add_argument("--quick", action="store_true", help="the quick suite, short episodes; does not write RESULTS.md")
     p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
     args = p.parse_args(argv)
@@ -79,6 +128,13 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---:|",
         *[f"| {name} | {value} |" for name, value in rows],
     ]
+    batch_seeds = args.batch_seeds or ([2] if args.quick else [2, 32])
+    lines += ["", f"Kinematic world, `run_compare(batched=True)` against `batched=False` ({', '.join(BATCH_POLICIES)}, "
+              "quick suite, 240-step episodes, one process):", ""]
+    rows_batch, agreed = batch_rows(batch_seeds)
+    lines += rows_batch
+    load_after = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    lines += ["", f"Load average after the runs: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}"]
     cores = compare.default_workers()
     if math.isfinite(load[0]) and load[0] > 0.5:
         lines += ["", f"Note: the machine was busy before the runs (load average {load[0]:.2f} on {cores} cores): "
@@ -100,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         ])
         write_section("compare_time", section)
         print(f"wrote {RESULTS}")
-    return 0 if identical else 1
+    return 0 if identical and agreed else 1
 
 
 if __name__ == "__main__":

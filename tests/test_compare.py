@@ -265,6 +265,7 @@ def test_the_timing_benchmark_runs_serial_and_parallel_alike(capsys, monkeypatch
     assert module.main(["--quick", "--workers", "2", "--max-cycles", "10"]) == 0
     text = capsys.readouterr().out
     assert "| episode tables identical | yes |" in text and "speed-up serial / parallel" in text
+    assert "| 2 | 16 |" in text and text.count("| yes |") == 2  # the kinematic suite batched, the same figures
     with pytest.raises(SystemExit):
         module.main(["--quick", "--workers", "1"])
 
