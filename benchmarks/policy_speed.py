@@ -261,7 +261,7 @@ def build_report(args, rows, ratios, notes, elapsed, command) -> tuple[str, str]
         "`(num_envs, 2, 16)` observation batches of the kinematic `leader_follower_v0.vector_env(num_envs, "
         "formation=\"triangle\", leader=\"circle\")` driven by the batch itself (recorded first, fed in "
         "order, its switching state carried), in µs per follower row, against the dict call's µs per "
-        "follower; its timed blocks hold about 2 000 follower rows (at least 2 calls).",
+        "follower; its timed blocks hold about 400 follower rows (at least 2 calls).",
         "",
         f"Method: {method}",
         "",
@@ -335,8 +335,8 @@ def main(argv: list[str] | None = None) -> int:
         "step_wedge5": step_system("env.step, wedge, substeps=5", envs["wedge5"], recordings["wedge5"][1]),
     }
     batched = {}
-    for n_env in BATCH_ENVS:  # about 2 000 follower-rows per timed block, at least 2 calls
-        block = max(2, -(-args.calls * 4 // n_env))
+    for n_env in BATCH_ENVS:  # about 400 follower rows per timed block (--calls 500), at least 2 calls
+        block = max(2, -(-args.calls * 2 // (5 * n_env)))
         samples = min(args.samples, max(4, 2 * block))
         batched[n_env] = batch_system(f"policy.batch, triangle, {n_env} envs", NavigationFunctionPolicy.for_env(
             envs["tri5"]), batch_recording(n_env, samples), block)
