@@ -8,6 +8,13 @@ per follower, the active navigation function, the branch of ``ψ̃``, whether
 it is recovering and whether it is at rest in the robot's dead band (§11);
 ``reset()`` clears them.
 
+``policy.batch(obs, fresh)`` is the same law over a whole batch of envs, ``obs`` of shape
+``(num_envs, n_followers, m)`` as :func:`formation_env.leader_follower_v0.vector_env` returns
+them, answering ``(num_envs, n_followers, 2)``: :class:`BatchFollowerController` keeps the
+switching state above per env and follower as arrays, on the math of :mod:`baselines.nf_batch`
+(the twin of :mod:`baselines.navigation`, which stays the reference); ``fresh`` marks the envs
+whose episode just (re)started, as in :meth:`baselines.learned.NumpyMLPPolicy.batch`.
+
 Options (all validated; § are sections of ``docs/navigation-function.md``):
 
 ==================== ========================== ==================================================
