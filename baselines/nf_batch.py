@@ -198,7 +198,9 @@ def evaluate_two_parents(
 # --- the generic law (§1), saturation (§6), ridge (§5), recovery (§4), dead band (§11) ----------
 
 
-def chart_command(e: Evaluations, psi_error: Array, gains: Gains, d: float, min_det: float = 1e-12) -> tuple[Array, Array, Array]:
+def chart_command(
+    e: Evaluations, psi_error: Array, gains: Gains, d: float, min_det: float = 1e-12
+) -> tuple[Array, Array, Array]:
     """``u = F⁻¹ [−k1 ρ ; −k2 ψ̃]``, ``F = [∂l/∂p ; ∂ψ/∂p] diag(1, d)`` (§1,
     :func:`baselines.navigation.solve_output`): ``(v, ω, ok)``, ``ok`` false where ``F`` is
     singular (``|det[∂l/∂p ; ∂ψ/∂p]| < min_det |∂ψ/∂p|``) or the solution is not finite."""

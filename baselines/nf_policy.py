@@ -49,10 +49,9 @@ from typing import Any
 
 import numpy as np
 
-from baselines.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from baselines import nf_batch as nfb
+from baselines.barriers import OneParentGeometry, TwoParentGeometry, one_parent_geometry, two_parent_geometry
 from baselines.checks import check_agents
-from baselines.nf_batch import OneParentRows, TwoParentRows, one_parent_rows, two_parent_rows
 from baselines.navigation import (
     Evaluation,
     Gains,
@@ -65,6 +64,7 @@ from baselines.navigation import (
     recovery_direction,
     saturate,
 )
+from baselines.nf_batch import OneParentRows, TwoParentRows, one_parent_rows, two_parent_rows
 from baselines.observations import MASK_THRESHOLD, SLOTS, Parent, observed_parents, parents_from_poses
 from formation_env.formation import LEADER, FormationSpec
 from formation_env.observation import HEADING, MASK, NEIGHBOUR_SIZE, OBS_SIZE, REF
@@ -544,7 +544,9 @@ class NavigationFunctionPolicy:
             return np.zeros(n_env, dtype=bool)
         start = np.asarray(fresh)
         if start.shape != (n_env,) or start.dtype.kind not in "biu":
-            raise ValueError(f"fresh must be {n_env} booleans (one per env), got shape {start.shape} and dtype {start.dtype}")
+            raise ValueError(
+                f"fresh must be {n_env} booleans (one per env), got shape {start.shape} and dtype {start.dtype}"
+            )
         return start.astype(bool)
 
     def _batch_observations(self, observations: Any) -> np.ndarray:

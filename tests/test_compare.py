@@ -433,7 +433,8 @@ def test_a_policy_file_runs_only_on_the_formation_it_records(tmp_path, monkeypat
 def _figures(rows):
     """Every number of aggregate rows, by (row keys, column)."""
     return {(tuple(str(r.get(k)) for k in ("policy", "formation", "leader")), key): value
-            for r in rows for key, value in r.items() if isinstance(value, (int, float)) and not isinstance(value, bool)}
+            for r in rows for key, value in r.items()
+            if isinstance(value, (int, float)) and not isinstance(value, bool)}
 
 
 def _assert_same_report(a, b):
@@ -455,11 +456,12 @@ def _assert_same_report(a, b):
 
 def test_the_kinematic_suite_batched_gives_the_serial_results(monkeypatch):
     """nf and the learned policy batched through the vector env (two formations, two seeds, the
-    learned one only on its triangle), ll and lpsi (Desai's laws, no batch form) per episode: every episode's metrics and
-    series and every aggregate figure within 1e-9 of the per-episode run."""
+    learned one only on its triangle), ll and lpsi (Desai's laws, no batch form) per episode: every
+    episode's metrics and series and every aggregate figure within 1e-9 of the per-episode run."""
     groups = []
     real = compare.run_group
-    monkeypatch.setattr(compare, "run_group", lambda group, progress=None: groups.append(group) or real(group, progress))
+    monkeypatch.setattr(compare, "run_group",
+                        lambda group, progress=None: groups.append(group) or real(group, progress))
     suite = compare.Suite("small", ("stop", "random"), ("random", "paper_outside"), 2, 60,
                           representative=(("random", "paper_outside"),), formations=("triangle", "wedge"),
                           other=compare.Grid(("circle_0.1", "random"), ("random",), 2))

@@ -362,7 +362,8 @@ def test_the_twin_barriers_are_the_reference_entrywise(l, a, gap, ka, kb, outer)
     with np.errstate(all="ignore"):
         pairs = [
             (nf_batch.lower_barrier(arr(l), arr(a), arr(l_des), ka), ref.lower_barrier(l, a, l_des, ka)),
-            (nf_batch.ring_barrier(arr(l), arr(a), arr(b), arr(l_des), ka, kb), ref.ring_barrier(l, a, b, l_des, ka, kb)),
+            (nf_batch.ring_barrier(arr(l), arr(a), arr(b), arr(l_des), ka, kb),
+             ref.ring_barrier(l, a, b, l_des, ka, kb)),
         ]
         if l > a:
             pairs.append((nf_batch.lower_barrier_rate(arr(l), arr(a), arr(l_des), ka),

@@ -190,7 +190,11 @@ def _run_local(jobs: Sequence[Job], workers: int, bar: ProgressBar, batched: boo
     done = 0
     for group in groups:
         size = len(group.jobs)
-        for episode, job in zip(run_group(group, lambda share: bar.update(done + int(share * size))), group.jobs):
+
+        def progress(share: float, before: int = done, size: int = size) -> None:
+            bar.update(before + int(share * size))
+
+        for episode, job in zip(run_group(group, progress), group.jobs):
             results[job] = episode
         done += size
         bar.update(done)
