@@ -384,3 +384,30 @@ def test_gains_reach_the_batch():
     fast = NavigationFunctionPolicy(preset("triangle"), RobotParams(), k1=5.0, saturation="none")
     assert not np.array_equal(slow.batch(obs), fast.batch(obs))
     assert Gains(k1=0.5) == slow.options.gains
+
+
+@FUZZ
+@given(seed=st.integers(0, 2**32 - 1), n_env=st.integers(1, 6), formation=st.integers(0, len(PRESETS.names()) + 1),
+       bad=st.sampled_from((math.nan, math.inf, -math.inf, "mask")), data=st.data())
+def test_any_bad_entry_is_a_value_error_naming_its_env_and_follower(seed, n_env, formation, bad, data):
+    """A non-finite entry anywhere, or a mask flipped in any slot, is refused with the env and
+    follower named (the first bad row in env-major order), and the state is left as it was."""
+    rng = np.random.default_rng(seed)
+    policy = random_policy(rng, formation_of(formation, rng))
+    obs = random_observations(policy, rng, n_env)
+    policy.batch(obs)
+    before = {a: c.active.copy() for a, c in policy._batch_controllers.items()}
+    i = data.draw(st.integers(0, n_env - 1))
+    k = data.draw(st.integers(0, len(policy.agents) - 1))
+    bad_obs = obs.copy()
+    if bad == "mask":
+        slot = data.draw(st.integers(0, len(SLOTS) - 1))
+        bad_obs[i, k, SLOTS[slot] + MASK] = 1.0 - bad_obs[i, k, SLOTS[slot] + MASK]
+        expected = "has mask entries"
+    else:
+        bad_obs[i, k, data.draw(st.integers(0, OBS_SIZE - 1))] = bad
+        expected = "is not finite"
+    with pytest.raises(ValueError, match=rf"^env {i}: observation of {policy.agents[k]} {expected}"):
+        policy.batch(bad_obs)
+    for agent, active in before.items():
+        np.testing.assert_array_equal(policy._batch_controllers[agent].active, active)
