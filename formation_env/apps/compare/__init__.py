@@ -70,6 +70,12 @@ leader program on the main formation), ``errors_<formation>_<start>.png``
 and ``trajectories_<leader>_<start>.png`` (paths of a few representative
 episodes of the main formation).
 
+On the kinematic world, the cells of policies with a batch form (``nf``, a learned ``.npz``)
+can run through the vector env, every cell's seeds at once and one policy call per step for
+all cells of a formation (:mod:`~formation_env.apps.compare.batched`; ``batched=`` or
+``--batch``): the same episodes within 1e-9; by default only cells of at least
+:data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds, where it is faster.
+
 Episodes run in a pool of ``workers`` processes (default: the cores); each
 builds its own env and policy from the job's names and seeds, so results do not
 depend on the number of workers and are the same for the same seeds. The output
@@ -94,6 +100,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formation_env.apps.compare.batched import AUTO_MIN_SEEDS, plan, run_group
 from formation_env.apps.compare.figures import (  # noqa: F401  (re-exported)
     plot_errors,
     plot_gamma,
@@ -140,17 +147,18 @@ from formation_env.validation import integer
 from formation_env.worlds import WORLDS
 
 
-def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar) -> list[Episode]:
+def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar, offset: int = 0) -> list[Episode]:
     """Run ``jobs`` serially (``workers == 1``) or in a pool of ``workers`` processes; the episodes come
     back in the order of ``jobs`` and are the same either way (each job seeds its own env and policy).
-    ``progress`` is a flag, or a bar to update and leave open for the phases that follow."""
+    ``progress`` is a flag, or a bar to update (``offset`` episodes already done) and leave open for
+    the phases that follow."""
     own_bar = not isinstance(progress, ProgressBar)
     bar = ProgressBar(len(jobs), "compare", enabled=bool(progress)) if own_bar else progress
     episodes: list[Episode] = []
     if workers == 1 or len(jobs) <= 1:
         for job in jobs:
             episodes.append(run_job(job))
-            bar.update(len(episodes))
+            bar.update(offset + len(episodes))
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -161,10 +169,39 @@ def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar) ->
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
             for episode in pool.map(run_job, jobs, chunksize=chunk):
                 episodes.append(episode)
-                bar.update(len(episodes))
+                bar.update(offset + len(episodes))
     if own_bar:
         bar.close(len(episodes))
     return episodes
+
+
+def _run_local(jobs: Sequence[Job], workers: int, bar: ProgressBar, batched: bool | None) -> list[Episode]:
+    """The episodes of ``jobs`` in their order: unless ``batched`` is false, the kinematic cells of
+    the policies that answer a batch through the vector env (:mod:`~formation_env.apps.compare.batched`,
+    in this process, the bar advancing with their steps; with ``batched=None`` only cells of at least
+    :data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds), then the rest by :func:`_run_all`."""
+    if batched is False:
+        groups, serial = [], list(range(len(jobs)))
+    else:
+        groups, serial = plan(jobs, 1 if batched else AUTO_MIN_SEEDS)
+    if not groups:
+        return _run_all(jobs, workers, bar)
+    results: dict[Job, Episode] = {}
+    done = 0
+    for group in groups:
+        size = len(group.jobs)
+
+        def progress(share: float, before: int = done, size: int = size) -> None:
+            bar.update(before + int(share * size))
+
+        for episode, job in zip(run_group(group, progress), group.jobs):
+            results[job] = episode
+        done += size
+        bar.update(done)
+    rest = [jobs[i] for i in serial]
+    for job, episode in zip(rest, _run_all(rest, workers, bar, offset=done)):
+        results[job] = episode
+    return [results[job] for job in jobs]
 
 
 # --- the comparison ---------------------------------------------------------------------------------
@@ -208,6 +245,7 @@ def run_compare(
     plots: bool = True,
     ray: bool | str = False,
     formations: Sequence[str] | None = None,
+    batched: bool | None = None,
 ) -> CompareReport:
     """Run ``policies`` (default :data:`DEFAULT_POLICIES`) on ``suite`` and write the results to ``out_dir``.
 
@@ -221,6 +259,11 @@ def run_compare(
     restricts the suite to those formations, each on its grid. A learned policy
     runs only on the formations its file records it was trained on; the others
     are listed in ``report.not_run`` and marked in the per-formation table.
+    ``batched=True`` runs the kinematic cells of the policies that answer a batch through the
+    vector env (:mod:`~formation_env.apps.compare.batched`): the same episodes (within 1e-9),
+    fewer Python calls; ``None`` (default) does so for cells of at least
+    :data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds, where it is faster; ``False``
+    never. Ray runs every episode on its own.
     ``ValueError`` for an unknown policy, suite, formation, dynamics, an
     unusable ``out_dir`` or a bad number; a missing shipped learned policy is
     skipped with a warning.
@@ -272,8 +315,12 @@ def run_compare(
     phases = 1 + (out is not None) + (out is not None and plots)
     label = "compare" if ray is False else "compare (ray)"
     bar = ProgressBar(len(jobs), label, enabled=progress, phases=phases)
+    if batched is not None and not isinstance(batched, bool):
+        raise ValueError(f"batched must be True, False or None (automatic), got {batched!r}")
+    if batched and ray is not False:
+        raise ValueError("batched=True runs in this process: it cannot be combined with ray")
     if ray is False:
-        report.episodes = _run_all(jobs, workers, bar)
+        report.episodes = _run_local(jobs, workers, bar, batched)
         report.executor = {"backend": "local", "workers": min(workers, len(jobs))}
     else:  # extra 'ray': the same jobs as Ray tasks (formation_env/apps/compare_ray.py)
 
@@ -390,6 +437,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             policies=args.policy, suite=args.suite, seeds=args.seeds, max_cycles=max_cycles,
             dynamics=args.dynamics, out_dir=args.out, workers=args.workers, progress=not args.quiet,
             plots=not args.no_plots, ray=args.ray, formations=args.formation,
+            batched={"auto": None, "on": True, "off": False}[args.batch],
         )
     except (ValueError, ImportError) as err:
         print(f"formation-env compare: error: {err}", file=sys.stderr)
