@@ -14,12 +14,16 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from baselines.desai import SeparationBearingPolicy, SeparationSeparationPolicy
 from baselines.learned import NumpyMLPPolicy
 from baselines.nf_policy import NavigationFunctionPolicy
 from baselines.policy import Policy, PolicyFactory, factory
 from baselines.policy_file import PolicyFileError
+from baselines.safety_filter import SafetyFilter
 from baselines.simple import RandomPolicy, ZeroPolicy
+from formation_env.leader_follower_v1 import K_DEFAULT
 from formation_env.registry import Registry
 
 #: the learned policy the project ships (numpy weights; see baselines/trained/README.md)
@@ -52,6 +56,49 @@ POLICIES.register("lpsi+ff", factory(SeparationBearingPolicy, feedforward="privi
 POLICIES.register("zero", factory(ZeroPolicy), summary="standing still")
 POLICIES.register("random", factory(RandomPolicy), summary="uniform random commands, seeded")
 POLICIES.register("learned", make_learned, summary="the shipped learned policy (triangle)")
+
+#: the suffix of a filtered policy's name: ``"nf+filter"`` is ``nf`` inside :class:`SafetyFilter`
+FILTER_SUFFIX = "+filter"
+
+
+def make_learned_inner(env: Any, seed: int | None = None, *, allow_other_formation: bool = False) -> NumpyMLPPolicy:
+    """The shipped learned policy for the followers of ``env``, fed by the safety filter with the
+    leading ``obs_size`` entries of a longer observation (the v0 layout is the prefix of v1's):
+    bound to the followers without the length check of :meth:`NumpyMLPPolicy.bind_env`, with its
+    formation check. ``ValueError`` if ``env``'s observations are shorter than the policy's."""
+    policy = NumpyMLPPolicy.load(learned_file(SHIPPED_POLICY))
+    size = int(np.prod(env.observation_space(env.possible_agents[0]).shape))
+    if size < policy.obs_size:
+        raise ValueError(f"the policy {policy.source} takes observations of {policy.obs_size} entries; "
+                         f"this env's have {size}")
+    policy.check_formation(env.unwrapped.spec.formation, allow_other_formation=allow_other_formation)
+    return policy.bind(list(env.possible_agents))
+
+
+def filtered(make_inner: PolicyFactory, inner_options: tuple[str, ...] = ()) -> PolicyFactory:
+    """The registry entry of ``make_inner``'s policy inside a :class:`SafetyFilter`: options named
+    in ``inner_options`` go to ``make_inner``, every other to the filter
+    (:class:`baselines.safety_filter.FilterOptions`)."""
+
+    def make(env: Any, seed: int | None = None, **options: Any) -> SafetyFilter:
+        inner = {k: options.pop(k) for k in inner_options if k in options}
+        return SafetyFilter.for_env(env, make_inner(env, seed=seed, **inner), **options)
+
+    make.__name__ = f"filtered_{getattr(make_inner, '__name__', 'policy')}"
+    return make
+
+
+for _name in ("nf", "ll", "lpsi"):
+    POLICIES.register(_name + FILTER_SUFFIX, filtered(POLICIES[_name]),
+                      summary=f"{_name} inside the safety filter (needs neighbours in the observation)")
+POLICIES.register("learned" + FILTER_SUFFIX, filtered(make_learned_inner, ("allow_other_formation",)),
+                  summary="the shipped learned policy inside the safety filter (needs neighbours)")
+
+
+def policy_neighbours(name: str | os.PathLike[str]) -> int:
+    """The neighbour slots the policy named ``name`` needs in its observation: the default K of
+    ``leader_follower_v1`` for a filtered policy (``...+filter``), 0 otherwise."""
+    return K_DEFAULT if str(name).endswith(FILTER_SUFFIX) else 0
 
 
 def make_policy(name: str | os.PathLike[str], env: Any, seed: int | None = None, **options: Any) -> Policy:
@@ -91,8 +138,11 @@ __all__ = [
     "Policy",
     "PolicyFileError",
     "RandomPolicy",
+    "SafetyFilter",
     "SeparationBearingPolicy",
     "SeparationSeparationPolicy",
     "ZeroPolicy",
+    "filtered",
     "make_policy",
+    "policy_neighbours",
 ]

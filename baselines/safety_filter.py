@@ -1,0 +1,464 @@
+"""A safety filter around any policy: a control barrier function on the output points.
+
+``SafetyFilter(policy, formation, robot, neighbours)`` (or ``SafetyFilter.for_env(env, policy)``,
+or ``make_policy("nf+filter", env)``) answers every follower with the command of the wrapped
+``policy`` (anything of the :class:`baselines.policy.Policy` shape), changed as little as possible
+so that no two robots' bodies come closer than ``margin`` (m). It reads the observation only: the
+neighbour block of ``leader_follower_v1`` (``neighbours=K`` ≥ 1), which holds the K nearest other
+robots' reference points relative to the follower's output point, in its body frame (m).
+
+The math (``docs/safety-filter.md`` derives it in full):
+
+* **Output-point dynamics.** The output point ``p = c + d (cos θ, sin θ)`` of a follower moves,
+  in its own body frame, at ``ṗ = (v, d ω) = J u`` with ``J = diag(1, d)``: invertible for
+  ``d > 0``, so every direction of ``ṗ`` is one command ``u = (v, ω)`` away.
+* **Distances.** A neighbour's reference point ``q`` is the leader's centre or a follower's output
+  point, so its centre lies within ``d_q`` of ``q`` (``d_q = 0`` for the leader's centre, ``d``
+  for a follower's output point), and the follower's own centre within ``d`` of ``p``. With
+  bodies of radius ``R``, the triangle inequality gives ``|c − c_q| ≥ |p − q| − d − d_q``, so
+  ``|p − q| ≥ D_q = 2R + margin + d + d_q`` ⇒ the body gap ``|c − c_q| − 2R ≥ margin``. The
+  leader is told apart from the followers only when it is one of the follower's parents (its
+  parent slot holds the same point); any other neighbour counts as a follower (the larger D).
+* **Barrier.** ``h = |r|² − D²`` with ``r = q − p`` (the observed vector), so
+  ``ḣ = 2 rᵀ(q̇ − ṗ)``. Neighbours' velocities are not observed. The assumption: every follower
+  runs this filter and takes its **share** of ``ḣ ≥ −α h``, ``−2 rᵀṗ ≥ −s α h`` (``s = ½``
+  between two followers: the two halves add up to the whole); against the leader, which runs no
+  filter, the follower takes all of it (``s = 1``) and assumes the leader's reference point
+  approaches at most at ``leader_speed`` (m/s, default 0: a stopped leader or one moving
+  across). Each neighbour gives one linear constraint on ``w = J u``::
+
+      −rᵀ w ≥ b,   b = −s α h / 2 + |r| ν      (ν = leader_speed for the leader, 0 otherwise)
+
+* **QP.** ``min ‖u − u_nom‖²_W s.t. the constraints``, ``W = diag(1, d²)``, which is the
+  Euclidean projection of ``w_nom = J u_nom`` onto a polygon with at most K sides (2-D): its
+  solution is ``w_nom`` itself, or its projection onto one constraint's line, or the vertex of two
+  (KKT: active sets of size ≤ 2). :func:`project` enumerates them all and keeps the feasible
+  candidate nearest ``w_nom``: the exact optimum.
+* **Limits.** The command then meets the robot's limits by the policies' own saturation (one
+  common factor, ``baselines.navigation.saturate``, ``"scale"``). Where every ``b ≤ 0`` (no
+  neighbour inside its distance ``D``) the feasible set is star-shaped about ``u = 0``, so the
+  scaled command still meets every constraint (as does the drive's common wheel factor). Where
+  it would not, the QP is solved again with the limits ``|v| ≤ v_max``, ``|ω| ≤ ω_max`` as four
+  more constraints.
+* **Infeasible** (no command within the limits meets every constraint, e.g. a follower squeezed
+  between neighbours inside their distances ``D``): the **least-violating** command,
+  ``min ‖w − w_nom‖² + ρ Σ max(0, b − n·w)²`` with ``ρ`` large (:data:`PENALTY`; exact by
+  enumerating which constraints are violated), then the saturation. ``diagnostics`` and the
+  counters mark it.
+* **Deadlocks.** Two followers driving head-on at each other stall where their constraints meet.
+  The tie-break: where the filter acts, the nominal ``w`` gets a sideways component
+  ``bias · |w_nom|`` per violated constraint, to the right of that neighbour (``(r_y, −r_x)/|r|``),
+  so both keep right and pass. ``bias = 0`` switches it off.
+
+**Identity.** When the wrapped command meets every constraint (in particular whenever no
+neighbour is within the activation distance, :meth:`SafetyFilter.activation_distance`), the
+filter returns the wrapped policy's own array, bit for bit. ``diagnostics[agent]`` says per
+follower whether it acted, ``|Δu|``, the active constraints (neighbour slots), the smallest lower
+bound on the body gap it saw and whether the problem was infeasible; :attr:`SafetyFilter.counters`
+sums them over the episode (``reset()`` clears them).
+
+**Batched.** :meth:`SafetyFilter.batch` filters ``(num_envs, n_followers, 2)`` commands of the
+inner policy's ``batch`` for observations ``(num_envs, n_followers, m)``, in numpy, with the
+same core as the per-follower call.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from baselines.checks import check_agents
+from formation_env.formation import LEADER, FormationSpec
+from formation_env.observation import MAX_PARENTS, REF, SLOT_SIZE, observation_size
+from formation_env.robot import RobotParams
+from formation_env.validation import number
+
+#: weight ρ of the squared violations in the least-violating command of an infeasible problem
+PENALTY = 1e6
+#: a neighbour slot whose point is within this (m) of a parent slot's point is that parent
+SAME_POINT = 1e-6
+#: a constraint counts as met within this (in the units of b, m²/s · 1/m = m/s) plus rounding
+FEASIBLE_TOL = 1e-12
+#: mask entries above this mark an occupied neighbour slot (the env writes exactly 0 or 1)
+MASK_THRESHOLD = 0.5
+
+
+@dataclass(frozen=True)
+class FilterOptions:
+    """Options of the filter; validated on construction.
+
+    ``margin`` (m): body gap to keep; ``rate`` α (1/s) of ``ḣ ≥ −α h`` (``rate · dt`` well below
+    1 keeps the discrete-time loop close to the continuous one); ``share`` of a follower in the
+    constraint with another follower; ``leader_speed`` (m/s): assumed bound on how fast the
+    leader's centre approaches; ``bias``: the sideways tie-break (share of ``|w_nom|``)."""
+
+    margin: float = 0.01
+    rate: float = 4.0
+    share: float = 0.5
+    leader_speed: float = 0.0
+    bias: float = 0.25
+
+    def __post_init__(self) -> None:
+        number("margin (m)", self.margin, minimum=0.0, maximum=10.0)
+        number("rate (1/s)", self.rate, minimum=1e-6, maximum=1e6)
+        number("share", self.share, minimum=1e-6, maximum=1.0)
+        number("leader_speed (m/s)", self.leader_speed, minimum=0.0, maximum=100.0)
+        number("bias", self.bias, minimum=0.0, maximum=10.0)
+
+
+@dataclass
+class FilterDiagnostics:
+    """What the filter did for one follower at its last call."""
+
+    acted: bool = False  #: the command differs from the wrapped policy's
+    change: float = 0.0  #: |Δu| = ‖(Δv, Δω)‖ (m/s and rad/s taken as numbers)
+    active: tuple[int, ...] = ()  #: neighbour slots whose constraint the wrapped command violated
+    gap: float = math.inf  #: smallest lower bound on the body gap to an observed neighbour (m)
+    infeasible: bool = False  #: no command within the limits met every constraint
+
+
+@dataclass
+class Counters:
+    """The filter's figures since the last ``reset()`` (per follower-step)."""
+
+    steps: int = 0  #: follower commands filtered
+    acted: int = 0  #: of which changed
+    infeasible: int = 0  #: of which infeasible (least-violating command)
+    min_gap: float = math.inf  #: smallest lower bound on a body gap seen (m)
+    total_change: float = 0.0  #: sum of |Δu|
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# --- the QP ---------------------------------------------------------------------------------------
+def project(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The exact solution of ``min |w − w0|² s.t. n_j·w ≥ b_j`` for the ``valid`` constraints, by
+    enumerating the active sets of size 0, 1 and 2 (2-D: a vertex has two). ``w0[..., 2]``,
+    ``normals[..., M, 2]``, ``bounds[..., M]``, ``valid[..., M]`` bool. Returns ``(w, feasible)``:
+    ``w[..., 2]`` (``w0`` where infeasible) and ``feasible[...]`` bool."""
+    w0 = np.asarray(w0, dtype=np.float64)
+    n = np.where(valid[..., None], normals, 0.0)
+    b = np.where(valid, bounds, -np.inf)
+    m = n.shape[-2]
+    slack0 = np.einsum("...mk,...k->...m", n, w0) - np.where(valid, bounds, 0.0)  # n·w0 − b
+    norm2 = np.einsum("...mk,...mk->...m", n, n)
+    candidates = [w0]
+    usable = [np.ones(w0.shape[:-1], dtype=bool)]
+    safe2 = np.where(norm2 > 0.0, norm2, 1.0)
+    for j in range(m):  # one active constraint: w0 + λ n_j, λ = −slack / |n|²
+        lam = -slack0[..., j] / safe2[..., j]
+        candidates.append(w0 + lam[..., None] * n[..., j, :])
+        usable.append(valid[..., j] & (norm2[..., j] > 0.0))
+    for i, j in itertools.combinations(range(m), 2):  # two active: the vertex n_i·w = b_i, n_j·w = b_j
+        ni, nj = n[..., i, :], n[..., j, :]
+        det = ni[..., 0] * nj[..., 1] - ni[..., 1] * nj[..., 0]
+        ok = valid[..., i] & valid[..., j] & (np.abs(det) > 1e-12 * np.sqrt(norm2[..., i] * norm2[..., j]))
+        sdet = np.where(ok, det, 1.0)
+        bi, bj = np.where(ok, b[..., i], 0.0), np.where(ok, b[..., j], 0.0)
+        x = (bi * nj[..., 1] - ni[..., 1] * bj) / sdet  # Cramer's rule
+        y = (ni[..., 0] * bj - bi * nj[..., 0]) / sdet
+        candidates.append(np.stack((x, y), axis=-1))
+        usable.append(ok)
+    cand = np.stack(candidates, axis=-2)  # [..., C, 2]
+    use = np.stack(usable, axis=-1)  # [..., C]
+    lhs = np.einsum("...mk,...ck->...cm", n, cand)  # n_j · w_c
+    scale = 1.0 + np.abs(np.where(valid, bounds, 0.0))[..., None, :] + np.sqrt(norm2)[..., None, :] * np.abs(cand).sum(-1, keepdims=True)
+    met = (lhs - np.where(valid, bounds, 0.0)[..., None, :] >= -FEASIBLE_TOL * scale) | ~valid[..., None, :]
+    feasible = use & met.all(axis=-1)
+    cost = np.where(feasible, ((cand - w0[..., None, :]) ** 2).sum(-1), np.inf)
+    best = np.argmin(cost, axis=-1)
+    w = np.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
+    ok = feasible.any(axis=-1)
+    return np.where(ok[..., None], w, w0), ok
+
+
+def least_violating(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray,
+                    penalty: float = PENALTY) -> np.ndarray:
+    """``argmin |w − w0|² + ρ Σ max(0, b_j − n_j·w)²`` over the ``valid`` constraints: for each set
+    ``S`` of violated constraints the minimiser of the quadratic ``|w − w0|² + ρ Σ_S (b_j − n_j·w)²``
+    (normal equations ``(I + ρ Σ_S n nᵀ) w = w0 + ρ Σ_S b_j n_j``); the true minimiser is one of them,
+    the one of least true cost. Shapes as :func:`project`."""
+    w0 = np.asarray(w0, dtype=np.float64)
+    m = normals.shape[-2]
+    n = np.where(valid[..., None], normals, 0.0)
+    b = np.where(valid, bounds, 0.0)
+    best_w, best_cost = w0, _penalised(w0, w0, n, b, valid, penalty)
+    for subset in itertools.product((False, True), repeat=m):
+        if not any(subset):
+            continue
+        sel = np.array(subset)
+        on = valid & sel
+        nn = np.where(on[..., None], n, 0.0)
+        a = np.eye(2) + penalty * np.einsum("...mk,...ml->...kl", nn, nn)
+        rhs = w0 + penalty * np.einsum("...m,...mk->...k", np.where(on, b, 0.0), nn)
+        w = np.linalg.solve(a, rhs[..., None])[..., 0]
+        cost = _penalised(w, w0, n, b, valid, penalty)
+        better = cost < best_cost
+        best_w = np.where(better[..., None], w, best_w)
+        best_cost = np.where(better, cost, best_cost)
+    return best_w
+
+
+def _penalised(w: np.ndarray, w0: np.ndarray, n: np.ndarray, b: np.ndarray, valid: np.ndarray,
+               penalty: float) -> np.ndarray:
+    short = np.maximum(b - np.einsum("...mk,...k->...m", n, w), 0.0) * valid
+    return ((w - w0) ** 2).sum(-1) + penalty * (short * short).sum(-1)
+
+
+# --- the filter -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FilterGeometry:
+    """The constants of the filter for one robot model (m): output-point distance ``d``, the
+    distances ``D`` to keep from a follower's output point and from the leader's centre, and the
+    limits (m/s, rad/s)."""
+
+    d: float
+    to_follower: float
+    to_leader: float
+    body_radius: float
+    v_max: float
+    omega_max: float
+
+    @classmethod
+    def of(cls, robot: RobotParams, margin: float) -> FilterGeometry:
+        """``D_follower = 2R + margin + 2d``, ``D_leader = 2R + margin + d`` (module docstring)."""
+        base = 2.0 * robot.body_radius + margin + robot.d
+        return cls(robot.d, base + robot.d, base, robot.body_radius, robot.v_max, robot.omega_max)
+
+
+@dataclass
+class Filtered:
+    """The core's answer for a batch of followers: commands and what the filter did."""
+
+    u: np.ndarray  #: [..., 2] float64 (v m/s, ω rad/s)
+    acted: np.ndarray  #: [...] bool
+    violated: np.ndarray  #: [..., K] bool, the constraints the wrapped command violated
+    gap: np.ndarray  #: [...] smallest lower bound on a body gap (m), inf without neighbours
+    infeasible: np.ndarray  #: [...] bool
+
+
+def filter_core(u_nom: np.ndarray, block: np.ndarray, leader_ref: np.ndarray, geometry: FilterGeometry,
+                options: FilterOptions) -> Filtered:
+    """Filter the commands ``u_nom[..., 2]`` (m/s, rad/s) of followers whose neighbour slots are
+    ``block[..., K, 3]`` (mask, x, y in m, as the observation holds them) and whose leader parent's
+    reference point is ``leader_ref[..., 2]`` (inf where the leader is not a parent)."""
+    u_nom = np.asarray(u_nom, dtype=np.float64)
+    block = np.asarray(block, dtype=np.float64)
+    g, o = geometry, options
+    occupied = block[..., 0] > MASK_THRESHOLD
+    r = block[..., 1:3]
+    dist = np.sqrt((r * r).sum(-1))
+    off = r - np.asarray(leader_ref, dtype=np.float64)[..., None, :]
+    is_leader = occupied & (np.abs(off).max(axis=-1) <= SAME_POINT)
+    reach = np.where(is_leader, g.to_leader, g.to_follower)
+    h = dist * dist - reach * reach  # h_j = |r|² − D_j²
+    share = np.where(is_leader, 1.0, o.share)
+    speed = np.where(is_leader, o.leader_speed, 0.0)
+    normals = -r  # −rᵀ w ≥ b
+    bounds = -share * o.rate * h / 2.0 + dist * speed
+    gap = np.where(occupied, dist - (reach - o.margin), np.inf).min(axis=-1, initial=np.inf)
+    j = np.array((1.0, g.d))
+    w0 = u_nom * j  # w = J u = (v, d ω)
+    slack = np.einsum("...mk,...k->...m", normals, w0) - bounds
+    violated = occupied & (slack < 0.0)
+    acted = violated.any(axis=-1)
+    # tie-break: a sideways push to the right of each violated neighbour, (r_y, −r_x)/|r| (keep right)
+    safe = np.where(dist > 0.0, dist, 1.0)
+    right = np.stack((r[..., 1], -r[..., 0]), axis=-1) / safe[..., None]
+    speed0 = np.sqrt((w0 * w0).sum(-1))
+    wb = w0 + o.bias * speed0[..., None] * (right * violated[..., None]).sum(-2)
+    w, feasible = project(wb, normals, bounds, occupied)
+    # limits: the policies' common factor; where it breaks a constraint, the QP with the limits
+    w_lim = _scaled(w, g)
+    broken = feasible & (occupied & (np.einsum("...mk,...k->...m", normals, w_lim) - bounds
+                                     < -FEASIBLE_TOL * (1.0 + np.abs(bounds)))).any(axis=-1)
+    if broken.any():
+        box_n = np.array(((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)))
+        box_b = -np.array((g.v_max, g.v_max, g.d * g.omega_max, g.d * g.omega_max))
+        lead = w.shape[:-1]
+        n_all = np.concatenate((normals, np.broadcast_to(box_n, lead + (4, 2))), axis=-2)
+        b_all = np.concatenate((bounds, np.broadcast_to(box_b, lead + (4,))), axis=-1)
+        v_all = np.concatenate((occupied, np.ones(lead + (4,), dtype=bool)), axis=-1)
+        w_box, ok_box = project(wb, n_all, b_all, v_all)
+        w_lim = np.where((broken & ok_box)[..., None], w_box, w_lim)
+        feasible = feasible & ~(broken & ~ok_box)
+    infeasible = acted & ~feasible
+    if infeasible.any():
+        w_lv = _scaled(least_violating(wb, normals, bounds, occupied), g)
+        w_lim = np.where(infeasible[..., None], w_lv, w_lim)
+    u = np.where(acted[..., None], w_lim / j, u_nom)
+    return Filtered(u, acted, violated, gap, infeasible)
+
+
+def _scaled(w: np.ndarray, g: FilterGeometry) -> np.ndarray:
+    """``w = (v, d ω)`` limited by one common factor so that ``|v| ≤ v_max``, ``|ω| ≤ ω_max``
+    (``baselines.navigation.saturate``'s ``"scale"``, vectorised)."""
+    v, dw = np.abs(w[..., 0]), np.abs(w[..., 1])
+    fv = np.where(v > g.v_max, g.v_max / np.where(v > 0.0, v, 1.0), 1.0)
+    fw = np.where(dw > g.d * g.omega_max, g.d * g.omega_max / np.where(dw > 0.0, dw, 1.0), 1.0)
+    return w * np.minimum(fv, fw)[..., None]
+
+
+class SafetyFilter:
+    """The wrapped ``policy``'s commands, filtered so that no two bodies come closer than
+    ``margin`` (see the module docstring). ``neighbours`` is the env's K (≥ 1); the neighbour block
+    starts at ``observation_size(0)`` of the observation."""
+
+    def __init__(self, policy: Any, formation: FormationSpec, robot: RobotParams, neighbours: int,
+                 **options: Any) -> None:
+        try:
+            self.options = FilterOptions(**options)
+        except TypeError as err:
+            raise TypeError(f"SafetyFilter: {err}") from None
+        if type(neighbours) is not int or neighbours < 1:
+            raise ValueError(
+                f"the safety filter needs neighbours in the observation (neighbours = K ≥ 1, as "
+                f"leader_follower_v1 gives by default); got neighbours={neighbours!r}"
+            )
+        if not callable(policy):
+            raise TypeError(f"SafetyFilter wraps a policy (a callable of the Policy shape), got {policy!r}")
+        self.policy = policy
+        self.formation = formation
+        self.robot = robot
+        self.neighbours = neighbours
+        self.geometry = FilterGeometry.of(robot, self.options.margin)
+        self.agents = list(formation.agents)
+        self._start, self._stop = observation_size(0), observation_size(neighbours)
+        #: per follower row: the parent slot's first REF index holding the leader, or −1
+        self._leader_slot = np.array([_leader_slot(formation, k) for k in range(1, formation.n_robots)], dtype=np.intp)
+        self._inner_size: int | None = getattr(policy, "obs_size", None)
+        self.label = f"{getattr(policy, 'label', type(policy).__name__)}+filter"
+        self.diagnostics: dict[str, FilterDiagnostics] = {}
+        self.counters = Counters()
+
+    @classmethod
+    def for_env(cls, env: Any, policy: Any, **options: Any) -> SafetyFilter:
+        """The filter of ``policy`` for ``env`` (a ``leader_follower_v1`` env, or v0 built with
+        ``neighbours=K ≥ 1``; any wrapper)."""
+        spec = env.unwrapped.spec
+        return cls(policy, spec.formation, spec.robot, spec.neighbours, **options)
+
+    @property
+    def privileged(self) -> bool:
+        """Whether the wrapped policy reads privileged infos (the filter does not)."""
+        return bool(getattr(self.policy, "privileged", False))
+
+    def activation_distance(self, speed: float | None = None) -> float:
+        """The distance (m) between the output point and a follower neighbour's reference point
+        beyond which no command of speed ``|ṗ| ≤ speed`` (default: the fastest the limits allow)
+        can violate its constraint, so the filter returns the wrapped command unchanged: the
+        root of ``s α (ρ² − D²) / 2 = ρ |ṗ|`` (from ``|rᵀ ṗ| ≤ |r| |ṗ|``)."""
+        g, o = self.geometry, self.options
+        speed = math.hypot(g.v_max, g.d * g.omega_max) if speed is None else number("speed", speed, minimum=0.0)
+        k = o.share * o.rate / 2.0
+        return (speed + math.sqrt(speed * speed + 4.0 * k * k * g.to_follower ** 2)) / (2.0 * k)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode: the wrapped policy's reset, and the counters cleared."""
+        self.policy.reset(seed)
+        self.diagnostics = {}
+        self.counters = Counters()
+
+    def reset_batch(self) -> None:
+        """The wrapped policy's ``reset_batch`` (where it has one), and the counters cleared."""
+        reset = getattr(self.policy, "reset_batch", None)
+        if reset is not None:
+            reset()
+        self.counters = Counters()
+
+    # --- layout ---------------------------------------------------------------------------------
+    def _split(self, obs: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray]:
+        """The neighbour block ``[..., K, 3]`` and the observations for the wrapped policy."""
+        if obs.shape[-1] < self._stop:
+            raise ValueError(
+                f"observation of {who} has {obs.shape[-1]} entries; the safety filter needs the "
+                f"{self.neighbours} neighbour slots, entries {self._start} to {self._stop - 1}"
+            )
+        block = obs[..., self._start : self._stop].reshape(obs.shape[:-1] + (self.neighbours, 3))
+        inner = obs if self._inner_size is None or self._inner_size >= obs.shape[-1] else obs[..., : self._inner_size]
+        return block, inner
+
+    def _leader_refs(self, obs: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """``[..., 2]`` the leader parent's reference point of each follower row, inf where none."""
+        slot = self._leader_slot[rows]
+        index = np.where(slot >= 0, slot, 0)
+        ref = np.stack((np.take_along_axis(obs, np.broadcast_to(index, obs.shape[:-1])[..., None], -1)[..., 0],
+                        np.take_along_axis(obs, np.broadcast_to(index + 1, obs.shape[:-1])[..., None], -1)[..., 0]),
+                       axis=-1).astype(np.float64)
+        return np.where((slot >= 0)[..., None], ref, np.inf)
+
+    # --- acting ---------------------------------------------------------------------------------
+    def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
+        """The wrapped policy's commands, filtered; ``ValueError`` naming the follower as the wrapped
+        policy raises it, or for an observation without the neighbour block."""
+        check_agents(self.agents, observations, f"the safety filter of {self.policy_label}")
+        agents = [a for a in self.agents if a in observations]
+        if not agents:
+            return {}
+        for a in agents:  # shape first: the wrapped policy sees only its part
+            obs = observations[a]
+            if getattr(obs, "ndim", 1) != 1:
+                raise ValueError(f"observation of {a} must be a vector, got shape {np.shape(obs)}")
+            self._split(np.asarray(obs), a)
+        inner_obs = {a: self._split(np.asarray(observations[a]), a)[1] for a in agents}
+        commands = self.policy(inner_obs, infos)
+        obs = np.array([np.asarray(observations[a], dtype=np.float64) for a in agents])
+        rows = np.array([self.agents.index(a) for a in agents], dtype=np.intp)
+        block, _ = self._split(obs, agents[0])
+        u_nom = np.array([np.asarray(commands[a], dtype=np.float64) for a in agents])
+        out = filter_core(u_nom, block, self._leader_refs(obs, rows), self.geometry, self.options)
+        actions = {}
+        for i, a in enumerate(agents):
+            if out.acted[i]:
+                actions[a] = out.u[i].astype(np.float32)
+            else:
+                actions[a] = commands[a]  # the wrapped policy's own array, bit for bit
+            change = math.hypot(*(out.u[i] - u_nom[i])) if out.acted[i] else 0.0
+            self.diagnostics[a] = FilterDiagnostics(
+                bool(out.acted[i]), change, tuple(int(s) for s in np.flatnonzero(out.violated[i])),
+                float(out.gap[i]), bool(out.infeasible[i]))
+        self._count(out, u_nom)
+        return actions
+
+    def batch(self, observations: Any, fresh: Any = None) -> np.ndarray:
+        """Filtered ``(v, ω)`` of shape ``(num_envs, n_followers, 2)`` (float32) for observations
+        ``(num_envs, n_followers, m)``; the wrapped policy must have ``batch(obs, fresh)``."""
+        inner_batch = getattr(self.policy, "batch", None)
+        if inner_batch is None:
+            raise TypeError(f"the wrapped policy {self.policy_label} has no batch(observations, fresh)")
+        obs = np.asarray(observations)
+        if obs.ndim != 3 or obs.shape[1] != len(self.agents):
+            raise ValueError(
+                f"batch observations must have shape (num_envs, {len(self.agents)}, m), got {obs.shape}")
+        block, inner = self._split(obs, "the batch")
+        commands = np.asarray(inner_batch(inner, fresh))
+        rows = np.broadcast_to(np.arange(len(self.agents)), obs.shape[:2])
+        u_nom = commands.astype(np.float64)
+        out = filter_core(u_nom, block, self._leader_refs(obs, rows), self.geometry, self.options)
+        self.batch_diagnostics = out
+        self._count(out, u_nom)
+        return np.where(out.acted[..., None], out.u.astype(np.float32), commands).astype(commands.dtype, copy=False)
+
+    @property
+    def policy_label(self) -> str:
+        return str(getattr(self.policy, "label", type(self.policy).__name__))
+
+    def _count(self, out: Filtered, u_nom: np.ndarray) -> None:
+        c = self.counters
+        c.steps += int(out.acted.size)
+        c.acted += int(out.acted.sum())
+        c.infeasible += int(out.infeasible.sum())
+        if out.gap.size:
+            c.min_gap = min(c.min_gap, float(out.gap.min()))
+        c.total_change += float(np.sqrt(((out.u - u_nom) ** 2).sum(-1)).sum())
+
+
+def _leader_slot(formation: FormationSpec, k: int) -> int:
+    """The observation index of ``ref x`` of the parent slot of follower ``k`` holding the leader, or −1."""
+    for slot, j in enumerate(formation.parents(k)[:MAX_PARENTS]):
+        if j == LEADER:
+            return slot * SLOT_SIZE + REF
+    return -1
