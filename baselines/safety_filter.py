@@ -83,6 +83,8 @@ PENALTY = 1e6
 SAME_POINT = 1e-6
 #: a constraint counts as met within this (in the units of b, m²/s · 1/m = m/s) plus rounding
 FEASIBLE_TOL = 1e-12
+#: attributes a filter passes on from the policy it wraps (where that policy has them)
+_DELEGATED = frozenset(("check_formation", "trained_formation"))
 #: mask entries above this mark an occupied neighbour slot (the env writes exactly 0 or 1)
 MASK_THRESHOLD = 0.5
 
@@ -265,6 +267,8 @@ def filter_core(u_nom: np.ndarray, block: np.ndarray, leader_ref: np.ndarray, ge
     slack = np.einsum("...mk,...k->...m", normals, w0) - bounds
     violated = occupied & (slack < 0.0)
     acted = violated.any(axis=-1)
+    if not acted.any():  # the usual case: every wrapped command is safe, and returned as it is
+        return Filtered(u_nom, acted, violated, gap, np.zeros_like(acted))
     # tie-break: a sideways push to the right of each violated neighbour, (r_y, −r_x)/|r| (keep right)
     safe = np.where(dist > 0.0, dist, 1.0)
     right = np.stack((r[..., 1], -r[..., 0]), axis=-1) / safe[..., None]
@@ -441,6 +445,13 @@ class SafetyFilter:
         self.batch_diagnostics = out
         self._count(out, u_nom)
         return np.where(out.acted[..., None], out.u.astype(np.float32), commands).astype(commands.dtype, copy=False)
+
+    def __getattr__(self, name: str) -> Any:
+        """The wrapped policy's formation check (``check_formation``, ``trained_formation``), so
+        that applications ask a filtered learned policy where it may run as they ask it."""
+        if name in _DELEGATED and "policy" in self.__dict__:
+            return getattr(self.__dict__["policy"], name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def policy_label(self) -> str:

@@ -54,10 +54,12 @@ class Job:
     keep_record: bool
     #: preset name of :data:`~formation_env.formation.PRESETS`
     formation: str = "triangle"
+    #: neighbour slots in the observation (``baselines.policy_neighbours``: K for a filtered policy)
+    neighbours: int = 0
 
     def recipe(self) -> Recipe:
         """The :class:`~formation_env.recipe.Recipe` of this job's episode (see :func:`recipe`)."""
-        return recipe(self.leader, self.start, self.max_cycles, self.dynamics, self.formation)
+        return recipe(self.leader, self.start, self.max_cycles, self.dynamics, self.formation, self.neighbours)
 
 
 @dataclass
@@ -93,20 +95,22 @@ class Episode:
 
 
 def recipe(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk",
-           formation: str = "triangle") -> Recipe:
+           formation: str = "triangle", neighbours: int = 0) -> Recipe:
     """The comparison's recipe: the default env on the preset ``formation`` with the leader
     configuration ``leader`` of :data:`LEADERS` and the start ``start``, contacts not ending the
-    episode. ``ValueError`` naming an unknown leader configuration or formation."""
+    episode, ``neighbours`` slots in the observation (the same episodes: the block only adds
+    entries). ``ValueError`` naming an unknown leader configuration or formation."""
 
     if leader not in LEADERS:
         raise ValueError(f"unknown leader program {leader!r}; known: {list(LEADERS)}")
     return Recipe(formation=formation, leader=LEADERS[leader], init=start, max_cycles=max_cycles, world=dynamics,
-                  terminate_on_collision=False)
+                  terminate_on_collision=False, neighbours=neighbours)
 
 
-def make_env(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk", formation: str = "triangle"):
+def make_env(leader: str, start: str, max_cycles: int, dynamics: str = "pymunk", formation: str = "triangle",
+             neighbours: int = 0):
     """The env of :func:`recipe` (a fresh leader program every call)."""
-    return recipe(leader, start, max_cycles, dynamics, formation).make_env()
+    return recipe(leader, start, max_cycles, dynamics, formation, neighbours).make_env()
 
 
 def run_job(job: Job) -> Episode:

@@ -94,6 +94,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import baselines
 from formation_env.apps.compare.figures import (  # noqa: F401  (re-exported)
     plot_errors,
     plot_gamma,
@@ -263,7 +264,8 @@ def run_compare(
     }
     keep = {(suite.main, lead, start) for lead, start in suite.representative}
     jobs = [
-        Job(label, spec, priv, lead, start, seed, steps, dynamics, (name, lead, start) in keep and seed == 0, name)
+        Job(label, spec, priv, lead, start, seed, steps, dynamics, (name, lead, start) in keep and seed == 0, name,
+            baselines.policy_neighbours(spec))
         for label, spec, priv in resolved
         for name, lead, start in cells
         if name not in not_run.get(label, {})

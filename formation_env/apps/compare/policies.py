@@ -159,7 +159,7 @@ def _runs_of(spec: str, label: str, suite: Suite, dynamics: str) -> tuple[bool, 
         if formation in refused:
             continue
         grid = suite.grid(formation)
-        env = make_env(grid.leaders[0], grid.starts[0], 1, dynamics, formation)
+        env = make_env(grid.leaders[0], grid.starts[0], 1, dynamics, formation, baselines.policy_neighbours(spec))
         try:
             try:
                 policy = load_policy(spec, env, seed=0, name=label)
