@@ -66,7 +66,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -85,6 +85,8 @@ SAME_POINT = 1e-6
 FEASIBLE_TOL = 1e-12
 #: attributes a filter passes on from the policy it wraps (where that policy has them)
 _DELEGATED = frozenset(("check_formation", "trained_formation"))
+#: a constraint normal shorter than this is none (two reference points at one place)
+NORMAL_FLOOR = 1e-9
 #: mask entries above this mark an occupied neighbour slot (the env writes exactly 0 or 1)
 MASK_THRESHOLD = 0.5
 
@@ -116,8 +118,8 @@ class FilterOptions:
 class FilterDiagnostics:
     """What the filter did for one follower at its last call."""
 
-    acted: bool = False  #: the command differs from the wrapped policy's
-    change: float = 0.0  #: |Δu| = ‖(Δv, Δω)‖ (m/s and rad/s taken as numbers)
+    acted: bool = False  #: the wrapped command violated a constraint, so the filter solved its QP
+    change: float = 0.0  #: ‖Δu‖_W = ‖J Δu‖ = √(Δv² + d² Δω²) (m/s): the output point's velocity change
     active: tuple[int, ...] = ()  #: neighbour slots whose constraint the wrapped command violated
     gap: float = math.inf  #: smallest lower bound on the body gap to an observed neighbour (m)
     infeasible: bool = False  #: no command within the limits met every constraint
@@ -131,8 +133,7 @@ class Counters:
     acted: int = 0  #: of which changed
     infeasible: int = 0  #: of which infeasible (least-violating command)
     min_gap: float = math.inf  #: smallest lower bound on a body gap seen (m)
-    total_change: float = 0.0  #: sum of |Δu|
-    extra: dict[str, Any] = field(default_factory=dict)
+    total_change: float = 0.0  #: sum of ‖Δu‖_W (m/s)
 
 
 # --- the QP ---------------------------------------------------------------------------------------
@@ -142,7 +143,7 @@ def project(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.n
     ``normals[..., M, 2]``, ``bounds[..., M]``, ``valid[..., M]`` bool. Returns ``(w, feasible)``:
     ``w[..., 2]`` (``w0`` where infeasible) and ``feasible[...]`` bool."""
     w0 = np.asarray(w0, dtype=np.float64)
-    n = np.where(valid[..., None], normals, 0.0)
+    n, bounds, valid, hopeless = _unit_constraints(normals, bounds, valid)
     b = np.where(valid, bounds, -np.inf)
     m = n.shape[-2]
     slack0 = np.einsum("...mk,...k->...m", n, w0) - np.where(valid, bounds, 0.0)  # n·w0 − b
@@ -173,20 +174,36 @@ def project(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.n
     cost = np.where(feasible, ((cand - w0[..., None, :]) ** 2).sum(-1), np.inf)
     best = np.argmin(cost, axis=-1)
     w = np.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
-    ok = feasible.any(axis=-1)
+    ok = feasible.any(axis=-1) & ~hopeless
     return np.where(ok[..., None], w, w0), ok
+
+
+def _unit_constraints(normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The constraints scaled to unit normals ``(n/|n|, b/|n|)``; one whose normal is below
+    :data:`NORMAL_FLOOR` reads ``0 ≥ b``: dropped if ``b ≤ 0``, else no ``w`` meets it
+    (``hopeless``). Returns ``(normals, bounds, valid, hopeless[...])``."""
+    normals = np.asarray(normals, dtype=np.float64)
+    bounds = np.asarray(bounds, dtype=np.float64)
+    length = np.sqrt((normals * normals).sum(-1))
+    tiny = valid & ~(length > NORMAL_FLOOR)
+    hopeless = (tiny & (bounds > 0.0)).any(axis=-1)
+    valid = valid & ~tiny
+    safe = np.where(valid, length, 1.0)
+    return (np.where(valid[..., None], normals / safe[..., None], 0.0), np.where(valid, bounds / safe, 0.0),
+            valid, hopeless)
 
 
 def least_violating(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray,
                     penalty: float = PENALTY) -> np.ndarray:
-    """``argmin |w − w0|² + ρ Σ max(0, b_j − n_j·w)²`` over the ``valid`` constraints: for each set
+    """``argmin |w − w0|² + ρ Σ max(0, b_j − n_j·w)²`` over the ``valid`` constraints scaled to unit
+    normals (so a violation is a distance in ``w``; a constraint without a normal is dropped): for each set
     ``S`` of violated constraints the minimiser of the quadratic ``|w − w0|² + ρ Σ_S (b_j − n_j·w)²``
     (normal equations ``(I + ρ Σ_S n nᵀ) w = w0 + ρ Σ_S b_j n_j``); the true minimiser is one of them,
     the one of least true cost. Shapes as :func:`project`."""
     w0 = np.asarray(w0, dtype=np.float64)
     m = normals.shape[-2]
-    n = np.where(valid[..., None], normals, 0.0)
-    b = np.where(valid, bounds, 0.0)
+    n, b, valid, _ = _unit_constraints(normals, bounds, valid)
     best_w, best_cost = w0, _penalised(w0, w0, n, b, valid, penalty)
     for subset in itertools.product((False, True), repeat=m):
         if not any(subset):
@@ -420,7 +437,8 @@ class SafetyFilter:
                 actions[a] = out.u[i].astype(np.float32)
             else:
                 actions[a] = commands[a]  # the wrapped policy's own array, bit for bit
-            change = math.hypot(*(out.u[i] - u_nom[i])) if out.acted[i] else 0.0
+            change = math.hypot(out.u[i, 0] - u_nom[i, 0], self.geometry.d * (out.u[i, 1] - u_nom[i, 1])) \
+                if out.acted[i] else 0.0
             self.diagnostics[a] = FilterDiagnostics(
                 bool(out.acted[i]), change, tuple(int(s) for s in np.flatnonzero(out.violated[i])),
                 float(out.gap[i]), bool(out.infeasible[i]))
@@ -464,7 +482,8 @@ class SafetyFilter:
         c.infeasible += int(out.infeasible.sum())
         if out.gap.size:
             c.min_gap = min(c.min_gap, float(out.gap.min()))
-        c.total_change += float(np.sqrt(((out.u - u_nom) ** 2).sum(-1)).sum())
+        du = (out.u - u_nom) * np.array((1.0, self.geometry.d))
+        c.total_change += float(np.sqrt((du * du).sum(-1)).sum())
 
 
 def _leader_slot(formation: FormationSpec, k: int) -> int:
