@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from baselines import POLICIES, make_policy
+from baselines import POLICIES, make_policy, policy_neighbours
 from baselines.desai import separation_separation
 from formation_env import leader_follower_v0
 from formation_env.formation import PRESETS
@@ -28,23 +28,26 @@ FUZZ = settings(
     max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 
-#: every registered policy but the shipped learned one (triangle only), which is tested on its own
-ANALYTIC = tuple(name for name in POLICIES if name != "learned")
+#: every registered policy but the shipped learned one (triangle only, also filtered), tested on its own
+LEARNED = ("learned", "learned+filter")
+ANALYTIC = tuple(name for name in POLICIES if name not in LEARNED)
 
 
 @lru_cache(maxsize=None)
-def env_for(formation: str):
-    return leader_follower_v0.parallel_env(formation=formation, dynamics="kinematic", init="random")
+def env_for(formation: str, neighbours: int = 0):
+    """The env of ``formation``, with the neighbour slots a filtered policy needs."""
+    return leader_follower_v0.parallel_env(formation=formation, dynamics="kinematic", init="random",
+                                           neighbours=neighbours)
 
 
 def policy_for(name: str, formation: str):
-    policy = make_policy(name, env_for(formation), seed=3)
+    policy = make_policy(name, env_for(formation, policy_neighbours(name)), seed=3)
     policy.reset(seed=3)
     return policy
 
 
-def env_step(formation: str, seed: int):
-    env = env_for(formation)
+def env_step(formation: str, seed: int, neighbours: int = 0):
+    env = env_for(formation, neighbours)
     return env.reset(seed=seed)
 
 
@@ -54,7 +57,7 @@ def observation_in_space(draw, env, agent: str, n_parents: int) -> np.ndarray:
     coincident parents weighted up; mask entries either the formation's or anything in [0, 1]."""
     space = env.observation_space(agent)
     values = []
-    for i in range(OBS_SIZE):
+    for i in range(space.shape[0]):  # the parent slots and the last action, then any neighbour slots
         lo, hi = float(space.low[i]), float(space.high[i])
         values.append(draw(st.one_of(st.just(0.0), st.sampled_from((lo, hi)),
                                      st.floats(lo, hi, width=32, allow_nan=False))))
@@ -64,6 +67,12 @@ def observation_in_space(draw, env, agent: str, n_parents: int) -> np.ndarray:
     for base in (0, SLOT_SIZE):
         if draw(st.integers(0, 3)) == 0:  # a parent on top of the follower's output point
             obs[base + REF: base + REF + 2] = 0.0
+    for base in range(OBS_SIZE, space.shape[0], 3):
+        choice = draw(st.integers(0, 3))
+        if choice == 0:  # a neighbour on top of the follower's output point
+            obs[base + 1: base + 3] = 0.0
+        elif choice == 1:  # a neighbour on a parent's point (the leader, told apart as a parent)
+            obs[base + 1: base + 3] = obs[REF: REF + 2]
     if draw(st.integers(0, 5)) == 0:
         obs[:] = 0.0
     assert space.contains(obs)
@@ -80,7 +89,7 @@ def assert_answer(env, observations, actions) -> None:
 def check_policy_on(name: str, formation: str, observations, infos, good) -> None:
     """``name`` on ``observations``: an answer inside the action space, or a ``ValueError``
     naming a follower after which it acts as a twin that never saw the input (on ``good``)."""
-    env = env_for(formation)
+    env = env_for(formation, policy_neighbours(name))
     policy, twin = policy_for(name, formation), policy_for(name, formation)
     try:
         actions = policy(observations, infos)
@@ -96,14 +105,14 @@ def check_policy_on(name: str, formation: str, observations, infos, good) -> Non
 
 
 @FUZZ
-@given(data=st.data(), formation=st.sampled_from(PRESETS.names()), name=st.sampled_from(ANALYTIC + ("learned",)),
+@given(data=st.data(), formation=st.sampled_from(PRESETS.names()), name=st.sampled_from(ANALYTIC + LEARNED),
        seed=st.integers(0, 99))
 def test_every_policy_answers_or_names_the_follower_on_any_observation_inside_the_space(data, formation, name, seed):
-    if name == "learned":  # the shipped policy serves the formation it was trained on
+    if name in LEARNED:  # the shipped policy serves the formation it was trained on
         formation = "triangle"
-    env = env_for(formation)
+    env = env_for(formation, policy_neighbours(name))
     spec = env.unwrapped.spec
-    good = env_step(formation, seed)
+    good = env_step(formation, seed, policy_neighbours(name))
     agents = data.draw(st.lists(st.sampled_from(env.possible_agents), min_size=1, unique=True))
     observations = {
         agent: data.draw(observation_in_space(env, agent, len(spec.formation.parents(k))))

@@ -42,12 +42,13 @@ FUZZ = settings(
     max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 
-#: every name the command line and the applications offered before the registry
-NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned")
+#: every name the command line and the applications offered before the registry, and the filtered ones
+NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned",
+         "nf+filter", "ll+filter", "lpsi+filter", "learned+filter")
 
 
-def triangle_env():
-    return leader_follower_v0.parallel_env(dynamics="kinematic", init="random", max_cycles=20)
+def triangle_env(neighbours=0):
+    return leader_follower_v0.parallel_env(dynamics="kinematic", init="random", max_cycles=20, neighbours=neighbours)
 
 
 # --- the registry ------------------------------------------------------------------------------
@@ -60,7 +61,7 @@ def test_policies_is_the_registry_of_every_policy_name():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_every_registered_policy_is_a_policy_built_by_a_classmethod_and_answers_every_agent(name):
-    env = triangle_env()
+    env = triangle_env(baselines.policy_neighbours(name))
     policy = POLICIES[name](env, seed=1)
     assert isinstance(policy, Policy), type(policy)
     assert isinstance(inspect.getattr_static(type(policy), "for_env"), classmethod)
@@ -296,11 +297,12 @@ def test_an_option_of_an_open_ended_for_env_is_checked_by_the_policy():
 def test_every_registered_policy_on_every_formation_is_a_deterministic_policy_or_refuses_by_name(
     name, formation, seed, dynamics
 ):
-    env = leader_follower_v0.parallel_env(formation=formation, dynamics=dynamics, init="random", max_cycles=6)
+    env = leader_follower_v0.parallel_env(formation=formation, dynamics=dynamics, init="random", max_cycles=6,
+                                          neighbours=baselines.policy_neighbours(name))
     try:
         one, two = (make_policy(name, env, seed=seed) for _ in range(2))
     except ValueError as err:  # only the shipped learned policy refuses a formation: it serves the triangle
-        assert name == "learned" and formation != "triangle" and repr(formation) in str(err), err
+        assert name.startswith("learned") and formation != "triangle" and repr(formation) in str(err), err
         return
     assert isinstance(one, Policy) and isinstance(inspect.getattr_static(type(one), "for_env"), classmethod)
     obs, infos = env.reset(seed=seed)
