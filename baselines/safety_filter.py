@@ -143,33 +143,24 @@ def project(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.n
     ``normals[..., M, 2]``, ``bounds[..., M]``, ``valid[..., M]`` bool. Returns ``(w, feasible)``:
     ``w[..., 2]`` (``w0`` where infeasible) and ``feasible[...]`` bool."""
     w0 = np.asarray(w0, dtype=np.float64)
-    n, bounds, valid, hopeless = _unit_constraints(normals, bounds, valid)
-    b = np.where(valid, bounds, -np.inf)
+    n, b, valid, hopeless = _unit_constraints(normals, bounds, valid)  # |n_j| = 1 where valid
     m = n.shape[-2]
-    slack0 = np.einsum("...mk,...k->...m", n, w0) - np.where(valid, bounds, 0.0)  # n·w0 − b
-    norm2 = np.einsum("...mk,...mk->...m", n, n)
-    candidates = [w0]
-    usable = [np.ones(w0.shape[:-1], dtype=bool)]
-    safe2 = np.where(norm2 > 0.0, norm2, 1.0)
-    for j in range(m):  # one active constraint: w0 + λ n_j, λ = −slack / |n|²
-        lam = -slack0[..., j] / safe2[..., j]
-        candidates.append(w0 + lam[..., None] * n[..., j, :])
-        usable.append(valid[..., j] & (norm2[..., j] > 0.0))
-    for i, j in itertools.combinations(range(m), 2):  # two active: the vertex n_i·w = b_i, n_j·w = b_j
-        ni, nj = n[..., i, :], n[..., j, :]
-        det = ni[..., 0] * nj[..., 1] - ni[..., 1] * nj[..., 0]
-        ok = valid[..., i] & valid[..., j] & (np.abs(det) > 1e-12 * np.sqrt(norm2[..., i] * norm2[..., j]))
-        sdet = np.where(ok, det, 1.0)
-        bi, bj = np.where(ok, b[..., i], 0.0), np.where(ok, b[..., j], 0.0)
-        x = (bi * nj[..., 1] - ni[..., 1] * bj) / sdet  # Cramer's rule
-        y = (ni[..., 0] * bj - bi * nj[..., 0]) / sdet
-        candidates.append(np.stack((x, y), axis=-1))
-        usable.append(ok)
-    cand = np.stack(candidates, axis=-2)  # [..., C, 2]
-    use = np.stack(usable, axis=-1)  # [..., C]
-    lhs = np.einsum("...mk,...ck->...cm", n, cand)  # n_j · w_c
-    scale = 1.0 + np.abs(np.where(valid, bounds, 0.0))[..., None, :] + np.sqrt(norm2)[..., None, :] * np.abs(cand).sum(-1, keepdims=True)
-    met = (lhs - np.where(valid, bounds, 0.0)[..., None, :] >= -FEASIBLE_TOL * scale) | ~valid[..., None, :]
+    # one active constraint j: the projection w0 + (b_j − n_j·w0) n_j onto its line
+    lift = b - (n * w0[..., None, :]).sum(-1)
+    singles = w0[..., None, :] + lift[..., None] * n
+    # two active constraints i < j: the vertex n_i·w = b_i, n_j·w = b_j (Cramer's rule)
+    first, second = np.triu_indices(m, 1)
+    ni, nj = n[..., first, :], n[..., second, :]
+    bi, bj = b[..., first], b[..., second]
+    det = ni[..., 0] * nj[..., 1] - ni[..., 1] * nj[..., 0]
+    pair_ok = valid[..., first] & valid[..., second] & (np.abs(det) > 1e-12)
+    sdet = np.where(pair_ok, det, 1.0)
+    vertex = np.stack(((bi * nj[..., 1] - ni[..., 1] * bj) / sdet, (ni[..., 0] * bj - bi * nj[..., 0]) / sdet), axis=-1)
+    cand = np.concatenate((w0[..., None, :], singles, np.where(pair_ok[..., None], vertex, 0.0)), axis=-2)
+    use = np.concatenate((np.ones(w0.shape[:-1] + (1,), dtype=bool), valid, pair_ok), axis=-1)
+    lhs = (n[..., None, :, :] * cand[..., :, None, :]).sum(-1)  # n_j · w_c, [..., C, M]
+    scale = 1.0 + np.abs(b)[..., None, :] + np.abs(cand).sum(-1, keepdims=True)
+    met = (lhs - b[..., None, :] >= -FEASIBLE_TOL * scale) | ~valid[..., None, :]
     feasible = use & met.all(axis=-1)
     cost = np.where(feasible, ((cand - w0[..., None, :]) ** 2).sum(-1), np.inf)
     best = np.argmin(cost, axis=-1)
@@ -197,33 +188,29 @@ def _unit_constraints(normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray
 def least_violating(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray,
                     penalty: float = PENALTY) -> np.ndarray:
     """``argmin |w − w0|² + ρ Σ max(0, b_j − n_j·w)²`` over the ``valid`` constraints scaled to unit
-    normals (so a violation is a distance in ``w``; a constraint without a normal is dropped): for each set
-    ``S`` of violated constraints the minimiser of the quadratic ``|w − w0|² + ρ Σ_S (b_j − n_j·w)²``
-    (normal equations ``(I + ρ Σ_S n nᵀ) w = w0 + ρ Σ_S b_j n_j``); the true minimiser is one of them,
-    the one of least true cost. Shapes as :func:`project`."""
+    normals (so a violation is a distance in ``w``; a constraint without a normal is dropped): for
+    each set ``S`` of violated constraints the minimiser of the quadratic
+    ``|w − w0|² + ρ Σ_S (b_j − n_j·w)²`` (normal equations ``(I + ρ Σ_S n nᵀ) w = w0 + ρ Σ_S b_j n_j``);
+    the true minimiser is one of them, the one of least true cost. Shapes as :func:`project`."""
     w0 = np.asarray(w0, dtype=np.float64)
     m = normals.shape[-2]
     n, b, valid, _ = _unit_constraints(normals, bounds, valid)
-    best_w, best_cost = w0, _penalised(w0, w0, n, b, valid, penalty)
-    for subset in itertools.product((False, True), repeat=m):
-        if not any(subset):
-            continue
-        sel = np.array(subset)
-        on = valid & sel
-        nn = np.where(on[..., None], n, 0.0)
-        a = np.eye(2) + penalty * np.einsum("...mk,...ml->...kl", nn, nn)
-        rhs = w0 + penalty * np.einsum("...m,...mk->...k", np.where(on, b, 0.0), nn)
-        w = np.linalg.solve(a, rhs[..., None])[..., 0]
-        cost = _penalised(w, w0, n, b, valid, penalty)
-        better = cost < best_cost
-        best_w = np.where(better[..., None], w, best_w)
-        best_cost = np.where(better, cost, best_cost)
-    return best_w
+    subsets = np.array(list(itertools.product((False, True), repeat=m)), dtype=bool)  # [S, M]
+    on = valid[..., None, :] & subsets  # [..., S, M]
+    nn = np.where(on[..., None], n[..., None, :, :], 0.0)  # [..., S, M, 2]
+    a = np.eye(2) + penalty * (nn[..., :, :, None] * nn[..., :, None, :]).sum(-3)  # [..., S, 2, 2]
+    rhs = w0[..., None, :] + penalty * (np.where(on, b[..., None, :], 0.0)[..., None] * nn).sum(-2)
+    det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]  # ≥ 1: I + a PSD matrix
+    w = np.stack(((a[..., 1, 1] * rhs[..., 0] - a[..., 0, 1] * rhs[..., 1]) / det,
+                  (a[..., 0, 0] * rhs[..., 1] - a[..., 1, 0] * rhs[..., 0]) / det), axis=-1)  # [..., S, 2]
+    cost = _penalised(w, w0[..., None, :], n[..., None, :, :], b[..., None, :], valid[..., None, :], penalty)
+    best = np.argmin(cost, axis=-1)
+    return np.take_along_axis(w, best[..., None, None], axis=-2)[..., 0, :]
 
 
 def _penalised(w: np.ndarray, w0: np.ndarray, n: np.ndarray, b: np.ndarray, valid: np.ndarray,
                penalty: float) -> np.ndarray:
-    short = np.maximum(b - np.einsum("...mk,...k->...m", n, w), 0.0) * valid
+    short = np.maximum(b - (n * w[..., None, :]).sum(-1), 0.0) * valid
     return ((w - w0) ** 2).sum(-1) + penalty * (short * short).sum(-1)
 
 
@@ -281,11 +268,34 @@ def filter_core(u_nom: np.ndarray, block: np.ndarray, leader_ref: np.ndarray, ge
     gap = np.where(occupied, dist - (reach - o.margin), np.inf).min(axis=-1, initial=np.inf)
     j = np.array((1.0, g.d))
     w0 = u_nom * j  # w = J u = (v, d ω)
-    slack = np.einsum("...mk,...k->...m", normals, w0) - bounds
+    slack = (normals * w0[..., None, :]).sum(-1) - bounds
     violated = occupied & (slack < 0.0)
     acted = violated.any(axis=-1)
+    infeasible = np.zeros_like(acted)
     if not acted.any():  # the usual case: every wrapped command is safe, and returned as it is
-        return Filtered(u_nom, acted, violated, gap, np.zeros_like(acted))
+        return Filtered(u_nom, acted, violated, gap, infeasible)
+    # the QP only where a constraint is violated: those rows, flattened
+    lead = acted.shape
+    rows = np.flatnonzero(acted.reshape(-1))
+    k = occupied.shape[-1]
+
+    def pick(a: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+        return a.reshape((-1,) + tail)[rows]
+
+    w_rows, bad = _solve(pick(w0, (2,)), pick(r, (k, 2)), pick(dist, (k,)), pick(normals, (k, 2)),
+                         pick(bounds, (k,)), pick(occupied, (k,)), pick(violated, (k,)), g, o)
+    u = u_nom.reshape(-1, 2).copy()
+    u[rows] = w_rows / j
+    flat_bad = infeasible.reshape(-1)
+    flat_bad[rows] = bad
+    return Filtered(u.reshape(lead + (2,)), acted, violated, gap, flat_bad.reshape(lead))
+
+
+def _solve(w0: np.ndarray, r: np.ndarray, dist: np.ndarray, normals: np.ndarray, bounds: np.ndarray,
+           occupied: np.ndarray, violated: np.ndarray, g: FilterGeometry, o: FilterOptions
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """The filtered ``w = J u`` of rows whose wrapped ``w0`` violates a constraint, and whether
+    each was infeasible: the tie-break, the QP, the limits, the least-violating fallback."""
     # tie-break: a sideways push to the right of each violated neighbour, (r_y, −r_x)/|r| (keep right)
     safe = np.where(dist > 0.0, dist, 1.0)
     right = np.stack((r[..., 1], -r[..., 0]), axis=-1) / safe[..., None]
@@ -294,7 +304,7 @@ def filter_core(u_nom: np.ndarray, block: np.ndarray, leader_ref: np.ndarray, ge
     w, feasible = project(wb, normals, bounds, occupied)
     # limits: the policies' common factor; where it breaks a constraint, the QP with the limits
     w_lim = _scaled(w, g)
-    broken = feasible & (occupied & (np.einsum("...mk,...k->...m", normals, w_lim) - bounds
+    broken = feasible & (occupied & ((normals * w_lim[..., None, :]).sum(-1) - bounds
                                      < -FEASIBLE_TOL * (1.0 + np.abs(bounds)))).any(axis=-1)
     if broken.any():
         box_n = np.array(((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0)))
@@ -306,12 +316,11 @@ def filter_core(u_nom: np.ndarray, block: np.ndarray, leader_ref: np.ndarray, ge
         w_box, ok_box = project(wb, n_all, b_all, v_all)
         w_lim = np.where((broken & ok_box)[..., None], w_box, w_lim)
         feasible = feasible & ~(broken & ~ok_box)
-    infeasible = acted & ~feasible
+    infeasible = ~feasible
     if infeasible.any():
         w_lv = _scaled(least_violating(wb, normals, bounds, occupied), g)
         w_lim = np.where(infeasible[..., None], w_lv, w_lim)
-    u = np.where(acted[..., None], w_lim / j, u_nom)
-    return Filtered(u, acted, violated, gap, infeasible)
+    return w_lim, infeasible
 
 
 def _scaled(w: np.ndarray, g: FilterGeometry) -> np.ndarray:
@@ -426,6 +435,14 @@ class SafetyFilter:
             self._split(np.asarray(obs), a)
         inner_obs = {a: self._split(np.asarray(observations[a]), a)[1] for a in agents}
         commands = self.policy(inner_obs, infos)
+        quick = [self._quick(a, observations[a], commands[a]) for a in agents]
+        if not any(violated for violated, _ in quick):  # nothing to change: the policy's own arrays
+            for a, (_, gap) in zip(agents, quick):
+                self.diagnostics[a] = FilterDiagnostics(gap=gap)
+            c = self.counters
+            c.steps += len(agents)
+            c.min_gap = min(c.min_gap, min(gap for _, gap in quick))
+            return {a: commands[a] for a in agents}
         obs = np.array([np.asarray(observations[a], dtype=np.float64) for a in agents])
         rows = np.array([self.agents.index(a) for a in agents], dtype=np.intp)
         block, _ = self._split(obs, agents[0])
@@ -444,6 +461,30 @@ class SafetyFilter:
                 float(out.gap[i]), bool(out.infeasible[i]))
         self._count(out, u_nom)
         return actions
+
+    def _quick(self, agent: str, obs: np.ndarray, command: np.ndarray) -> tuple[bool, float]:
+        """Whether ``command`` violates a constraint of ``agent``'s neighbours, and the smallest gap
+        bound: :func:`filter_core`'s test in Python floats, operation for operation (the same
+        decision), for the usual call in which nothing is near."""
+        g, o = self.geometry, self.options
+        values = obs.tolist()
+        slot = self._leader_slot[self.agents.index(agent)]
+        lx, ly = (float(values[slot]), float(values[slot + 1])) if slot >= 0 else (math.inf, math.inf)
+        v, w = float(command[0]), float(command[1])
+        wx, wy = v * 1.0, w * g.d
+        gap, violated = math.inf, False
+        for base in range(self._start, self._stop, 3):
+            if not values[base] > MASK_THRESHOLD:
+                continue
+            x, y = values[base + 1], values[base + 2]
+            dist = math.sqrt(x * x + y * y)
+            leader = max(abs(x - lx), abs(y - ly)) <= SAME_POINT
+            reach = g.to_leader if leader else g.to_follower
+            h = dist * dist - reach * reach
+            bound = -(1.0 if leader else o.share) * o.rate * h / 2.0 + dist * (o.leader_speed if leader else 0.0)
+            violated = violated or (-x * wx + -y * wy) - bound < 0.0
+            gap = min(gap, dist - (reach - o.margin))
+        return violated, gap
 
     def batch(self, observations: Any, fresh: Any = None) -> np.ndarray:
         """Filtered ``(v, ω)`` of shape ``(num_envs, n_followers, 2)`` (float32) for observations

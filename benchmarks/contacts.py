@@ -1,0 +1,355 @@
+"""Contacts with and without the safety filter, its cost in error and in time, and deadlocks.
+
+1. **Contacts.** Per preset, ``--episodes`` (default 1000) random-start episodes with the random
+   leader (``leader_follower_v1.vector_env``, kinematic world, contacts not ending the episode,
+   ``--steps`` steps each), env ``i`` seeded ``i``, for ``nf``, ``nf+filter``, ``learned`` and
+   ``learned+filter`` (the shipped triangle policy on the other presets with
+   ``allow_other_formation=True``; it reads the v0 prefix of the v1 observation). A policy with
+   ``batch`` runs on the whole batch at once; one without it (the NF policy until it has a batch)
+   runs one instance per env. Reports the episodes with any contact, the contact count
+   (follower-steps in contact), the mean and steady error (time average of ``‖x̃‖`` over the episode
+   and over its final 10 s), the filter's share of follower-steps it acted on, its infeasible steps
+   and the smallest body gap seen. Every row is compared with the unfiltered policy of the same run.
+2. **Mean-error cost on the ``compare`` suite** (``formation-env compare`` default suite, its own
+   world): the filtered policies' mean and steady error against the unfiltered, per formation.
+3. **Time.** µs per follower of the filter on top of its policy: the per-follower call (NF inside)
+   and the batch (the learned policy inside), each against the bare policy timed in the same run.
+4. **Deadlocks.** Two followers whose goals are swapped, driving head-on (``--trials`` random
+   perturbations of the start): how often they stall (error above 5 cm after 40 s), for how long
+   the filter holds them (steps with a command change), with and without the keep-right tie-break.
+
+Run from the repository root::
+
+    python benchmarks/contacts.py                      # full run, writes its section of RESULTS.md
+    python benchmarks/contacts.py --episodes 20 --quick   # smoke run, prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+import warnings
+
+import numpy as np
+from _common import machine_facts, section_foot, section_head, write_section
+
+import baselines
+from baselines import SafetyFilter, make_policy
+from baselines.learned import OtherFormationWarning
+from formation_env import FollowerSpec, FormationSpec, leader_follower_v1
+from formation_env.apps.compare import run_compare
+from formation_env.formation import PRESETS
+from formation_env.observation import observation_size
+
+POLICIES = ("nf", "nf+filter", "learned", "learned+filter")
+STEADY_WINDOW = 10.0  # s, as formation_env.metrics
+STALL = 0.05  # m: a follower still this far from its goal at the end has stalled
+
+
+def _threads() -> None:
+    try:
+        import torch  # optional: only to pin its threads when it is installed
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+def env_kwargs(formation: str, steps: int) -> dict:
+    return {"formation": formation, "leader": "random", "init": "random", "dynamics": "kinematic",
+            "max_cycles": steps + 1, "terminate_on_collision": False}
+
+
+def build(name: str, env) -> object:
+    """The policy ``name`` for ``env``; the learned one on any preset, fed the v0 prefix."""
+    options = {"allow_other_formation": True} if name.startswith("learned") else {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", OtherFormationWarning)
+        if name == "learned":
+            return baselines.make_learned_inner(env, **options)
+        return make_policy(name, env, **options)
+
+
+def batched(policy) -> bool:
+    """Whether ``policy`` acts on a whole batch (a filter: whether the policy inside does)."""
+    inner = policy.policy if isinstance(policy, SafetyFilter) else policy
+    return hasattr(inner, "batch")
+
+
+class Runner:
+    """One policy over a batch of envs: its ``batch`` or one instance per env."""
+
+    def __init__(self, name: str, env, num_envs: int) -> None:
+        first = build(name, env)
+        self.size = getattr(first, "obs_size", None) if not isinstance(first, SafetyFilter) else None
+        self.agents = list(env.possible_agents)
+        if batched(first):
+            self.batch, self.many = first, None
+        else:
+            self.batch, self.many = None, [first] + [build(name, env) for _ in range(num_envs - 1)]
+            for p in self.many:
+                p.reset(0)
+        self.filters = [first] if isinstance(first, SafetyFilter) and self.batch else (
+            [p for p in self.many] if isinstance(first, SafetyFilter) else [])
+
+    def __call__(self, obs: np.ndarray, fresh: np.ndarray | None) -> np.ndarray:
+        view = obs if self.size is None else obs[..., : self.size]
+        if self.batch is not None:
+            return self.batch.batch(view, fresh)
+        out = np.empty(obs.shape[:2] + (2,), dtype=np.float32)
+        for i, policy in enumerate(self.many):
+            actions = policy({a: view[i, k] for k, a in enumerate(self.agents)})
+            for k, a in enumerate(self.agents):
+                out[i, k] = actions[a]
+        return out
+
+    def counters(self) -> dict:
+        c = [f.counters for f in self.filters]
+        if not c:
+            return {}
+        return {"steps": sum(x.steps for x in c), "acted": sum(x.acted for x in c),
+                "infeasible": sum(x.infeasible for x in c), "min_gap": min(x.min_gap for x in c)}
+
+
+def episodes(name: str, formation: str, num_envs: int, steps: int) -> dict:
+    """Run ``num_envs`` episodes of ``steps`` steps; per-episode contacts and errors."""
+    kwargs = env_kwargs(formation, steps)
+    env = leader_follower_v1.parallel_env(**kwargs)
+    venv = leader_follower_v1.vector_env(num_envs, **kwargs)
+    obs, _ = venv.reset(seed=0)
+    runner = Runner(name, env, num_envs)
+    fresh = np.ones(num_envs, dtype=bool)
+    contacts = np.zeros(num_envs, dtype=np.int64)
+    norms = np.empty((steps, num_envs))
+    closest = np.full(num_envs, np.inf)
+    final = None
+    started = time.perf_counter()
+    for t in range(steps):
+        actions = runner(obs, fresh)
+        fresh = None
+        obs, _, _, _, infos = venv.step(actions)
+        contacts += infos["collision"].sum(axis=1)
+        norms[t] = np.sqrt((infos["local_error"] ** 2).sum(axis=1))  # ‖x̃‖ over the followers
+        closest = np.minimum(closest, infos["min_center_distance"].min(axis=1))
+        final = infos["local_error"]
+    elapsed = time.perf_counter() - started
+    window = max(1, int(round(STEADY_WINDOW / env.unwrapped.spec.dt)))
+    return {"contact_episodes": int((contacts > 0).sum()), "contacts": int(contacts.sum()),
+            "mean": float(norms.mean()), "steady": float(norms[-window:].mean()),
+            "stalled": int((final.max(axis=1) > STALL).sum()), "closest": float(closest.min()),
+            "seconds": elapsed, "batched": runner.batch is not None, **runner.counters()}
+
+
+def contact_table(results: dict, formations: list[str], num_envs: int, steps: int) -> list[str]:
+    lines = [
+        "| formation | policy | episodes with contact | contacts (follower-steps) | closest centres (m) | mean error (m) "
+        "| steady error (m) | cost vs unfiltered (mean, steady) | final error > 5 cm | filter acted | infeasible "
+        "| smallest gap bound (m) | run |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for f in formations:
+        for name in POLICIES:
+            r = results[(f, name)]
+            base = results[(f, name.replace("+filter", ""))]
+            cost = (f"{100 * (r['mean'] / base['mean'] - 1):+.1f} %, {100 * (r['steady'] / base['steady'] - 1):+.1f} %"
+                    if name.endswith("+filter") else "—")
+            acted = f"{100 * r['acted'] / r['steps']:.2f} %" if "acted" in r else "—"
+            inf = str(r["infeasible"]) if "infeasible" in r else "—"
+            gap = f"{r['min_gap']:.4f}" if "min_gap" in r else "—"
+            how = ("batch" if r["batched"] else "per env") + f", {r['seconds']:.0f} s"
+            lines.append(f"| {f} | {name} | {r['contact_episodes']}/{num_envs} | {r['contacts']} | {r['closest']:.4f} "
+                         f"| {r['mean']:.4f} | {r['steady']:.4f} | {cost} | {r['stalled']} | {acted} | {inf} | {gap} "
+                         f"| {how} |")
+    return lines
+
+
+# --- the compare suite -------------------------------------------------------------------------------
+def compare_cost(seeds: int | None, workers: int) -> tuple[list[str], dict]:
+    report = run_compare(list(POLICIES), suite="default", out_dir=None, workers=workers, progress=False, plots=False,
+                         seeds=seeds)
+    rows = {(r["policy"], r["formation"]): r for r in report.by_policy_formation}
+    lines = ["| formation | policy | mean error (m) | filtered | cost | steady error (m) | filtered | cost "
+             "| collisions (episodes) | filtered |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    worst = 0.0
+    for f in report.suite.formations:
+        for name in ("nf", "learned"):
+            a, b = rows.get((name, f)), rows.get((name + "+filter", f))
+            if a is None or b is None:
+                lines.append(f"| {f} | {name} | not run | | | | | | | |")
+                continue
+            am, bm, ast, bst = (a["mean_error_mean"], b["mean_error_mean"], a["steady_error_mean"],
+                                b["steady_error_mean"])
+            cm, cs = 100 * (bm / am - 1), 100 * (bst / ast - 1)
+            worst = max(worst, cm)
+            lines.append(f"| {f} | {name} | {am:.4f} | {bm:.4f} | {cm:+.1f} % | {ast:.4f} | {bst:.4f} | {cs:+.1f} % "
+                         f"| {a['n_collided']}/{a['n_episodes']} | {b['n_collided']}/{b['n_episodes']} |")
+    return lines, {"worst_mean_cost": worst, "episodes": len(report.episodes), "settings": report.settings}
+
+
+# --- time ----------------------------------------------------------------------------------------
+def time_per_follower(repeats: int) -> list[str]:
+    """µs per follower: NF per-follower call with and without the filter; learned batch likewise."""
+    env = leader_follower_v1.parallel_env(formation="wedge", leader="random", init="random", dynamics="kinematic")
+    obs, _ = env.reset(seed=0)
+    n = len(obs)
+    rows = []
+    clock = time.perf_counter
+    for label, near in (("neighbours far (the filter returns the command)", False),
+                        ("a neighbour inside the barrier (the QP solved)", True)):
+        o = {a: x.copy() for a, x in obs.items()}
+        if near:
+            for x in o.values():  # the nearest slot 0.15 m ahead: every follower's command is filtered
+                x[observation_size(0): observation_size(0) + 3] = (1.0, 0.15, 0.0)
+        bare, filt = make_policy("nf", env), make_policy("nf+filter", env)
+        bare(o), filt(o)
+        samples = {"bare": [], "filt": []}
+        for _ in range(5):
+            for key, p in (("bare", bare), ("filt", filt)):
+                t0 = clock()
+                for _ in range(repeats):
+                    p(o)
+                samples[key].append((clock() - t0) / repeats / n)
+        b, f = min(samples["bare"]), min(samples["filt"])
+        rows.append(f"| per-follower call, NF inside, {label} | {1e6 * b:.1f} | {1e6 * f:.1f} | {1e6 * (f - b):.1f} "
+                    f"| {f / b:.2f} |")
+    for label, scale in (("neighbours as visited", 1.0), ("every neighbour 0.15 m ahead", 0.0)):
+        venv = leader_follower_v1.vector_env(1024, formation="wedge", leader="random", init="random")
+        batch_obs, _ = venv.reset(seed=0)
+        if scale == 0.0:
+            batch_obs[..., observation_size(0): observation_size(0) + 3] = (1.0, 0.15, 0.0)
+        bare, filt = build("learned", env), build("learned+filter", env)
+        inner = batch_obs[..., : bare.obs_size]
+        samples = {"bare": [], "filt": []}
+        for _ in range(5):
+            t0 = clock()
+            for _ in range(max(1, repeats // 50)):
+                bare.batch(inner)
+            samples["bare"].append((clock() - t0) / max(1, repeats // 50) / batch_obs[..., 0].size)
+            t0 = clock()
+            for _ in range(max(1, repeats // 50)):
+                filt.batch(batch_obs)
+            samples["filt"].append((clock() - t0) / max(1, repeats // 50) / batch_obs[..., 0].size)
+        b, f = min(samples["bare"]), min(samples["filt"])
+        rows.append(f"| batch of 1024 wedges, learned inside, {label} | {1e6 * b:.2f} | {1e6 * f:.2f} "
+                    f"| {1e6 * (f - b):.2f} | {f / b:.2f} |")
+    return ["| path | policy alone (µs/follower) | with the filter | filter's cost | ratio |",
+            "|---|---:|---:|---:|---:|", *rows]
+
+
+# --- deadlocks -----------------------------------------------------------------------------------
+SWAP = FormationSpec([FollowerSpec((0,), (-1.0, 0.4)), FollowerSpec((0,), (-1.0, -0.4))], name="swap")
+
+
+def deadlocks(trials: int, steps: int = 800) -> tuple[list[str], dict]:
+    """Head-on swaps: followers 1 and 2 start on each other's goals, facing each other."""
+    rng = np.random.default_rng(0)
+    starts = []
+    for _ in range(trials):
+        dx, dy = rng.normal(scale=0.01, size=2)
+        dth = rng.normal(scale=0.05, size=2)
+        starts.append([(0.0, 0.0, 0.0), (-1.04 + dx, -0.4, math.pi / 2 + dth[0]),
+                       (-1.04 - dx, 0.4 + dy, -math.pi / 2 + dth[1])])
+    lines = ["| policy | stalled (error > 5 cm after 40 s) | contacts (episodes) | mean time to 1 cm (s) "
+             "| mean steps the filter acted | closest centres (m) |", "|---|---:|---:|---:|---:|---:|"]
+    figures = {}
+    for label, name, options in (("nf", "nf", {}), ("nf+filter, no tie-break (bias 0)", "nf+filter", {"bias": 0.0}),
+                                 ("nf+filter (keep right, bias 0.25)", "nf+filter", {})):
+        stalled, touched, times, acted, closest = 0, 0, [], [], math.inf
+        for poses in starts:
+            env = leader_follower_v1.parallel_env(formation=SWAP, leader="stop", dynamics="kinematic",
+                                                  max_cycles=steps, terminate_on_collision=False)
+            policy = make_policy(name, env, **options)
+            obs, infos = env.reset(seed=0, options={"poses": poses})
+            policy.reset(0)
+            errors, contact = [], False
+            while env.agents:
+                obs, _, _, _, infos = env.step(policy(obs, infos))
+                errors.append(max(i["local_error"] for i in infos.values()))
+                contact |= any(i["collision"] for i in infos.values())
+                closest = min(closest, min(i["min_center_distance"] for i in infos.values()))
+            errors = np.array(errors)
+            stalled += errors[-1] > STALL
+            touched += contact
+            within = np.flatnonzero(errors < 0.01)
+            if within.size:
+                times.append(within[0] * env.unwrapped.spec.dt)
+            if isinstance(policy, SafetyFilter):
+                acted.append(policy.counters.acted / 2)
+        figures[label] = stalled
+        lines.append(f"| {label} | {stalled}/{trials} | {touched}/{trials} "
+                     f"| {np.mean(times) if times else float('nan'):.2f} [{len(times)}/{trials}] "
+                     f"| {np.mean(acted) if acted else float('nan'):.0f} | {closest:.3f} |")
+    return lines, figures
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=1000, help="random-start episodes per preset and policy")
+    parser.add_argument("--steps", type=int, default=600, help="steps per episode (0.05 s each)")
+    parser.add_argument("--formation", action="append", choices=PRESETS.names(), help="presets (default: all)")
+    parser.add_argument("--compare-seeds", type=int, default=None, help="seeds of the compare suite (default: its own)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes of the compare suite")
+    parser.add_argument("--trials", type=int, default=20, help="head-on swaps")
+    parser.add_argument("--repeats", type=int, default=2000, help="calls per timing sample")
+    parser.add_argument("--skip-compare", action="store_true", help="leave out the compare suite")
+    parser.add_argument("--quick", action="store_true", help="prints, writes nothing")
+    args = parser.parse_args(argv)
+    _threads()
+    formations = args.formation or list(PRESETS.names())
+    results = {}
+    for f in formations:
+        for name in POLICIES:
+            results[(f, name)] = episodes(name, f, args.episodes, args.steps)
+            r = results[(f, name)]
+            print(f"{f} {name}: {r['contact_episodes']} episodes with contact, mean {r['mean']:.4f} m, "
+                  f"{r['seconds']:.0f} s", flush=True)
+    contacts = contact_table(results, formations, args.episodes, args.steps)
+    print("\n".join(contacts), flush=True)
+    timing = time_per_follower(args.repeats)
+    print("\n".join(timing), flush=True)
+    dead, _ = deadlocks(args.trials)
+    print("\n".join(dead), flush=True)
+    cost, summary = (["(left out: --skip-compare)"], {}) if args.skip_compare else compare_cost(args.compare_seeds,
+                                                                                                  args.workers)
+    print("\n".join(cost), flush=True)
+    filtered = [r for (f, name), r in results.items() if name.endswith("+filter")]
+    total = sum(r["contact_episodes"] for r in filtered)
+    lines = [
+        "", f"### Contacts: {args.episodes} random-start episodes per preset, random leader, {args.steps} steps "
+        f"({args.steps * 0.05:.0f} s), kinematic world, `leader_follower_v1`", "", *contacts, "",
+        f"Target: 0 contacts with the filter — {'met' if total == 0 else f'NOT met ({total} episodes)'}. "
+        "Contacts count follower-steps in contact (the episodes go on through a contact). The learned policy is "
+        "the shipped triangle policy, run on the other presets with `allow_other_formation=True` (it was never "
+        "trained there). `final error > 5 cm`: episodes whose worst follower ends more than 5 cm from its local goal "
+        "(a random leader keeps every follower moving, so this counts lags and stalls alike). 'smallest gap bound': "
+        "the filter's lower bound on the body gap, |r| − (D − margin).",
+        "", "### Mean-error cost on the `compare` suite (`formation-env compare`, default suite)", "", *cost, "",
+        (f"Target: the filter costs under 5 % of the mean error — worst cell {summary['worst_mean_cost']:+.1f} %, "
+         f"{'met' if summary['worst_mean_cost'] < 5 else 'NOT met'} ({summary['episodes']} episodes)."
+         if summary else ""),
+        "", "### The filter's time", "", *timing, "",
+        "Per follower, the best of 5 samples. The per-follower call wraps the NF policy's dict call; the batch "
+        "wraps the learned policy's `batch` on 1024 wedges (4096 followers).",
+        "", f"### Deadlocks: head-on swaps ({args.trials} starts perturbed by 1 cm and 0.05 rad)", "", *dead, "",
+        "Without the tie-break the two followers stop where their constraints meet, facing each other, and stay "
+        "there (the QP's projection of a head-on command has no sideways part). With it each adds "
+        "`bias·|ṗ_nom|` to the right of the neighbour it is blocked by, so both keep right and pass.",
+    ]
+    print("\n".join(lines))
+    if not args.quick:
+        command = (f"python benchmarks/contacts.py --episodes {args.episodes} --steps {args.steps}"
+                   + "".join(f" --formation {f}" for f in (args.formation or []))
+                   + (f" --compare-seeds {args.compare_seeds}" if args.compare_seeds else "")
+                   + f" --trials {args.trials}" + (" --skip-compare" if args.skip_compare else ""))
+        section = section_head("contacts", "Safety filter: contacts, error cost, time and deadlocks",
+                               machine_facts("numpy", "pymunk"))
+        section += lines + ["", *section_foot("contacts", command), ""]
+        write_section("contacts", "\n".join(section))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
