@@ -26,22 +26,29 @@ Run from the repository root::
 
 from __future__ import annotations
 
-import argparse
-import math
-import sys
-import time
-import warnings
+import os
 
-import numpy as np
-from _common import machine_facts, section_foot, section_head, write_section
+# one BLAS thread, as torch's one thread in training: a multi-threaded OpenBLAS on a shared machine
+# made the learned policy's small matmuls 20x slower (measured), before numpy loads it
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-import baselines
-from baselines import SafetyFilter, make_policy
-from baselines.learned import OtherFormationWarning
-from formation_env import FollowerSpec, FormationSpec, leader_follower_v1
-from formation_env.apps.compare import run_compare
-from formation_env.formation import PRESETS
-from formation_env.observation import observation_size
+import argparse  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+from _common import machine_facts, section_foot, section_head, write_section  # noqa: E402
+
+import baselines  # noqa: E402
+from baselines import SafetyFilter, make_policy  # noqa: E402
+from baselines.learned import OtherFormationWarning  # noqa: E402
+from formation_env import FollowerSpec, FormationSpec, leader_follower_v1  # noqa: E402
+from formation_env.apps.compare import run_compare  # noqa: E402
+from formation_env.formation import PRESETS  # noqa: E402
+from formation_env.observation import observation_size  # noqa: E402
 
 POLICIES = ("nf", "nf+filter", "learned", "learned+filter")
 STEADY_WINDOW = 10.0  # s, as formation_env.metrics
@@ -247,17 +254,18 @@ def deadlocks(trials: int, steps: int = 800) -> tuple[list[str], dict]:
     """Head-on swaps: followers 1 and 2 start on each other's goals, facing each other."""
     rng = np.random.default_rng(0)
     starts = []
-    for _ in range(trials):
-        dx, dy = rng.normal(scale=0.01, size=2)
-        dth = rng.normal(scale=0.05, size=2)
+    for trial in range(trials):  # the first exactly symmetric, the others perturbed
+        dx, dy = rng.normal(scale=0.01, size=2) if trial else (0.0, 0.0)
+        dth = rng.normal(scale=0.05, size=2) if trial else (0.0, 0.0)
         starts.append([(0.0, 0.0, 0.0), (-1.04 + dx, -0.4, math.pi / 2 + dth[0]),
                        (-1.04 - dx, 0.4 + dy, -math.pi / 2 + dth[1])])
-    lines = ["| policy | stalled (error > 5 cm after 40 s) | contacts (episodes) | mean time to 1 cm (s) "
-             "| mean steps the filter acted | closest centres (m) |", "|---|---:|---:|---:|---:|---:|"]
+    lines = ["| policy | stalled (error > 5 cm after 40 s) | exact head-on start stalled | contacts (episodes) "
+             "| mean time to 1 cm (s) | mean steps the filter acted per follower | closest centres (m) |",
+             "|---|---:|---|---:|---:|---:|---:|"]
     figures = {}
     for label, name, options in (("nf", "nf", {}), ("nf+filter, no tie-break (bias 0)", "nf+filter", {"bias": 0.0}),
                                  ("nf+filter (keep right, bias 0.25)", "nf+filter", {})):
-        stalled, touched, times, acted, closest = 0, 0, [], [], math.inf
+        stalled, touched, times, acted, closest, exact = 0, 0, [], [], math.inf, None
         for poses in starts:
             env = leader_follower_v1.parallel_env(formation=SWAP, leader="stop", dynamics="kinematic",
                                                   max_cycles=steps, terminate_on_collision=False)
@@ -272,6 +280,7 @@ def deadlocks(trials: int, steps: int = 800) -> tuple[list[str], dict]:
                 closest = min(closest, min(i["min_center_distance"] for i in infos.values()))
             errors = np.array(errors)
             stalled += errors[-1] > STALL
+            exact = bool(errors[-1] > STALL) if exact is None else exact
             touched += contact
             within = np.flatnonzero(errors < 0.01)
             if within.size:
@@ -279,7 +288,7 @@ def deadlocks(trials: int, steps: int = 800) -> tuple[list[str], dict]:
             if isinstance(policy, SafetyFilter):
                 acted.append(policy.counters.acted / 2)
         figures[label] = stalled
-        lines.append(f"| {label} | {stalled}/{trials} | {touched}/{trials} "
+        lines.append(f"| {label} | {stalled}/{trials} | {'yes' if exact else 'no'} | {touched}/{trials} "
                      f"| {np.mean(times) if times else float('nan'):.2f} [{len(times)}/{trials}] "
                      f"| {np.mean(acted) if acted else float('nan'):.0f} | {closest:.3f} |")
     return lines, figures
@@ -333,10 +342,13 @@ def main(argv: list[str] | None = None) -> int:
         "", "### The filter's time", "", *timing, "",
         "Per follower, the best of 5 samples. The per-follower call wraps the NF policy's dict call; the batch "
         "wraps the learned policy's `batch` on 1024 wedges (4096 followers).",
-        "", f"### Deadlocks: head-on swaps ({args.trials} starts perturbed by 1 cm and 0.05 rad)", "", *dead, "",
-        "Without the tie-break the two followers stop where their constraints meet, facing each other, and stay "
-        "there (the QP's projection of a head-on command has no sideways part). With it each adds "
-        "`bias·|ṗ_nom|` to the right of the neighbour it is blocked by, so both keep right and pass.",
+        "", f"### Deadlocks: head-on swaps ({args.trials} starts: one exactly symmetric, the others perturbed by "
+        "σ = 1 cm and 0.05 rad)", "", *dead, "",
+        "Two followers start on each other's goals 0.8 m apart, facing each other, the leader stopped 1 m away. "
+        "From the exactly symmetric start, without the tie-break, they stop where their constraints meet and stay "
+        "there for good (the QP's projection of a head-on command has no sideways part); a perturbed start slides "
+        "off that balance by itself, slowly. With the tie-break each adds `bias·|ṗ_nom|` to the right of the "
+        "neighbour it is blocked by, so both keep right and pass, from every start.",
     ]
     print("\n".join(lines))
     if not args.quick:
