@@ -377,14 +377,19 @@ class SafetyFilter:
         return bool(getattr(self.policy, "privileged", False))
 
     def activation_distance(self, speed: float | None = None) -> float:
-        """The distance (m) between the output point and a follower neighbour's reference point
-        beyond which no command of speed ``|ṗ| ≤ speed`` (default: the fastest the limits allow)
-        can violate its constraint, so the filter returns the wrapped command unchanged: the
-        root of ``s α (ρ² − D²) / 2 = ρ |ṗ|`` (from ``|rᵀ ṗ| ≤ |r| |ṗ|``)."""
+        """The distance (m) between the output point and a neighbour's reference point beyond which
+        no command of speed ``|ṗ| ≤ speed`` (default: the fastest the limits allow) can violate its
+        constraint, so the filter returns the wrapped command unchanged: the larger, over a follower
+        neighbour and the leader, of the roots of ``s α (ρ² − D²) / 2 = ρ (|ṗ| + ν)`` (from
+        ``|rᵀ ṗ| ≤ |r| |ṗ|``; ``ν`` the assumed leader speed, 0 for a follower)."""
         g, o = self.geometry, self.options
         speed = math.hypot(g.v_max, g.d * g.omega_max) if speed is None else number("speed", speed, minimum=0.0)
-        k = o.share * o.rate / 2.0
-        return (speed + math.sqrt(speed * speed + 4.0 * k * k * g.to_follower ** 2)) / (2.0 * k)
+
+        def root(share: float, reach: float, closing: float) -> float:
+            k = share * o.rate / 2.0
+            return (closing + math.sqrt(closing * closing + 4.0 * k * k * reach * reach)) / (2.0 * k)
+
+        return max(root(o.share, g.to_follower, speed), root(1.0, g.to_leader, speed + o.leader_speed))
 
     def reset(self, seed: int | None = None) -> None:
         """Start an episode: the wrapped policy's reset, and the counters cleared."""

@@ -366,3 +366,23 @@ def test_filter_core_of_a_follower_inside_its_distance_moves_it_away():
     out = filter_core(np.array([[0.3, 0.0]]), block, np.full((1, 2), np.inf), g, o)
     assert out.infeasible[0] and out.acted[0]
     assert abs(out.u[0, 0]) < 1e-3  # the least-violating command: no push into either neighbour
+
+
+# --- the applications --------------------------------------------------------------------------
+def test_compare_runs_filtered_policies_in_envs_with_neighbours():
+    from formation_env.apps.compare import Suite, run_compare
+
+    tiny = Suite("tiny", leaders=("straight",), starts=("random",), seeds=1, max_cycles=60, representative=())
+    report = run_compare(["nf", "nf+filter", "learned+filter"], suite=tiny, out_dir=None, workers=1, progress=False,
+                         plots=False)
+    rows = {r["policy"]: r for r in report.by_policy}
+    assert set(rows) == {"nf", "nf+filter", "learned+filter"}
+    assert rows["nf+filter"]["mean_error_mean"] == pytest.approx(rows["nf"]["mean_error_mean"], rel=0.05)
+
+
+def test_demo_runs_a_filtered_policy(tmp_path, capsys):
+    from formation_env.apps.cli import main
+
+    assert main(["demo", "--policy", "nf+filter", "--formation", "wedge", "--dynamics", "kinematic",
+                 "--max-cycles", "20", "--out", "", "--quiet"]) == 0
+    assert "policy nf+filter: 20 steps" in capsys.readouterr().out

@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from baselines import POLICIES
+from baselines import POLICIES, policy_neighbours
 from formation_env import leader_follower_v0
 from formation_env.apps.compare import load_policy, policy_spec
 from formation_env.apps.laws import DEFAULT_POLICIES, markdown_table, run_laws
@@ -81,6 +81,7 @@ def _demo(args: argparse.Namespace) -> int:
         dynamics=args.dynamics,
         max_cycles=args.max_cycles,
         render_mode=render_mode,
+        neighbours=policy_neighbours(spec),  # a filtered policy sees its neighbours
     )
     try:
         policy = load_policy(spec, env, seed=args.seed, name=args.policy)
