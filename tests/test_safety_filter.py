@@ -36,7 +36,8 @@ def problems(draw, boxed=False):
     normals = np.array([[draw(finite), draw(finite)] for _ in range(m)])
     short = np.hypot(normals[:, 0], normals[:, 1]) < 1e-3
     normals[short] = 0.0  # a normal is a distance of at least 1 mm, or none (two points at one place)
-    bounds = np.array([draw(st.floats(-1.0, 1.0)) for _ in range(m)])
+    # bounds 0 or at least 1e-6 from it: the LP judge below has its own 1e-9 tolerance
+    bounds = np.array([draw(st.floats(-1.0, 1.0).filter(lambda b: b == 0.0 or abs(b) > 1e-6)) for _ in range(m)])
     valid = np.array([draw(st.booleans()) for _ in range(m)])
     if boxed:
         normals = np.concatenate((normals, [[1, 0], [-1, 0], [0, 1], [0, -1]]))
