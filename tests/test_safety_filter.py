@@ -387,3 +387,25 @@ def test_demo_runs_a_filtered_policy(tmp_path, capsys):
     assert main(["demo", "--policy", "nf+filter", "--formation", "wedge", "--dynamics", "kinematic",
                  "--max-cycles", "20", "--out", "", "--quiet"]) == 0
     assert "policy nf+filter: 20 steps" in capsys.readouterr().out
+
+
+#: closed-loop examples: each an episode; ``FUZZ_EXAMPLES`` scales them as the other fuzz tests
+CLOSED_LOOP = settings(max_examples=max(4, int(os.environ.get("FUZZ_EXAMPLES", "60")) // 6), deadline=None,
+                       suppress_health_check=[HealthCheck.too_slow])
+
+
+@CLOSED_LOOP
+@given(formation=st.sampled_from(["triangle", "line", "column", "wedge", "diamond"]),
+       leader=st.sampled_from(["stop", "straight", "random", "circle"]), seed=st.integers(0, 10_000),
+       name=st.sampled_from(["nf+filter", "learned+filter"]))
+def test_random_closed_loops_with_the_filter_never_touch(formation, leader, seed, name):
+    """The class of the defects above: any preset, start and leader, NF or the learned policy."""
+    import warnings
+
+    from baselines.learned import OtherFormationWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", OtherFormationWarning)
+        options = {"allow_other_formation": True} if name.startswith("learned") else {}
+        closest, contacts, _, policy = _run(name, formation, leader=leader, seed=seed, steps=200, **options)
+    assert contacts == 0 and closest > CONTACT, (closest, policy.counters)
