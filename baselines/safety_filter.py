@@ -24,10 +24,13 @@ The math (``docs/safety-filter.md`` derives it in full):
   runs this filter and takes its **share** of ``ḣ ≥ −α h``, ``−2 rᵀṗ ≥ −s α h`` (``s = ½``
   between two followers: the two halves add up to the whole); against the leader, which runs no
   filter, the follower takes all of it (``s = 1``) and assumes the leader's reference point
-  approaches at most at ``leader_speed`` (m/s, default 0: a stopped leader or one moving
-  across). Each neighbour gives one linear constraint on ``w = J u``::
+  approaches at most at ``leader_speed`` (m/s, default 0.2, the fastest leader of the ``compare``
+  suite; set it to the top speed of your leader). A follower whose parents do not include the
+  leader cannot tell it apart, so it assumes that of every neighbour (with ``s = ½``: then
+  ``ḣ ≥ −α h / 2`` against the leader, still a barrier). Each neighbour gives one linear
+  constraint on ``w = J u``::
 
-      −rᵀ w ≥ b,   b = −s α h / 2 + |r| ν      (ν = leader_speed for the leader, 0 otherwise)
+      −rᵀ w ≥ b,   b = −s α h / 2 + |r| ν      (ν = leader_speed where the neighbour may be the leader, else 0)
 
 * **QP.** ``min ‖u − u_nom‖²_W s.t. the constraints``, ``W = diag(1, d²)``, which is the
   Euclidean projection of ``w_nom = J u_nom`` onto a polygon with at most K sides (2-D): its
@@ -98,12 +101,12 @@ class FilterOptions:
     ``margin`` (m): body gap to keep; ``rate`` α (1/s) of ``ḣ ≥ −α h`` (``rate · dt`` well below
     1 keeps the discrete-time loop close to the continuous one); ``share`` of a follower in the
     constraint with another follower; ``leader_speed`` (m/s): assumed bound on how fast the
-    leader's centre approaches; ``bias``: the sideways tie-break (share of ``|w_nom|``)."""
+    leader's centre approaches (0.2: the fastest leader of the ``compare`` suite); ``bias``: the sideways tie-break (share of ``|w_nom|``)."""
 
     margin: float = 0.01
     rate: float = 4.0
     share: float = 0.5
-    leader_speed: float = 0.0
+    leader_speed: float = 0.2
     bias: float = 0.25
 
     def __post_init__(self) -> None:
@@ -262,7 +265,10 @@ def filter_core(u_nom: np.ndarray, block: np.ndarray, leader_ref: np.ndarray, ge
     reach = np.where(is_leader, g.to_leader, g.to_follower)
     h = dist * dist - reach * reach  # h_j = |r|² − D_j²
     share = np.where(is_leader, 1.0, o.share)
-    speed = np.where(is_leader, o.leader_speed, 0.0)
+    # the leader may approach at leader_speed: the leader itself, and any neighbour of a follower
+    # that cannot tell the leader apart (the leader is none of its parents)
+    unknown = ~np.isfinite(np.asarray(leader_ref, dtype=np.float64)).all(axis=-1)
+    speed = np.where(is_leader | unknown[..., None], o.leader_speed, 0.0)
     normals = -r  # −rᵀ w ≥ b
     bounds = -share * o.rate * h / 2.0 + dist * speed
     gap = np.where(occupied, dist - (reach - o.margin), np.inf).min(axis=-1, initial=np.inf)
@@ -381,7 +387,7 @@ class SafetyFilter:
         no command of speed ``|ṗ| ≤ speed`` (default: the fastest the limits allow) can violate its
         constraint, so the filter returns the wrapped command unchanged: the larger, over a follower
         neighbour and the leader, of the roots of ``s α (ρ² − D²) / 2 = ρ (|ṗ| + ν)`` (from
-        ``|rᵀ ṗ| ≤ |r| |ṗ|``; ``ν`` the assumed leader speed, 0 for a follower)."""
+        ``|rᵀ ṗ| ≤ |r| |ṗ|``; ``ν`` the assumed leader speed: any neighbour may be the leader)."""
         g, o = self.geometry, self.options
         speed = math.hypot(g.v_max, g.d * g.omega_max) if speed is None else number("speed", speed, minimum=0.0)
 
@@ -389,7 +395,8 @@ class SafetyFilter:
             k = share * o.rate / 2.0
             return (closing + math.sqrt(closing * closing + 4.0 * k * k * reach * reach)) / (2.0 * k)
 
-        return max(root(o.share, g.to_follower, speed), root(1.0, g.to_leader, speed + o.leader_speed))
+        # a follower neighbour may be the leader, unseen as such (a follower without the leader as a parent)
+        return max(root(o.share, g.to_follower, speed + o.leader_speed), root(1.0, g.to_leader, speed + o.leader_speed))
 
     def reset(self, seed: int | None = None) -> None:
         """Start an episode: the wrapped policy's reset, and the counters cleared."""
@@ -486,7 +493,8 @@ class SafetyFilter:
             leader = max(abs(x - lx), abs(y - ly)) <= SAME_POINT
             reach = g.to_leader if leader else g.to_follower
             h = dist * dist - reach * reach
-            bound = -(1.0 if leader else o.share) * o.rate * h / 2.0 + dist * (o.leader_speed if leader else 0.0)
+            closing = o.leader_speed if (leader or slot < 0) else 0.0
+            bound = -(1.0 if leader else o.share) * o.rate * h / 2.0 + dist * closing
             violated = violated or (-x * wx + -y * wy) - bound < 0.0
             gap = min(gap, dist - (reach - o.margin))
         return violated, gap

@@ -228,7 +228,7 @@ def test_the_distances_keep_the_bodies_a_margin_apart():
 
 
 def test_the_leader_is_told_apart_only_as_a_parent():
-    flt = _filter("line", [(0.0, 0.0), (0.0, 0.0)])
+    flt = _filter("line", [(0.0, 0.0), (0.0, 0.0)], leader_speed=0.0)  # the distances alone
     g = flt.geometry
     between = 0.5 * (g.to_leader + g.to_follower)  # inside a follower's distance, outside the leader's
     toward = [(0.3, 0.0), (0.3, 0.0)]
@@ -237,6 +237,26 @@ def test_the_leader_is_told_apart_only_as_a_parent():
     as_other = flt({"follower_1": _observation([(between, 0.0)], leader_ref=(5.0, 0.0))})["follower_1"]
     assert as_parent[0] > as_other[0]  # the leader's centre may come nearer than a follower's output point
     assert as_other[0] <= 0.0  # a follower neighbour inside D: no step toward it
+    moving = _filter("line", [(0.3, 0.0), (0.3, 0.0)])  # the default assumes the leader may approach
+    away = moving({"follower_1": _observation([(between, 0.0)], leader_ref=(between, 0.0))})["follower_1"]
+    assert away[0] < as_parent[0] and away[0] < 0.0  # so it backs off the leader
+
+
+def test_a_follower_started_beside_a_leader_driving_at_it_gets_away():
+    """Found by benchmarks/contacts.py (line, seed 974): a random start inside the leader's distance,
+    the leader driving at the follower at 0.12 m/s; with no leader speed assumed it touched."""
+    kwargs = dict(formation="line", leader="random", init="random", dynamics="kinematic", max_cycles=601,
+                  terminate_on_collision=False)
+    for speed, touches in ((0.0, True), (None, False)):
+        env = leader_follower_v1.parallel_env(**kwargs)
+        policy = make_policy("nf+filter", env, **({} if speed is None else {"leader_speed": speed}))
+        obs, infos = env.reset(seed=974)
+        policy.reset(974)
+        touched = False
+        for _ in range(60):
+            obs, _, _, _, infos = env.step(policy(obs, infos))
+            touched |= any(i["collision"] for i in infos.values())
+        assert touched == touches
 
 
 def test_batch_equals_the_per_follower_filter():
