@@ -101,7 +101,8 @@ class FilterOptions:
     ``margin`` (m): body gap to keep; ``rate`` α (1/s) of ``ḣ ≥ −α h`` (``rate · dt`` well below
     1 keeps the discrete-time loop close to the continuous one); ``share`` of a follower in the
     constraint with another follower; ``leader_speed`` (m/s): assumed bound on how fast the
-    leader's centre approaches (0.2: the fastest leader of the ``compare`` suite); ``bias``: the sideways tie-break (share of ``|w_nom|``)."""
+    leader's centre approaches (0.2: the fastest leader of the ``compare`` suite); ``bias``: the
+    sideways tie-break (share of ``|w_nom|``)."""
 
     margin: float = 0.01
     rate: float = 4.0
@@ -140,7 +141,8 @@ class Counters:
 
 
 # --- the QP ---------------------------------------------------------------------------------------
-def project(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project(w0: np.ndarray, normals: np.ndarray, bounds: np.ndarray, valid: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
     """The exact solution of ``min |w − w0|² s.t. n_j·w ≥ b_j`` for the ``valid`` constraints, by
     enumerating the active sets of size 0, 1 and 2 (2-D: a vertex has two). ``w0[..., 2]``,
     ``normals[..., M, 2]``, ``bounds[..., M]``, ``valid[..., M]`` bool. Returns ``(w, feasible)``:

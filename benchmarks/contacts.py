@@ -151,9 +151,9 @@ def episodes(name: str, formation: str, num_envs: int, steps: int) -> dict:
 
 def contact_table(results: dict, formations: list[str], num_envs: int, steps: int) -> list[str]:
     lines = [
-        "| formation | policy | episodes with contact | contacts (follower-steps) | closest centres (m) | mean error (m) "
-        "| steady error (m) | cost vs unfiltered (mean, steady) | final error > 5 cm | filter acted | infeasible "
-        "| smallest gap bound (m) | run |",
+        "| formation | policy | episodes with contact | contacts (follower-steps) | closest centres (m) "
+        "| mean error (m) | steady error (m) | cost vs unfiltered (mean, steady) | final error > 5 cm "
+        "| filter acted | infeasible | smallest gap bound (m) | run |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for f in formations:
