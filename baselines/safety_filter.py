@@ -422,6 +422,9 @@ class SafetyFilter:
                 f"{self.neighbours} neighbour slots, entries {self._start} to {self._stop - 1}"
             )
         block = obs[..., self._start : self._stop].reshape(obs.shape[:-1] + (self.neighbours, 3))
+        if obs.dtype.kind not in "fiu" or not np.isfinite(block).all():  # the wrapped policy may not read it
+            raise ValueError(f"observation of {who}: the neighbour slots (entries {self._start} to "
+                             f"{self._stop - 1}) must be finite numbers, got {block.reshape(-1).tolist()}")
         inner = obs if self._inner_size is None or self._inner_size >= obs.shape[-1] else obs[..., : self._inner_size]
         return block, inner
 

@@ -393,7 +393,7 @@ def test_a_random_formation_is_either_rejected_with_a_value_error_or_runs_cleanl
 #: every registered policy that reads its observations (zero and random do not)
 READING_POLICIES = tuple(name for name in POLICIES if name not in ("zero", "random"))
 bad_observations = st.one_of(
-    st.tuples(st.integers(0, 15), bad_number),
+    st.tuples(st.integers(0, 24), bad_number),
     st.sampled_from(("short", "long", "matrix", "strings", "complex")),
 )
 
@@ -401,17 +401,17 @@ bad_observations = st.one_of(
 @FUZZ
 @given(name=st.sampled_from(READING_POLICIES), which=st.integers(0, 1), bad=bad_observations, seed=st.integers(0, 99))
 def test_policies_that_read_observations_reject_bad_ones_naming_the_follower(name, which, bad, seed):
-    from baselines import make_policy
+    from baselines import make_policy, policy_neighbours
 
-    env = leader_follower_v0.parallel_env(init="random")
+    env = leader_follower_v0.parallel_env(init="random", neighbours=policy_neighbours(name))
     obs, infos = env.reset(seed=seed)
     policy = make_policy(name, env)
     agent = env.agents[which]
     o = obs[agent].copy()
     if isinstance(bad, tuple):
-        o[bad[0]] = bad[1]
+        o[bad[0] % o.size] = bad[1]  # a filtered policy's observation has neighbour slots too
     else:
-        o = {"short": o[:5], "long": np.concatenate([o, o]), "matrix": o.reshape(4, 4),
+        o = {"short": o[:5], "long": np.concatenate([o, o]), "matrix": o.reshape(-1, 1)[: 16].reshape(4, 4),
              "strings": o.astype(str), "complex": o.astype(complex)}[bad]
     with pytest.raises(ValueError, match=agent):
         policy({**obs, agent: o}, infos)

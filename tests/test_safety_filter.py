@@ -306,8 +306,12 @@ def test_a_filter_without_neighbours_or_with_bad_options_says_what_is_allowed():
         flt(short)
     with pytest.raises(ValueError, match="follower_9"):
         flt({"follower_9": obs["follower_1"]})
-    with pytest.raises(ValueError, match="not finite"):
+    with pytest.raises(ValueError, match="follower_1.*finite"):
         flt({"follower_1": np.full_like(obs["follower_1"], np.nan), "follower_2": obs["follower_2"]})
+    parents_only = obs["follower_1"].copy()
+    parents_only[1] = np.nan  # a parent slot: the wrapped policy's own check
+    with pytest.raises(ValueError, match="follower_1 is not finite"):
+        flt({"follower_1": parents_only, "follower_2": obs["follower_2"]})
     with pytest.raises(TypeError, match="batch"):
         SafetyFilter.for_env(env, make_policy("ll", env)).batch(np.stack([list(obs.values())]))
 
@@ -429,3 +433,22 @@ def test_random_closed_loops_with_the_filter_never_touch(formation, leader, seed
         options = {"allow_other_formation": True} if name.startswith("learned") else {}
         closest, contacts, _, policy = _run(name, formation, leader=leader, seed=seed, steps=200, **options)
     assert contacts == 0 and closest > CONTACT, (closest, policy.counters)
+
+
+@pytest.mark.parametrize("name", ["nf+filter", "learned+filter"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_neighbour_slot_is_refused_naming_the_follower(name, bad):
+    """The learned policy reads only the v0 prefix: the filter checks the neighbour slots itself
+    (a NaN there was passed through, the command unchanged)."""
+    env = leader_follower_v1.parallel_env()
+    policy = make_policy(name, env)
+    obs, _ = env.reset(seed=0)
+    for index in range(observation_size(0), observation_size(3)):
+        o = {a: x.copy() for a, x in obs.items()}
+        o["follower_2"][index] = bad
+        with pytest.raises(ValueError, match="follower_2.*neighbour slots"):
+            policy(o)
+        batch = np.stack([o[a] for a in env.possible_agents])[None]
+        if name == "learned+filter":
+            with pytest.raises(ValueError, match="neighbour slots"):
+                policy.batch(batch)
