@@ -337,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         "the filter's lower bound on the body gap, |r| − (D − margin), negative where a random start puts robots "
         "inside each other's distances D (or the leader is not told apart, §2 of docs/safety-filter.md); "
         "'infeasible': follower-steps given the least-violating command (no command within the limits meets "
-        "every constraint: neighbours close on opposite sides, each to be backed off from); they are spread "
+        "every constraint); they are spread "
         "over the episodes, not only after the start.",
         "", "### Mean-error cost on the `compare` suite (`formation-env compare`, default suite)", "", *cost, "",
         (f"Target: the filter costs under 5 % of the mean error — worst cell {summary['worst_mean_cost']:+.1f} %, "
