@@ -46,10 +46,15 @@ def problems(draw, boxed=False):
     return w0, normals, bounds, valid
 
 
+try:  # an independent judge where scipy is installed (it comes with the bench extra); else a grid
+    import scipy.optimize as scipy_optimize
+except ImportError:
+    scipy_optimize = None
+
+
 def _lp_feasible(normals, bounds, valid):
     """Whether ``n_j·w ≥ b_j`` has a solution (scipy's LP, an independent judge)."""
-    from scipy.optimize import linprog
-
+    linprog = scipy_optimize.linprog
     if not valid.any():
         return True
     res = linprog(np.zeros(2), A_ub=-normals[valid], b_ub=-bounds[valid], bounds=[(None, None)] * 2, method="highs")
@@ -58,7 +63,7 @@ def _lp_feasible(normals, bounds, valid):
 
 def _reference_qp(w0, normals, bounds, valid):
     """The QP solved by scipy's SLSQP from many starts: an independent minimum."""
-    from scipy.optimize import minimize
+    minimize = scipy_optimize.minimize
 
     cons = [{"type": "ineq", "fun": (lambda w, n=n, b=b: n @ w - b)} for n, b, v in zip(normals, bounds, valid) if v]
     best = None
@@ -77,15 +82,22 @@ def _reference_qp(w0, normals, bounds, valid):
 def test_the_qp_meets_every_constraint_and_no_feasible_command_is_closer(problem):
     w0, normals, bounds, valid = problem
     w, ok = project(w0, normals, bounds, valid)
-    assert bool(ok) == _lp_feasible(normals, bounds, valid)
+    grid = np.stack(np.meshgrid(np.linspace(-60, 60, 241), np.linspace(-60, 60, 241)), -1).reshape(-1, 2)
+    on_grid = ((grid @ normals[valid].T - bounds[valid]) >= 0.0).all(axis=1)
+    if scipy_optimize is not None:
+        assert bool(ok) == _lp_feasible(normals, bounds, valid)
+    elif not ok:  # no scipy: at least no point of a wide grid is feasible
+        assert not on_grid.any()
     if not ok:
         assert np.array_equal(w, w0)
         return
     slack = normals[valid] @ w - bounds[valid]
     assert (slack >= -1e-9).all(), slack
-    ref = _reference_qp(w0, normals, bounds, valid)
+    ref = _reference_qp(w0, normals, bounds, valid) if scipy_optimize is not None else None
     if ref is not None:  # minimal change: no feasible point closer to w0 than the exact answer
         assert ((w - w0) ** 2).sum() <= ref.fun + 1e-9
+    if on_grid.any():  # nor a feasible point of the grid
+        assert (((grid[on_grid] - w0) ** 2).sum(1) >= ((w - w0) ** 2).sum() - 1e-9).all()
     rng = np.random.default_rng(0)  # and none on a cloud of random points around it
     cloud = w + rng.normal(scale=0.3, size=(4000, 2))
     feasible = ((cloud @ normals[valid].T - bounds[valid]) >= 0.0).all(axis=1)
