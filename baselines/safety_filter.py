@@ -431,8 +431,9 @@ class SafetyFilter:
             return block, obs
         dropped = obs[..., self._inner_size :]  # e.g. the relayed leader frame a v0-layout policy does not read
         if not np.isfinite(dropped).all():
-            raise ValueError(f"observation of {who}: entries {self._inner_size} to {obs.shape[-1] - 1}, which the "
-                             f"wrapped policy does not read, must be finite numbers, got {dropped.reshape(-1).tolist()}")
+            raise ValueError(f"observation of {who}: entries {self._inner_size} to {obs.shape[-1] - 1}, which "
+                             f"the wrapped policy does not read, must be finite numbers, got "
+                             f"{dropped.reshape(-1).tolist()}")
         return block, obs[..., : self._inner_size]
 
     def _leader_refs(self, obs: np.ndarray, rows: np.ndarray) -> np.ndarray:

@@ -283,8 +283,9 @@ def test_batch_equals_the_per_follower_filter():
     # random observations inside the space too, with neighbours near
     space = env.single_observation_space
     rand = rng.uniform(space.low, space.high, size=(64, f.n_followers) + space.shape)
-    rand[..., observation_size(0, "leader") :] *= 0.3
-    rand[..., observation_size(0, "leader") :: 3] = rng.integers(0, 2, size=rand[..., observation_size(0, "leader") :: 3].shape)
+    start = observation_size(0, "leader")
+    rand[..., start:] *= 0.3
+    rand[..., start::3] = rng.integers(0, 2, size=rand[..., start::3].shape)
     rand[..., 0] = 1.0
     observations.append(rand.astype(np.float32))
     acted = 0
@@ -378,9 +379,8 @@ def test_beside_a_leader_driving_straight_the_filter_keeps_the_margin(dynamics):
 def test_random_starts_with_the_leader_stopped_give_no_contact(formation):
     seeds = range(6)
     # the defect: the law alone, in the wedge of the paper's goals (v0's shape)
-    bare = [_run("nf", formation, seed=s, steps=300, shape="parent")[1] for s in seeds] if formation == "wedge" else None
-    if bare is not None:
-        assert sum(c > 0 for c in bare) > 0
+    if formation == "wedge":
+        assert sum(_run("nf", formation, seed=s, steps=300, shape="parent")[1] > 0 for s in seeds) > 0
     for shape in ("parent", "leader"):
         for seed in seeds:
             closest, contacts, _, _ = _run("nf+filter", formation, seed=seed, steps=300, shape=shape)
