@@ -18,12 +18,15 @@ from baselines.desai import SeparationBearingPolicy, SeparationSeparationPolicy
 from baselines.learned import NumpyMLPPolicy
 from baselines.nf_policy import NavigationFunctionPolicy
 from baselines.policy import Policy, PolicyFactory, factory
-from baselines.policy_file import PolicyFileError
+from baselines.policy_file import RESIDUAL_FORMAT, PolicyFileError, file_format
+from baselines.residual import ResidualPolicy
 from baselines.simple import RandomPolicy, ZeroPolicy
 from formation_env.registry import Registry
 
 #: the learned policy the project ships (numpy weights; see baselines/trained/README.md)
 SHIPPED_POLICY = Path(__file__).resolve().parent / "trained" / "ppo_triangle.npz"
+#: the residual policy the project ships, if any (see baselines/trained/README.md)
+SHIPPED_RESIDUAL = Path(__file__).resolve().parent / "trained" / "residual.npz"
 
 
 def learned_file(path: str | os.PathLike[str]) -> Path:
@@ -39,6 +42,12 @@ def make_learned(env: Any, seed: int | None = None, *, allow_other_formation: bo
     return NumpyMLPPolicy.for_env(env, learned_file(SHIPPED_POLICY), allow_other_formation=allow_other_formation)
 
 
+def make_residual(env: Any, seed: int | None = None, path: str | os.PathLike[str] | None = None) -> ResidualPolicy:
+    """The residual policy (NF plus a gated learned correction, :mod:`baselines.residual`) of the
+    file at ``path`` (default :data:`SHIPPED_RESIDUAL`) for ``env``."""
+    return ResidualPolicy.for_env(env, learned_file(SHIPPED_RESIDUAL if path is None else path))
+
+
 #: policies by the name the command line uses, each a factory ``f(env, seed=None, **options)``;
 #: "+ff" marks privileged feed-forward. Register your own with one line (README, "Extending").
 POLICIES: Registry[PolicyFactory] = Registry("policy")
@@ -52,6 +61,8 @@ POLICIES.register("lpsi+ff", factory(SeparationBearingPolicy, feedforward="privi
 POLICIES.register("zero", factory(ZeroPolicy), summary="standing still")
 POLICIES.register("random", factory(RandomPolicy), summary="uniform random commands, seeded")
 POLICIES.register("learned", make_learned, summary="the shipped learned policy (triangle)")
+POLICIES.register("residual", make_residual,
+                  summary="navigation functions plus a learned correction that vanishes with the parents at rest")
 
 
 def make_policy(name: str | os.PathLike[str], env: Any, seed: int | None = None, **options: Any) -> Policy:
@@ -66,6 +77,9 @@ def make_policy(name: str | os.PathLike[str], env: Any, seed: int | None = None,
         _check_options(f"policy {name!r}", make, options, skip=("env", "seed"))
         return make(env, seed=seed, **options)
     if isinstance(name, (str, os.PathLike)) and str(name).endswith(".npz"):
+        if file_format(learned_file(name)) == RESIDUAL_FORMAT:
+            _check_options(f"policy {str(name)!r}", ResidualPolicy.for_env, options, skip=("env", "path"))
+            return ResidualPolicy.for_env(env, name, **options)
         _check_options(f"policy {str(name)!r}", NumpyMLPPolicy.for_env, options, skip=("env", "path"))
         return NumpyMLPPolicy.for_env(env, learned_file(name), **options)
     raise ValueError(f"unknown policy {name!r}; choose one of {list(POLICIES)} or a .npz path")
@@ -91,6 +105,7 @@ __all__ = [
     "Policy",
     "PolicyFileError",
     "RandomPolicy",
+    "ResidualPolicy",
     "SeparationBearingPolicy",
     "SeparationSeparationPolicy",
     "ZeroPolicy",

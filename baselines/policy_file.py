@@ -19,6 +19,10 @@ from typing import Any
 import numpy as np
 
 FORMAT = "formation_env.mlp_policy"
+#: the format of a residual policy file (:mod:`baselines.residual`): an MLP file's keys plus the gate's
+RESIDUAL_FORMAT = "formation_env.residual_policy"
+#: the residual feature layouts this reader knows, with their sizes (:func:`baselines.residual.features`)
+RESIDUAL_FEATURES = {"residual_v1": 25}
 #: the format versions this reader understands
 FORMAT_VERSIONS = (1,)
 #: the hidden-layer activations the reader can evaluate
@@ -190,3 +194,48 @@ def check_policy_arrays(arrays: dict[str, Any], source: str = "") -> dict[str, A
     out["env_settings"] = c.json_object("env_json")
     out["metadata"] = c.json_object("meta_json")
     return out
+
+
+def check_residual_arrays(arrays: dict[str, Any], source: str = "") -> dict[str, Any]:
+    """The checked contents of a residual policy file (:mod:`baselines.residual`): every key of
+    :func:`check_policy_arrays` (its MLP, whose ``obs_size`` must be the feature layout's size,
+    ``history`` 1, ``output`` ``"clip"``), and ``delta_max`` (float64 ``(2,)``, m/s and rad/s: the
+    MLP's ``action_high``, with ``action_low = −action_high``), ``features`` (a known layout),
+    ``gate_window`` (integer 3–10000 samples), ``gate_kappa`` (0–100], ``gate_floor`` (0–10] m/s,
+    ``nf_options`` (the JSON object ``nf_json``: navigation-function options) and
+    ``nf_options_given`` (its keys). :class:`PolicyFileError` naming ``source`` and the key."""
+    c = _Checker(arrays, source)
+    if c.text("format") != RESIDUAL_FORMAT:
+        raise c.fail("format", f"must be {RESIDUAL_FORMAT!r}: this is not a residual policy file")
+    c.integer("format_version", minimum=1, maximum=1, default=1)
+    layout = c.text("features", allowed=tuple(RESIDUAL_FEATURES))
+    out = check_policy_arrays({**arrays, "format": np.str_(FORMAT)}, source)
+    if out["obs_size"] != RESIDUAL_FEATURES[layout] or out["history"] != 1:
+        raise c.fail("obs_size", f"must be {RESIDUAL_FEATURES[layout]} (the {layout!r} features) with history 1, "
+                     f"got {out['obs_size']} and history {out['history']}")
+    if out["output"] != "clip":
+        raise c.fail("output", f"must be 'clip' (δ = g · δ_max · clip(MLP, −1, 1)), got {out['output']!r}")
+    high = out["action_high"].astype(np.float64)
+    if np.any(high < 0) or not np.array_equal(out["action_low"], -out["action_high"]):
+        raise c.fail("action_low", f"must be −action_high with action_high ≥ 0 (the bound δ_max), got "
+                     f"{out['action_low'].tolist()} and {out['action_high'].tolist()}")
+    out["delta_max"] = high
+    out["features"] = layout
+    out["gate_window"] = c.integer("gate_window", minimum=3, maximum=10_000)
+    kappa = c.scalar("gate_kappa", positive=True)
+    if kappa > 100:
+        raise c.fail("gate_kappa", f"must be in (0, 100] standard deviations, got {kappa}")
+    floor = c.scalar("gate_floor", positive=True)
+    if floor > 10:
+        raise c.fail("gate_floor", f"must be in (0, 10] m/s, got {floor}")
+    out["gate_kappa"], out["gate_floor"] = kappa, floor
+    out["nf_options"] = c.json_object("nf_json")
+    out["nf_options_given"] = sorted(out["nf_options"])
+    return out
+
+
+def file_format(path: str | Path) -> str:
+    """The ``format`` string of the policy file at ``path`` (:class:`PolicyFileError` for a file that
+    cannot be read or has none)."""
+    arrays = read_policy_arrays(path)
+    return _Checker(arrays, str(path)).text("format")

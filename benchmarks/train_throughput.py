@@ -45,10 +45,6 @@ TARGET_SPEEDUP = 5.0  # vector trainer's timesteps/s over today's
 CURVES_PNG = RESULTS.parent / "train_curves.png"
 
 
-
-
-
-
 def measure(train_argv: list[str], timesteps: int, every: int = 0) -> dict:
     """One ``learn`` of ``timesteps`` with the ``formation-env train`` options ``train_argv``; with
     ``every``, the learning curve: :func:`evaluate_model` every ``every`` timesteps (its wall time
@@ -180,77 +176,95 @@ def _env_steps(m: dict) -> float:
     return m["timesteps"] * m["copies"] / m["sub_envs"]
 
 
-def plot_curves(today: dict, vector: dict, path=CURVES_PNG) -> None:
-    """Both learning curves (mean local error m against timesteps) into ``path``."""
+def plot_curves(today: list[dict], vector: list[dict], path=CURVES_PNG) -> None:
+    """Every learning curve (mean local error m against timesteps, one line per seed) into ``path``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for m, label in ((today, "FollowerVecEnv (--no-vector)"), (vector, "vector env (default)")):
-        steps = [p[0] for p in m["curve"]]
-        ax.plot(steps, [p[1] for p in m["curve"]], marker="o", ms=3,
-                label=f"{label}: {m['timesteps'] / m['learn']:,.0f} timesteps/s")
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for runs, label, colour in ((today, "FollowerVecEnv (--no-vector)", "tab:orange"),
+                                (vector, "vector env (default)", "tab:blue")):
+        for m, style in zip(runs, ("-", "--", ":", "-.")):
+            steps = [p[0] for p in m["curve"]]
+            ax.plot(steps, [p[1] for p in m["curve"]], style, color=colour, marker="o", ms=2.5,
+                    label=f"{label}, seed {m['args'].seed}: {m['timesteps'] / m['learn']:,.0f} timesteps/s")
     ax.set_xlabel("timesteps (follower-steps)")
-    ax.set_ylabel(f"mean local error on {EVAL_EPISODES} fixed episodes (m)")
+    ax.set_ylabel(f"mean local error, {EVAL_EPISODES} fixed episodes (m)")
+    ax.set_yscale("log")
     ax.set_title("PPO on the default task, one torch thread")
-    ax.grid(alpha=0.3)
-    ax.legend()
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def vector_report(today: dict, vector: dict) -> tuple[list[str], list[str]]:
-    """Text and markdown lines comparing the two trainers."""
-    ratio = (vector["timesteps"] / vector["learn"]) / (today["timesteps"] / today["learn"])
+def _error_at(m: dict, timesteps: int) -> float:
+    """The curve's error at the last point taken at or before ``timesteps`` (m)."""
+    points = [p for p in m["curve"] if p[0] <= timesteps] or m["curve"][:1]
+    return points[-1][1]
+
+
+def _speed(runs: list[dict]) -> float:
+    """Timesteps per second over all ``runs`` together."""
+    return sum(m["timesteps"] for m in runs) / sum(m["learn"] for m in runs)
+
+
+def vector_report(today: list[dict], vector: list[dict]) -> tuple[list[str], list[str]]:
+    """Text and markdown lines comparing the two trainers (each a list of runs, one per seed)."""
+    ratio = _speed(vector) / _speed(today)
+    common = min(m["timesteps"] for m in today)  # the budget both trainers reached
     rows = []
-    for name, m in (("today's trainer (--no-vector)", today), ("vector env (default)", vector)):
-        p = m["params"]
-        first, last = m["curve"][0], m["curve"][-1]
-        best = min(m["curve"], key=lambda q: q[1])
-        rows.append((name, f"{m['copies']}×2 = {m['sub_envs']}", p["n_steps"], p["batch_size"], p["n_epochs"],
-                     f"{p['learning_rate']:g}", f"{m['timesteps']:,}", f"{m['timesteps'] / m['learn']:,.0f}",
-                     f"{100 * m['env'] / m['learn']:.0f} %", f"{first[1]:.3f}", f"{last[1]:.3f} ({last[2]})",
-                     f"{best[1]:.3f}"))
-    head = ("trainer", "sub-envs", "n_steps", "batch", "epochs", "lr", "timesteps", "timesteps/s", "env share",
-            "error at 0 (m)", "error at end (m) (early ends)", "best (m)")
+    for name, runs in (("today's trainer (--no-vector)", today), ("vector env (default)", vector)):
+        for m in runs:
+            p = m["params"]
+            first, last = m["curve"][0], m["curve"][-1]
+            best = min(m["curve"], key=lambda q: q[1])
+            rows.append((name, m["args"].seed, f"{m['copies']}×2 = {m['sub_envs']}", p["n_steps"],
+                         p["batch_size"], p["n_epochs"], f"{p['learning_rate']:g}", f"{m['timesteps']:,}",
+                         f"{m['timesteps'] / m['learn']:,.0f}", f"{100 * m['env'] / m['learn']:.0f} %",
+                         f"{first[1]:.3f}", f"{_error_at(m, common):.3f}", f"{last[1]:.3f} ({last[2]})",
+                         f"{best[1]:.3f}"))
+    head = ("trainer", "seed", "sub-envs", "n_steps", "batch", "epochs", "lr", "timesteps", "timesteps/s",
+            "env share", "error at 0 (m)", f"error at {common:,} (m)", "error at end (m) (early ends)", "best (m)")
     verdict = "PASS" if ratio >= TARGET_SPEEDUP else "FAIL"
+    worst_vector = max(_error_at(m, common) for m in vector)
+    best_today = min(_error_at(m, common) for m in today)
+    per_sample = "PASS" if worst_vector <= best_today else "FAIL"
     text = ["", " | ".join(head)] + [" | ".join(map(str, r)) for r in rows]
     text.append(f"vector / today timesteps/s: {ratio:.1f}×  target ≥ {TARGET_SPEEDUP:.0f}×  {verdict}")
+    text.append(f"error at {common:,} samples: vector worst seed {worst_vector:.3f} m, today best seed "
+                f"{best_today:.3f} m  {per_sample}")
     md = ["", "### PPO on the vector env against today's trainer", "",
-          "Both in this run, the same task and the same number of samples; the learning curve is the mean "
+          "Both in this run, the same task; the learning curve is the mean "
           f"local error of the deterministic policy on {EVAL_EPISODES} fixed episodes of the default task "
           f"(vector env, kinematic, env i seeded {EVAL_SEED} + i, 30 s each; an episode that ends early holds "
           "its last error; early ends in brackets), taken every few rollouts and not counted in the time "
-          f"(`{CURVES_PNG.name}`).", "",
+          f"(`{CURVES_PNG.name}`, log scale, one line per seed). Each run stops at a whole rollout.", "",
           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     md += ["| " + " | ".join(map(str, r)) + " |" for r in rows]
     md += ["", "| ratio | value | target | result |", "|---|---:|---:|---|",
-           f"| vector env timesteps/s / today's | {ratio:.1f}× | ≥ {TARGET_SPEEDUP:.0f}× | {verdict} |", "",
-           "Both runs are early in learning at this budget (the shipped policy, trained on 2M samples, "
-           "reaches about 0.03 m): the curves show that the vector trainer learns at least as well per "
-           "sample over the first 300k, not how either ends; each run stops at a whole rollout, so the "
-           f"vector run has {vector['timesteps']:,} samples. One seed each; PPO varies a lot from seed "
-           "to seed.", "",
+           f"| vector env timesteps/s / today's (all seeds) | {ratio:.1f}× | ≥ {TARGET_SPEEDUP:.0f}× | {verdict} |",
+           f"| error at {common:,} samples: vector's worst seed vs today's best (m) | {worst_vector:.3f} vs "
+           f"{best_today:.3f} | ≤ | {per_sample} |", "",
            "Why these settings (`baselines.rl.runs.PPO_VECTOR_DEFAULTS`): PPO spends most of its time in "
            "the gradient updates, one Python round of optimiser calls per minibatch, so the vector "
            "trainer takes 32768 samples per rollout (256 envs × 2 followers × 64 steps; 3.2 s of "
-           "episode per rollout, longer than the 2.5 s horizon of γ = 0.98) and makes 12 gradient steps "
-           "of 8192 samples (3 epochs) where today's makes 320 of 256 per 8192: each gradient averages "
-           "32× more samples, so it is much less noisy and takes a 5× larger step (learning rate 1.5e-3). "
-           "The rollout's forward pass runs once over all 512 sub-envs per step. In trial runs of 300k "
-           "samples (sharing the machine's cores with other work, so their speeds are low), smaller "
-           "minibatches with more epochs ran slower and reached a similar error with more early ends "
-           "(against 0.64 m and none here): 4096 × 4 epochs, lr 1e-3 (256 envs): 7k timesteps/s, 0.60 m, "
-           "6 early ends; 2048 × 5, lr 1e-3 (128 envs, 8192 per rollout): 4k timesteps/s, 0.59 m, 8 early "
-           "ends."]
+           "episode per rollout, longer than the 2.5 s horizon of γ = 0.98, so GAE sees whole discounted "
+           "futures) and makes 12 gradient steps of 8192 samples (3 epochs) where today's makes 320 of 256 "
+           "per 8192: each gradient averages 32× more samples, so it is much less noisy and takes a 5× "
+           "larger step (learning rate 1.5e-3, falling linearly to 0, which is what lets the late curve "
+           "settle). The rollout's forward pass runs once over all 512 sub-envs per step. In trial runs of "
+           "300k samples, smaller minibatches with more epochs ran slower and reached a similar error with "
+           "more early ends: 4096 × 4 epochs, lr 1e-3 (256 envs): 7k timesteps/s, 0.60 m, 6 early ends; "
+           "2048 × 5, lr 1e-3 (128 envs, 8192 per rollout): 4k timesteps/s, 0.59 m, 8 early ends."]
     return text, md
 
 
 def build_report(m: dict, command: str, reference: dict | None = None,
-                 vector: dict | None = None) -> tuple[str, str]:
+                 vector: list[dict] | None = None, today: list[dict] | None = None) -> tuple[str, str]:
     learn, env, rollout = m["learn"], m["env"], m["rollout"]
     share = env / learn
     env_steps = _env_steps(m)
@@ -320,7 +334,7 @@ def build_report(m: dict, command: str, reference: dict | None = None,
     md += ["", "| ratio | value | target | result |", "|---|---:|---:|---|"]
     md += [f"| {d} | {v} | {t} | {ok} |" for d, v, t, ok in ratios]
     if vector is not None:
-        vtext, vmd = vector_report(m, vector)
+        vtext, vmd = vector_report(today or [m], vector)
         text += vtext
         md += vmd
     md += ["", *section_foot("train_throughput", command)]
@@ -329,39 +343,58 @@ def build_report(m: dict, command: str, reference: dict | None = None,
 
 
 
+def _seeds(text: str, option: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds:
+        raise SystemExit(f"error: {option} must list integer seeds, e.g. 0,1; got {text!r}")
+    return seeds
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--timesteps", type=int, default=None, help="follower-steps to train (default 300000; quick 20000)")
+    p.add_argument("--timesteps", type=int, default=None,
+                   help="follower-steps of each vector-env run (default 2000000; quick 20000)")
+    p.add_argument("--old-timesteps", type=int, default=None,
+                   help="follower-steps of each --no-vector run (default 500000; quick 20000)")
+    p.add_argument("--seeds", default="0,1", help="seeds of the vector-env runs (default 0,1)")
+    p.add_argument("--old-seeds", default="0", help="seeds of the --no-vector runs (default 0)")
     p.add_argument("--train-args", default="", help="extra `formation-env train` options, quoted (default: none)")
     p.add_argument("--quick", action="store_true", help="smoke run: short, does not write RESULTS.md")
     p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
     p.add_argument("--no-reference", action="store_true", help="skip the reference run in the pymunk world")
     p.add_argument("--every", type=int, default=None,
-                   help="timesteps between points of the learning curves (default 20000; quick 10000)")
+                   help="timesteps between points of the learning curves (default 65536; quick 10000)")
     args = p.parse_args(argv)
     if args.timesteps is None:
-        args.timesteps = 20_000 if args.quick else 300_000
-    if args.timesteps < 1:
-        p.error("--timesteps must be ≥ 1")
+        args.timesteps = 20_000 if args.quick else 2_000_000
+    if args.old_timesteps is None:
+        args.old_timesteps = 20_000 if args.quick else 500_000
+    if args.timesteps < 1 or args.old_timesteps < 1:
+        p.error("--timesteps and --old-timesteps must be ≥ 1")
     if args.every is None:
-        args.every = 10_000 if args.quick else 20_000
+        args.every = 10_000 if args.quick else 65_536
+    seeds, old_seeds = _seeds(args.seeds, "--seeds"), _seeds(args.old_seeds, "--old-seeds")
     extra = shlex.split(args.train_args)
-    m = measure(["--no-vector", *extra], args.timesteps, args.every)
+    today = [measure(["--no-vector", "--seed", str(s), *extra], args.old_timesteps, args.every) for s in old_seeds]
+    m = today[0]
     vector = None
     if m["args"].dynamics == "kinematic":
-        vector = measure(extra, args.timesteps, args.every)
+        vector = [measure(["--seed", str(s), *extra], args.timesteps, args.every) for s in seeds]
     reference = None
     if not args.no_reference and m["args"].dynamics != "pymunk":
-        reference = measure([*extra, "--dynamics", "pymunk"], args.timesteps)
+        reference = measure([*extra, "--no-vector", "--dynamics", "pymunk"], min(args.old_timesteps, 300_000))
     command = " ".join(["python benchmarks/train_throughput.py", *map(shlex.quote, argv)])
-    text, section = build_report(m, command, reference, vector)
+    text, section = build_report(m, command, reference, vector, today)
     print(text)
     if not (args.quick or args.no_write):
         if vector is not None:
-            plot_curves(m, vector)
+            plot_curves(today, vector)
             print(f"wrote {CURVES_PNG}")
         write_section("train_throughput", section)
         print(f"wrote {RESULTS}")

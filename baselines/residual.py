@@ -1,0 +1,508 @@
+"""The residual follower: the navigation function's command plus a bounded, gated learned correction.
+
+For every follower, at every step::
+
+    u = sat(u_NF + δ),     δ = g · δ_max ⊙ clip(MLP(f), −1, 1)                          (R1)
+
+* ``u_NF`` is the command of :class:`baselines.nf_policy.NavigationFunctionPolicy` (its options,
+  its switching, recovery and dead-band state, on the same observation);
+* ``f`` are the features of :func:`features` (the 16-entry observation, ``u_NF``, the gate and the
+  parents' estimated velocities);
+* ``δ_max`` (m/s, rad/s) bounds the correction; ``sat`` scales ``(v, ω)`` by one common factor
+  into the robot's limits (§6 of ``docs/navigation-function.md``);
+* ``g ∈ [0, 1]`` is the **motion gate**: 0 when the parents are at rest, so that there the
+  closed loop is exactly the navigation function's, with its convergence proof (§12).
+
+The gate is built from what the follower observes and what it commanded, nothing else
+(:class:`MotionGate`): the follower dead-reckons its own pose from its own last commands through
+the robot's drive model (the same saturation, dead band and motor lag as the env,
+:func:`formation_env.robot.drive_step_array`, integrated on exact arcs), places each observed
+parent (its reference point and heading, delayed by the env's ``latency``) in that odometry
+frame, and fits a least-squares line over the last ``window`` samples. A parent at rest is a
+fixed point of that frame, so its fitted velocity is only noise (exactly 0 without noise, up to
+rounding, in the kinematic world). With ``σ_p`` (m) and ``σ_h`` (rad) the env's pose and heading
+noise, ``W`` the window and ``Δt`` the control period, the slope of ``W`` samples of noise ``σ``
+has the standard deviation ``σ √(12 / (W (W² − 1))) / Δt`` (eq. R3), and the gate opens only
+above ``κ`` such standard deviations (eq. R4)::
+
+    m_k = |ṗ_k| + |φ̇_k| ℓ_k                                                               (R2)
+    σ_P = √(2 σ_p² + σ_h² (ρ_k² + 2 d²)),   S = √(12 / (W (W² − 1))) / Δt                  (R3)
+    τ_k = max(τ_min, κ S (σ_P + √2 σ_h ℓ_k))                                             (R4)
+    g  = max_k clip((m_k − τ_k) / τ_k, 0, 1)                                              (R5)
+
+(``ṗ_k``, ``φ̇_k``: parent ``k``'s fitted velocity and turn rate; ``ℓ_k``: the length of its goal
+offset, so ``|φ̇_k| ℓ_k`` is how fast a turning parent moves the goal; ``ρ_k``: its observed
+distance, along which heading noise becomes position noise; ``d``: the output point's offset.)
+``κ = 6`` makes a false opening at rest a 6σ event (below 1e-7 per step for Gaussian noise);
+``τ_min = 0.01 m/s`` covers what dead reckoning misses in pymunk (its substeps, traction).
+Before ``window`` samples of an episode the gate is shut. The gate ramps from 0 at ``τ`` to 1 at
+``2 τ``, so δ is continuous in the motion estimate.
+
+``ResidualPolicy.for_env(env, path)`` reads a residual policy file
+(:func:`baselines.policy_file.check_residual_arrays`); ``policy.batch(obs, fresh)`` acts on
+``(num_envs, n_followers, 16)`` observations of the vector env, one state per env × follower.
+:func:`nf_batch` is the one place the navigation function is evaluated for a batch (today a
+loop over the scalar law).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from baselines.checks import check_agents
+from baselines.learned import NumpyMLPPolicy
+from baselines.navigation import Gains
+from baselines.nf_policy import FollowerController, NFOptions, follower_geometry
+from baselines.observations import observed_parents
+from baselines.policy_file import (
+    FORMAT,
+    RESIDUAL_FEATURES,
+    RESIDUAL_FORMAT,
+    PolicyFileError,
+    check_residual_arrays,
+    read_policy_arrays,
+)
+from formation_env.formation import FormationSpec
+from formation_env.geometry import unicycle_arcs
+from formation_env.observation import GOAL, HEADING, LAST_ACTION, MASK, MAX_PARENTS, OBS_SIZE, REF, SLOT_SIZE
+from formation_env.robot import RobotParams, drive_step_array, lag_factor
+from formation_env.validation import integer, number
+
+__all__ = ["FEATURE_SIZE", "GateOptions", "MotionGate", "ResidualCore", "ResidualPolicy", "features", "nf_batch"]
+
+#: the feature layout of this module (:func:`features`), as the policy file names it
+FEATURES = "residual_v1"
+#: entries of :func:`features`: observation, u_NF (2), gate (1), per parent slot (vx, vy, φ̇)
+FEATURE_SIZE = RESIDUAL_FEATURES[FEATURES]
+#: velocity features are in units of this speed (m/s) and turn rate (rad/s), so they are O(1)
+VELOCITY_UNIT = 0.1
+TURN_UNIT = 1.0
+
+
+@dataclass(frozen=True)
+class GateOptions:
+    """The motion gate's constants (see the module docstring, eqs. R3–R5)."""
+
+    window: int = 20  #: samples of the least-squares fit (20 × 0.05 s = 1 s)
+    kappa: float = 6.0  #: the threshold in standard deviations of the fitted speed
+    floor: float = 0.01  #: τ_min, m/s: the threshold without noise (dead-reckoning error in pymunk)
+    #: β: the share of the follower's own motion its dead reckoning may miss (pymunk's joints)
+    own: float = 0.05
+
+    def __post_init__(self) -> None:
+        integer("gate window (samples)", self.window, minimum=3, maximum=10_000)
+        number("gate kappa", self.kappa, positive=True, maximum=100.0)
+        number("gate floor (m/s)", self.floor, positive=True, maximum=10.0)
+        number("gate own-motion share", self.own, minimum=0.0, maximum=10.0)
+
+
+def slope_weights(window: int) -> np.ndarray:
+    """Weights ``w_j`` with ``Σ w_j y_j`` the least-squares slope per sample of ``y_0 … y_{W−1}``."""
+    j = np.arange(window, dtype=np.float64)
+    centred = j - j.mean()
+    return centred / np.dot(centred, centred)
+
+
+def slope_noise(window: int, dt: float) -> float:
+    """``S`` of eq. (R3): the standard deviation (per second) of the fitted slope of ``window``
+    samples ``dt`` apart with unit noise."""
+    return math.sqrt(12.0 / (window * (window * window - 1.0))) / dt
+
+
+class MotionGate:
+    """The parents' motion as one follower per row sees it, and the gate (module docstring).
+
+    ``rows`` followers; ``robot``, ``dt`` (s), ``latency`` (steps), ``pose_noise`` (m) and
+    ``heading_noise`` (rad) are the env's. :meth:`update` takes one observation per row of a
+    subset of rows; a row marked by :meth:`restart` starts a new episode with it."""
+
+    def __init__(self, rows: int, robot: RobotParams, dt: float, latency: int = 0, pose_noise: float = 0.0,
+                 heading_noise: float = 0.0, options: GateOptions | None = None, substep: float = 0.0) -> None:
+        self.rows = integer("rows", rows, minimum=1)
+        #: s: the world moves a body along its previous velocity for this long before the new one
+        #: acts (pymunk: one physics substep, ``dt / physics_substeps``; 0 in the kinematic world)
+        self.substep = number("substep (s)", substep, minimum=0.0, maximum=dt)
+        self.robot, self.dt = robot, number("dt (s)", dt, positive=True)
+        self.latency = integer("latency", latency, minimum=0)
+        self.pose_noise = number("pose_noise (m)", pose_noise, minimum=0.0)
+        self.heading_noise = number("heading_noise (rad)", heading_noise, minimum=0.0)
+        self.options = options or GateOptions()
+        self.alpha = lag_factor(robot, dt)
+        self.weights = slope_weights(self.options.window)
+        self.noise = slope_noise(self.options.window, dt)
+        W = self.options.window
+        self.right = np.zeros(rows)
+        self.left = np.zeros(rows)
+        self.body = np.zeros((rows, 2))  #: the body velocity (v, ω) of the last step
+        self.pose = np.zeros((rows, 3))  #: dead-reckoned (x, y, θ) of the centre, odometry frame
+        self.ring = np.zeros((rows, self.latency + 1, 3))  #: the last latency + 1 poses, oldest first
+        self.samples = np.zeros((rows, W, MAX_PARENTS, 3))  #: (x, y, φ) of each parent, oldest first
+        self.own = np.zeros((rows, W, 2))  #: |v|, |ω| of the follower's own dead-reckoned motion
+        self.count = np.zeros(rows, dtype=np.int64)
+        self.started = np.zeros(rows, dtype=bool)
+
+    def restart(self, rows: Any = slice(None)) -> None:
+        """The next :meth:`update` of ``rows`` starts an episode (robots at rest, odometry at 0)."""
+        self.started[rows] = False
+
+    def update(self, idx: np.ndarray, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """Advance rows ``idx`` by one observation each (``obs``: ``(len(idx), ≥16)`` float64) and
+        return, per row, ``gate`` (R5), ``motion`` (max over parents of R2, m/s), ``threshold``
+        (τ of that parent, m/s) and ``velocity`` ``(n, 2, 3)``: each parent slot's fitted
+        ``(vx, vy)`` (m/s, in the follower's delayed frame) and ``φ̇`` (rad/s), zeros where no
+        parent or fewer than ``window`` samples."""
+        fresh = ~self.started[idx]
+        right, left, v_body, w_body, _ = drive_step_array(
+            self.robot, self.alpha, self.right[idx], self.left[idx], obs[:, LAST_ACTION], obs[:, LAST_ACTION + 1]
+        )
+        pose = self.pose[idx]
+        x, y, th = pose[:, 0], pose[:, 1], pose[:, 2]
+        if self.substep > 0.0:  # pymunk: a new velocity acts one substep late (worlds/physics.py)
+            body = self.body[idx]
+            x, y, th = unicycle_arcs(x, y, th, body[:, 0], body[:, 1], self.substep)
+        x, y, th = unicycle_arcs(x, y, th, v_body, w_body, self.dt - self.substep)
+        new = np.stack((x, y, th), axis=-1)
+        body = np.stack((v_body, w_body), axis=-1)
+        # a fresh row: wheels at rest, odometry at its origin, the past filled with it
+        right[fresh], left[fresh], new[fresh], body[fresh] = 0.0, 0.0, 0.0, 0.0
+        self.right[idx], self.left[idx], self.pose[idx], self.body[idx] = right, left, new, body
+        ring = self.ring[idx]
+        ring[:, :-1] = ring[:, 1:]
+        ring[:, -1] = new
+        ring[fresh] = new[fresh][:, None, :]
+        self.ring[idx] = ring
+        xd, yd, td = ring[:, 0, 0], ring[:, 0, 1], ring[:, 0, 2]  # the pose the observation was taken at
+        cos, sin = np.cos(td), np.sin(td)
+        d = self.robot.d
+        px, py = xd + d * cos, yd + d * sin  # the output point
+        points = np.empty((len(idx), MAX_PARENTS, 3))
+        for k in range(MAX_PARENTS):
+            base = k * SLOT_SIZE
+            rx, ry = obs[:, base + REF], obs[:, base + REF + 1]
+            points[:, k, 0] = px + cos * rx - sin * ry
+            points[:, k, 1] = py + sin * rx + cos * ry
+            points[:, k, 2] = td + np.arctan2(obs[:, base + HEADING + 1], obs[:, base + HEADING])
+        samples = self.samples[idx]
+        last = samples[:, -1, :, 2]
+        unwrapped = last + np.remainder(points[:, :, 2] - last + math.pi, 2.0 * math.pi) - math.pi
+        points[:, :, 2] = np.where(fresh[:, None], points[:, :, 2], unwrapped)
+        samples[:, :-1] = samples[:, 1:]
+        samples[:, -1] = points
+        self.samples[idx] = samples
+        own = self.own[idx]
+        own[:, :-1] = own[:, 1:]
+        own[:, -1, 0], own[:, -1, 1] = np.abs(body[:, 0]), np.abs(body[:, 1])
+        own[fresh] = 0.0
+        self.own[idx] = own
+        count = np.where(fresh, 1, np.minimum(self.count[idx] + 1, self.options.window))
+        self.count[idx] = count
+        self.started[idx] = True
+        return self._estimate(samples, count, obs, cos, sin, own.max(axis=1))
+
+    def _estimate(self, samples: np.ndarray, count: np.ndarray, obs: np.ndarray, cos: np.ndarray,
+                  sin: np.ndarray, own: np.ndarray) -> dict[str, np.ndarray]:
+        """Eqs. (R2)–(R5) from the rows' samples."""
+        full = count >= self.options.window
+        rate = np.einsum("w,nwkc->nkc", self.weights, samples) / self.dt  # (n, parents, [vx, vy, φ̇])
+        masks = np.stack([obs[:, k * SLOT_SIZE + MASK] > 0.5 for k in range(MAX_PARENTS)], axis=-1) & full[:, None]
+        rate[~masks] = 0.0
+        goal = np.hypot(*[np.stack([obs[:, k * SLOT_SIZE + GOAL + c] for k in range(MAX_PARENTS)], -1)
+                          for c in (0, 1)])
+        reach = np.hypot(*[np.stack([obs[:, k * SLOT_SIZE + REF + c] for k in range(MAX_PARENTS)], -1)
+                           for c in (0, 1)])
+        motion = np.hypot(rate[..., 0], rate[..., 1]) + np.abs(rate[..., 2]) * goal  # (R2)
+        sp, sh, d = self.pose_noise, self.heading_noise, self.robot.d
+        sigma = np.sqrt(2.0 * sp * sp + sh * sh * (reach * reach + 2.0 * d * d))  # (R3)
+        o = self.options
+        tau = np.maximum(o.floor, o.kappa * self.noise * (sigma + math.sqrt(2.0) * sh * goal))  # (R4)
+        tau = tau + o.own * (own[:, None, 0] + own[:, None, 1] * reach)  # (R4'): dead reckoning's error
+        opening = np.where(masks, np.clip((motion - tau) / tau, 0.0, 1.0), 0.0)  # (R5), per parent
+        worst = np.argmax(np.where(masks, motion / tau, -1.0), axis=1)
+        rows = np.arange(len(obs))
+        velocity = rate.copy()
+        vx, vy = rate[..., 0], rate[..., 1]
+        velocity[..., 0] = cos[:, None] * vx + sin[:, None] * vy  # into the follower's (delayed) frame
+        velocity[..., 1] = -sin[:, None] * vx + cos[:, None] * vy
+        return {
+            "gate": opening.max(axis=1),
+            "motion": np.where(full, motion[rows, worst], 0.0),
+            "threshold": tau[rows, worst],
+            "velocity": velocity,
+        }
+
+
+def features(obs: np.ndarray, u_nf: np.ndarray, gate: np.ndarray, velocity: np.ndarray,
+             v_max: float, omega_max: float) -> np.ndarray:
+    """The learned correction's input, ``(n, FEATURE_SIZE)`` float64: the 16-entry observation,
+    ``u_NF`` as shares of ``(v_max, ω_max)``, the gate, and per parent slot its velocity in units
+    of :data:`VELOCITY_UNIT` and turn rate in units of :data:`TURN_UNIT`."""
+    n = len(obs)
+    out = np.empty((n, FEATURE_SIZE))
+    out[:, :OBS_SIZE] = obs[:, :OBS_SIZE]
+    out[:, OBS_SIZE] = u_nf[:, 0] / v_max
+    out[:, OBS_SIZE + 1] = u_nf[:, 1] / omega_max
+    out[:, OBS_SIZE + 2] = gate
+    scaled = velocity / np.array([VELOCITY_UNIT, VELOCITY_UNIT, TURN_UNIT])
+    out[:, OBS_SIZE + 3:] = scaled.reshape(n, -1)
+    return out
+
+
+def nf_batch(controllers: Sequence[FollowerController], names: Sequence[str], n_parents: Sequence[int],
+             obs: np.ndarray) -> tuple[np.ndarray, list[Any]]:
+    """The navigation function's ``(v, ω)`` (m/s, rad/s, ``(n, 2)`` float64) of each row ``i``
+    from ``controllers[i]`` on ``obs[i]``, and its diagnostics. The batch's one call of the law:
+    a loop over the scalar controllers (each keeps its own switching state)."""
+    out = np.empty((len(obs), 2))
+    diags = []
+    for i, (controller, name, n) in enumerate(zip(controllers, names, n_parents)):
+        v, w, diag = controller.command(observed_parents(name, obs[i], n))
+        out[i, 0], out[i, 1] = v, w
+        diags.append(diag)
+    return out, diags
+
+
+def saturate_scale(v: np.ndarray, w: np.ndarray, v_max: float, omega_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """``sat`` of eq. (R1): ``(v, ω)`` scaled by one factor ``min(1, v_max/|v|, ω_max/|ω|)``."""
+    with np.errstate(divide="ignore"):
+        factor = np.minimum(1.0, np.minimum(np.where(v != 0, v_max / np.abs(v), np.inf),
+                                            np.where(w != 0, omega_max / np.abs(w), np.inf)))
+    return v * factor, w * factor
+
+
+def nf_options(options: Mapping[str, Any]) -> NFOptions:
+    """:class:`NFOptions` from a flat mapping (gains ``k1, k2, ka, kb`` among the options)."""
+    options = dict(options)
+    gains = {name: options.pop(name) for name in ("k1", "k2", "ka", "kb") if name in options}
+    return NFOptions(gains=Gains(**gains), **options)
+
+
+def flat_nf_options(options: NFOptions) -> dict[str, Any]:
+    """The inverse of :func:`nf_options`: a JSON-able flat mapping."""
+    out = asdict(options)
+    out.update(out.pop("gains"))
+    return out
+
+
+class ResidualCore:
+    """Rows of followers (any mix of formations), each with its NF controller and gate state:
+    :meth:`observe` gives ``u_NF``, the gate and the features, :meth:`compose` eq. (R1)."""
+
+    def __init__(self, members: Sequence[tuple[FormationSpec, int]], robot: RobotParams, dt: float,
+                 latency: int = 0, pose_noise: float = 0.0, heading_noise: float = 0.0,
+                 options: NFOptions | None = None, gate: GateOptions | None = None,
+                 delta_max: Sequence[float] = (0.0, 0.0), substep: float = 0.0) -> None:
+        """``members[i] = (formation, k)``: row ``i`` is follower ``k`` (1-based) of ``formation``."""
+        self.options = options or NFOptions()
+        self.robot = robot
+        geometries: dict[tuple[int, int], Any] = {}
+        self.controllers: list[FollowerController] = []
+        self.names: list[str] = []
+        self.n_parents: list[int] = []
+        for formation, k in members:
+            key = (id(formation), k)
+            if key not in geometries:
+                geometries[key] = follower_geometry(formation, k, robot, self.options)
+            self.controllers.append(FollowerController(geometries[key], robot, self.options))
+            self.names.append(formation.agents[k - 1])
+            self.n_parents.append(len(formation.parents(k)))
+        self.rows = len(self.controllers)
+        self.gate = MotionGate(self.rows, robot, dt, latency, pose_noise, heading_noise, gate, substep)
+        self.delta_max = np.asarray(delta_max, dtype=np.float64)
+        self.diagnostics: list[Any] = [None] * self.rows
+
+    def restart(self, rows: Any = None) -> None:
+        """Start a new episode for ``rows`` (default all): NF state and gate state cleared."""
+        idx = np.arange(self.rows) if rows is None else np.asarray(rows, dtype=np.intp).reshape(-1)
+        for i in idx:
+            self.controllers[i].reset()
+        self.gate.restart(idx)
+
+    def observe(self, idx: np.ndarray, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """One step of rows ``idx`` on ``obs`` (float64): ``u_nf`` ``(n, 2)``, ``gate``, ``motion``,
+        ``threshold``, ``velocity`` and ``features`` ``(n, FEATURE_SIZE)``."""
+        u_nf, diags = nf_batch([self.controllers[i] for i in idx], [self.names[i] for i in idx],
+                               [self.n_parents[i] for i in idx], obs)
+        for i, diag in zip(idx, diags):
+            self.diagnostics[i] = diag
+        out = self.gate.update(idx, obs)
+        out["u_nf"] = u_nf
+        out["features"] = features(obs, u_nf, out["gate"], out["velocity"], self.robot.v_max, self.robot.omega_max)
+        return out
+
+    def compose(self, u_nf: np.ndarray, gate: np.ndarray, correction: np.ndarray) -> np.ndarray:
+        """Eq. (R1): ``sat(u_NF + g δ_max ⊙ clip(a, −1, 1))`` for corrections ``a`` ``(n, 2)``;
+        a row with ``g = 0`` is ``u_NF`` exactly (not even saturated again)."""
+        u = np.array(u_nf, dtype=np.float64)
+        open_ = gate > 0.0
+        if open_.any():
+            delta = gate[open_, None] * self.delta_max * np.clip(correction[open_], -1.0, 1.0)
+            v, w = saturate_scale(u[open_, 0] + delta[:, 0], u[open_, 1] + delta[:, 1],
+                                  self.robot.v_max, self.robot.omega_max)
+            u[open_, 0], u[open_, 1] = v, w
+        return u
+
+
+def world_substep(spec: Any) -> float:
+    """How long (s) the env's world keeps moving a body along its previous velocity after a new
+    command: one physics substep in pymunk (``worlds/physics.py``), 0 in the kinematic world."""
+    return spec.dt / spec.physics_substeps if spec.dynamics == "pymunk" else 0.0
+
+
+def _spec(env: Any) -> Any:
+    spec = getattr(getattr(env, "unwrapped", env), "spec", None)
+    if spec is None or not hasattr(spec, "formation"):
+        raise ValueError(f"ResidualPolicy needs a leader_follower env (with a spec), got {type(env).__name__}")
+    return spec
+
+
+class ResidualPolicy:
+    """Eq. (R1) for every follower of one env (see the module docstring)."""
+
+    label = "residual"
+
+    def __init__(self, arrays: Mapping[str, Any], formation: FormationSpec, robot: RobotParams, dt: float,
+                 latency: int = 0, pose_noise: float = 0.0, heading_noise: float = 0.0,
+                 source: str = "", agents: Sequence[str] | None = None, substep: float = 0.0) -> None:
+        checked = check_residual_arrays(dict(arrays), source)
+        mlp = dict(arrays)
+        mlp["format"] = np.str_(FORMAT)
+        self.mlp = NumpyMLPPolicy(mlp, source)
+        self.source = source
+        self.gate_options = GateOptions(checked["gate_window"], checked["gate_kappa"], checked["gate_floor"])
+        options = dict(checked["nf_options"])
+        if (pose_noise > 0 or heading_noise > 0) and "ridge_delta" not in checked["nf_options_given"]:
+            options["ridge_delta"] = 0.05  # as NavigationFunctionPolicy.for_env does with noise (§5)
+        try:
+            self.nf_options = nf_options(options)
+        except (TypeError, ValueError) as err:
+            raise PolicyFileError(f"{source or 'policy arrays'}: key 'nf_json' holds bad options: {err}") from None
+        self.delta_max = checked["delta_max"]
+        self.formation, self.robot = formation, robot
+        self.env = {"dt": dt, "latency": latency, "pose_noise": pose_noise, "heading_noise": heading_noise,
+                    "substep": substep}
+        self.agents = list(agents if agents is not None else formation.agents)
+        self._rows = {a: i for i, a in enumerate(self.agents)}
+        self.core = self._core(1)
+        self._batch_core: ResidualCore | None = None
+        self._batch_shape: tuple[int, int] | None = None
+        self.diagnostics: dict[str, dict[str, Any]] = {}
+        self.env_settings: dict[str, Any] = checked["env_settings"]
+        self.metadata: dict[str, Any] = checked["metadata"]
+
+    def _core(self, n_envs: int) -> ResidualCore:
+        members = [(self.formation, k) for _ in range(n_envs) for k in range(1, len(self.agents) + 1)]
+        return ResidualCore(members, self.robot, options=self.nf_options, gate=self.gate_options,
+                            delta_max=self.delta_max, **self.env)
+
+    @classmethod
+    def load_arrays(cls, path: str | Path) -> dict[str, np.ndarray]:
+        return read_policy_arrays(path)
+
+    @classmethod
+    def for_env(cls, env: Any, path: str | Path | None = None) -> ResidualPolicy:
+        """The residual policy of the file at ``path`` (default: the shipped one,
+        ``baselines/trained/residual.npz``) for ``env``'s formation, robot, period, noise and
+        latency; :class:`PolicyFileError` for a missing or bad file, ``ValueError`` if the
+        navigation function cannot serve the formation."""
+        if path is None:
+            path = Path(__file__).resolve().parent / "trained" / "residual.npz"
+            if not path.is_file():
+                raise PolicyFileError(f"no shipped residual policy at {path}; give the path of a residual "
+                                      "policy file (formation-env train --algo residual)")
+        spec = _spec(env)
+        return cls(read_policy_arrays(path), spec.formation, spec.robot, spec.dt, spec.latency,
+                   spec.pose_noise, spec.heading_noise, source=str(path), agents=list(env.possible_agents),
+                   substep=world_substep(spec))
+
+    def check_formation(self, formation: FormationSpec, *, allow_other_formation: bool = False) -> None:
+        """Any formation the navigation function serves: the correction is bounded and vanishes
+        with the parents at rest, so nothing depends on the formation trained on."""
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new episode (call with the env's reset)."""
+        self.core.restart()
+        self.diagnostics = {}
+
+    def reset_batch(self) -> None:
+        """The next :meth:`batch` call starts every env afresh."""
+        self._batch_core = None
+
+    def _act(self, core: ResidualCore, idx: np.ndarray, obs: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        seen = core.observe(idx, obs)
+        gate = seen["gate"]
+        correction = np.zeros((len(idx), 2))
+        if (gate > 0).any():
+            correction[gate > 0] = self.mlp.normalised_actions(seen["features"][gate > 0])
+        return core.compose(seen["u_nf"], gate, correction), seen
+
+    def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
+        """``(v, ω)`` (m/s, rad/s, float32) of every observed follower; ``infos`` is not used."""
+        check_agents(self.agents, observations, "the residual policy")
+        agents = [a for a in self.agents if a in observations]
+        if not agents:
+            return {}
+        for a in agents:  # the law's own checks (shape, finite, masks), naming the follower
+            observed_parents(a, observations[a], self.core.n_parents[self._rows[a]])
+        idx = np.array([self._rows[a] for a in agents], dtype=np.intp)
+        obs = np.array([np.asarray(observations[a], dtype=np.float64)[:OBS_SIZE] for a in agents])
+        u, seen = self._act(self.core, idx, obs)
+        out = {}
+        for j, a in enumerate(agents):
+            out[a] = np.array(u[j], dtype=np.float32)
+            self.diagnostics[a] = {
+                "gate": float(seen["gate"][j]), "motion": float(seen["motion"][j]),
+                "threshold": float(seen["threshold"][j]),
+                "delta": (float(u[j, 0] - seen["u_nf"][j, 0]), float(u[j, 1] - seen["u_nf"][j, 1])),
+                "nf": self.core.diagnostics[idx[j]],
+            }
+        return out
+
+    def batch(self, observations: Any, fresh: Any = None) -> np.ndarray:
+        """``(v, ω)`` (m/s, rad/s, float32) ``(num_envs, n_followers, 2)`` for the observations
+        ``(num_envs, n_followers, ≥16)`` of a vector env; ``fresh`` ``(num_envs,)`` bool marks the
+        envs whose episode starts with these observations (the first call starts all)."""
+        obs = np.asarray(observations, dtype=np.float64)
+        if obs.ndim != 3 or obs.shape[1] != len(self.agents) or obs.shape[2] < OBS_SIZE:
+            raise ValueError(f"batch observations must have shape (num_envs, {len(self.agents)}, ≥{OBS_SIZE}), "
+                             f"got {obs.shape}")
+        n_env, n_fol = obs.shape[:2]
+        if self._batch_core is None or self._batch_shape != (n_env, n_fol):
+            self._batch_core, self._batch_shape = self._core(n_env), (n_env, n_fol)
+            start = np.ones(n_env, dtype=bool)
+        else:
+            start = np.zeros(n_env, dtype=bool) if fresh is None else np.asarray(fresh, dtype=bool)
+            if start.shape != (n_env,):
+                raise ValueError(f"fresh must be {n_env} booleans (one per env), got shape {start.shape}")
+        core = self._batch_core
+        rows = obs[:, :, :OBS_SIZE].reshape(n_env * n_fol, OBS_SIZE)
+        if not np.isfinite(rows).all():
+            i = int(np.argwhere(~np.isfinite(rows).all(axis=1))[0, 0])
+            raise ValueError(f"observation of {self.agents[i % n_fol]} in env {i // n_fol} is not finite")
+        if start.any():
+            core.restart(np.flatnonzero(np.repeat(start, n_fol)))
+        u, _ = self._act(core, np.arange(n_env * n_fol), rows)
+        return u.astype(np.float32).reshape(n_env, n_fol, 2)
+
+
+def residual_file_arrays(mlp_arrays: Mapping[str, Any], *, delta_max: Sequence[float], gate: GateOptions,
+                         nf: NFOptions | Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The arrays of a residual policy file from an exported MLP's arrays
+    (:func:`baselines.rl.export.actor_arrays` plus the export keys) whose ``action_low/high``
+    are ``∓δ_max``: the residual format, the gate's constants and the NF options (JSON)."""
+    arrays = dict(mlp_arrays)
+    options = flat_nf_options(nf) if isinstance(nf, NFOptions) else dict(nf or {})
+    delta = np.asarray(delta_max, dtype=np.float32)
+    arrays.update(
+        format=np.str_(RESIDUAL_FORMAT), format_version=np.int64(1), features=np.str_(FEATURES),
+        obs_size=np.int64(FEATURE_SIZE), history=np.int64(1), action_low=-delta, action_high=delta,
+        gate_window=np.int64(gate.window), gate_kappa=np.float64(gate.kappa), gate_floor=np.float64(gate.floor),
+        nf_json=np.str_(json.dumps(options, sort_keys=True)),
+    )
+    return arrays
