@@ -255,14 +255,17 @@ def features(obs: np.ndarray, u_nf: np.ndarray, gate: np.ndarray, velocity: np.n
 
 
 def nf_batch(controllers: Sequence[FollowerController], names: Sequence[str], n_parents: Sequence[int],
-             obs: np.ndarray) -> tuple[np.ndarray, list[Any]]:
+             obs: np.ndarray, parents: Sequence[Any] | None = None) -> tuple[np.ndarray, list[Any]]:
     """The navigation function's ``(v, ω)`` (m/s, rad/s, ``(n, 2)`` float64) of each row ``i``
-    from ``controllers[i]`` on ``obs[i]``, and its diagnostics. The batch's one call of the law:
-    a loop over the scalar controllers (each keeps its own switching state)."""
+    from ``controllers[i]`` on ``obs[i]`` (or on its decoded ``parents[i]``), and its diagnostics.
+    The batch's one call of the law: a loop over the scalar controllers (each keeps its own
+    switching state)."""
     out = np.empty((len(obs), 2))
     diags = []
-    for i, (controller, name, n) in enumerate(zip(controllers, names, n_parents)):
-        v, w, diag = controller.command(observed_parents(name, obs[i], n))
+    if parents is None:
+        parents = [observed_parents(name, row, n) for name, row, n in zip(names, obs, n_parents)]
+    for i, (controller, seen) in enumerate(zip(controllers, parents)):
+        v, w, diag = controller.command(seen)
         out[i, 0], out[i, 1] = v, w
         diags.append(diag)
     return out, diags
@@ -324,11 +327,12 @@ class ResidualCore:
             self.controllers[i].reset()
         self.gate.restart(idx)
 
-    def observe(self, idx: np.ndarray, obs: np.ndarray) -> dict[str, np.ndarray]:
-        """One step of rows ``idx`` on ``obs`` (float64): ``u_nf`` ``(n, 2)``, ``gate``, ``motion``,
-        ``threshold``, ``velocity`` and ``features`` ``(n, FEATURE_SIZE)``."""
+    def observe(self, idx: np.ndarray, obs: np.ndarray, parents: Sequence[Any] | None = None) -> dict[str, np.ndarray]:
+        """One step of rows ``idx`` on ``obs`` (float64; ``parents``: the rows' decoded parents, if
+        the caller decoded them): ``u_nf`` ``(n, 2)``, ``gate``, ``motion``, ``threshold``,
+        ``velocity`` and ``features`` ``(n, FEATURE_SIZE)``."""
         u_nf, diags = nf_batch([self.controllers[i] for i in idx], [self.names[i] for i in idx],
-                               [self.n_parents[i] for i in idx], obs)
+                               [self.n_parents[i] for i in idx], obs, parents)
         for i, diag in zip(idx, diags):
             self.diagnostics[i] = diag
         out = self.gate.update(idx, obs)
@@ -434,8 +438,9 @@ class ResidualPolicy:
         """The next :meth:`batch` call starts every env afresh."""
         self._batch_core = None
 
-    def _act(self, core: ResidualCore, idx: np.ndarray, obs: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        seen = core.observe(idx, obs)
+    def _act(self, core: ResidualCore, idx: np.ndarray, obs: np.ndarray,
+             parents: Sequence[Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        seen = core.observe(idx, obs, parents)
         gate = seen["gate"]
         correction = np.zeros((len(idx), 2))
         if (gate > 0).any():
@@ -448,11 +453,11 @@ class ResidualPolicy:
         agents = [a for a in self.agents if a in observations]
         if not agents:
             return {}
-        for a in agents:  # the law's own checks (shape, finite, masks), naming the follower
-            observed_parents(a, observations[a], self.core.n_parents[self._rows[a]])
+        # the law's own checks (shape, finite, masks), naming the follower, before any state changes
+        parents = [observed_parents(a, observations[a], self.core.n_parents[self._rows[a]]) for a in agents]
         idx = np.array([self._rows[a] for a in agents], dtype=np.intp)
         obs = np.array([np.asarray(observations[a], dtype=np.float64)[:OBS_SIZE] for a in agents])
-        u, seen = self._act(self.core, idx, obs)
+        u, seen = self._act(self.core, idx, obs, parents)
         out = {}
         for j, a in enumerate(agents):
             out[a] = np.array(u[j], dtype=np.float32)
