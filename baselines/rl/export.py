@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from baselines.residual import FEATURE_SIZE, GateOptions, residual_file_arrays
+
 FORMAT = "formation_env.mlp_policy"
 FORMAT_VERSION = 1
 
@@ -171,6 +173,37 @@ def export_policy(
             obs_clip=np.float64(vec_normalize.clip_obs),
         )
     return write_policy_npz(arrays, path)
+
+
+def export_residual(
+    model: Any,
+    path: str | Path,
+    *,
+    delta_max: Any,
+    gate: Any = None,
+    vec_normalize: Any = None,
+    env_settings: dict[str, Any] | None = None,
+    metadata: dict[str, Any] | None = None,
+) -> Path:
+    """Write the residual policy of ``model`` (a PPO trained on
+    :class:`baselines.rl.general.ResidualVecEnv`) to ``path``: its deterministic actor as the
+    correction's MLP, ``delta_max`` (m/s, rad/s), the gate's constants (default
+    :class:`baselines.residual.GateOptions`) and the default NF options
+    (:func:`baselines.residual.residual_file_arrays`)."""
+    arrays = actor_arrays(model)
+    if arrays["W0"].shape[1] != FEATURE_SIZE:
+        raise ValueError(f"the policy takes {arrays['W0'].shape[1]} inputs, not the {FEATURE_SIZE} residual features")
+    arrays.update(
+        env_json=np.str_(json.dumps(env_settings or {}, sort_keys=True, default=str)),
+        meta_json=np.str_(json.dumps(metadata or {}, sort_keys=True, default=str)),
+    )
+    norm = vec_normalize is not None and getattr(vec_normalize, "norm_obs", False)
+    arrays["obs_norm"] = np.int64(1 if norm else 0)
+    if norm:
+        rms = vec_normalize.obs_rms
+        arrays.update(obs_mean=np.asarray(rms.mean, dtype=np.float64), obs_var=np.asarray(rms.var, dtype=np.float64),
+                      obs_eps=np.float64(vec_normalize.epsilon), obs_clip=np.float64(vec_normalize.clip_obs))
+    return write_policy_npz(residual_file_arrays(arrays, delta_max=delta_max, gate=gate or GateOptions()), path)
 
 
 def write_policy_npz(arrays: dict[str, Any], path: str | Path) -> Path:

@@ -10,11 +10,16 @@ import platform
 from pathlib import Path
 from typing import Any
 
-from baselines import NavigationFunctionPolicy, ZeroPolicy
-from baselines.learned import NumpyMLPPolicy
+from baselines import NavigationFunctionPolicy, ZeroPolicy, make_policy
 from baselines.rl.tasks import DEFAULT_TASK, EVALUATION_DYNAMICS, evaluate
+from formation_env.formation import PRESETS
 
-ALGOS = ("ppo", "sac")
+ALGOS = ("ppo", "sac", "residual")
+
+
+def sb3_algo(algo: str) -> str:
+    """The SB3 algorithm of ``--algo``: the residual policy's correction is learned with PPO."""
+    return "sac" if algo == "sac" else "ppo"
 
 #: PPO hyperparameters of the default task (per sub-environment: n_steps)
 PPO_DEFAULTS: dict[str, Any] = {
@@ -75,6 +80,13 @@ def task_from_args(args: argparse.Namespace):
     """The :class:`~baselines.rl.tasks.Task` the arguments describe (unset reward weights: those of
     :data:`~baselines.rl.tasks.DEFAULT_TASK`)."""
 
+    if args.formation == "general":
+        from baselines.rl.general import GeneralTask  # noqa: PLC0415 (general needs SB3, the rl extra)
+
+        extra = {name: getattr(args, name) for name in ("error_scale", "effort_weight", "collision_penalty")
+                 if getattr(args, name, None) is not None}
+        return GeneralTask(seed=args.seed, n_random=getattr(args, "random_formations", 3),
+                           max_cycles=args.max_cycles, **extra)
     reward = {
         name: getattr(args, name)
         for name in ("error_scale", "effort_weight", "collision_penalty")
@@ -95,6 +107,12 @@ def use_vector(args: argparse.Namespace) -> bool:
     the task's world is kinematic; ``ValueError`` for ``--vector`` with another world."""
     vector = getattr(args, "vector", None)
     dynamics = getattr(args, "dynamics", DEFAULT_TASK.dynamics)
+    needs_vector = getattr(args, "formation", None) == "general" or getattr(args, "algo", None) == "residual"
+    if needs_vector:
+        if vector is False or dynamics != "kinematic" or getattr(args, "backend", "sb3") != "sb3":
+            raise ValueError("--formation general and --algo residual train on the vector env: they need "
+                             "--dynamics kinematic, --vector and --backend sb3")
+        return True
     if vector is None:
         return getattr(args, "backend", "sb3") == "sb3" and dynamics == "kinematic"
     if vector and dynamics != "kinematic":
@@ -113,20 +131,21 @@ def resolve_n_envs(args: argparse.Namespace) -> int:
 def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     """SB3 keyword arguments of the algorithm (defaults — those of the vector env for PPO on it —
     then the options given)."""
-    params = dict(PPO_DEFAULTS if args.algo == "ppo" else SAC_DEFAULTS)
-    if args.algo == "ppo" and use_vector(args):
+    ppo = sb3_algo(args.algo) == "ppo"
+    params = dict(PPO_DEFAULTS if ppo else SAC_DEFAULTS)
+    if ppo and use_vector(args):
         params.update(PPO_VECTOR_DEFAULTS)
     for dest, key in HYPER_ARGS.items():
         value = getattr(args, dest, None)
         if value is None:
             continue
-        if args.algo != "ppo" and dest in PPO_ONLY:
+        if not ppo and dest in PPO_ONLY:
             raise ValueError(f"--{dest.replace('_', '-')} is a PPO option")
         params[key] = value
     net = [int(x) for x in str(args.net).split(",") if x.strip()]
     if not net or min(net) < 1:
         raise ValueError(f"--net must list positive layer sizes, got {args.net!r}")
-    if args.algo == "ppo":
+    if ppo:
         params["policy_kwargs"] = {"net_arch": {"pi": net, "vf": net}, "log_std_init": args.log_std_init}
     else:
         params["policy_kwargs"] = {"net_arch": net}
@@ -153,7 +172,7 @@ def evaluate_run(npz: str | Path, task, episodes: int, seed: int = 10_000) -> di
     env = task.make_env()
     out = {}
     for name, policy in (
-        ("learned", NumpyMLPPolicy.for_env(env, npz)),
+        ("learned", make_policy(str(npz), env)),
         ("nf", NavigationFunctionPolicy.for_env(env)),
         ("zero", ZeroPolicy.for_env(env)),
     ):
@@ -167,3 +186,9 @@ def evaluate_run(npz: str | Path, task, episodes: int, seed: int = 10_000) -> di
         }
     env.close()
     return out
+
+
+def evaluate_general(npz: str | Path, episodes: int, max_cycles: int = 600, seed: int = 10_000) -> dict[str, Any]:
+    """:func:`evaluate_run` on the default task of every preset (pymunk world): ``{preset: results}``."""
+    return {name: evaluate_run(npz, DEFAULT_TASK.replace(formation=name, max_cycles=max_cycles), episodes, seed)
+            for name in PRESETS.names()}

@@ -57,6 +57,7 @@ from baselines.rl.runs import (
     ALGOS,
     HYPER_ARGS,
     REWARD_CLIP,
+    evaluate_general,
     evaluate_run,
     hyperparameters,
     resolve_n_envs,
@@ -76,7 +77,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``formation-env train``."""
     parser.description = "Train one shared follower policy with stable-baselines3 (PPO or SAC)."
     g = parser.add_argument_group("task")
-    g.add_argument("--formation", default="triangle", choices=PRESETS.names())
+    g.add_argument("--formation", default="triangle", choices=[*PRESETS.names(), "general"],
+                   help="a preset, or 'general': every preset and --random-formations random ones, each with "
+                        "its own robot parameters, noise and latency (baselines.rl.general)")
+    g.add_argument("--random-formations", type=int, default=3,
+                   help="with --formation general: random valid formations beside the presets (default 3)")
     g.add_argument("--leader", default="mixed", choices=["mixed", *sorted(p for p in LEADERS if p != "external")],
                    help="leader program, or 'mixed' (a program drawn at every reset; default)")
     g.add_argument("--init", default="mixed", choices=["mixed", *INITS.names()],
@@ -94,7 +99,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--backend", default="sb3", choices=("sb3", "rllib"),
                    help="sb3: stable-baselines3 in this process (extra 'rl'); rllib: Ray RLlib PPO, sampling "
                         "on --num-env-runners Ray actors (extra 'ray')")
-    g.add_argument("--algo", default="ppo", choices=ALGOS)
+    g.add_argument("--algo", default="ppo", choices=ALGOS,
+                   help="ppo, sac, or residual: PPO learns a bounded correction of the navigation function "
+                        "that vanishes with the parents at rest (baselines.residual)")
+    g.add_argument("--delta-max", default=None,
+                   help="residual: the correction's bound 'v,omega' in m/s and rad/s (default 0.2,2.5)")
     g.add_argument("--timesteps", type=int, default=1_000_000, help="follower-steps to train (default 1M)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--n-envs", type=int, default=None,
@@ -129,6 +138,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--out", default=None, help="output directory (default runs/<algo>_<formation>_<seed>)")
     g.add_argument("--eval-episodes", type=int, default=5,
                    help="episodes to evaluate the learned policy and the NF baseline on at the end (default 5)")
+    g.add_argument("--eval-every", type=int, default=100_000,
+                   help="timesteps between evaluations of the deterministic policy on fixed kinematic episodes, "
+                        "shown on the progress bar and logged to eval_curve.csv (default 100000; 0: none)")
     g.add_argument("--quiet", action="store_true", help="no progress bar, no log table on stdout")
 
     add_rllib_arguments(parser)
@@ -177,9 +189,13 @@ def _check(args: argparse.Namespace) -> None:
     resolve_n_envs(args)
     use_vector(args)
     for name, minimum in (("timesteps", 1), ("n_envs", 1), ("history", 1), ("checkpoint_every", 1),
-                          ("max_cycles", 1), ("eval_episodes", 0)):
-        if getattr(args, name) < minimum:
+                          ("max_cycles", 1), ("eval_episodes", 0), ("eval_every", 0), ("random_formations", 0)):
+        if getattr(args, name, minimum) < minimum:
             raise ValueError(f"--{name.replace('_', '-')} must be ≥ {minimum}, got {getattr(args, name)}")
+    if args.algo == "residual":
+        delta_max(args)
+        if args.history != 1:
+            raise ValueError("--algo residual stacks no history (its gate keeps the parents' motion): use --history 1")
 
 
 class LinearSchedule:
@@ -192,21 +208,52 @@ class LinearSchedule:
         return self.initial * progress_remaining
 
 
+def delta_max(args: argparse.Namespace) -> tuple[float, float]:
+    """``--delta-max`` as ``(v m/s, ω rad/s)``, both ≥ 0 (default :data:`baselines.rl.general.DELTA_MAX`)."""
+    from baselines.rl.general import DELTA_MAX  # noqa: PLC0415 (needs SB3, the rl extra)
+
+    text = getattr(args, "delta_max", None)
+    if text is None:
+        return DELTA_MAX
+    try:
+        values = tuple(float(x) for x in str(text).split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 2 or not all(0.0 <= x < float("inf") for x in values):
+        raise ValueError(f"--delta-max must be 'v,omega', two finite numbers ≥ 0 (m/s, rad/s), got {text!r}")
+    return values
+
+
+def make_venv(args: argparse.Namespace, task, n_envs: int | None = None):
+    """The SB3 ``VecEnv`` a run trains on (``n_envs`` copies, default ``--n-envs``): the
+    formation-general members (:mod:`baselines.rl.general`), one task's vector env or its env
+    copies, plain or as the residual's learning problem."""
+    from baselines.rl.general import GeneralTask, build_general_env, residual_single_env  # noqa: PLC0415
+    from baselines.rl.vec_env import FollowerVecEnv, VectorFollowerVecEnv  # noqa: PLC0415
+
+    n_envs = args.n_envs if n_envs is None else n_envs
+    residual = args.algo == "residual"
+    if isinstance(task, GeneralTask):
+        return build_general_env(task, n_envs, residual, delta_max(args))
+    if residual:
+        venv = VectorFollowerVecEnv(task, n_envs=n_envs)
+        return residual_single_env(venv, task.recipe().formation, delta_max(args))
+    adapter = VectorFollowerVecEnv if use_vector(args) else FollowerVecEnv
+    return adapter(task, n_envs=n_envs, history=args.history)
+
+
 def build(args: argparse.Namespace, task=None):
     """``(model, venv, vec_normalize, task, hyperparameters)`` for ``args``; seeds everything."""
     import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
-    from baselines.rl.vec_env import FollowerVecEnv, VectorFollowerVecEnv
-
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
     task = task_from_args(args) if task is None else task
     resolve_n_envs(args)
     params = hyperparameters(args)
-    adapter = VectorFollowerVecEnv if use_vector(args) else FollowerVecEnv
-    venv = adapter(task, n_envs=args.n_envs, history=args.history)
+    venv = make_venv(args, task)
     gamma = params["gamma"]
     # raw rewards by default. With --norm-reward they are scaled by the running std of the discounted
     # return (which remembers the large errors of the first iterations and then shrinks the rewards of
@@ -214,7 +261,7 @@ def build(args: argparse.Namespace, task=None):
     wrapped = VecNormalize(
         VecMonitor(venv), norm_obs=args.norm_obs, norm_reward=args.norm_reward, gamma=gamma, clip_reward=REWARD_CLIP
     )
-    cls = PPO if args.algo == "ppo" else SAC
+    cls = SAC if args.algo == "sac" else PPO
     kwargs = dict(params)
     if getattr(args, "lr_schedule", "constant") == "linear":
         kwargs["learning_rate"] = LinearSchedule(params["learning_rate"])
@@ -228,10 +275,13 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.logger import configure
 
+    from baselines.rl.export import export_residual  # noqa: PLC0415 (torch, the rl extra)
+    from baselines.rl.progress import EvaluationProgress  # noqa: PLC0415
+
     out = Path(args.out or f"runs/{args.algo}_{args.formation}_{args.seed}")
     out.mkdir(parents=True, exist_ok=True)
     model, venv, wrapped, task, params = build(args)
-    formats = ["csv", "tensorboard"] + ([] if args.quiet else ["stdout"])
+    formats = ["csv", "tensorboard"]
     model.set_logger(configure(str(out), formats))
     config: dict[str, Any] = {
         "command": command_line(args, task, params),
@@ -250,6 +300,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "env_copies": venv.n_copies,
         "followers": venv.agents,
         "history": args.history,
+        "delta_max": list(delta_max(args)) if args.algo == "residual" else None,
         "action_low": venv.robot_action_space.low.tolist(),
         "action_high": venv.robot_action_space.high.tolist(),
         "versions": versions(),
@@ -258,32 +309,46 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     (out / "config.json").write_text(json.dumps(config, indent=2, default=str) + "\n", encoding="utf-8")
     every = max(1, args.checkpoint_every // venv.num_envs)
     checkpoints = CheckpointCallback(every, str(out / "checkpoints"), name_prefix="model", save_vecnormalize=True)
+    eval_copies = 32 if args.formation == "general" else 16
+    progress = EvaluationProgress(
+        args.timesteps, args.eval_every, lambda: make_venv(args, task, n_envs=eval_copies), task.max_cycles,
+        out / "eval_curve.csv", bar=not args.quiet,
+    )
     t0 = time.perf_counter()
-    model.learn(args.timesteps, callback=CallbackList([checkpoints]), progress_bar=not args.quiet)
-    learn_time = time.perf_counter() - t0
+    model.learn(args.timesteps, callback=CallbackList([checkpoints, progress]))
+    learn_time = time.perf_counter() - t0 - progress.seconds
     model.save(out / "model.zip")
     wrapped.save(str(out / "vecnormalize.pkl"))
-    metadata = {"config": config, "timesteps": int(model.num_timesteps)}
-    npz = export_policy(
-        model,
-        out / "policy.npz",
-        action_low=venv.robot_action_space.low,
-        action_high=venv.robot_action_space.high,
-        history=args.history,
-        obs_size=venv.obs_size,
-        vec_normalize=wrapped,
-        env_settings=task.to_dict(),
-        metadata=metadata,
-    )
+    metadata = {"config": config, "timesteps": int(model.num_timesteps), "eval_curve": progress.points}
+    if args.algo == "residual":
+        npz = export_residual(model, out / "policy.npz", delta_max=delta_max(args), vec_normalize=wrapped,
+                              env_settings=task.to_dict(), metadata=metadata)
+    else:
+        npz = export_policy(
+            model,
+            out / "policy.npz",
+            action_low=venv.robot_action_space.low,
+            action_high=venv.robot_action_space.high,
+            history=args.history,
+            obs_size=venv.obs_size,
+            vec_normalize=wrapped,
+            env_settings=task.to_dict(),
+            metadata=metadata,
+        )
     results: dict[str, Any] = {
         "timesteps": int(model.num_timesteps),
         "learn_seconds": learn_time,
         "timesteps_per_second": model.num_timesteps / learn_time,
         "env_seconds": venv.env_time,
         "env_share": venv.env_time / learn_time,
+        "eval_curve": progress.points,
+        "eval_seconds": progress.seconds,
     }
     if args.eval_episodes:
-        results["evaluation"] = evaluate_run(npz, task, args.eval_episodes)
+        if args.formation == "general":
+            results["evaluation"] = evaluate_general(npz, args.eval_episodes, args.max_cycles)
+        else:
+            results["evaluation"] = evaluate_run(npz, task, args.eval_episodes)
         (out / "evaluation.json").write_text(json.dumps(results["evaluation"], indent=2) + "\n", encoding="utf-8")
     config["results"] = results
     (out / "config.json").write_text(json.dumps(config, indent=2, default=str) + "\n", encoding="utf-8")
@@ -311,7 +376,11 @@ def run_from_args(args: argparse.Namespace) -> int:
         f"({results['timesteps_per_second']:.0f} timesteps/s, env {100 * results['env_share']:.1f} % of it)"
     )
     ev = results.get("evaluation")
-    if ev:
+    if ev and args.formation == "general":
+        for formation, rows in ev.items():
+            print(f"  {formation}: " + ", ".join(
+                f"{name} {row['mean_local_error']:.4f} m ({row['collisions']} collisions)" for name, row in rows.items()))
+    elif ev:
         for name, row in ev.items():
             print(
                 f"  {name:8s} mean local error {row['mean_local_error']:.4f} m, "
