@@ -209,10 +209,12 @@ def check_residual_arrays(arrays: dict[str, Any], source: str = "") -> dict[str,
         raise c.fail("format", f"must be {RESIDUAL_FORMAT!r}: this is not a residual policy file")
     c.integer("format_version", minimum=1, maximum=1, default=1)
     layout = c.text("features", allowed=tuple(RESIDUAL_FEATURES))
+    size = c.integer("obs_size", minimum=1)
+    if size != RESIDUAL_FEATURES[layout]:
+        raise c.fail("obs_size", f"must be {RESIDUAL_FEATURES[layout]} (the {layout!r} features), got {size}")
+    if c.integer("history", minimum=1) != 1:
+        raise c.fail("history", "must be 1: the residual's features carry the parents' motion, not a stack")
     out = check_policy_arrays({**arrays, "format": np.str_(FORMAT)}, source)
-    if out["obs_size"] != RESIDUAL_FEATURES[layout] or out["history"] != 1:
-        raise c.fail("obs_size", f"must be {RESIDUAL_FEATURES[layout]} (the {layout!r} features) with history 1, "
-                     f"got {out['obs_size']} and history {out['history']}")
     if out["output"] != "clip":
         raise c.fail("output", f"must be 'clip' (δ = g · δ_max · clip(MLP, −1, 1)), got {out['output']!r}")
     high = out["action_high"].astype(np.float64)
