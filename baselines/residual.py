@@ -1,4 +1,5 @@
-"""The residual follower: the navigation function's command plus a bounded, gated learned correction.
+"""The residual follower: the navigation function's command plus a bounded, gated learned correction
+(the structure and its justification: ``docs/residual.md``).
 
 For every follower, at every step::
 
