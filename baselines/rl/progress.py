@@ -22,12 +22,15 @@ from stable_baselines3.common.callbacks import BaseCallback
 EVAL_SEED = 10_000
 
 
-def local_errors(venv: Any) -> np.ndarray:
-    """Every sub-environment's local error (m) at the last step (before an automatic reset)."""
+def local_errors(venv: Any, step_infos: list[dict[str, Any]]) -> np.ndarray:
+    """Every sub-environment's local error (m) at the last step (before an automatic reset): from
+    the vector env's arrays, or from the step's infos (:class:`~baselines.rl.vec_env.FollowerVecEnv`)."""
     if hasattr(venv, "local_errors"):
         return venv.local_errors()
-    infos = venv.last_infos
-    return np.asarray(infos.get("final_info", infos)["local_error"], dtype=np.float64).reshape(-1)
+    infos = getattr(venv, "last_infos", None)
+    if infos is not None:
+        return np.asarray(infos.get("final_info", infos)["local_error"], dtype=np.float64).reshape(-1)
+    return np.array([info["local_error"] for info in step_infos], dtype=np.float64)
 
 
 def evaluation_error(model: Any, venv: Any, steps: int) -> tuple[float, int]:
@@ -40,8 +43,8 @@ def evaluation_error(model: Any, venv: Any, steps: int) -> tuple[float, int]:
     total, early = 0.0, 0
     for t in range(steps):
         actions, _ = model.predict(obs, deterministic=True)
-        obs, _, dones, _ = venv.step(actions)
-        errors = local_errors(venv)
+        obs, _, dones, infos = venv.step(actions)
+        errors = local_errors(venv, infos)
         last[alive] = errors[alive]
         total += float(last.mean())
         ended = alive & dones

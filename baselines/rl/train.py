@@ -51,7 +51,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from baselines.rl.export import export_policy
+from baselines.rl.export import export_policy, export_residual
 from baselines.rl.rllib_train import add_rllib_arguments, run_rllib_from_args
 from baselines.rl.runs import (
     ALGOS,
@@ -275,7 +275,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.logger import configure
 
-    from baselines.rl.export import export_residual  # noqa: PLC0415 (torch, the rl extra)
     from baselines.rl.progress import EvaluationProgress  # noqa: PLC0415
 
     out = Path(args.out or f"runs/{args.algo}_{args.formation}_{args.seed}")
