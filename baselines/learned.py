@@ -52,7 +52,10 @@ from baselines.rl.history import ObservationHistory
 from formation_env.formation import PRESETS, FormationSpec, preset
 from formation_env.observation import check_observation
 
-__all__ = ["FORMAT", "NumpyMLPPolicy", "OtherFormationWarning", "PolicyFileError"]
+#: what a formation-general policy file records as its training formation (``baselines.rl.general``)
+FORMATION_GENERAL = "general"
+
+__all__ = ["FORMAT", "FORMATION_GENERAL", "NumpyMLPPolicy", "OtherFormationWarning", "PolicyFileError"]
 
 
 class OtherFormationWarning(UserWarning):
@@ -144,7 +147,11 @@ class NumpyMLPPolicy:
           an :class:`OtherFormationWarning` (the shipped triangle policy, for one, fails on the
           other presets: large errors and collisions);
         * the file records no known formation: an :class:`OtherFormationWarning` (it cannot be
-          checked)."""
+          checked);
+        * the file records ``"general"`` (trained on every preset and random formations,
+          ``formation-env train --formation general``): silent, any formation."""
+        if self.env_settings.get("formation") == FORMATION_GENERAL:
+            return
         trained = self.trained_formation
         who = f"the policy {self.source or '(arrays)'}"
         if trained is None:

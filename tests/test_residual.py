@@ -29,7 +29,7 @@ from baselines.residual import (
     slope_weights,
 )
 from formation_env import FollowerSpec, FormationSpec, RobotParams, leader_follower_v0
-from formation_env.formation import PRESETS
+from formation_env.formation import PRESETS, preset
 
 write_policy_npz = pytest.importorskip("baselines.rl.export", reason="the rl extra").write_policy_npz
 
@@ -294,3 +294,94 @@ def test_a_bad_observation_names_the_follower_and_changes_nothing(policy_path):
     twin = ResidualPolicy.for_env(env, policy_path)
     twin.reset()
     assert np.array_equal(policy(obs)["follower_1"], twin(obs)["follower_1"])
+
+
+# --- formation-general training -----------------------------------------------------------------
+
+general = pytest.importorskip("baselines.rl.general", reason="the rl extra")
+
+
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=30, deadline=None)
+def test_random_formations_are_valid_and_served_by_the_law(seed):
+    formation = general.random_formation(np.random.default_rng(seed))
+    assert 2 <= formation.n_followers <= 5
+    NavigationFunctionPolicy(formation, RobotParams())  # raises if the law cannot serve it
+    points = [(0.0, 0.0)] + [f.desired for f in formation.followers]
+    gaps = [math.dist(a, b) for i, a in enumerate(points) for b in points[i + 1:]]
+    assert min(gaps) >= 0.35 - 1e-12
+
+
+def test_the_general_task_draws_its_members_from_its_seed_within_the_ranges():
+    a, b = general.GeneralTask(seed=4).members(), general.GeneralTask(seed=4).members()
+    assert [m.to_dict() for m in a] == [m.to_dict() for m in b]
+    assert [m.formation.name for m in a][:len(PRESETS.names())] == list(PRESETS.names())
+    for m in a:
+        for key, value in m.robot.items():
+            low, high = general.ROBOT_RANGES[key]
+            assert low <= value <= high
+        assert (m.pose_noise, m.heading_noise) in general.NOISE_CHOICES and m.latency in general.LATENCY_CHOICES
+    assert [m.to_dict() for m in general.GeneralTask(seed=5).members()] != [m.to_dict() for m in a]
+
+
+def test_the_residual_training_env_with_zero_corrections_is_the_navigation_function():
+    """ResidualVecEnv with a = 0: every env receives u_NF, so its errors equal NF's batch on the
+    same vector env (seeded alike), and terminal observations are features."""
+    from baselines.rl.vec_env import VectorFollowerVecEnv
+
+    kwargs = dict(formation="diamond", leader="circle", init="random", max_cycles=30)
+    venv = general.residual_single_env(VectorFollowerVecEnv(env_kwargs=kwargs, n_envs=3), preset("diamond"),
+                                       (0.3, 3.0))
+    venv.seed(7)
+    venv.reset()
+    twin = leader_follower_v0.vector_env(3, **kwargs)
+    obs, _ = twin.reset(seed=7)
+    nf = [NavigationFunctionPolicy.for_env(leader_follower_v0.parallel_env(formation="diamond")) for _ in range(3)]
+    agents = list(preset("diamond").agents)
+    for t in range(40):
+        _, _, dones, infos = venv.step(np.zeros((venv.num_envs, 2), np.float32))
+        actions = np.array([[nf[i]({a: obs[i, j] for j, a in enumerate(agents)})[a] for a in agents]
+                            for i in range(3)])
+        obs, _, term, trunc, twin_infos = twin.step(actions)
+        for i in np.flatnonzero(term | trunc):
+            nf[i].reset()
+        mine = general._local_errors(venv)
+        theirs = twin_infos.get("final_info", twin_infos)["local_error"].reshape(-1)
+        assert np.allclose(mine, theirs, atol=1e-6)
+        for r in np.flatnonzero(dones):
+            assert infos[r]["terminal_observation"].shape == (FEATURE_SIZE,)
+
+
+def test_train_residual_general_writes_a_residual_policy_that_any_formation_loads(tmp_path, capsys):
+    from formation_env.apps.cli import main
+
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "residual", "--formation", "general", "--random-formations", "1",
+            "--timesteps", "600", "--n-envs", "6", "--n-steps", "16", "--batch-size", "256", "--n-epochs", "1",
+            "--max-cycles", "20", "--eval-every", "300", "--eval-episodes", "0", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    import json
+
+    config = json.loads((out / "config.json").read_text())
+    assert config["task"]["formation"] == "general" and len(config["task"]["members"]) == len(PRESETS.names()) + 1
+    assert config["delta_max"] == [0.2, 2.5] and "--algo residual" in config["command"]
+    curve = (out / "eval_curve.csv").read_text().splitlines()
+    assert curve[0].startswith("timesteps,eval_error_m") and len(curve) >= 3
+    for name in PRESETS.names():
+        policy = make_policy(str(out / "policy.npz"), leader_follower_v0.parallel_env(formation=name))
+        assert isinstance(policy, ResidualPolicy)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--algo", "residual", "--delta-max", "0.1"], "--delta-max"),
+    (["--algo", "residual", "--delta-max", "0.1,nan"], "--delta-max"),
+    (["--algo", "residual", "--history", "2"], "history"),
+    (["--formation", "general", "--no-vector"], "vector env"),
+    (["--algo", "residual", "--dynamics", "pymunk"], "vector env"),
+    (["--formation", "general", "--random-formations", "-1"], "random-formations"),
+])
+def test_train_refuses_bad_residual_and_general_options(tmp_path, capsys, argv, message):
+    from formation_env.apps.cli import main
+
+    assert main(["train", *argv, "--timesteps", "10", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert message in capsys.readouterr().err

@@ -26,6 +26,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
+from baselines.learned import FORMATION_GENERAL
 from baselines.nf_policy import NavigationFunctionPolicy
 from baselines.residual import FEATURE_SIZE, GateOptions, ResidualCore
 from baselines.rl.tasks import DEFAULT_COLLISION_PENALTY, mixed_leader, mixed_start
@@ -37,7 +38,7 @@ from formation_env.starts import check_random_start
 from formation_env.validation import integer, number
 
 #: the name a formation-general policy file records as its formation
-GENERAL = "general"
+GENERAL = FORMATION_GENERAL
 #: RobotParams fields drawn per member: (low, high) around the 3pi's estimates (SI units)
 ROBOT_RANGES: dict[str, tuple[float, float]] = {
     "wheel_base": (0.076, 0.084),
