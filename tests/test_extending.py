@@ -158,7 +158,8 @@ def test_a_registered_preset_is_a_choice_of_every_formation_option(echelon):
     found = list(_choices(build_parser(), "formation"))
     assert {path for path, _ in found} >= {"formation-env demo", "formation-env train"}
     for path, choices in found:
-        assert choices == set(PRESETS), path
+        extra = {"general"} if path == "formation-env train" else set()  # train: every formation at once
+        assert choices == set(PRESETS) | extra, path
 
 
 def test_every_init_option_offers_the_registered_starts():

@@ -43,7 +43,7 @@ FUZZ = settings(
 )
 
 #: every name the command line and the applications offered before the registry
-NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned")
+NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned", "residual")
 
 
 def triangle_env():
