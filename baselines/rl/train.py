@@ -171,6 +171,10 @@ def command_line(args: argparse.Namespace, task=None, params: dict[str, Any] | N
         for dest, key in HYPER_ARGS.items():
             if values.get(dest) is None and key in params and params[key] is not None:
                 values[dest] = params[key]
+    if values.get("algo") == "residual" and values.get("delta_max") is None:  # the bound, resolved
+        values["delta_max"] = ",".join(f"{x:g}" for x in delta_max(args))
+    if values.get("formation") != "general":
+        values.pop("random_formations", None)
     if "vector" in values and values["vector"] is None:  # resolved, so that the command says which env
         values["vector"] = values.get("dynamics") == "kinematic"
     parts = ["formation-env", "train"]
