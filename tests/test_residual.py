@@ -385,3 +385,13 @@ def test_train_refuses_bad_residual_and_general_options(tmp_path, capsys, argv, 
 
     assert main(["train", *argv, "--timesteps", "10", "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_random_formations_where_the_law_collides_are_drawn_again():
+    """Seed 1's first random formation collides under NF in its screening episodes; the screened
+    task draws another, whose screening episodes are clean."""
+    raw = general.GeneralTask(seed=1, screen_episodes=0).members()[len(PRESETS.names())].formation
+    screened = general.GeneralTask(seed=1).members()[len(PRESETS.names())].formation
+    assert general.nf_collides(raw, 0, 4)
+    assert raw.followers != screened.followers
+    assert not any(general.nf_collides(screened, attempt, 4) for attempt in (1,))

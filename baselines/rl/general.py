@@ -7,7 +7,11 @@ of :data:`formation_env.formation.PRESETS` and ``n_random`` random valid formati
 :data:`ROBOT_RANGES`, the ranges of the 3pi's estimated fields), pose and heading noise and
 latency (:data:`NOISE_CHOICES`, :data:`LATENCY_CHOICES`), every member with the mixed leader
 programs and starts of :mod:`baselines.rl.tasks` in the kinematic vector env. The members are
-drawn from ``seed``, so a run's distribution is reproducible and recorded.
+drawn from ``seed``, so a run's distribution is reproducible and recorded. A random formation in
+which the navigation function itself collides in a few screening episodes is drawn again
+(:func:`nf_collides`): there every episode risks a collision penalty the bounded correction cannot
+avoid, and a seed whose formations did so trained nothing (its value loss was 10³–10⁴ times the
+others').
 
 :class:`ConcatVecEnv` puts the members' :class:`~baselines.rl.vec_env.VectorFollowerVecEnv` side
 by side as one SB3 ``VecEnv``; :class:`ResidualVecEnv` turns one of them into the residual
@@ -31,6 +35,7 @@ from baselines.nf_policy import NavigationFunctionPolicy
 from baselines.residual import FEATURE_SIZE, GateOptions, ResidualCore
 from baselines.rl.tasks import DEFAULT_COLLISION_PENALTY, mixed_leader, mixed_start
 from baselines.rl.vec_env import NORMALISED_ACTIONS, VectorFollowerVecEnv
+from formation_env import leader_follower_v0
 from formation_env.formation import PRESETS, FollowerSpec, FormationSpec, preset
 from formation_env.recipe import PerEnv, Recipe
 from formation_env.robot import RobotParams
@@ -51,6 +56,21 @@ ROBOT_RANGES: dict[str, tuple[float, float]] = {
 NOISE_CHOICES: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.002, 0.01), (0.005, 0.02))
 #: latency choices per member (control steps)
 LATENCY_CHOICES: tuple[int, ...] = (0, 1, 2)
+
+
+def nf_collides(formation: FormationSpec, seed: int, episodes: int = 4, max_cycles: int = 600) -> bool:
+    """Whether the navigation function collides in any of ``episodes`` kinematic episodes of
+    ``formation`` from random starts (the leader stopped, then circling; env seeds ``seed + e``)."""
+    for e in range(episodes):
+        env = leader_follower_v0.parallel_env(formation=formation, init="random", dynamics="kinematic",
+                                              leader="stop" if e % 2 == 0 else "circle", max_cycles=max_cycles)
+        policy = NavigationFunctionPolicy.for_env(env)
+        obs, infos = env.reset(seed=seed + e)
+        while env.agents:
+            obs, _, terms, _, infos = env.step(policy(obs))
+            if any(terms.values()):
+                return True
+    return False
 
 
 def random_formation(rng: np.random.Generator, robot: RobotParams | None = None, name: str = "random",
@@ -124,18 +144,36 @@ class GeneralTask:
     collision_penalty: float = DEFAULT_COLLISION_PENALTY
     #: the first member of every preset is nominal (3pi defaults, no noise, no latency)
     nominal_presets: bool = True
+    #: random formations in which the navigation function collides in one of this many screening
+    #: episodes (:func:`nf_collides`) are drawn again: a formation whose every episode risks a
+    #: collision penalty the correction cannot avoid gives PPO's value function returns it cannot fit
+    screen_episodes: int = 4
 
     def __post_init__(self) -> None:
         integer("seed", self.seed, minimum=0)
         integer("n_random (random formations)", self.n_random, minimum=0, maximum=100)
+        integer("screen_episodes", self.screen_episodes, minimum=0, maximum=100)
         integer("max_cycles", self.max_cycles, minimum=1)
         number("collision_penalty", self.collision_penalty, minimum=0.0)
 
     def members(self) -> list[Member]:
         """The members, drawn from ``seed``: each preset, then the random formations."""
+        key = dataclasses.astuple(self)
+        if key not in _MEMBERS:
+            _MEMBERS[key] = self._draw_members()
+        return list(_MEMBERS[key])
+
+    def _draw_members(self) -> list[Member]:
         rng = np.random.default_rng([self.seed, 17])
         formations = [preset(name) for name in PRESETS.names()]
-        formations += [random_formation(rng, name=f"random_{i}") for i in range(self.n_random)]
+        for i in range(self.n_random):
+            for attempt in range(100):
+                candidate = random_formation(rng, name=f"random_{i}")
+                if not (self.screen_episodes and nf_collides(candidate, 1000 * i + attempt, self.screen_episodes)):
+                    break
+            else:
+                raise ValueError(f"no random formation without NF collisions in 100 draws (seed {self.seed})")
+            formations.append(candidate)
         out = []
         for i, formation in enumerate(formations):
             nominal = self.nominal_presets and i < len(PRESETS.names()) and i % 2 == 0
@@ -151,6 +189,10 @@ class GeneralTask:
         d["members"] = [m.to_dict() for m in self.members()]
         d["robot_ranges"] = ROBOT_RANGES
         return d
+
+
+#: members already drawn, by task (drawing screens formations with NF episodes)
+_MEMBERS: dict[tuple, list[Member]] = {}
 
 
 class ConcatVecEnv(VecEnv):
