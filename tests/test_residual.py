@@ -395,3 +395,26 @@ def test_random_formations_where_the_law_collides_are_drawn_again():
     assert general.nf_collides(raw, 0, 4)
     assert raw.followers != screened.followers
     assert not any(general.nf_collides(screened, attempt, 4) for attempt in (1,))
+
+
+@pytest.mark.skipif(not baselines.SHIPPED_RESIDUAL.exists(), reason="no shipped residual policy")
+def test_the_shipped_residual_records_how_it_was_made_and_serves_every_preset():
+    import json
+
+    arrays = read_policy_arrays(baselines.SHIPPED_RESIDUAL)
+    meta = json.loads(str(arrays["meta_json"]))
+    command = meta["config"]["command"]
+    assert command.startswith("formation-env train") and "--algo residual" in command
+    assert "--formation general" in command and "--seed 0" in command
+    assert meta["config"]["versions"]["stable-baselines3"] and meta["config"]["torch_threads"] == 1
+    assert json.loads(str(arrays["env_json"]))["formation"] == "general"
+    assert "/tmp" not in str(arrays["meta_json"])
+    for name in PRESETS.names():
+        env = leader_follower_v0.parallel_env(formation=name, leader="circle", dynamics="kinematic", max_cycles=50)
+        policy = make_policy("residual", env)
+        obs, _ = env.reset(seed=0)
+        policy.reset()
+        while env.agents:
+            actions = policy(obs)
+            assert all(np.all(np.isfinite(a)) for a in actions.values())
+            obs, *_ = env.step(actions)
