@@ -249,6 +249,13 @@ def vector_report(today: list[dict], vector: list[dict]) -> tuple[list[str], lis
            f"| vector env timesteps/s / today's (all seeds) | {ratio:.1f}× | ≥ {TARGET_SPEEDUP:.0f}× | {verdict} |",
            f"| error at {common:,} samples: vector's worst seed vs today's best (m) | {worst_vector:.3f} vs "
            f"{best_today:.3f} | ≤ | {per_sample} |", "",
+           f"The per-sample comparison holds up to {common:,} samples, as far as today's trainer ran "
+           f"({len(today)} seed(s)); beyond it the vector runs ({len(vector)} seeds) keep falling, noisily: "
+           + "; ".join(f"seed {m['args'].seed} best {min(q[1] for q in m['curve']):.3f} m, end "
+                       f"{m['curve'][-1][1]:.3f} m" for m in vector)
+           + ". The error is the mean over whole 30 s episodes from the default task's starts (random ones "
+           "among them), so it includes every transient; PPO's seed-to-seed spread is as large as the gap "
+           "between the trainers.", "",
            "Why these settings (`baselines.rl.runs.PPO_VECTOR_DEFAULTS`): PPO spends most of its time in "
            "the gradient updates, one Python round of optimiser calls per minibatch, so the vector "
            "trainer takes 32768 samples per rollout (256 envs × 2 followers × 64 steps; 3.2 s of "
