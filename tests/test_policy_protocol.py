@@ -42,9 +42,9 @@ FUZZ = settings(
     max_examples=int(os.environ.get("FUZZ_EXAMPLES", "60")), deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 
-#: every name the command line and the applications offered before the registry, and the filtered ones
-NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned",
-         "nf+filter", "ll+filter", "lpsi+filter", "learned+filter")
+#: every name the command line and the applications offered before the registry, the residual and the filtered ones
+NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned", "residual",
+         "nf+filter", "ll+filter", "lpsi+filter", "learned+filter", "residual+filter")
 
 
 def triangle_env(neighbours=0):
