@@ -338,7 +338,7 @@ def test_the_residual_training_env_with_zero_corrections_is_the_navigation_funct
     obs, _ = twin.reset(seed=7)
     nf = [NavigationFunctionPolicy.for_env(leader_follower_v0.parallel_env(formation="diamond")) for _ in range(3)]
     agents = list(preset("diamond").agents)
-    for t in range(40):
+    for _ in range(40):
         _, _, dones, infos = venv.step(np.zeros((venv.num_envs, 2), np.float32))
         actions = np.array([[nf[i]({a: obs[i, j] for j, a in enumerate(agents)})[a] for a in agents]
                             for i in range(3)])

@@ -382,7 +382,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     if ev and args.formation == "general":
         for formation, rows in ev.items():
             print(f"  {formation}: " + ", ".join(
-                f"{name} {row['mean_local_error']:.4f} m ({row['collisions']} collisions)" for name, row in rows.items()))
+                f"{name} {row['mean_local_error']:.4f} m ({row['collisions']} collisions)"
+                for name, row in rows.items()))
     elif ev:
         for name, row in ev.items():
             print(
