@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from baselines.barriers import OneParentGeometry, TwoParentGeometry
+from baselines.barriers import OneParentGeometry, TwoParentGeometry, clearances
 from baselines.navigation import LIFT_FLOOR, TINY, Gains
 from formation_env.geometry import wrap_angles
 
@@ -68,6 +68,58 @@ def one_parent_rows(geometry: OneParentGeometry, n_rows: int) -> OneParentRows:
 def two_parent_rows(geometry: TwoParentGeometry, n_rows: int) -> TwoParentRows:
     """The constants of ``geometry`` repeated over ``n_rows`` rows."""
     return TwoParentRows(*(np.full(n_rows, float(getattr(geometry, name))) for name in TwoParentRows._fields))
+
+
+# --- chart goals read from each observation (§12): the rows built per call ----------------------
+
+
+def chart_goal_points(parents: list[Parents], l: Array, psi: Array) -> Pair:
+    """:func:`baselines.observations.chart_goal_point` on every row: the point (m, follower frame)
+    ``r + l (cos, sin)(θ_r + ψ)`` for one parent, ``r_b + l (cos, sin)(arg(r_b − r_a) + ψ)`` for two."""
+    if len(parents) == 1:
+        rx, ry, c, s = parents[0]
+        angle = np.arctan2(s, c) + psi
+    else:
+        (ax, ay, _, _), (rx, ry, _, _) = parents
+        angle = np.arctan2(ry - ay, rx - ax) + psi
+    return rx + l * np.cos(angle), ry + l * np.sin(angle)
+
+
+def two_parent_rows_of(
+    offset_a: Pair, offset_b: Pair, h: float, d: float, a_is_leader: bool, clearance: str, a_in_mode: str
+) -> tuple[TwoParentRows, Array]:
+    """:func:`baselines.barriers.two_parent_geometry` on every row (the constants of §3 for the
+    offsets ``p − r_a``, ``p − r_b``, m), and where they are feasible: the rows on which the
+    reference returns, rather than raising (``l10des > 0``, ``a_out < l_outdes``,
+    ``a_in < l_indes < b``; any NaN is infeasible there too)."""
+    bax, bay = offset_a[0] - offset_b[0], offset_a[1] - offset_b[1]
+    l10des = np.hypot(bax, bay)
+    # chart_goal_two_parents (eq. (6)): l21des = |o_b|, ψ21des = wrap(arg(o_b) − arg(o_a − o_b))
+    l21des = np.hypot(offset_b[0], offset_b[1])
+    psi21des = wrap_angles(np.arctan2(offset_b[1], offset_b[0]) - np.arctan2(bay, bax))
+    l20des = np.hypot(offset_a[0], offset_a[1])
+    delta_a = clearances(h, d, a_is_leader, clearance)
+    delta_b = clearances(h, d, False, clearance)
+    l_outdes = l21des + l20des
+    a_out = l10des + 2.0 * max(delta_a, delta_b)
+    rc = l21des - 0.5 * l10des
+    l_indes = l21des + 0.5 * l10des
+    cx, cy = rc * np.cos(psi21des), rc * np.sin(psi21des)
+    if a_in_mode == "paper":
+        a_in = delta_b + np.hypot(cx + delta_b, cy)
+    elif a_in_mode == "uniform":
+        a_in = rc + 2.0 * h
+    else:
+        raise ValueError(f"a_in_mode must be 'paper' or 'uniform', got {a_in_mode!r}")
+    b = (l10des - delta_a) + np.hypot(cx + l10des - delta_a, cy)
+    feasible = (l10des > 0.0) & (a_out < l_outdes) & (a_in < l_indes) & (l_indes < b)
+    rows = TwoParentRows(l10des, l21des, l20des, psi21des, l_outdes, a_out, rc, l_indes, a_in, b)
+    return rows, feasible
+
+
+def select_rows(keep: Array, rows: TwoParentRows, other: TwoParentRows) -> TwoParentRows:
+    """``rows`` where ``keep``, ``other`` elsewhere, field by field."""
+    return TwoParentRows(*(np.where(keep, x, y) for x, y in zip(rows, other)))
 
 
 class Evaluations(NamedTuple):

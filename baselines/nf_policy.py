@@ -78,13 +78,14 @@ from baselines.observations import (
     Parent,
     chart_goal,
     chart_goal_point,
+    chart_goals,
     observed_parents,
     observed_slot,
     parents_from_poses,
     slot_from_poses,
 )
 from formation_env.formation import LEADER, FormationSpec
-from formation_env.observation import HEADING, MASK, NEIGHBOUR_SIZE, OBS_SIZE, REF, check_shape
+from formation_env.observation import HEADING, MASK, NEIGHBOUR_SIZE, REF, check_shape, layout_of_size, neighbour_start
 from formation_env.robot import RobotParams, wheel_speeds
 from formation_env.validation import number
 
@@ -95,6 +96,16 @@ SWITCH_MARGIN = 0.1
 #: a one-parent chart goal from the leader frame keeps at least this share of the nominal gap
 #: ``l_des − a1`` above the barrier ``a1`` (§12): the barrier function needs ``l_des > a1``
 GOAL_FLOOR = 0.5
+#: a two-parent chart goal is magnified by the scaling (12) only where the parents are this far
+#: apart (m); closer, the goal's triangle is taken as observed
+GOAL_SCALING_MIN = 1e-9
+
+
+def goal_floor(a: Any, l_des: Any) -> Any:
+    """The least ``l_des`` (m) of a one-parent chart goal from the leader frame: ``a1 +``
+    :data:`GOAL_FLOOR` ``(l_des − a1)`` of the formation's constants (§12); floats or arrays
+    alike, the one statement of the rule for :class:`FollowerController` and its batch twin."""
+    return a + GOAL_FLOOR * (l_des - a)
 
 _CHOICES = {
     "clearance": ("paper", "safe"),
@@ -206,11 +217,10 @@ class FollowerController:
         point = chart_goal_point(parents, goal)
         g = self.geometry
         if not self.two:
-            floor = g.a + GOAL_FLOOR * (g.l_des - g.a)
-            return OneParentGeometry(l_des=max(goal.l, floor), psi_des=goal.psi, a=g.a), point
+            return OneParentGeometry(l_des=max(goal.l, goal_floor(g.a, g.l_des)), psi_des=goal.psi, a=g.a), point
         (ax, ay, _, _), (bx, by, _, _) = parents
         l10 = math.hypot(bx - ax, by - ay)
-        s = g.l10des / l10 if self.options.scaling and l10 > 1e-9 else 1.0
+        s = g.l10des / l10 if self.options.scaling and l10 > GOAL_SCALING_MIN else 1.0
         px, py = point
         try:
             geometry = two_parent_geometry(
@@ -349,14 +359,23 @@ class BatchFollowerController:
     ``(num_envs,)`` arrays; the twin of that reference, on the math of :mod:`baselines.nf_batch`.
 
     ``geometry`` is the follower's chart constants per row (:class:`~baselines.nf_batch.OneParentRows`
-    or :class:`~baselines.nf_batch.TwoParentRows`); today the formation's, repeated."""
+    or :class:`~baselines.nf_batch.TwoParentRows`): the formation's, repeated; with chart goals
+    per call (``shape="leader"``, §12) :meth:`goal_geometry` builds each call's rows from them."""
 
-    def __init__(self, geometry: OneParentRows | TwoParentRows, robot: RobotParams, options: NFOptions) -> None:
+    def __init__(
+        self,
+        geometry: OneParentRows | TwoParentRows,
+        robot: RobotParams,
+        options: NFOptions,
+        first_parent_is_leader: bool = True,
+    ) -> None:
         self.geometry = geometry
         self.two = isinstance(geometry, TwoParentRows)
         self.names = FUNCTIONS[2 if self.two else 1]
         self.n_env = len(geometry[0])
         self.d = robot.d
+        self.h = robot.body_radius
+        self.first_parent_is_leader = first_parent_is_leader
         self.v_max, self.omega_max = robot.v_max, robot.omega_max
         self.wheel_base = robot.wheel_base
         self.band = robot.dead_band if options.dead_band == "lift" else 0.0
@@ -379,9 +398,41 @@ class BatchFollowerController:
         self.resting[rows] = False
         self.last_lift[rows] = np.nan
 
-    def evaluate(self, parents: list[nfb.Parents]) -> list[nfb.Evaluations]:
-        """Every navigation function of the follower, in the order of ``self.names``."""
-        o, g = self.options, self.geometry
+    def goal_geometry(
+        self, parents: list[nfb.Parents], goal: tuple[np.ndarray, np.ndarray]
+    ) -> tuple[OneParentRows | TwoParentRows, nfb.Pair]:
+        """:meth:`FollowerController.goal_geometry` on every row: the chart constants for the chart
+        goals ``goal = (l, ψ)`` (m, rad, ``(num_envs,)`` each) and the goal points (m, follower frame).
+
+        One parent: ``l_des`` kept at least :func:`goal_floor` of the formation's constants. Two
+        parents: the constants of §3 for the triangle of the parents and the goal point, magnified
+        by the scaling (12); the formation's on the rows where those are infeasible."""
+        l, psi = goal
+        point = nfb.chart_goal_points(parents, l, psi)
+        g = self.geometry
+        if not self.two:
+            return OneParentRows(np.maximum(l, goal_floor(g.a, g.l_des)), psi, g.a), point
+        (ax, ay, _, _), (bx, by, _, _) = parents
+        l10 = np.hypot(bx - ax, by - ay)
+        if self.options.scaling:
+            apart = l10 > GOAL_SCALING_MIN
+            s = np.where(apart, g.l10des / np.where(apart, l10, 1.0), 1.0)
+        else:
+            s = np.ones_like(l10)
+        px, py = point
+        rows, feasible = nfb.two_parent_rows_of(
+            (s * (px - ax), s * (py - ay)), (s * (px - bx), s * (py - by)), self.h, self.d,
+            self.first_parent_is_leader, self.options.clearance, self.options.a_in,
+        )
+        return nfb.select_rows(feasible, rows, g), point
+
+    def evaluate(
+        self, parents: list[nfb.Parents], geometry: OneParentRows | TwoParentRows | None = None
+    ) -> list[nfb.Evaluations]:
+        """Every navigation function of the follower, in the order of ``self.names`` (``geometry``:
+        this call's rows, :meth:`goal_geometry`; default the formation's)."""
+        o = self.options
+        g = self.geometry if geometry is None else geometry
         if self.two:
             (ax, ay, _, _), (bx, by, _, _) = parents
             return list(nfb.evaluate_two_parents(ax, ay, bx, by, g, o.gains, o.scaling, o.inside_rate))
@@ -409,12 +460,16 @@ class BatchFollowerController:
             best = np.where(better, j, best)
         return np.where(held, best, entered)
 
-    def command(self, parents: list[nfb.Parents]) -> BatchDiagnostics:
+    def command(
+        self, parents: list[nfb.Parents], goal: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> BatchDiagnostics:
         """The reference's :meth:`FollowerController.command` on every row: the diagnostics, whose
-        ``command`` is the ``(v, ω)`` (m/s, rad/s) to send."""
+        ``command`` is the ``(v, ω)`` (m/s, rad/s) to send; ``goal`` is this call's chart goals
+        ``(l, ψ)`` per row (``shape="leader"``, §12), ``None`` the formation's."""
         o = self.options
         with np.errstate(all="ignore"):  # off-domain rows are computed, then not selected
-            evals = self.evaluate(parents)
+            geometry, point = (self.geometry, None) if goal is None else self.goal_geometry(parents, goal)
+            evals = self.evaluate(parents, geometry)
             choice = self._choose(evals)
             acting = choice != NO_FUNCTION
             pick = np.where(acting, choice, 0)
@@ -445,7 +500,7 @@ class BatchFollowerController:
             v, w, factor = nfb.saturate(u_v, u_w, self.v_max, self.omega_max, o.saturation)
             lift = np.ones(self.n_env)
             if self.band > 0.0:
-                v, w, lift = self._compensate(v, w, parents, nf)
+                v, w, lift = self._compensate(v, w, parents, nf, geometry, point)
             else:
                 self.resting[:] = False
                 self.last_lift[:] = np.nan
@@ -456,12 +511,21 @@ class BatchFollowerController:
         )
 
     def _compensate(
-        self, v: np.ndarray, w: np.ndarray, parents: list[nfb.Parents], nf: np.ndarray
+        self,
+        v: np.ndarray,
+        w: np.ndarray,
+        parents: list[nfb.Parents],
+        nf: np.ndarray,
+        g: OneParentRows | TwoParentRows,
+        point: nfb.Pair | None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`FollowerController._compensate` (§11) on the rows ``nf`` (a navigation function
-        acts); recovering rows keep their command and neither rest nor remember a lift."""
-        o, g = self.options, self.geometry
-        if self.two:
+        acts); recovering rows keep their command and neither rest nor remember a lift. The
+        distance from the goal is ``|point|`` for per-call goals, else the local goal's of ``g``."""
+        o = self.options
+        if point is not None:
+            error = np.hypot(*point)
+        elif self.two:
             (ax, ay, _, _), (bx, by, _, _) = parents
             error = nfb.goal_distance_two(ax, ay, bx, by, g)
         else:
@@ -584,7 +648,9 @@ class NavigationFunctionPolicy:
         start = self._fresh_rows(fresh, n_env)
         if not controllers or next(iter(controllers.values())).n_env != n_env:
             controllers = self._batch_controllers = {
-                agent: BatchFollowerController(self._rows(k, n_env), self.robot, self.options)
+                agent: BatchFollowerController(
+                    self._rows(k, n_env), self.robot, self.options, self.formation.parents(k)[0] == LEADER
+                )
                 for k, agent in enumerate(self.agents, start=1)
             }
         elif start.any():
@@ -597,13 +663,17 @@ class NavigationFunctionPolicy:
                 tuple(obs[:, index, base + offset] for offset in (REF, REF + 1, HEADING, HEADING + 1))
                 for base in SLOTS[: self._n_parents[agent]]
             ]
-            diag = self.batch_diagnostics[agent] = controllers[agent].command(parents)
+            goal = None
+            if self.shape == "leader":  # this call's chart goals from the relayed leader frame (§12)
+                goal = chart_goals(obs[:, index], self._n_parents[agent] == 2)
+            diag = self.batch_diagnostics[agent] = controllers[agent].command(parents, goal)
             actions[:, index] = diag.command
         return actions
 
     def _rows(self, k: int, n_env: int) -> OneParentRows | TwoParentRows:
-        """Follower ``k``'s chart constants on ``n_env`` rows: the formation's, repeated (a chart
-        goal read from each observation would be built here instead)."""
+        """Follower ``k``'s chart constants on ``n_env`` rows: the formation's, repeated (with
+        ``shape="leader"`` the base of :meth:`BatchFollowerController.goal_geometry`: its one-parent
+        floor and its two-parent fallback)."""
         geometry = self.controllers[self.agents[k - 1]].geometry
         if isinstance(geometry, TwoParentGeometry):
             return two_parent_rows(geometry, n_env)
@@ -622,17 +692,28 @@ class NavigationFunctionPolicy:
         return start.astype(bool)
 
     def _batch_observations(self, observations: Any) -> np.ndarray:
-        """``(num_envs, n_followers, m)`` float64 observations; ``ValueError`` for another shape or
-        dtype, and, naming the env and follower, for a row :func:`observed_parents` refuses (not
-        finite, or masks contradicting the formation)."""
+        """``(num_envs, n_followers, m)`` float64 observations, ``m`` a length of the policy's shape
+        mode (``16 + 3 K`` in ``"parent"``, ``20 + 3 K`` in ``"leader"``: :func:`layout_of_size`);
+        ``ValueError`` for another shape or dtype, and, naming the env and follower, for a row
+        :func:`observed_parents` refuses (not finite, or masks contradicting the formation)."""
         obs = np.asarray(observations)
         n_fol = len(self.agents)
-        if obs.dtype.kind not in "fiu" or obs.ndim != 3 or obs.shape[0] < 1 or obs.shape[1] != n_fol or not (
-            obs.shape[2] >= OBS_SIZE and (obs.shape[2] - OBS_SIZE) % NEIGHBOUR_SIZE == 0
-        ):
+        start = neighbour_start(self.shape)
+        expected_shape = f"(num_envs, {n_fol}, {start} + {NEIGHBOUR_SIZE} K)"
+        if obs.dtype.kind not in "fiu" or obs.ndim != 3 or obs.shape[0] < 1 or obs.shape[1] != n_fol:
             raise ValueError(
-                f"batch observations must be numeric of shape (num_envs, {n_fol}, {OBS_SIZE} + "
-                f"{NEIGHBOUR_SIZE} K), got shape {obs.shape} and dtype {obs.dtype}"
+                f"batch observations must be numeric of shape {expected_shape}, got shape {obs.shape} "
+                f"and dtype {obs.dtype} (the policy's shape={self.shape!r})"
+            )
+        try:
+            layout = layout_of_size(obs.shape[2])
+        except ValueError:
+            layout = None
+        if layout is None or layout.shape != self.shape:
+            found = "no layout" if layout is None else f"the layout of shape={layout.shape!r}"
+            raise ValueError(
+                f"batch observations must be numeric of shape {expected_shape}: the policy's shape={self.shape!r} "
+                f"reads {start} + {NEIGHBOUR_SIZE} K entries per follower; got shape {obs.shape} ({found})"
             )
         obs = obs.astype(np.float64, copy=False)
         finite = np.isfinite(obs).all(axis=-1)
@@ -643,7 +724,7 @@ class NavigationFunctionPolicy:
             i, k = np.argwhere(bad)[0]
             agent = self.agents[k]
             try:
-                observed_parents(agent, obs[i, k], self._n_parents[agent])
+                observed_parents(agent, obs[i, k], self._n_parents[agent], self.shape)
             except ValueError as err:
                 raise ValueError(f"env {i}: {err}") from None
         return obs
