@@ -15,11 +15,22 @@ from hypothesis import strategies as st
 from baselines import navigation as ref
 from baselines import nf_batch
 from baselines.navigation import Gains
-from baselines.nf_policy import NO_FUNCTION, NavigationFunctionPolicy
-from baselines.observations import SLOTS, observed_parents
-from formation_env import FollowerSpec, FormationSpec, leader_follower_v0
+from baselines.barriers import TwoParentGeometry, two_parent_geometry
+from baselines.nf_policy import NO_FUNCTION, BatchFollowerController, NavigationFunctionPolicy, goal_floor
+from baselines.observations import SLOTS, ChartGoal, chart_goal, observed_parents, observed_slot
+from formation_env import FollowerSpec, FormationSpec, leader_follower_v0, leader_follower_v1
 from formation_env.formation import PRESETS, preset
-from formation_env.observation import HEADING, MASK, NEIGHBOUR_SIZE, OBS_SIZE, REF
+from formation_env.observation import (
+    HEADING,
+    LEADER_FRAME,
+    LEADER_FRAME_SIZE,
+    LEADER_HEADING,
+    MASK,
+    NEIGHBOUR_SIZE,
+    OBS_SIZE,
+    REF,
+    SLOT_ESTIMATE,
+)
 from formation_env.robot import RobotParams
 
 TOL = 1e-9
@@ -80,15 +91,15 @@ def random_robot(rng: np.random.Generator) -> RobotParams:
                        dead_band=float(rng.choice([0.0, 0.01, 0.05])), wheel_speed_max=rng.uniform(0.1, 0.5))
 
 
-def random_policy(rng: np.random.Generator, formation: FormationSpec) -> NavigationFunctionPolicy:
+def random_policy(rng: np.random.Generator, formation: FormationSpec, shape: str = "parent") -> NavigationFunctionPolicy:
     """A policy with random options and robot; options the formation cannot take are drawn again
     (the defaults after 50 draws: ``random_formation`` makes them feasible)."""
     for _ in range(50):
         try:
-            return NavigationFunctionPolicy(formation, random_robot(rng), **random_options(rng))
+            return NavigationFunctionPolicy(formation, random_robot(rng), shape=shape, **random_options(rng))
         except ValueError:  # an infeasible chart (clearance, a1) for this formation
             continue
-    return NavigationFunctionPolicy(formation, RobotParams())
+    return NavigationFunctionPolicy(formation, RobotParams(), shape=shape)
 
 
 def formation_of(index: int, rng: np.random.Generator) -> FormationSpec:
@@ -158,6 +169,52 @@ def random_observations(policy: NavigationFunctionPolicy, rng: np.random.Generat
     return obs.astype(np.float32)
 
 
+def leader_observations(policy: NavigationFunctionPolicy, rng: np.random.Generator, n_env: int,
+                        neighbours: int = 0) -> np.ndarray:
+    """:func:`random_observations` with the relayed leader frame (``20 + 3 K`` entries): per row a
+    slot estimate ``~scale`` m from the output point (the parents sit near the formation's goal,
+    so the chart goal is near it: rest and lift happen), anywhere within 2 m, on the first parent
+    (a one-parent goal under the floor), or, with two parents, on their segment or on parent b
+    (an infeasible triangle: the formation's constants are kept)."""
+    base = random_observations(policy, rng, n_env, neighbours).astype(np.float64)
+    n_fol = base.shape[1]
+    block = np.empty((n_env, n_fol, LEADER_FRAME_SIZE))
+    for index in range(n_fol):
+        scale = 10.0 ** rng.uniform(-6.0, 0.0, n_env)
+        slot = scale[:, None] * rng.normal(size=(n_env, 2))
+        a, b = base[:, index, REF: REF + 2], base[:, index, SLOTS[1] + REF: SLOTS[1] + REF + 2]
+        kind = rng.random(n_env)
+        slot = np.where((kind < 0.2)[:, None], rng.uniform(-2.0, 2.0, (n_env, 2)), slot)
+        slot = np.where(((kind >= 0.2) & (kind < 0.35))[:, None], a + 0.01 * rng.normal(size=(n_env, 2)), slot)
+        if policy._n_parents[policy.agents[index]] == 2:
+            on_segment = a + rng.uniform(0.0, 1.0, (n_env, 1)) * (b - a)
+            slot = np.where(((kind >= 0.35) & (kind < 0.5))[:, None], on_segment, slot)
+            slot = np.where(((kind >= 0.5) & (kind < 0.55))[:, None], b, slot)
+        heading = rng.uniform(-math.pi, math.pi, n_env)
+        block[:, index, SLOT_ESTIMATE: SLOT_ESTIMATE + 2] = slot
+        block[:, index, LEADER_HEADING], block[:, index, LEADER_HEADING + 1] = np.cos(heading), np.sin(heading)
+    obs = np.concatenate((base[..., :LEADER_FRAME], block, base[..., LEADER_FRAME:]), axis=-1)
+    return obs.astype(np.float32)
+
+
+def goal_kinds(policy: NavigationFunctionPolicy, sequence: np.ndarray) -> set[str]:
+    """Which of the per-call goal rules the scalar reference applies on ``sequence``: ``"floor"``
+    (a one-parent ``l`` raised to :func:`goal_floor`), ``"fallback"`` (an infeasible two-parent
+    triangle, the formation's constants kept), ``"goal"`` (a two-parent goal's own constants)."""
+    kinds = set()
+    for row in sequence.reshape(-1, *sequence.shape[-2:]):
+        for k, agent in enumerate(policy.agents):
+            controller = policy.controllers[agent]
+            parents = observed_parents(agent, row[k], policy._n_parents[agent])
+            goal = chart_goal(parents, observed_slot(agent, row[k]))
+            g = controller.geometry
+            if not controller.two:
+                kinds |= {"floor"} if goal.l < goal_floor(g.a, g.l_des) else set()
+            else:
+                kinds.add("fallback" if controller.goal_geometry(parents, goal)[0] is g else "goal")
+    return kinds
+
+
 # --- the reference, env by env --------------------------------------------------------------------
 
 
@@ -180,8 +237,9 @@ def compare_sequence(policy: NavigationFunctionPolicy, sequence: np.ndarray, fre
             for k, agent in enumerate(policy.agents):
                 controller = policy.controllers[agent]
                 before = (controller.active, controller.previous_psi, controller.resting, controller.last_lift)
-                parents = observed_parents(agent, obs[agent], policy._n_parents[agent])
-                v, w, diag = controller.command(parents)
+                parents = observed_parents(agent, obs[agent], policy._n_parents[agent], policy.shape)
+                goal = chart_goal(parents, observed_slot(agent, obs[agent])) if policy.shape == "leader" else None
+                v, w, diag = controller.command(parents, goal)
                 where = f"env {i}, step {t}, {agent} (state before: {before})"
                 same_diagnostics(diagnostics[t][agent], i, diag, (v, w), where)
                 sent = np.array((v, w), dtype=np.float32)  # what the dict interface sends
@@ -411,3 +469,163 @@ def test_any_bad_entry_is_a_value_error_naming_its_env_and_follower(seed, n_env,
         policy.batch(bad_obs)
     for agent, active in before.items():
         np.testing.assert_array_equal(policy._batch_controllers[agent].active, active)
+
+
+# --- shape="leader": chart goals read from the relayed leader frame at every call (§12) -----------
+
+
+@pytest.mark.parametrize("part", range(4))
+def test_leader_mode_batch_equals_the_per_follower_policy_on_10k_random_observations(part):
+    """As the parent-mode test, with a leader frame per row: goals near the formation's, anywhere,
+    under the one-parent floor and infeasible two-parent triangles (the fallback); 2 500+ a part."""
+    rng = np.random.default_rng(200 + part)
+    count, kinds, rules = 0, set(), set()
+    for case in range(12):
+        formation = formation_of(case % (len(PRESETS.names()) + 2), rng)
+        policy = random_policy(rng, formation, shape="leader")
+        n_env, steps = 36, 6
+        neighbours = int(rng.integers(0, 3))
+        sequence = np.stack([leader_observations(policy, rng, n_env, neighbours) for _ in range(steps)])
+        fresh = rng.random((steps, n_env)) < 0.15
+        count += compare_sequence(policy, sequence, fresh)
+        rules |= goal_kinds(policy, sequence)
+        for diag in policy.batch_diagnostics.values():
+            kinds |= {("recovery" if r else "nf") for r in diag.recovery} | {"lift" for x in diag.lift if x > 1.0}
+            kinds |= {"rest" for r in diag.resting if r}
+    assert count >= 2500
+    assert kinds == {"nf", "recovery", "lift", "rest"}
+    assert rules == {"floor", "fallback", "goal"}  # every per-call goal rule is exercised
+
+
+@FUZZ
+@given(seed=st.integers(0, 2**32 - 1), n_env=st.integers(1, 5), steps=st.integers(1, 5),
+       formation=st.integers(0, len(PRESETS.names()) + 1))
+def test_leader_mode_batch_equals_the_per_follower_policy_property(seed, n_env, steps, formation):
+    rng = np.random.default_rng(seed)
+    policy = random_policy(rng, formation_of(formation, rng), shape="leader")
+    sequence = np.stack([leader_observations(policy, rng, n_env) for _ in range(steps)])
+    compare_sequence(policy, sequence, rng.random((steps, n_env)) < 0.3)
+
+
+@FUZZ
+@given(seed=st.integers(0, 2**32 - 1), formation=st.integers(0, len(PRESETS.names()) + 1))
+def test_the_batch_goal_geometry_is_the_reference_row_by_row(seed, formation):
+    """:meth:`BatchFollowerController.goal_geometry` (the floor and the fallback vectorised) gives
+    every row the constants and goal point of :meth:`FollowerController.goal_geometry`."""
+    rng = np.random.default_rng(seed)
+    policy = random_policy(rng, formation_of(formation, rng), shape="leader")
+    obs = leader_observations(policy, rng, 30).astype(np.float64)
+    for k, agent in enumerate(policy.agents, start=1):
+        controller = policy.controllers[agent]
+        n_parents = policy._n_parents[agent]
+        batch = BatchFollowerController(policy._rows(k, 30), policy.robot, policy.options,
+                                        controller.first_parent_is_leader)
+        parents = [tuple(obs[:, k - 1, base + o] for o in (REF, REF + 1, HEADING, HEADING + 1))
+                   for base in SLOTS[:n_parents]]
+        goals = [chart_goal(observed_parents(agent, row, n_parents), observed_slot(agent, row))
+                 for row in obs[:, k - 1]]
+        l, psi = np.array([g.l for g in goals]), np.array([g.psi for g in goals])
+        with np.errstate(all="ignore"):
+            rows, point = batch.goal_geometry(parents, (l, psi))
+        for i, goal in enumerate(goals):
+            want, want_point = controller.goal_geometry(observed_parents(agent, obs[i, k - 1], n_parents), goal)
+            got = [float(getattr(rows, name)[i]) for name in type(rows)._fields]
+            np.testing.assert_allclose(got, [getattr(want, name) for name in type(rows)._fields],
+                                       rtol=TOL, atol=TOL, err_msg=f"row {i}, {agent}")
+            np.testing.assert_allclose([point[0][i], point[1][i]], want_point, rtol=0, atol=TOL)
+
+
+@FUZZ
+@given(ax=st.floats(-2, 2), ay=st.floats(-2, 2), bx=st.floats(-2, 2), by=st.floats(-2, 2),
+       leader=st.booleans(), clearance=st.sampled_from(("paper", "safe")), a_in=st.sampled_from(("paper", "uniform")))
+def test_the_twin_two_parent_rows_are_the_reference_and_feasible_where_it_returns(
+    ax, ay, bx, by, leader, clearance, a_in
+):
+    """``two_parent_rows_of`` is :func:`baselines.barriers.two_parent_geometry` entrywise, and
+    its feasibility mask is true exactly where the reference returns rather than raising."""
+    h, d = RobotParams().body_radius, RobotParams().d
+    rows, feasible = nf_batch.two_parent_rows_of((np.array([ax]), np.array([ay])), (np.array([bx]), np.array([by])),
+                                                 h, d, leader, clearance, a_in)
+    try:
+        want = two_parent_geometry((ax, ay), (bx, by), h, d, leader, clearance, a_in)
+    except ValueError:
+        assert not feasible[0]
+        return
+    assert feasible[0]
+    got = [float(x[0]) for x in rows]
+    np.testing.assert_allclose(got, [getattr(want, name) for name in nf_batch.TwoParentRows._fields],
+                               rtol=TOL, atol=TOL)
+    assert isinstance(want, TwoParentGeometry)
+
+
+VISITED_LEADER = [  # (formation, leader, init, pose noise, heading noise, latency, relay latency, dead band)
+    ("triangle", "random", "random", 0.0, 0.0, 0, 0, 0.01),
+    ("triangle", "circle", "paper_outside", 0.003, 0.01, 2, 1, 0.01),
+    ("wedge", "random", "random", 0.002, 0.0, 1, 2, 0.01),
+    ("diamond", "stop", "random", 0.0, 0.0, 0, 1, 0.01),
+    ("column", "figure8", "random", 0.0, 0.02, 3, 0, 0.0),
+    ("line", "stop", "formation", 0.0005, 0.0, 0, 3, 0.01),
+    ("random", "random", "random", 0.003, 0.01, 1, 2, 0.01),
+]
+
+
+@pytest.mark.parametrize("formation, leader, init, pose_noise, heading_noise, latency, relay, band", VISITED_LEADER)
+def test_leader_mode_batch_equals_the_per_follower_policy_on_visited_observations(
+    formation, leader, init, pose_noise, heading_noise, latency, relay, band
+):
+    """The batch drives ``leader_follower_v1.vector_env`` (relayed leader frame with its latency,
+    the v1 default neighbours, episodes of 40 steps restarting); the reference replays every env
+    step by step, state compared. Over the cases: 10k+."""
+    rng = np.random.default_rng(len(formation) + latency + 10 * relay + 1)
+    spec = random_formation(rng) if formation == "random" else formation
+    robot = RobotParams(dead_band=band)
+    env = leader_follower_v1.vector_env(16, formation=spec, leader=leader, init=init, pose_noise=pose_noise,
+                                        heading_noise=heading_noise, latency=latency, relay_latency=relay,
+                                        max_cycles=40, robot=robot, terminate_on_collision=False)
+    policy = NavigationFunctionPolicy.for_env(env.single_env)
+    assert policy.shape == "leader"
+    obs, _ = env.reset(seed=11)
+    assert obs.shape[-1] == LEADER_FRAME + LEADER_FRAME_SIZE + NEIGHBOUR_SIZE * 3
+    sequence, fresh = [obs], [np.ones(16, dtype=bool)]
+    policy.reset_batch()
+    for _ in range(99):
+        obs, _, _, _, infos = env.step(policy.batch(sequence[-1], fresh=fresh[-1]))
+        sequence.append(obs)
+        fresh.append(infos.get("_final_obs", np.zeros(16, dtype=bool)))
+    sequence, fresh = np.stack(sequence), np.stack(fresh)
+    assert fresh[1:].any()
+    count = compare_sequence(policy, sequence, fresh)
+    assert count == 100 * 16 * len(policy.agents) >= 3200
+
+
+@pytest.mark.parametrize("shape, size, message", [
+    ("leader", OBS_SIZE, r"shape='leader' reads 20 \+ 3 K entries per follower; got shape \(4, 2, 16\) "
+                         r"\(the layout of shape='parent'\)"),
+    ("leader", OBS_SIZE + 3, r"shape='leader' reads 20 \+ 3 K .*\(the layout of shape='parent'\)"),
+    ("parent", OBS_SIZE + LEADER_FRAME_SIZE, r"shape='parent' reads 16 \+ 3 K .*\(the layout of shape='leader'\)"),
+    ("leader", OBS_SIZE + 2, r"shape='leader' reads 20 \+ 3 K .*\(no layout\)"),
+])
+def test_a_layout_of_the_other_shape_mode_is_a_value_error_saying_which_layout(shape, size, message):
+    policy = NavigationFunctionPolicy(preset("triangle"), RobotParams(), shape=shape)
+    obs = np.zeros((4, 2, size), dtype=np.float32)
+    with pytest.raises(ValueError, match=message):
+        policy.batch(obs)
+
+
+def test_leader_mode_bad_rows_name_env_and_follower():
+    policy = NavigationFunctionPolicy(preset("wedge"), RobotParams(), shape="leader")
+    obs = leader_observations(policy, np.random.default_rng(3), 5)
+    obs[3, 1, LEADER_FRAME + SLOT_ESTIMATE] = np.nan  # the slot estimate itself
+    with pytest.raises(ValueError, match=r"^env 3: observation of follower_2 is not finite"):
+        policy.batch(obs)
+
+
+def test_leader_mode_goals_change_the_batch_commands():
+    """The slot estimate is read: moving it changes the commands (the leader frame reaches the law)."""
+    policy = NavigationFunctionPolicy(preset("triangle"), RobotParams(), shape="leader", dead_band="none")
+    obs = leader_observations(policy, np.random.default_rng(4), 20)
+    first = policy.batch(obs, fresh=np.ones(20, dtype=bool))
+    moved = obs.copy()
+    moved[..., LEADER_FRAME + SLOT_ESTIMATE] += 0.05
+    assert not np.allclose(policy.batch(moved, fresh=np.ones(20, dtype=bool)), first)
+    assert isinstance(chart_goal([(0.1, 0.0, 1.0, 0.0)], (0.0, 0.0)), ChartGoal)
