@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 
 from baselines import navigation as ref
 from baselines import nf_batch
-from baselines.navigation import Gains
 from baselines.barriers import TwoParentGeometry, two_parent_geometry
+from baselines.navigation import Gains
 from baselines.nf_policy import NO_FUNCTION, BatchFollowerController, NavigationFunctionPolicy, goal_floor
 from baselines.observations import SLOTS, ChartGoal, chart_goal, observed_parents, observed_slot
 from formation_env import FollowerSpec, FormationSpec, leader_follower_v0, leader_follower_v1
@@ -91,7 +91,9 @@ def random_robot(rng: np.random.Generator) -> RobotParams:
                        dead_band=float(rng.choice([0.0, 0.01, 0.05])), wheel_speed_max=rng.uniform(0.1, 0.5))
 
 
-def random_policy(rng: np.random.Generator, formation: FormationSpec, shape: str = "parent") -> NavigationFunctionPolicy:
+def random_policy(
+    rng: np.random.Generator, formation: FormationSpec, shape: str = "parent"
+) -> NavigationFunctionPolicy:
     """A policy with random options and robot; options the formation cannot take are drawn again
     (the defaults after 50 draws: ``random_formation`` makes them feasible)."""
     for _ in range(50):
