@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import math
 import os
 import shlex
 import statistics
@@ -43,10 +44,12 @@ import numpy as np
 from _common import RESULTS, machine_facts, section_foot, section_head, write_section
 
 from baselines import NavigationFunctionPolicy
-from formation_env import leader_follower_v0
+from formation_env import leader_follower_v0, leader_follower_v1
 
 #: batch sizes of the batched policy's rows (envs of the kinematic vector env)
 BATCH_ENVS = (1, 64, 1024, 4096)
+#: batch size of the leader-mode row (``leader_follower_v1``, chart goals from the relayed leader frame)
+LEADER_ENVS = 1024
 TARGET_RATIO = 0.5  # policy call < 0.5 × env step (default env: triangle, substeps=5)
 SEED = 0
 
@@ -54,8 +57,8 @@ SEED = 0
 # --- recording --------------------------------------------------------------------------
 
 
-def make_env(formation: str, substeps: int):
-    return leader_follower_v0.parallel_env(formation=formation, leader="circle", physics_substeps=substeps)
+def make_env(formation: str, substeps: int, module=leader_follower_v0):
+    return module.parallel_env(formation=formation, leader="circle", physics_substeps=substeps)
 
 
 def record(env, policy, samples: int) -> tuple[list[dict], list[dict]]:
@@ -149,11 +152,12 @@ def step_system(name: str, env, actions: list[dict]) -> System:
     return System(name, run, reset)
 
 
-def batch_recording(num_envs: int, samples: int) -> list[np.ndarray]:
-    """The first ``samples`` observation batches ``(num_envs, n_followers, 16)`` of the kinematic
-    vector env (triangle, leader circle, every env seeded ``SEED + i``) driven by the batched
+def batch_recording(num_envs: int, samples: int, module=leader_follower_v0) -> list[np.ndarray]:
+    """The first ``samples`` observation batches ``(num_envs, n_followers, m)`` of the kinematic
+    vector env of ``module`` (triangle, leader circle, every env seeded ``SEED + i``; ``m = 16``
+    for ``leader_follower_v0``, ``20 + 3 K`` for ``leader_follower_v1``) driven by the batched
     policy from ``reset(seed=SEED)``."""
-    env = leader_follower_v0.vector_env(num_envs, formation="triangle", leader="circle")
+    env = module.vector_env(num_envs, formation="triangle", leader="circle")
     policy = NavigationFunctionPolicy.for_env(env.single_env)
     obs, _ = env.reset(seed=SEED)
     recorded = []
@@ -261,7 +265,12 @@ def build_report(args, rows, ratios, notes, elapsed, command) -> tuple[str, str]
         "`(num_envs, 2, 16)` observation batches of the kinematic `leader_follower_v0.vector_env(num_envs, "
         "formation=\"triangle\", leader=\"circle\")` driven by the batch itself (recorded first, fed in "
         "order, its switching state carried), in µs per follower row, against the dict call's µs per "
-        "follower; its timed blocks hold about 400 follower rows (at least 2 calls).",
+        "follower; its timed blocks hold about 400 follower rows (at least 2 calls). The leader-mode "
+        f"rows: the same on `leader_follower_v1` (`shape=\"leader\"`, `(num_envs, 2, 29)` observations "
+        "with the relayed leader frame and 3 neighbour slots; the chart goals and their constants "
+        f"rebuilt from the observations at every call) at {LEADER_ENVS} envs, against the parent "
+        "mode's batch at the same size and the dict call on a `leader_follower_v1.parallel_env` "
+        "triangle (pymunk, 5 substeps) in the same run.",
         "",
         f"Method: {method}",
         "",
@@ -311,10 +320,11 @@ def main(argv: list[str] | None = None) -> int:
         "tri5": ("triangle", 5),
         "tri1": ("triangle", 1),
         "wedge5": ("wedge", 5),
+        "tri5_leader": ("triangle", 5),
     }
     envs, policies, recordings, notes = {}, {}, {}, []
     for key, (formation, substeps) in configs.items():
-        env = make_env(formation, substeps)
+        env = make_env(formation, substeps, leader_follower_v1 if key.endswith("_leader") else leader_follower_v0)
         policy = NavigationFunctionPolicy.for_env(env)
         obs, act = record(env, policy, args.samples)
         if len(obs) < args.samples:
@@ -333,6 +343,8 @@ def main(argv: list[str] | None = None) -> int:
         "pol_wedge": policy_system(f"policy call, wedge ({n_wedge} followers)", policies["wedge5"],
                                    recordings["wedge5"][0]),
         "step_wedge5": step_system("env.step, wedge, substeps=5", envs["wedge5"], recordings["wedge5"][1]),
+        "pol_tri_leader": policy_system(f"policy call, triangle, leader mode ({n_tri} followers)",
+                                        policies["tri5_leader"], recordings["tri5_leader"][0]),
     }
     batched = {}
     for n_env in BATCH_ENVS:  # about 400 follower rows per timed block (--calls 500), at least 2 calls
@@ -340,7 +352,13 @@ def main(argv: list[str] | None = None) -> int:
         samples = min(args.samples, max(4, 2 * block))
         batched[n_env] = batch_system(f"policy.batch, triangle, {n_env} envs", NavigationFunctionPolicy.for_env(
             envs["tri5"]), batch_recording(n_env, samples), block)
-    systems = list(keys.values()) + list(batched.values())
+    block = max(2, -(-args.calls * 2 // (5 * LEADER_ENVS)))
+    leader_batch = batch_system(
+        f"policy.batch, triangle, leader mode (v1), {LEADER_ENVS} envs",
+        NavigationFunctionPolicy.for_env(envs["tri5_leader"]),
+        batch_recording(LEADER_ENVS, min(args.samples, max(4, 2 * block)), leader_follower_v1), block,
+    )
+    systems = list(keys.values()) + list(batched.values()) + [leader_batch]
     measure(systems, args.rounds, args.calls, args.warmup)
     elapsed = time.perf_counter() - t0
 
@@ -366,6 +384,16 @@ def main(argv: list[str] | None = None) -> int:
         ratios.append((f"policy.batch µs per follower, triangle, {n_env} envs (scalar {scalar:.1f})",
                        f"{per:.2f}", "—", f"{scalar / per:.1f}× faster" if per < scalar else
                        f"{per / scalar:.1f}× slower"))
+    leader_scalar = med_us(keys["pol_tri_leader"]) / n_tri
+    leader_per = med_us(leader_batch) / (LEADER_ENVS * n_tri)
+    parent_per = med_us(batched[LEADER_ENVS]) / (LEADER_ENVS * n_tri) if LEADER_ENVS in batched else math.nan
+    ratios += [
+        ("policy µs per follower, triangle, leader mode", f"{leader_scalar:.1f}", "—", "—"),
+        (f"policy.batch µs per follower, triangle, leader mode, {LEADER_ENVS} envs (parent mode "
+         f"{parent_per:.2f}, scalar leader mode {leader_scalar:.1f})", f"{leader_per:.2f}", "—",
+         f"{leader_per / parent_per:.2f}× the parent mode's batch, {leader_scalar / leader_per:.1f}× faster "
+         "than the scalar leader mode"),
+    ]
     notes.append(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
     command = " ".join(["python benchmarks/policy_speed.py", *map(shlex.quote, argv)])
