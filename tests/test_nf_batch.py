@@ -6,6 +6,7 @@ near and far from the goals) and on observations visited by the vector env (rand
 starts, noise and latency, episodes restarting in between)."""
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -19,6 +20,8 @@ from baselines.navigation import Gains
 from baselines.nf_policy import NO_FUNCTION, BatchFollowerController, NavigationFunctionPolicy, goal_floor
 from baselines.observations import SLOTS, ChartGoal, chart_goal, observed_parents, observed_slot
 from formation_env import FollowerSpec, FormationSpec, leader_follower_v0, leader_follower_v1
+from formation_env.apps.compare.batched import plan, run_group
+from formation_env.apps.jobs import Job, run_job
 from formation_env.formation import PRESETS, preset
 from formation_env.observation import (
     HEADING,
@@ -631,3 +634,36 @@ def test_leader_mode_goals_change_the_batch_commands():
     moved[..., LEADER_FRAME + SLOT_ESTIMATE] += 0.05
     assert not np.allclose(policy.batch(moved, fresh=np.ones(20, dtype=bool)), first)
     assert isinstance(chart_goal([(0.1, 0.0, 1.0, 0.0)], (0.0, 0.0)), ChartGoal)
+
+
+# --- compare's batched cells with leader-mode recipes ------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LeaderJob(Job):
+    """A comparison job whose recipe is in ``shape="leader"`` (relayed leader frame, neighbours)."""
+
+    def recipe(self):
+        return super().recipe().replace(shape="leader", neighbours=3, relay_latency=2)
+
+
+def test_compare_batched_cells_run_leader_mode_recipes_as_the_per_episode_path():
+    """A leader-mode recipe's kinematic cells run through ``run_group`` (the vector env of the
+    recipe's keywords, the NF batch in leader mode) give every episode's metrics and error series
+    of the per-episode path (``run_job``) within 1e-9."""
+    jobs = [LeaderJob("nf", "nf", False, leader, start, seed, 60, "kinematic", False, formation)
+            for formation in ("triangle", "wedge") for leader, start in (("stop", "random"), ("random", "formation"))
+            for seed in range(3)]
+    assert jobs[0].recipe().shape == "leader"
+    groups, serial = plan(jobs)
+    assert serial == [] and len(groups) == 2
+    assert all(group.policy.shape == "leader" for group in groups)
+    for group in groups:
+        for job, batched in zip(group.jobs, run_group(group)):
+            alone = run_job(job)
+            assert (batched.steps, batched.terminated) == (alone.steps, alone.terminated)
+            for key in alone.metrics:
+                np.testing.assert_allclose(batched.metrics[key], alone.metrics[key], rtol=1e-9, atol=1e-9,
+                                           err_msg=f"{job}: {key}")
+            np.testing.assert_allclose(batched.error, alone.error, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(batched.global_error, alone.global_error, rtol=0, atol=1e-9)
