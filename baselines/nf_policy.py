@@ -15,8 +15,11 @@ which keeps its barriers around the real parents (§12 of the docs); with ``shap
 the goals are the formation's constants, as in the paper.
 
 ``policy.batch(obs, fresh)`` is the same law over a whole batch of envs, ``obs`` of shape
-``(num_envs, n_followers, m)`` as :func:`formation_env.leader_follower_v0.vector_env` returns
-them, answering ``(num_envs, n_followers, 2)``: :class:`BatchFollowerController` keeps the
+``(num_envs, n_followers, m)`` as :func:`formation_env.leader_follower_v0.vector_env` (``m = 16 +
+3 K``, ``shape="parent"``) or :func:`formation_env.leader_follower_v1.vector_env` (``m = 20 + 3 K``,
+``shape="leader"``; the chart goals and their constants rebuilt per row at every call,
+:meth:`BatchFollowerController.goal_geometry`) returns them, answering
+``(num_envs, n_followers, 2)``: :class:`BatchFollowerController` keeps the
 switching state above per env and follower as arrays, on the math of :mod:`baselines.nf_batch`
 (the twin of :mod:`baselines.navigation`, which stays the reference); ``fresh`` marks the envs
 whose episode just (re)started, as in :meth:`baselines.learned.NumpyMLPPolicy.batch`.
