@@ -667,3 +667,32 @@ def test_compare_batched_cells_run_leader_mode_recipes_as_the_per_episode_path()
                                            err_msg=f"{job}: {key}")
             np.testing.assert_allclose(batched.error, alone.error, rtol=0, atol=1e-9)
             np.testing.assert_allclose(batched.global_error, alone.global_error, rtol=0, atol=1e-9)
+
+
+@FUZZ
+@given(shape=st.sampled_from(("parent", "leader")), size=st.integers(0, 40), n_env=st.integers(1, 3),
+       seed=st.integers(0, 2**32 - 1))
+def test_the_batch_accepts_exactly_the_layouts_the_dict_interface_accepts(shape, size, n_env, seed):
+    """Any observation length, either mode: ``batch`` answers where the per-follower ``__call__``
+    answers (and the same actions), and refuses with a ``ValueError`` naming the mode's layout
+    where it refuses — no layout is silently read as the other one."""
+    rng = np.random.default_rng(seed)
+    policy = NavigationFunctionPolicy(preset("triangle"), RobotParams(), shape=shape)
+    template = (leader_observations if shape == "leader" else random_observations)(policy, rng, n_env, 4)
+    obs = np.zeros((n_env, len(policy.agents), size), dtype=np.float32)
+    obs[..., : min(size, template.shape[-1])] = template[..., :size]
+    want = []
+    try:
+        for i in range(n_env):  # each env from a fresh state, as the batch's first call
+            policy.reset()
+            want.append(policy({a: obs[i, k] for k, a in enumerate(policy.agents)}))
+    except ValueError:
+        want = None
+    if want is None:
+        with pytest.raises(ValueError, match=rf"env 0: observation of follower_\d|shape={shape!r} reads"):
+            policy.batch(obs)
+        return
+    got = policy.batch(obs)
+    for i in range(n_env):
+        for k, agent in enumerate(policy.agents):
+            np.testing.assert_allclose(got[i, k], want[i][agent], rtol=0, atol=TOL)
