@@ -54,7 +54,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -104,7 +104,11 @@ GOAL_FLOOR = 0.5
 GOAL_SCALING_MIN = 1e-9
 
 
-def goal_floor(a: Any, l_des: Any) -> Any:
+#: a length (m) or an array of lengths, one per row
+Length = TypeVar("Length", float, np.ndarray)
+
+
+def goal_floor(a: Length, l_des: Length) -> Length:
     """The least ``l_des`` (m) of a one-parent chart goal from the leader frame: ``a1 +``
     :data:`GOAL_FLOOR` ``(l_des − a1)`` of the formation's constants (§12); floats or arrays
     alike, the one statement of the rule for :class:`FollowerController` and its batch twin."""
