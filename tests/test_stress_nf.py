@@ -8,6 +8,7 @@ Lengths in metres, angles in radians, one step = ``dt`` = 0.05 s.
 """
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -293,6 +294,9 @@ def test_scaled_functions_do_not_depend_on_the_size_of_the_configuration(parents
     lam = 10.0**log_magnification
     l10 = math.dist(parents[:2], parents[2:])
     assume(l10 > 1e-8 and lam * l10 > 1e-8)
+    # magnifying is exact in floats only for normal numbers: a subnormal coordinate (5e-324 found)
+    # loses its bits or underflows to 0, which moves the configuration itself
+    assume(all(x == 0.0 or min(abs(x), abs(lam * x)) >= sys.float_info.min for x in parents))
     for e, m in zip(N.evaluate_two_parents(*parents, G2, GAINS), N.evaluate_two_parents(
             *(lam * x for x in parents), G2, GAINS)):
         if abs(e.margin) < 1e-6:  # on a barrier: round-off decides the side
