@@ -238,7 +238,7 @@ def observed_chart_goal(agent: str, obs: Any, n_parents: int) -> ChartGoal:
     """Follower ``agent``'s chart goal read from its observation: :func:`chart_goal` of its observed
     parents and its relayed slot (``ValueError`` naming the agent as :func:`observed_parents` and
     :func:`observed_slot`)."""
-    return chart_goal(observed_parents(agent, obs, n_parents), observed_slot(agent, obs))
+    return chart_goal(observed_parents(agent, obs, n_parents, "leader"), observed_slot(agent, obs))
 
 
 def chart_goals(observations: np.ndarray, two_parents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -72,7 +72,17 @@ from baselines.policy_file import (
 )
 from formation_env.formation import FormationSpec
 from formation_env.geometry import unicycle_arcs
-from formation_env.observation import GOAL, HEADING, LAST_ACTION, MASK, MAX_PARENTS, OBS_SIZE, REF, SLOT_SIZE
+from formation_env.observation import (
+    GOAL,
+    HEADING,
+    LAST_ACTION,
+    MASK,
+    MAX_PARENTS,
+    OBS_SIZE,
+    REF,
+    SLOT_SIZE,
+    layout_of_size,
+)
 from formation_env.robot import RobotParams, drive_step_array, lag_factor
 from formation_env.validation import integer, number
 
@@ -264,7 +274,7 @@ def nf_batch(controllers: Sequence[FollowerController], names: Sequence[str], n_
     out = np.empty((len(obs), 2))
     diags = []
     if parents is None:
-        parents = [observed_parents(name, row, n) for name, row, n in zip(names, obs, n_parents)]
+        parents = [observed_parents(name, row, n, "parent") for name, row, n in zip(names, obs, n_parents)]
     for i, (controller, seen) in enumerate(zip(controllers, parents)):
         v, w, diag = controller.command(seen)
         out[i, 0], out[i, 1] = v, w
@@ -358,6 +368,14 @@ def world_substep(spec: Any) -> float:
     """How long (s) the env's world keeps moving a body along its previous velocity after a new
     command: one physics substep in pymunk (``worlds/physics.py``), 0 in the kinematic world."""
     return spec.dt / spec.physics_substeps if spec.dynamics == "pymunk" else 0.0
+
+
+def _parent_layout(size: int) -> bool:
+    """Whether ``size`` entries are the paper's layout, ``16 + 3 K`` (``shape="parent"``)."""
+    try:
+        return layout_of_size(size).shape == "parent"
+    except ValueError:
+        return False
 
 
 def _spec(env: Any) -> Any:
@@ -460,7 +478,8 @@ class ResidualPolicy:
         if not agents:
             return {}
         # the law's own checks (shape, finite, masks), naming the follower, before any state changes
-        parents = [observed_parents(a, observations[a], self.core.n_parents[self._rows[a]]) for a in agents]
+        # the paper's layout only (16 + 3 K entries): a leader-frame or any other length is refused
+        parents = [observed_parents(a, observations[a], self.core.n_parents[self._rows[a]], "parent") for a in agents]
         idx = np.array([self._rows[a] for a in agents], dtype=np.intp)
         obs = np.array([np.asarray(observations[a], dtype=np.float64)[:OBS_SIZE] for a in agents])
         u, seen = self._act(self.core, idx, obs, parents)
@@ -480,8 +499,8 @@ class ResidualPolicy:
         ``(num_envs, n_followers, ≥16)`` of a vector env; ``fresh`` ``(num_envs,)`` bool marks the
         envs whose episode starts with these observations (the first call starts all)."""
         obs = np.asarray(observations, dtype=np.float64)
-        if obs.ndim != 3 or obs.shape[1] != len(self.agents) or obs.shape[2] < OBS_SIZE:
-            raise ValueError(f"batch observations must have shape (num_envs, {len(self.agents)}, ≥{OBS_SIZE}), "
+        if obs.ndim != 3 or obs.shape[1] != len(self.agents) or not _parent_layout(obs.shape[2]):
+            raise ValueError(f"batch observations must have shape (num_envs, {len(self.agents)}, {OBS_SIZE} + 3 K), "
                              f"got {obs.shape}")
         n_env, n_fol = obs.shape[:2]
         if self._batch_core is None or self._batch_shape != (n_env, n_fol):
