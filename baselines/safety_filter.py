@@ -418,10 +418,11 @@ class SafetyFilter:
     # --- layout ---------------------------------------------------------------------------------
     def _split(self, obs: np.ndarray, who: str) -> tuple[np.ndarray, np.ndarray]:
         """The neighbour block ``[..., K, 3]`` and the observations for the wrapped policy."""
-        if obs.shape[-1] < self._stop:
+        if obs.shape[-1] != self._stop:  # exactly the env's layout: a longer vector is not "more slots"
             raise ValueError(
-                f"observation of {who} has {obs.shape[-1]} entries; the safety filter needs the "
-                f"{self.neighbours} neighbour slots, entries {self._start} to {self._stop - 1}"
+                f"observation of {who} has {obs.shape[-1]} entries; the safety filter reads the layout of "
+                f"shape={self.shape!r} with {self.neighbours} neighbour slots: {self._stop} entries, the "
+                f"neighbour slots at {self._start} to {self._stop - 1}"
             )
         block = obs[..., self._start : self._stop].reshape(obs.shape[:-1] + (self.neighbours, 3))
         if obs.dtype.kind not in "fiu" or not np.isfinite(block).all():  # the wrapped policy may not read it
