@@ -34,6 +34,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -50,7 +51,15 @@ from formation_env.apps.compare import run_compare  # noqa: E402
 from formation_env.formation import PRESETS  # noqa: E402
 from formation_env.observation import observation_size  # noqa: E402
 
-POLICIES = ("nf", "nf+filter", "learned", "learned+filter")
+#: the rows per preset: every policy on the paper's goals (``shape="parent"``), so that NF, the
+#: shipped learned policy and the residual meet the same goals, and NF with and without the filter on
+#: v1's default leader-frame goals (the residual and the learned policy act on the paper's goals only)
+ROWS = {
+    "parent": ("nf", "nf+filter", "learned", "learned+filter", "residual", "residual+filter"),
+    "leader": ("nf", "nf+filter"),
+}
+POLICIES = ROWS["parent"]
+NEIGHBOURS = 3  # K, v1's neighbour slots the filter reads
 STEADY_WINDOW = 10.0  # s, as formation_env.metrics
 STALL = 0.05  # m: a follower still this far from its goal at the end has stalled
 
@@ -64,9 +73,9 @@ def _threads() -> None:
         pass
 
 
-def env_kwargs(formation: str, steps: int) -> dict:
+def env_kwargs(formation: str, steps: int, shape: str = "parent") -> dict:
     return {"formation": formation, "leader": "random", "init": "random", "dynamics": "kinematic",
-            "max_cycles": steps + 1, "terminate_on_collision": False}
+            "max_cycles": steps + 1, "terminate_on_collision": False, "shape": shape, "neighbours": NEIGHBOURS}
 
 
 def build(name: str, env) -> object:
@@ -79,30 +88,39 @@ def build(name: str, env) -> object:
         return make_policy(name, env, **options)
 
 
-def batched(policy) -> bool:
-    """Whether ``policy`` acts on a whole batch (a filter: whether the policy inside does)."""
-    inner = policy.policy if isinstance(policy, SafetyFilter) else policy
-    return hasattr(inner, "batch")
-
-
 class Runner:
-    """One policy over a batch of envs: its ``batch`` or one instance per env."""
+    """One policy over a batch of envs: its ``batch`` where it has one and accepts the observations
+    (``why`` says why not otherwise), else one instance per env."""
 
-    def __init__(self, name: str, env, num_envs: int) -> None:
+    def __init__(self, name: str, env, num_envs: int, first_obs: np.ndarray) -> None:
         first = build(name, env)
         self.size = getattr(first, "obs_size", None) if not isinstance(first, SafetyFilter) else None
         self.agents = list(env.possible_agents)
-        if batched(first):
-            self.batch, self.many = first, None
+        self.batch, self.many, self.why, self.first = None, None, "", None
+        if hasattr(first, "batch"):
+            try:  # the first call runs here: a refusal leaves the policy as it was
+                self.first = first.batch(self._view(first_obs), np.ones(num_envs, dtype=bool))
+                self.batch = first
+            except (TypeError, ValueError) as err:  # the clear refusal of a batch it cannot take
+                self.why = str(err).splitlines()[0]
+                first = build(name, env)
         else:
-            self.batch, self.many = None, [first] + [build(name, env) for _ in range(num_envs - 1)]
+            self.why = "no batch"
+        if self.batch is None:
+            self.many = [first] + [build(name, env) for _ in range(num_envs - 1)]
             for p in self.many:
                 p.reset(0)
-        self.filters = [first] if isinstance(first, SafetyFilter) and self.batch else (
-            [p for p in self.many] if isinstance(first, SafetyFilter) else [])
+        self.filters = ([self.batch] if isinstance(self.batch, SafetyFilter) else
+                        [p for p in self.many or [] if isinstance(p, SafetyFilter)])
+
+    def _view(self, obs: np.ndarray) -> np.ndarray:
+        return obs if self.size is None else obs[..., : self.size]
 
     def __call__(self, obs: np.ndarray, fresh: np.ndarray | None) -> np.ndarray:
-        view = obs if self.size is None else obs[..., : self.size]
+        if self.first is not None:  # the batch's answer to the first observations, computed above
+            out, self.first = self.first, None
+            return out
+        view = self._view(obs)
         if self.batch is not None:
             return self.batch.batch(view, fresh)
         out = np.empty(obs.shape[:2] + (2,), dtype=np.float32)
@@ -120,55 +138,68 @@ class Runner:
                 "infeasible": sum(x.infeasible for x in c), "min_gap": min(x.min_gap for x in c)}
 
 
-def episodes(name: str, formation: str, num_envs: int, steps: int) -> dict:
-    """Run ``num_envs`` episodes of ``steps`` steps; per-episode contacts and errors."""
-    kwargs = env_kwargs(formation, steps)
+def episodes(name: str, formation: str, num_envs: int, steps: int, shape: str = "parent") -> dict:
+    """Run ``num_envs`` episodes of ``steps`` steps; per-episode contacts and errors (local ‖x̃‖ and
+    global ‖x̃_g‖, the norm over the followers, m)."""
+    kwargs = env_kwargs(formation, steps, shape)
     env = leader_follower_v1.parallel_env(**kwargs)
     venv = leader_follower_v1.vector_env(num_envs, **kwargs)
     obs, _ = venv.reset(seed=0)
-    runner = Runner(name, env, num_envs)
+    started = time.perf_counter()
+    runner = Runner(name, env, num_envs, obs)
     fresh = np.ones(num_envs, dtype=bool)
     contacts = np.zeros(num_envs, dtype=np.int64)
     norms = np.empty((steps, num_envs))
+    gnorms = np.empty((steps, num_envs))
     closest = np.full(num_envs, np.inf)
     final = None
-    started = time.perf_counter()
     for t in range(steps):
         actions = runner(obs, fresh)
         fresh = None
         obs, _, _, _, infos = venv.step(actions)
         contacts += infos["collision"].sum(axis=1)
         norms[t] = np.sqrt((infos["local_error"] ** 2).sum(axis=1))  # ‖x̃‖ over the followers
+        gnorms[t] = np.sqrt((infos["global_error"] ** 2).sum(axis=1))  # ‖x̃_g‖, the shape in the leader's frame
         closest = np.minimum(closest, infos["min_center_distance"].min(axis=1))
         final = infos["local_error"]
     elapsed = time.perf_counter() - started
     window = max(1, int(round(STEADY_WINDOW / env.unwrapped.spec.dt)))
     return {"contact_episodes": int((contacts > 0).sum()), "contacts": int(contacts.sum()),
             "mean": float(norms.mean()), "steady": float(norms[-window:].mean()),
+            "gmean": float(gnorms.mean()), "gsteady": float(gnorms[-window:].mean()),
+            "final": float(norms[-1].mean()), "gfinal": float(gnorms[-1].mean()),
             "stalled": int((final.max(axis=1) > STALL).sum()), "closest": float(closest.min()),
-            "seconds": elapsed, "batched": runner.batch is not None, **runner.counters()}
+            "seconds": elapsed, "batched": runner.batch is not None, "why": runner.why, "episodes": num_envs,
+            **runner.counters()}
 
 
-def contact_table(results: dict, formations: list[str], num_envs: int, steps: int) -> list[str]:
+def contact_table(results: dict, formations: list[str], shapes: list[str]) -> list[str]:
     lines = [
-        "| formation | policy | episodes with contact | contacts (follower-steps) | closest centres (m) "
-        "| mean error (m) | steady error (m) | cost vs unfiltered (mean, steady) | final error > 5 cm "
+        "| formation | goals | policy | episodes with contact | contacts (follower-steps) | closest centres (m) "
+        "| mean error, local (m) | steady, local (m) | mean error, global (m) | steady, global (m) "
+        "| final error, local (m) | cost vs unfiltered (mean, steady) | final error > 5 cm "
         "| filter acted | infeasible | smallest gap bound (m) | run |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for f in formations:
-        for name in POLICIES:
-            r = results[(f, name)]
-            base = results[(f, name.replace("+filter", ""))]
-            cost = (f"{100 * (r['mean'] / base['mean'] - 1):+.1f} %, {100 * (r['steady'] / base['steady'] - 1):+.1f} %"
-                    if name.endswith("+filter") else "—")
-            acted = f"{100 * r['acted'] / r['steps']:.2f} %" if "acted" in r else "—"
-            inf = str(r["infeasible"]) if "infeasible" in r else "—"
-            gap = f"{r['min_gap']:.4f}" if "min_gap" in r else "—"
-            how = ("batch" if r["batched"] else "per env") + f", {r['seconds']:.0f} s"
-            lines.append(f"| {f} | {name} | {r['contact_episodes']}/{num_envs} | {r['contacts']} | {r['closest']:.4f} "
-                         f"| {r['mean']:.4f} | {r['steady']:.4f} | {cost} | {r['stalled']} | {acted} | {inf} | {gap} "
-                         f"| {how} |")
+        for shape in shapes:
+            for name in ROWS[shape]:
+                r = results.get((f, shape, name))
+                if r is None:
+                    continue
+                base = results.get((f, shape, name.replace("+filter", "")))
+                cost = (f"{100 * (r['mean'] / base['mean'] - 1):+.1f} %, "
+                        f"{100 * (r['steady'] / base['steady'] - 1):+.1f} %"
+                        if name.endswith("+filter") and base else "—")
+                acted = f"{100 * r['acted'] / r['steps']:.2f} %" if "acted" in r else "—"
+                inf = str(r["infeasible"]) if "infeasible" in r else "—"
+                gap = f"{r['min_gap']:.4f}" if "min_gap" in r else "—"
+                how = "batch" if r["batched"] else f"per env ({r['why']})"
+                lines.append(
+                    f"| {f} | {shape} | {name} | {r['contact_episodes']}/{r['episodes']} | {r['contacts']} "
+                    f"| {r['closest']:.4f} | {r['mean']:.4f} | {r['steady']:.4f} | {r['gmean']:.4f} "
+                    f"| {r['gsteady']:.4f} | {r['final']:.4f} | {cost} | {r['stalled']} | {acted} | {inf} | {gap} "
+                    f"| {how}, {r['seconds']:.0f} s |")
     return lines
 
 
@@ -176,13 +207,19 @@ def contact_table(results: dict, formations: list[str], num_envs: int, steps: in
 def compare_cost(seeds: int | None, workers: int) -> tuple[list[str], dict]:
     report = run_compare(list(POLICIES), suite="default", out_dir=None, workers=workers, progress=False, plots=False,
                          seeds=seeds)
+    return cost_table(report)
+
+
+def cost_table(report) -> tuple[list[str], dict]:
+    """Per formation of a ``run_compare`` report, each filtered policy's mean and steady error
+    against the unfiltered one of the same run."""
     rows = {(r["policy"], r["formation"]): r for r in report.by_policy_formation}
     lines = ["| formation | policy | mean error (m) | filtered | cost | steady error (m) | filtered | cost "
              "| collisions (episodes) | filtered |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     worst = 0.0
     for f in report.suite.formations:
-        for name in ("nf", "learned"):
+        for name in ("nf", "learned", "residual"):
             a, b = rows.get((name, f)), rows.get((name + "+filter", f))
             if a is None or b is None:
                 lines.append(f"| {f} | {name} | not run | | | | | | | |")
@@ -294,42 +331,92 @@ def deadlocks(trials: int, steps: int = 800) -> tuple[list[str], dict]:
     return lines, figures
 
 
+def part_command(args, formations: list[str] | None) -> str:
+    """The command that runs the episodes of this invocation."""
+    return (f"python benchmarks/contacts.py --episodes {args.episodes} --steps {args.steps} --shape {args.shape}"
+            + "".join(f" --formation {f}" for f in (formations or [])))
+
+
+def run_or_load(args, formations: list[str]) -> tuple[dict, list[str], list[str]]:
+    """The contact results: run here (``--shape``), or read from ``--load`` files (the parts of a
+    run split over processes by ``--save``); with the commands that made them."""
+    shapes = ["parent", "leader"] if args.shape == "both" else [args.shape]
+    if args.load:
+        results, commands, found = {}, [], []
+        for path in args.load:
+            with open(path, encoding="utf-8") as fh:
+                part = json.load(fh)
+            commands.append(part["command"])
+            for row in part["rows"]:
+                results[(row["formation"], row["shape"], row["policy"])] = row["result"]
+                found.append(row["shape"])
+        return results, [s for s in ("parent", "leader") if s in found], commands
+    results = {}
+    for f in formations:
+        for shape in shapes:
+            for name in ROWS[shape]:
+                r = results[(f, shape, name)] = episodes(name, f, args.episodes, args.steps, shape)
+                print(f"{f} {shape} {name}: {r['contact_episodes']} episodes with contact, mean {r['mean']:.4f} m, "
+                      f"{'batch' if r['batched'] else 'per env'}, {r['seconds']:.0f} s", flush=True)
+    command = part_command(args, args.formation)
+    if args.save:
+        rows = [{"formation": f, "shape": sh, "policy": n, "result": r} for (f, sh, n), r in results.items()]
+        with open(args.save, "w", encoding="utf-8") as fh:
+            json.dump({"command": command, "rows": rows}, fh)
+    return results, shapes, [command]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=1000, help="random-start episodes per preset and policy")
     parser.add_argument("--steps", type=int, default=600, help="steps per episode (0.05 s each)")
     parser.add_argument("--formation", action="append", choices=PRESETS.names(), help="presets (default: all)")
+    parser.add_argument("--shape", choices=("both", "parent", "leader"), default="both",
+                        help="goals: 'parent' (the paper's, every policy), 'leader' (v1's default, NF and NF + "
+                             "filter), or both (default)")
+    parser.add_argument("--save", metavar="JSON", help="write the contact rows to this file (a part of a split run)")
+    parser.add_argument("--load", metavar="JSON", action="append",
+                        help="read the contact rows from this file instead of running them (repeatable)")
     parser.add_argument("--compare-seeds", type=int, default=None, help="seeds of the compare suite (default: its own)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes of the compare suite")
     parser.add_argument("--trials", type=int, default=20, help="head-on swaps")
     parser.add_argument("--repeats", type=int, default=2000, help="calls per timing sample")
-    parser.add_argument("--skip-compare", action="store_true", help="leave out the compare suite")
+    parser.add_argument("--skip-compare", action="store_true",
+                        help="leave out the compare suite (benchmarks/lfs_gains.py runs it with every policy)")
+    parser.add_argument("--contacts-only", action="store_true", help="only the contact rows (with --save)")
     parser.add_argument("--quick", action="store_true", help="prints, writes nothing")
     args = parser.parse_args(argv)
     _threads()
     formations = args.formation or list(PRESETS.names())
-    results = {}
-    for f in formations:
-        for name in POLICIES:
-            results[(f, name)] = episodes(name, f, args.episodes, args.steps)
-            r = results[(f, name)]
-            print(f"{f} {name}: {r['contact_episodes']} episodes with contact, mean {r['mean']:.4f} m, "
-                  f"{r['seconds']:.0f} s", flush=True)
-    contacts = contact_table(results, formations, args.episodes, args.steps)
+    results, shapes, commands = run_or_load(args, formations)
+    contacts = contact_table(results, formations, shapes)
     print("\n".join(contacts), flush=True)
+    if args.contacts_only:
+        return 0
     timing = time_per_follower(args.repeats)
     print("\n".join(timing), flush=True)
     dead, _ = deadlocks(args.trials)
     print("\n".join(dead), flush=True)
-    cost, summary = (["(left out: --skip-compare)"], {}) if args.skip_compare else compare_cost(args.compare_seeds,
-                                                                                                  args.workers)
+    cost, summary = ((["(left out here: the suite with every policy, filtered and not, runs in "
+                       "`benchmarks/lfs_gains.py`, whose section holds this table)"], {}) if args.skip_compare
+                     else compare_cost(args.compare_seeds, args.workers))
     print("\n".join(cost), flush=True)
-    filtered = [r for (f, name), r in results.items() if name.endswith("+filter")]
+    filtered = [r for (f, shape, name), r in results.items() if name.endswith("+filter")]
     total = sum(r["contact_episodes"] for r in filtered)
+    counts = sorted({r["episodes"] for r in results.values()})
+    steps = args.steps if not args.load else None
     lines = [
-        "", f"### Contacts: {args.episodes} random-start episodes per preset, random leader, {args.steps} steps "
-        f"({args.steps * 0.05:.0f} s), kinematic world, `leader_follower_v1`", "", *contacts, "",
+        "", f"### Contacts: {'/'.join(map(str, counts))} random-start episodes per preset, random leader, "
+        f"{f'{steps} steps ({steps * 0.05:.0f} s)' if steps else 'steps as in the commands below'}, kinematic world, "
+        f"`leader_follower_v1` with K = {NEIGHBOURS} neighbours", "", *contacts, "",
         f"Target: 0 contacts with the filter — {'met' if total == 0 else f'NOT met ({total} episodes)'}. "
+        "Goals: `parent` is the paper's (each follower's offset in its parents' frame, v0's goals), where NF, the "
+        "learned and the residual policy meet the same goals; `leader` is v1's default (each follower's slot in the "
+        "leader's frame, relayed down the tree). Local error ‖x̃‖: the norm over the followers of each one's "
+        "distance from its goal in the episode's goal mode; global ‖x̃_g‖: from its slot in the formation anchored "
+        "at the leader's pose; mean over the episode, steady over its last 10 s, final at its last step (means over "
+        "the episodes). 'run': `batch` where the policy's `batch` took the observations, else one instance per env "
+        "and why (the policy's own refusal). "
         "Contacts count follower-steps in contact (the episodes go on through a contact). The learned policy is "
         "the shipped triangle policy, run on the other presets with `allow_other_formation=True` (it was never "
         "trained there). `final error > 5 cm`: episodes whose worst follower ends more than 5 cm from its local goal "
@@ -356,10 +443,14 @@ def main(argv: list[str] | None = None) -> int:
     ]
     print("\n".join(lines))
     if not args.quick:
-        command = (f"python benchmarks/contacts.py --episodes {args.episodes} --steps {args.steps}"
-                   + "".join(f" --formation {f}" for f in (args.formation or []))
-                   + (f" --compare-seeds {args.compare_seeds}" if args.compare_seeds else "")
-                   + f" --trials {args.trials}" + (" --skip-compare" if args.skip_compare else ""))
+        rest = ((f" --compare-seeds {args.compare_seeds}" if args.compare_seeds else "")
+                + f" --trials {args.trials}" + (" --skip-compare" if args.skip_compare else ""))
+        if args.load:  # the parts, then this merge
+            command = "\n".join([f"{c} --save part{i}.json --contacts-only" for i, c in enumerate(commands)]
+                                 + ["python benchmarks/contacts.py" + "".join(f" --load part{i}.json"
+                                                                               for i in range(len(commands))) + rest])
+        else:
+            command = commands[0] + rest
         section = section_head("contacts", "Safety filter: contacts, error cost, time and deadlocks",
                                machine_facts("numpy", "pymunk"))
         section += lines + ["", *section_foot("contacts", command), ""]
