@@ -194,7 +194,8 @@ def contact_table(results: dict, formations: list[str], shapes: list[str]) -> li
                 acted = f"{100 * r['acted'] / r['steps']:.2f} %" if "acted" in r else "—"
                 inf = str(r["infeasible"]) if "infeasible" in r else "—"
                 gap = f"{r['min_gap']:.4f}" if "min_gap" in r else "—"
-                how = "batch" if r["batched"] else f"per env ({r['why']})"
+                why = "no batch" if r["why"] == "no batch" else "batch refused¹"
+                how = "batch" if r["batched"] else f"per env ({why})"
                 lines.append(
                     f"| {f} | {shape} | {name} | {r['contact_episodes']}/{r['episodes']} | {r['contacts']} "
                     f"| {r['closest']:.4f} | {r['mean']:.4f} | {r['steady']:.4f} | {r['gmean']:.4f} "
@@ -358,12 +359,15 @@ def run_or_load(args, formations: list[str]) -> tuple[dict, list[str], list[str]
                 r = results[(f, shape, name)] = episodes(name, f, args.episodes, args.steps, shape)
                 print(f"{f} {shape} {name}: {r['contact_episodes']} episodes with contact, mean {r['mean']:.4f} m, "
                       f"{'batch' if r['batched'] else 'per env'}, {r['seconds']:.0f} s", flush=True)
-    command = part_command(args, args.formation)
-    if args.save:
-        rows = [{"formation": f, "shape": sh, "policy": n, "result": r} for (f, sh, n), r in results.items()]
-        with open(args.save, "w", encoding="utf-8") as fh:
-            json.dump({"command": command, "rows": rows}, fh)
-    return results, shapes, [command]
+                if args.save:  # after every row: a run cut short keeps the rows it finished
+                    save(args.save, part_command(args, args.formation), results)
+    return results, shapes, [part_command(args, args.formation)]
+
+
+def save(path: str, command: str, results: dict) -> None:
+    rows = [{"formation": f, "shape": sh, "policy": n, "result": r} for (f, sh, n), r in results.items()]
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump({"command": command, "rows": rows}, fh)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -390,6 +394,10 @@ def main(argv: list[str] | None = None) -> int:
     formations = args.formation or list(PRESETS.names())
     results, shapes, commands = run_or_load(args, formations)
     contacts = contact_table(results, formations, shapes)
+    refusals = sorted({r["why"] for r in results.values() if not r["batched"] and r["why"] != "no batch"})
+    if refusals:  # the policies' own words, once
+        contacts += ["", "¹ The policy's `batch` refused the observations, in its own words (`ValueError`): "
+                     + "; ".join(f"“{w}”" for w in refusals) + "."]
     print("\n".join(contacts), flush=True)
     if args.contacts_only:
         return 0
