@@ -73,3 +73,50 @@ def test_the_neighbours_benchmark_reports_a_ratio_per_world_and_k(neighbours_ben
     lines = neighbours_bench.report({"per_step": per_step, "search": {n: 1e-6 for n in neighbours_bench.SIZES}})
     assert sum(line.startswith("| kinematic") or line.startswith("| pymunk") for line in lines) == 4
     assert "NOT met" not in "\n".join(lines)
+
+
+@pytest.fixture
+def contacts_bench(monkeypatch):
+    import os
+
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # the script pins them on import
+        monkeypatch.setenv(var, os.environ.get(var, "1"))
+    monkeypatch.syspath_prepend(str(BENCH))
+    spec = importlib.util.spec_from_file_location("contacts_bench", BENCH / "contacts.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _per_env(contacts_bench, name, env, obs):
+    """The commands of one fresh policy per env, called on its observation dict."""
+    import numpy as np
+
+    out = np.empty(obs.shape[:2] + (2,), dtype=np.float32)
+    for i in range(obs.shape[0]):
+        policy = contacts_bench.build(name, env)
+        policy.reset(0)
+        view = obs[i] if not hasattr(policy, "obs_size") else obs[i, :, : policy.obs_size]
+        actions = policy({a: view[k] for k, a in enumerate(env.possible_agents)})
+        out[i] = [actions[a] for a in env.possible_agents]
+    return out
+
+
+@pytest.mark.parametrize("shape", ["parent", "leader"])
+@pytest.mark.parametrize("name", ["nf", "nf+filter"])
+def test_the_contacts_runner_batches_where_the_policy_takes_the_batch_and_says_why_not(contacts_bench, shape, name):
+    """NF's batch takes the paper's goals; where it refuses v1's leader-frame goals with a
+    ValueError (until its leader mode is batched), the runner falls back to one policy per env and
+    records the refusal: either way the commands are the per-env policies'."""
+    import numpy as np
+
+    from formation_env import leader_follower_v1
+
+    kwargs = contacts_bench.env_kwargs("wedge", 20, shape)
+    env = leader_follower_v1.parallel_env(**kwargs)
+    obs, _ = leader_follower_v1.vector_env(3, **kwargs).reset(seed=4)
+    runner = contacts_bench.Runner(name, env, 3, obs)
+    assert runner.batch is not None or shape == "leader"
+    assert (runner.why == "") == (runner.batch is not None) and (runner.batch or "16 + 3 K" in runner.why), runner.why
+    np.testing.assert_allclose(runner(obs, np.ones(3, dtype=bool)), _per_env(contacts_bench, name, env, obs),
+                               atol=1e-6)
