@@ -170,6 +170,10 @@ def episodes(name: str, formation: str, num_envs: int, steps: int, shape: str = 
             "final": float(norms[-1].mean()), "gfinal": float(gnorms[-1].mean()),
             "stalled": int((final.max(axis=1) > STALL).sum()), "closest": float(closest.min()),
             "seconds": elapsed, "batched": runner.batch is not None, "why": runner.why, "episodes": num_envs,
+            # per episode (env i seeded i: the first n episodes of a longer run are a shorter run's)
+            "per_episode": {"mean": norms.mean(axis=0).tolist(), "steady": norms[-window:].mean(axis=0).tolist(),
+                            "gmean": gnorms.mean(axis=0).tolist(), "final": norms[-1].tolist(),
+                            "contacts": contacts.tolist()},
             **runner.counters()}
 
 
@@ -335,7 +339,8 @@ def deadlocks(trials: int, steps: int = 800) -> tuple[list[str], dict]:
 def part_command(args, formations: list[str] | None) -> str:
     """The command that runs the episodes of this invocation."""
     return (f"python benchmarks/contacts.py --episodes {args.episodes} --steps {args.steps} --shape {args.shape}"
-            + "".join(f" --formation {f}" for f in (formations or [])))
+            + "".join(f" --formation {f}" for f in (formations or []))
+            + "".join(f" --policy {p}" for p in (args.policy or [])))
 
 
 def run_or_load(args, formations: list[str]) -> tuple[dict, list[str], list[str]]:
@@ -356,6 +361,8 @@ def run_or_load(args, formations: list[str]) -> tuple[dict, list[str], list[str]
     for f in formations:
         for shape in shapes:
             for name in ROWS[shape]:
+                if args.policy and name not in args.policy:
+                    continue
                 r = results[(f, shape, name)] = episodes(name, f, args.episodes, args.steps, shape)
                 print(f"{f} {shape} {name}: {r['contact_episodes']} episodes with contact, mean {r['mean']:.4f} m, "
                       f"{'batch' if r['batched'] else 'per env'}, {r['seconds']:.0f} s", flush=True)
@@ -378,6 +385,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shape", choices=("both", "parent", "leader"), default="both",
                         help="goals: 'parent' (the paper's, every policy), 'leader' (v1's default, NF and NF + "
                              "filter), or both (default)")
+    parser.add_argument("--policy", action="append", choices=POLICIES,
+                        help="only these rows (repeatable; default: every row of the shapes run)")
     parser.add_argument("--save", metavar="JSON", help="write the contact rows to this file (a part of a split run)")
     parser.add_argument("--load", metavar="JSON", action="append",
                         help="read the contact rows from this file instead of running them (repeatable)")
