@@ -208,6 +208,42 @@ def contact_table(results: dict, formations: list[str], shapes: list[str]) -> li
     return lines
 
 
+def _subset(r: dict, n: int, key: str) -> float:
+    """The mean of ``key`` over the first ``n`` episodes of row ``r`` (env i seeded i)."""
+    return float(np.mean(r["per_episode"][key][:n]))
+
+
+def residual_verdict(results: dict, formations: list[str]) -> tuple[list[str], dict]:
+    """Issue 17's targets per preset on the random-leader episodes (a moving leader), the residual
+    against NF on the same episodes (the first n of NF's, n the residual's count)."""
+    lines = ["| formation | episodes | NF mean / steady / final (m) | residual mean / steady / final (m) "
+             "| residual vs NF: mean, steady, global mean | ≥ 30 % lower mean | not worse by > 5 % "
+             "| contacts without / with the filter (episodes) |",
+             "|---|---:|---:|---:|---:|---|---|---:|"]
+    tally = {"cells": 0, "lower": 0, "not_worse": 0, "filtered_contacts": 0}
+    for f in formations:
+        nf, res, rf = (results.get((f, "parent", p)) for p in ("nf", "residual", "residual+filter"))
+        if nf is None or res is None or "per_episode" not in nf or "per_episode" not in res:
+            continue
+        n = min(res["episodes"], nf["episodes"])
+        a = {k: _subset(nf, n, k) for k in ("mean", "steady", "gmean", "final")}
+        b = {k: _subset(res, n, k) for k in ("mean", "steady", "gmean", "final")}
+        pct = {k: 100 * (b[k] / a[k] - 1) for k in a}
+        lower, not_worse = pct["mean"] <= -30, max(pct["mean"], pct["steady"]) <= 5
+        tally["cells"] += 1
+        tally["lower"] += lower
+        tally["not_worse"] += not_worse
+        with_filter = f"{rf['contact_episodes']}/{rf['episodes']}" if rf else "not run"
+        lower_text = "met" if lower else f"MISSED ({-pct['mean']:.0f} % lower)"
+        tally["filtered_contacts"] += rf["contact_episodes"] if rf else 0
+        lines.append(
+            f"| {f} | {n} | {a['mean']:.4f} / {a['steady']:.4f} / {a['final']:.4f} | {b['mean']:.4f} / "
+            f"{b['steady']:.4f} / {b['final']:.4f} | {pct['mean']:+.1f} %, {pct['steady']:+.1f} %, "
+            f"{pct['gmean']:+.1f} % | {lower_text} "
+            f"| {'met' if not_worse else 'MISSED'} | {res['contact_episodes']}/{res['episodes']} / {with_filter} |")
+    return lines, tally
+
+
 # --- the compare suite -------------------------------------------------------------------------------
 def compare_cost(seeds: int | None, workers: int) -> tuple[list[str], dict]:
     report = run_compare(list(POLICIES), suite="default", out_dir=None, workers=workers, progress=False, plots=False,
@@ -408,6 +444,8 @@ def main(argv: list[str] | None = None) -> int:
         contacts += ["", "¹ The policy's `batch` refused the observations, in its own words (`ValueError`): "
                      + "; ".join(f"“{w}”" for w in refusals) + "."]
     print("\n".join(contacts), flush=True)
+    verdict, tally = residual_verdict(results, formations)
+    print("\n".join(verdict), flush=True)
     if args.contacts_only:
         return 0
     timing = time_per_follower(args.repeats)
@@ -443,6 +481,13 @@ def main(argv: list[str] | None = None) -> int:
         "'infeasible': follower-steps given the least-violating command (no command within the limits meets "
         "every constraint); they are spread "
         "over the episodes, not only after the start.",
+        "", "### Issue 17's targets on these episodes: the residual against NF (the paper's goals)", "",
+        *verdict, "",
+        f"Every episode here has a moving (random) leader. ≥ 30 % lower mean error than NF: {tally['lower']} of "
+        f"{tally['cells']} presets; not worse than NF by more than 5 % (mean and steady): {tally['not_worse']} of "
+        f"{tally['cells']}; episodes with contact under the filter: {tally['filtered_contacts']}. NF is taken on the "
+        "same episodes as the residual (env i seeded i: the first n of its run). Final: ‖x̃‖ at the last step, "
+        "mean over the episodes.",
         "", "### Mean-error cost on the `compare` suite (`formation-env compare`, default suite)", "", *cost, "",
         (f"Target: the filter costs under 5 % of the mean error — worst cell {summary['worst_mean_cost']:+.1f} %, "
          f"{'met' if summary['worst_mean_cost'] < 5 else 'NOT met'} ({summary['episodes']} episodes)."
