@@ -461,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
     counts = sorted({r["episodes"] for r in results.values()})
     steps = args.steps if not args.load else None
     lines = [
-        "", f"### Contacts: {'/'.join(map(str, counts))} random-start episodes per preset, random leader, "
+        "", f"### Contacts: {' or '.join(map(str, counts))} random-start episodes per preset and row (its contact "
+        "column), random leader, "
         f"{f'{steps} steps ({steps * 0.05:.0f} s)' if steps else 'steps as in the commands below'}, kinematic world, "
         f"`leader_follower_v1` with K = {NEIGHBOURS} neighbours", "", *contacts, "",
         f"Target: 0 contacts with the filter — {'met' if total == 0 else f'NOT met ({total} episodes)'}. "
