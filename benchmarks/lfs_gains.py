@@ -133,16 +133,19 @@ def verdict_table(report) -> tuple[list[str], dict]:
     return lines, tally
 
 
-def plot(report, path: Path) -> Path:
-    """Grouped bars of the median γ̂ (range as whiskers), one panel per formation."""
-    c = cells(report)
-    forms = list(report.suite.formations)
-    widths = [max(1, len(moving_programs(report, f))) for f in forms]
-    fig, axes = plt.subplots(1, len(forms), figsize=(2.2 * sum(widths) + 2, 4.2), sharey=True,
-                             gridspec_kw={"width_ratios": widths}, squeeze=False)
+def plot(rows: list[dict], programs: dict[str, list[str]], path: Path) -> Path:
+    """Grouped bars of the median γ̂ (range as whiskers) per leader program: the main formation on
+    the top row, the other presets below. ``rows``: the aggregates by policy × formation × leader;
+    ``programs``: each formation's moving leader programs, in order."""
+    c = {(r["policy"], r["formation"], r["leader"]): r for r in rows}
+    forms = list(programs)
+    fig = plt.figure(figsize=(12, 7.5))
+    grid = fig.add_gridspec(2, max(1, len(forms) - 1), height_ratios=(1, 1))
+    axes = [fig.add_subplot(grid[0, :])] + [fig.add_subplot(grid[1, i]) for i in range(len(forms) - 1)]
     bar = 0.8 / len(POLICIES)
-    for ax, f in zip(axes[0], forms):
-        leads = moving_programs(report, f)
+    top = max((r["gamma_hat_max"] for r in rows if r.get("gamma_hat_n")), default=1.0)
+    for ax, f in zip(axes, forms):
+        leads = programs[f]
         for j, p in enumerate(POLICIES):
             xs, med, lo, hi = [], [], [], []
             for i, lead in enumerate(leads):
@@ -157,22 +160,30 @@ def plot(report, path: Path) -> Path:
                 ax.bar(xs, med, bar, yerr=[lo, hi], color=COLOURS[p], label=p, capsize=1.5,
                        error_kw={"elinewidth": 0.6})
         ax.set_xticks(range(len(leads)))
-        ax.set_xticklabels(leads, rotation=35, ha="right", fontsize=8)
+        ax.set_xticklabels(leads, rotation=20, ha="right", fontsize=8)
         ax.set_title(f, fontsize=10)
-        ax.set_yscale("log")
-        ax.grid(axis="y", which="both", alpha=0.3)
-    axes[0][0].set_ylabel(r"$\hat\gamma$ (s), median over the cell; whiskers: range")
+        ax.set_ylim(0, 1.08 * top)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel(r"$\hat\gamma$ (s)")
+    axes[1].set_ylabel(r"$\hat\gamma$ (s)")
     handles, labels = [], []
-    for ax in axes[0]:
+    for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
-    fig.legend(handles, labels, loc="upper center", ncol=len(POLICIES), fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 0.92))
-    fig.savefig(path, dpi=110)
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.965), ncol=len(POLICIES), fontsize=9,
+               frameon=False)
+    fig.suptitle(r"LFS gain estimate $\hat\gamma$ per leader program: median over the cell's episodes, "
+                 "whiskers min–max (compare suite, pymunk)", y=0.995, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def programs_of(report) -> dict[str, list[str]]:
+    return {f: moving_programs(report, f) for f in report.suite.formations}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -180,9 +191,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=None, help="seeds per cell (default: the suite's)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes")
     parser.add_argument("--save", metavar="JSON", help="also write the aggregates by policy × formation × leader")
+    parser.add_argument("--plot-from", metavar="JSON", help="only draw the plot from a --save file")
     parser.add_argument("--quick", action="store_true", help="prints, writes nothing")
     args = parser.parse_args(argv)
     _threads()
+    if args.plot_from:
+        with open(args.plot_from, encoding="utf-8") as fh:
+            saved = json.load(fh)
+        print(plot(saved["rows"], saved["programs"], PLOT))
+        return 0
     started = time.perf_counter()
     report = run_compare(list(POLICIES), suite="default", out_dir=None, workers=args.workers, progress=False,
                          plots=False, seeds=args.seeds)
@@ -194,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(block), flush=True)
     if args.save:
         with open(args.save, "w", encoding="utf-8") as fh:
-            json.dump(report.by_policy_leader, fh, default=float)
+            json.dump({"rows": report.by_policy_leader, "programs": programs_of(report)}, fh, default=float)
     grids = "; ".join(f"{f}: {len(report.suite.grid(f).leaders)} leader programs × "
                       f"{len(report.suite.grid(f).starts)} starts × {report.settings['grids'][f]['seeds']} seed(s)"
                       for f in report.suite.formations)
@@ -219,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     print("\n".join(lines))
     if not args.quick:
-        plot(report, PLOT)
+        plot(report.by_policy_leader, programs_of(report), PLOT)
         command = "python benchmarks/lfs_gains.py" + (f" --seeds {args.seeds}" if args.seeds else "")
         section = section_head("lfs_gains", "LFS gain γ̂ per leader program, with and without the safety filter",
                                machine_facts("numpy", "pymunk"))
