@@ -49,7 +49,7 @@ from baselines.learned import OtherFormationWarning  # noqa: E402
 from formation_env import FollowerSpec, FormationSpec, leader_follower_v1  # noqa: E402
 from formation_env.apps.compare import run_compare  # noqa: E402
 from formation_env.formation import PRESETS  # noqa: E402
-from formation_env.observation import observation_size  # noqa: E402
+from formation_env.observation import neighbour_start  # noqa: E402
 
 #: the rows per preset: every policy on the paper's goals (``shape="parent"``), so that NF, the
 #: shipped learned policy and the residual meet the same goals, and NF with and without the filter on
@@ -275,6 +275,20 @@ def cost_table(report) -> tuple[list[str], dict]:
 
 
 # --- time ----------------------------------------------------------------------------------------
+def shape_of(env) -> str:
+    """The goal mode of ``env`` (``"parent"`` or ``"leader"``)."""
+    return str(env.unwrapped.spec.shape)
+
+
+def crowd(obs: np.ndarray, shape: str) -> np.ndarray:
+    """Put the nearest neighbour slot of every observation (last axis) 0.15 m ahead of the output
+    point, occupied: inside the filter's barrier. The slots start after the leader-frame block in
+    ``shape="leader"`` (``neighbour_start``), right after the v0 layout in ``shape="parent"``."""
+    start = neighbour_start(shape)
+    obs[..., start: start + 3] = (1.0, 0.15, 0.0)
+    return obs
+
+
 def time_per_follower(repeats: int) -> list[str]:
     """µs per follower: NF per-follower call with and without the filter; learned batch likewise."""
     env = leader_follower_v1.parallel_env(formation="wedge", leader="random", init="random", dynamics="kinematic")
@@ -287,7 +301,7 @@ def time_per_follower(repeats: int) -> list[str]:
         o = {a: x.copy() for a, x in obs.items()}
         if near:
             for x in o.values():  # the nearest slot 0.15 m ahead: every follower's command is filtered
-                x[observation_size(0): observation_size(0) + 3] = (1.0, 0.15, 0.0)
+                crowd(x, shape_of(env))
         bare, filt = make_policy("nf", env), make_policy("nf+filter", env)
         bare(o), filt(o)
         samples = {"bare": [], "filt": []}
@@ -304,7 +318,7 @@ def time_per_follower(repeats: int) -> list[str]:
         venv = leader_follower_v1.vector_env(1024, formation="wedge", leader="random", init="random")
         batch_obs, _ = venv.reset(seed=0)
         if scale == 0.0:
-            batch_obs[..., observation_size(0): observation_size(0) + 3] = (1.0, 0.15, 0.0)
+            crowd(batch_obs, shape_of(env))
         bare, filt = build("learned", env), build("learned+filter", env)
         inner = batch_obs[..., : bare.obs_size]
         samples = {"bare": [], "filt": []}

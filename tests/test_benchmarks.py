@@ -120,3 +120,24 @@ def test_the_contacts_runner_batches_where_the_policy_takes_the_batch_and_says_w
     assert (runner.why == "") == (runner.batch is not None) and (runner.batch or "16 + 3 K" in runner.why), runner.why
     np.testing.assert_allclose(runner(obs, np.ones(3, dtype=bool)), _per_env(contacts_bench, name, env, obs),
                                atol=1e-6)
+
+
+@pytest.mark.parametrize("shape", ["parent", "leader"])
+def test_the_contacts_timing_crowds_the_neighbour_slot_in_either_layout(contacts_bench, shape):
+    """The filter's timing puts a neighbour inside the barrier: in the leader-frame layout the
+    slot comes after the relayed leader frame, which must stay as observed (writing at the v0
+    length overwrote that block and left the neighbour slots as they were)."""
+    from baselines import make_policy
+    from formation_env import leader_follower_v1
+
+    env = leader_follower_v1.parallel_env(formation="wedge", init="formation", dynamics="kinematic", shape=shape)
+    obs, _ = env.reset(seed=0)
+    crowded = {a: contacts_bench.crowd(x.copy(), shape) for a, x in obs.items()}
+    for a in obs:  # everything before the slot is as observed
+        start = contacts_bench.neighbour_start(shape)
+        assert (crowded[a][:start] == obs[a][:start]).all()
+    filt = make_policy("nf+filter", env)
+    filt(obs)
+    assert filt.counters.acted == 0  # in formation, nobody inside the barrier
+    filt(crowded)
+    assert filt.counters.acted == len(obs)  # every follower's command changed
