@@ -487,7 +487,9 @@ def main(argv: list[str] | None = None) -> int:
         "at the leader's pose; mean over the episode, steady over its last 10 s, final at its last step (means over "
         "the episodes). 'run': `batch` where the policy's `batch` took the observations, else one instance per env "
         "and why (the policy's own refusal). "
-        "Contacts count follower-steps in contact (the episodes go on through a contact). The learned policy is "
+        + (f"Rows ran {' or '.join(map(str, counts))} episodes (the count in their contact column): the episodes "
+           "of a shorter row are the first of a longer one (env i seeded i). " if len(counts) > 1 else "")
+        + "Contacts count follower-steps in contact (the episodes go on through a contact). The learned policy is "
         "the shipped triangle policy, run on the other presets with `allow_other_formation=True` (it was never "
         "trained there). `final error > 5 cm`: episodes whose worst follower ends more than 5 cm from its local goal "
         "(a random leader keeps every follower moving, so this counts lags and stalls alike). 'smallest gap bound': "
