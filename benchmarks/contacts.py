@@ -1,15 +1,22 @@
 """Contacts with and without the safety filter, its cost in error and in time, and deadlocks.
 
 1. **Contacts.** Per preset, ``--episodes`` (default 1000) random-start episodes with the random
-   leader (``leader_follower_v1.vector_env``, kinematic world, contacts not ending the episode,
-   ``--steps`` steps each), env ``i`` seeded ``i``, for ``nf``, ``nf+filter``, ``learned`` and
-   ``learned+filter`` (the shipped triangle policy on the other presets with
-   ``allow_other_formation=True``; it reads the v0 prefix of the v1 observation). A policy with
-   ``batch`` runs on the whole batch at once; one without it (the NF policy until it has a batch)
-   runs one instance per env. Reports the episodes with any contact, the contact count
-   (follower-steps in contact), the mean and steady error (time average of ``‖x̃‖`` over the episode
-   and over its final 10 s), the filter's share of follower-steps it acted on, its infeasible steps
-   and the smallest body gap seen. Every row is compared with the unfiltered policy of the same run.
+   leader (``leader_follower_v1.vector_env`` with K = 3 neighbour slots, kinematic world, contacts
+   not ending the episode, ``--steps`` steps each), env ``i`` seeded ``i``. ``--shape parent`` (the
+   paper's goals, v0's) runs ``nf``, ``nf+filter``, ``learned``, ``learned+filter`` (the shipped
+   triangle policy, on the other presets with ``allow_other_formation=True``; it reads the v0 prefix
+   of the v1 observation), ``residual`` and ``residual+filter``, so that the three followers meet
+   the same goals; ``--shape leader`` (v1's default, goals in the leader's frame) runs ``nf`` and
+   ``nf+filter``; ``both`` (default) runs all these rows. A policy runs on the whole batch with its
+   ``batch`` where it has one and takes the observations; where it refuses them with a
+   ``ValueError`` (NF's batch on leader-frame goals) one instance per env runs, and the table says
+   so. Reports the episodes with any contact, the contact count (follower-steps in contact), the
+   mean and steady error, local and global (time average of ``‖x̃‖`` and ``‖x̃_g‖`` over the
+   episode and over its final 10 s), the final error, the filter's share of follower-steps it acted
+   on, its infeasible steps and the smallest body gap seen; every filtered row against the
+   unfiltered one of the same run, and issue 17's targets (the residual against NF on the same
+   episodes). ``--policy`` restricts the rows; ``--save``/``--load`` split a run over processes
+   (each part saves its rows, one more invocation loads them and writes the section).
 2. **Mean-error cost on the ``compare`` suite** (``formation-env compare`` default suite, its own
    world): the filtered policies' mean and steady error against the unfiltered, per formation.
 3. **Time.** µs per follower of the filter on top of its policy: the per-follower call (NF inside)
@@ -22,6 +29,7 @@ Run from the repository root::
 
     python benchmarks/contacts.py                      # full run, writes its section of RESULTS.md
     python benchmarks/contacts.py --episodes 20 --quick   # smoke run, prints only
+    python benchmarks/contacts.py --skip-compare ...   # the suite's cost table: benchmarks/lfs_gains.py
 """
 
 from __future__ import annotations
