@@ -725,11 +725,50 @@ def _coerce_action(agent: str, a: Any) -> tuple[float, float]:
 def vector_env(num_envs: int, **kwargs: Any) -> LeaderFollowerVectorEnv:
     """``num_envs`` envs stepped at once in numpy arrays (:mod:`formation_env.vector_env`): the
     keywords of :func:`parallel_env`, kinematic world only (``dynamics`` defaults to ``"kinematic"``;
-    ``"pymunk"`` or a ``render_mode`` raise ``ValueError``)."""
+    ``"pymunk"`` or a ``render_mode`` raise ``ValueError``). ``leader`` and ``init`` may be lists
+    (or tuples) of ``num_envs`` elements, one per env, each what the single env takes."""
     dynamics = kwargs.setdefault("dynamics", "kinematic")
     if dynamics != "kinematic":
         raise ValueError(f"vector_env steps the kinematic world only: dynamics must be 'kinematic', got {dynamics!r}")
-    return LeaderFollowerVectorEnv(num_envs, LeaderFollowerEnv(**kwargs))
+    per_env = {key: kwargs.pop(key) for key in ("leader", "init") if isinstance(kwargs.get(key), (list, tuple))}
+    if not per_env:
+        return LeaderFollowerVectorEnv(num_envs, LeaderFollowerEnv(**kwargs))
+    return _per_env_vector_env(integer("num_envs", num_envs, minimum=1), per_env, kwargs)
+
+
+def _per_env_vector_env(num_envs: int, per_env: dict[str, Any], kwargs: dict[str, Any]) -> LeaderFollowerVectorEnv:
+    """:func:`vector_env` with ``leader`` and/or ``init`` given per env (``per_env``): every
+    distinct element (a name by value, anything else by identity) is validated by a single env
+    built with it (``ValueError`` naming the first env that has it); envs sharing one get one program."""
+    for key, values in per_env.items():
+        if len(values) != num_envs:
+            raise ValueError(f"{key} must list one entry per env ({num_envs} envs), got {len(values)}")
+    first: LeaderFollowerEnv | None = None
+    programs: dict[Any, LeaderProgram] = {}
+    checked: set[tuple[Any, Any]] = set()
+    leaders, inits = [], []
+    for i in range(num_envs):
+        own = {key: values[i] for key, values in per_env.items()}
+        key = tuple(_element_key(own.get(name)) for name in ("leader", "init"))
+        if key not in checked:
+            try:
+                single = LeaderFollowerEnv(**kwargs, **own)
+            except (ValueError, TypeError) as err:
+                raise type(err)(f"{' and '.join(own)} of env {i}: {err}") from None
+            checked.add(key)
+            programs.setdefault(key[0], single.spec.leader)
+            if first is None:
+                first = single
+        leaders.append(programs[key[0]])
+        inits.append(own.get("init", first.init))
+    assert first is not None
+    several = len(programs) > 1
+    return LeaderFollowerVectorEnv(num_envs, first, leaders if several else None, inits)
+
+
+def _element_key(value: Any) -> Any:
+    """Which per-env elements are the same: names by value, other objects by identity."""
+    return ("name", value) if isinstance(value, str) else ("object", id(value))
 
 
 def parallel_env(**kwargs: Any) -> LeaderFollowerEnv:

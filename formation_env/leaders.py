@@ -435,11 +435,35 @@ class BatchedLeader:
             ]
         if self._kind is Waypoints:
             self._points = np.array(program.points, dtype=float)  # type: ignore[attr-defined]
+        #: :meth:`per_env`: each env's program (index into the mixture's members), not drawn
+        self._fixed: np.ndarray | None = None
+
+    @classmethod
+    def per_env(cls, programs: Sequence[LeaderProgram]) -> BatchedLeader:
+        """One program per env, ``programs[i]`` driving env ``i``: a :class:`MixedLeader` of the
+        distinct programs (by identity: envs handed the same object share one batched member) whose
+        choice is fixed per env instead of drawn, so that env ``i``'s program draws at :meth:`reset`
+        exactly what ``programs[i]`` draws in a single env (the mixture draws nothing itself)."""
+        members: dict[int, int] = {}
+        distinct: list[LeaderProgram] = []
+        for program in programs:
+            if id(program) not in members:
+                members[id(program)] = len(distinct)
+                distinct.append(program)
+        batched = cls(MixedLeader(distinct), len(programs))
+        batched._fixed = np.array([members[id(program)] for program in programs], dtype=np.intp)
+        return batched
 
     def reset(self, envs: np.ndarray, rngs: Sequence[np.random.Generator]) -> None:
         """Start the programs of the envs ``envs`` (indices) again, drawing from ``rngs`` (one each)."""
         for i, rng in zip(envs, rngs):
-            self.copies[i].reset(rng)
+            if self._fixed is None:
+                self.copies[i].reset(rng)
+            else:  # per_env: the env's own program, reset as the single env resets it
+                mixture: MixedLeader = self.copies[i]  # type: ignore[assignment]
+                mixture.index = int(self._fixed[i])
+                mixture.active = mixture.programs[mixture.index]
+                mixture.active.reset(rng)
         self._load(np.asarray(envs, dtype=np.intp))
 
     def _load(self, envs: np.ndarray) -> None:

@@ -39,6 +39,14 @@ env. Leader programs run batched without per-env Python (:class:`~formation_env.
 callables excepted). ``tests/test_vector_env.py`` holds every env of the batch equal to a single
 kinematic env (within 1e-9) over random configurations, seeds and actions.
 
+Per-env leader programs and starts: ``vector_env(n, leader=[...], init=[...])`` (sequences of
+length ``n``; either or both) gives env ``i`` the program ``leader[i]`` and the start ``init[i]``,
+each element validated as the single env's keyword (``ValueError`` naming the env); env ``i`` then
+draws what a single env built with ``leader[i]``, ``init[i]`` and reset with its seed draws. Envs
+handed the same program object (or the same name) share one batched member
+(:meth:`~formation_env.leaders.BatchedLeader.per_env`), so a few distinct programs over many envs
+cost no per-env Python. ``set_leader_input`` needs one ``"external"`` program for all envs.
+
 With ``shape="leader"`` every env keeps the single env's relay history (``relay_latency`` steps
 of every robot's estimate of the leader frame, :func:`formation_env.observation.leader_estimates`),
 filled at each env's reset with the reset's estimates.
@@ -68,7 +76,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
 from formation_env.geometry import frame_geometry, last_axis_min
-from formation_env.leaders import BatchedLeader, External
+from formation_env.leaders import BatchedLeader, External, LeaderProgram
 from formation_env.observation import LEADER_FRAME_SIZE, leader_estimates, observe, parent_velocities
 from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
 from formation_env.robot import drive_step_array, lag_factor
@@ -95,10 +103,18 @@ class LeaderFollowerVectorEnv:
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "name": "leader_follower_v0_vector"}
 
-    def __init__(self, num_envs: int, single: Any) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        single: Any,
+        leaders: Sequence[LeaderProgram] | None = None,
+        inits: Sequence[Any] | None = None,
+    ) -> None:
         """``num_envs`` copies of the single env ``single`` (a kinematic
         :class:`~formation_env.leader_follower_v0.LeaderFollowerEnv`, which has validated every
-        keyword): use :func:`formation_env.leader_follower_v0.vector_env`."""
+        keyword): use :func:`formation_env.leader_follower_v0.vector_env`. ``leaders``, ``inits``
+        (validated by single envs built with them): env ``i``'s own leader program and start
+        instead of ``single``'s."""
         num_envs = integer("num_envs", num_envs, minimum=1, maximum=MAX_ENVS)
         if single.spec.dynamics != "kinematic":
             raise ValueError(
@@ -110,6 +126,11 @@ class LeaderFollowerVectorEnv:
         self.spec = spec = single.spec
         self.num_envs = n_env = int(num_envs)
         self.init = single.init
+        self._inits = list(inits) if inits is not None else [single.init] * n_env
+        if len(self._inits) != n_env or (leaders is not None and len(leaders) != n_env):
+            raise ValueError(f"leaders and inits must list one entry per env ({n_env})")
+        #: each env's leader program (its bounds checked per env)
+        self._programs = list(leaders) if leaders is not None else [spec.leader] * n_env
         self.possible_agents = list(single.possible_agents)
         self.n_followers = len(self.possible_agents)
         self.single_observation_space = single.observation_space(self.possible_agents[0])
@@ -121,7 +142,9 @@ class LeaderFollowerVectorEnv:
         self._n = n = spec.formation.n_robots
         self._alpha = lag_factor(spec.robot, spec.dt)
         self._world = BatchedKinematicWorld(n_env, n, spec.dt)
-        self._leader = BatchedLeader(spec.leader, n_env)
+        self._leader = BatchedLeader(spec.leader, n_env) if leaders is None else BatchedLeader.per_env(leaders)
+        self._v_bound = np.array([program.v_bound for program in self._programs]) + 1e-9
+        self._omega_bound = np.array([program.omega_bound for program in self._programs]) + 1e-9
         self._measured = spec.pose_noise > 0 or spec.heading_noise > 0 or spec.latency > 0
         self._noisy = spec.pose_noise > 0 or spec.heading_noise > 0
         self._rngs: list[np.random.Generator | None] = [None] * n_env
@@ -238,8 +261,9 @@ class LeaderFollowerVectorEnv:
         """Set every env's leader input ``(v0, ω0)`` (m/s, rad/s; scalars or ``(num_envs,)``
         arrays) for the next steps; needs ``leader="external"``. ``ValueError`` as the single
         env's, naming the env, for a value not finite or outside the program's bounds."""
-        if not isinstance(self.spec.leader, External):
-            raise RuntimeError(f"set_leader_input needs leader='external'; this env's leader is {self.spec.leader!r}")
+        if self._leader._fixed is not None or not isinstance(self.spec.leader, External):
+            leader = self.spec.leader if self._leader._fixed is None else "a program per env"
+            raise RuntimeError(f"set_leader_input needs leader='external' for every env; this env's leader is {leader!r}")
         self._leader.set_inputs(np.broadcast_to(v, (self.num_envs,)), np.broadcast_to(omega, (self.num_envs,)))
 
     def poses(self) -> np.ndarray:
@@ -272,7 +296,7 @@ class LeaderFollowerVectorEnv:
             else:
                 rng = self._rngs[i] or np.random.default_rng()
             start_rng, leader_rng, noise_rng = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 3))
-            starts.append(make_start(self.init, start_rng, spec.formation, spec.robot, spec.arena))
+            starts.append(make_start(self._inits[i], start_rng, spec.formation, spec.robot, spec.arena))
             self._rngs[i], self._noise_rngs[i] = rng, noise_rng
             leader_rngs.append(leader_rng)
         poses = np.array(starts, dtype=float).reshape(len(envs), self._n, 3)
@@ -316,13 +340,12 @@ class LeaderFollowerVectorEnv:
         return commands
 
     def _check_leader(self, v0: np.ndarray, w0: np.ndarray, t: np.ndarray) -> None:
-        program = self.spec.leader
-        good = np.abs(v0) <= program.v_bound + 1e-9  # False for NaN: not finite or out of bounds is bad
-        good &= np.abs(w0) <= program.omega_bound + 1e-9
+        good = np.abs(v0) <= self._v_bound  # False for NaN: not finite or out of bounds is bad
+        good &= np.abs(w0) <= self._omega_bound
         if not good.all():
             i = int(np.flatnonzero(~good)[0])
             raise ValueError(
-                f"leader program {program!r} returned ({v0[i]}, {w0[i]}) at t = {t[i]} s in env {i}: "
+                f"leader program {self._programs[i]!r} returned ({v0[i]}, {w0[i]}) at t = {t[i]} s in env {i}: "
                 "not finite or outside its declared bounds"
             )
 

@@ -167,11 +167,15 @@ def _compare(vec_rows, single_rows, labels, what: str) -> None:
                     f"!= single {single_rows[step, env, j]!r}")
 
 
-def _run_twins(config: dict, seeds: list[int], steps: int, action_seed: int) -> int:
-    """Step a batch and one single env per seed side by side; returns the episodes ended."""
+def _run_twins(config: dict, seeds: list[int], steps: int, action_seed: int, per_env: dict | None = None) -> int:
+    """Step a batch and one single env per seed side by side; returns the episodes ended.
+    ``per_env``: keywords given as one element per env (``{"leader": [...], "init": [...]}``),
+    single env ``i`` built with element ``i``."""
     n_env = len(seeds)
-    vec = leader_follower_v0.vector_env(n_env, **config)
-    singles = [leader_follower_v0.parallel_env(dynamics="kinematic", **config) for _ in seeds]
+    per_env = per_env or {}
+    vec = leader_follower_v0.vector_env(n_env, **config, **per_env)
+    singles = [leader_follower_v0.parallel_env(dynamics="kinematic", **{**config, **{k: v[i] for k, v in per_env.items()}})
+               for i in range(n_env)]
     agents = singles[0].possible_agents
     labels = _labels(agents, vec.single_observation_space.shape[0])
     obs, infos = vec.reset(seed=seeds)
@@ -220,6 +224,71 @@ def _run_twins(config: dict, seeds: list[int], steps: int, action_seed: int) -> 
 def test_every_env_of_the_batch_is_the_single_kinematic_env(config, seed, n_env):
     """1000 steps with resets; more than one noise block, so the blocks are the single draws."""
     _run_twins(config, [seed + 7 * i for i in range(n_env)], 1000, seed)
+
+
+def _valid_inits(config: dict) -> list[str]:
+    """The registered starts the configuration's formation, robot and arena admit."""
+    valid = []
+    for init in INITS:
+        try:
+            check_init_name(init, config["formation"])
+            if init == "random":
+                check_random_start(config["formation"], config["robot"], config["arena"])
+        except ValueError:
+            continue
+        valid.append(init)
+    return valid
+
+
+@TWIN
+@given(config=vector_configs(), seed=st.integers(0, 2**32), n_env=st.integers(2, 5), data=st.data())
+def test_every_env_with_its_own_leader_and_start_is_the_single_env_with_them(config, seed, n_env, data):
+    """``leader=[...]``, ``init=[...]``: each env its own program (names, instances, mixtures,
+    callables; some envs sharing one object) and start, 1000 steps with resets, each env within
+    1e-9 of a single env built with its program and start."""
+    pool = data.draw(st.lists(_programs(), min_size=1, max_size=3))
+    leaders = data.draw(st.lists(st.sampled_from(pool), min_size=n_env, max_size=n_env))
+    inits = data.draw(st.lists(st.sampled_from(_valid_inits(config)), min_size=n_env, max_size=n_env))
+    per_env = {"leader": leaders, "init": tuple(inits)}
+    config = {key: value for key, value in config.items() if key not in per_env}
+    _run_twins(config, [seed + 7 * i for i in range(n_env)], 1000, seed, per_env)
+
+
+def test_per_env_leaders_and_starts_mix_programs_and_starts_with_resets():
+    """A fixed run: four programs (two envs share the "random" one), three starts, noise, latency,
+    short episodes (resets continue each env's own program)."""
+    shared = RandomSmooth()
+    leaders = ["circle", shared, "stop", shared, Waypoints(((0.5, 0.0), (0.5, 0.5)), loop=True), "figure8"]
+    inits = ["random", "formation", "random", "paper_inside", "random", "formation"]
+    config = {"formation": "triangle", "pose_noise": 0.01, "heading_noise": 0.02, "latency": 1, "max_cycles": 120}
+    vec = leader_follower_v0.vector_env(6, leader=leaders, init=inits, **config)
+    assert len(vec._leader._members) == 5  # the shared program is one batched member
+    assert _run_twins(config, list(range(6)), 1000, 4, {"leader": leaders, "init": inits}) >= 6 * (1000 // 120)
+
+
+@pytest.mark.parametrize("per_env, match", [
+    ({"leader": ["circle", "no_such", "stop"]}, "leader of env 1: unknown leader program 'no_such'"),
+    ({"init": ["random", "formation", "nowhere"]}, "init of env 2: .*nowhere"),
+    ({"leader": ["circle"] * 2}, r"leader must list one entry per env \(3 envs\), got 2"),
+    ({"init": ("random",) * 4}, r"init must list one entry per env \(3 envs\), got 4"),
+    ({"leader": ["circle", Circle(v=9.0), "stop"]}, "leader of env 1: .*exceeds the robot's limits"),
+    ({"leader": ["stop", 3.5, "stop"]}, "leader of env 1: leader must be a program name"),
+])
+def test_bad_per_env_leaders_and_starts_name_the_env(per_env, match):
+    with pytest.raises(ValueError, match=match):
+        leader_follower_v0.vector_env(3, **per_env)
+
+
+def test_per_env_programs_check_each_envs_own_bounds():
+    """A program returning more than its own bounds is refused naming its env, even where another
+    env's program has larger bounds."""
+    vec = leader_follower_v0.vector_env(2, leader=[lambda t: (0.1, 0.0), Circle(v=0.05, radius=0.5)])
+    vec.reset(seed=0)
+    vec._leader._members[1].program.v = 0.3  # env 1's circle now exceeds its own v bound (0.05)
+    with pytest.raises(ValueError, match="in env 1"):
+        vec.step(np.zeros((2, 2, 2)))
+    with pytest.raises(RuntimeError, match="external"):
+        vec.set_leader_input(0.1, 0.0)
 
 
 def test_the_twin_run_has_resets_noise_latency_and_contacts():
