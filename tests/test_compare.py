@@ -13,8 +13,12 @@ from hypothesis import strategies as st
 from PIL import Image
 
 import baselines
+from formation_env import leader_follower_v0
 from formation_env.apps import compare
+from formation_env.apps import jobs as jobs_module
+from formation_env.apps.compare import batched as batched_module
 from formation_env.apps.cli import main
+from formation_env.leaders import LeaderChoice
 from formation_env.metrics import METRICS
 
 POLICIES = ["nf", "ll+ff", "zero", "random"]
@@ -468,28 +472,61 @@ def test_the_kinematic_suite_batched_gives_the_serial_results(monkeypatch):
     kwargs = dict(suite=suite, dynamics="kinematic", out_dir=None, workers=1, progress=False, plots=False)
     policies = ["nf", "learned", "ll", "lpsi"]
     batched = compare.run_compare(policies, batched=True, **kwargs)
-    assert {(g.jobs[0].policy, g.jobs[0].formation) for g in groups} == {("nf", "triangle"), ("nf", "wedge"),
-                                                                         ("learned", "triangle")}
-    # the representative episode keeps its record: seed 0 of that cell runs per episode
+    assert sorted((g.jobs[0].policy, g.jobs[0].formation) for g in groups) == [
+        ("learned", "triangle"), ("nf", "triangle"), ("nf", "wedge")]
+    # one group per policy and formation, every cell of it: the representative episode keeps its
+    # record (seed 0 of that cell runs per episode), so the triangle's groups hold 2 + 2 + 2 + 1
+    assert sorted(len(g.jobs) for g in groups) == [4, 7, 7]
     assert sorted(len(cell) for g in groups for cell in g.cells) == [1, 1] + [2] * 8
     serial = compare.run_compare(policies, batched=False, **kwargs)
     _assert_same_report(batched, serial)
     assert batched.table == serial.table and batched.formation_table == serial.formation_table
 
 
-def test_the_automatic_choice_batches_only_cells_of_many_seeds():
-    jobs = [compare.Job("nf", "nf", False, "stop", "random", seed, 5, "kinematic", False) for seed in range(3)]
-    jobs += [compare.Job("nf", "nf", False, "straight", "random", seed, 5, "kinematic", False)
-             for seed in range(compare.AUTO_MIN_SEEDS)]
-    jobs += [compare.Job("nf", "nf", False, "straight", "formation", 0, 5, "kinematic", True)]  # keeps its record
+def test_the_automatic_choice_batches_groups_of_many_episodes_whatever_their_cells():
+    """``--batch auto`` counts a group's episodes (every leader, start and seed of one policy and
+    formation), not a cell's seeds: many one-seed cells of a formation run batched together."""
+    n = compare.AUTO_MIN_ENVS
+    cells = [(leader, start) for leader in ("stop", "straight", "circle_0.1", "random")
+             for start in ("random", "formation", "paper_outside")]
+    jobs = [compare.Job("nf", "nf", False, leader, start, 0, 5, "kinematic", False) for leader, start in cells[:n]]
+    jobs += [compare.Job("nf", "nf", False, leader, start, 1, 5, "kinematic", False, "wedge")
+             for leader, start in cells[: n - 1]]  # one episode short of a batched group
+    jobs += [compare.Job("nf", "nf", False, "straight", "formation", 1, 5, "kinematic", True)]  # keeps its record
     jobs += [compare.Job("lpsi", "lpsi", False, "stop", "random", 0, 5, "kinematic", False)]  # no batch
     jobs += [compare.Job("nf", "nf", False, "stop", "random", 0, 5, "pymunk", False)]
-    groups, serial = compare.plan(jobs, compare.AUTO_MIN_SEEDS)
-    assert [[job.leader for job in cell] for g in groups for cell in g.cells] == [["straight"] * compare.AUTO_MIN_SEEDS]
-    assert serial == [0, 1, 2, len(jobs) - 3, len(jobs) - 2, len(jobs) - 1]
+    groups, serial = compare.plan(jobs, n)
+    assert [[cell[0].leader for cell in g.cells] for g in groups] == [[leader for leader, _ in cells[:n]]]
+    assert [len(cell) for g in groups for cell in g.cells] == [1] * n
+    assert serial == list(range(n, len(jobs)))
     groups, serial = compare.plan(jobs)
-    assert sorted(len(cell) for g in groups for cell in g.cells) == [3, compare.AUTO_MIN_SEEDS]
+    assert sorted(len(g.jobs) for g in groups) == [n - 1, n]
     assert serial == [len(jobs) - 3, len(jobs) - 2, len(jobs) - 1]
+
+
+def test_a_batched_group_is_one_vector_env_with_episodes_that_end_early(monkeypatch):
+    """Every cell of a policy and formation in one vector env, one program and start per env; a
+    fast leader leaves the arena before the end (its episodes terminate early, autoreset) while the
+    others run on: every episode and figure within 1e-9 of the per-episode path. (The closed loop
+    carries the batched policy's last-bit rounding through the float32 observations; over long
+    saturated runs that can grow past 1e-9, which is why the cells here are ones where it does not.)"""
+    monkeypatch.setitem(jobs_module.LEADERS, "fast", LeaderChoice("straight", {"v": 0.45}, "straight, 0.45 m/s"))
+    built = []
+    real = leader_follower_v0.vector_env
+    monkeypatch.setattr(batched_module.leader_follower_v0, "vector_env",
+                        lambda n, **kw: built.append((n, kw["leader"], kw["init"])) or real(n, **kw))
+    suite = compare.Suite("early", ("stop", "fast", "random"), ("random", "paper_outside"), 2, 500, representative=())
+    kwargs = dict(suite=suite, dynamics="kinematic", out_dir=None, workers=1, progress=False, plots=False)
+    batched = compare.run_compare(["nf"], batched=True, **kwargs)
+    assert len(built) == 1 and built[0][0] == 12  # 3 leaders × 2 starts × 2 seeds, one vector env
+    assert built[0][2] == ["random", "random", "paper_outside", "paper_outside"] * 3
+    assert len({id(program) for program in built[0][1]}) == 6  # one program per cell
+    early = [e for e in batched.episodes if e.terminated]
+    assert early and all(e.leader == "fast" and e.steps < 500 for e in early)
+    assert any(e.steps == 500 for e in batched.episodes)
+    serial = compare.run_compare(["nf"], batched=False, **kwargs)
+    _assert_same_report(batched, serial)
+    assert batched.table == serial.table
 
 
 def test_the_progress_bar_advances_within_a_batched_group(monkeypatch):

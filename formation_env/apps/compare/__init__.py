@@ -71,10 +71,11 @@ and ``trajectories_<leader>_<start>.png`` (paths of a few representative
 episodes of the main formation).
 
 On the kinematic world, the cells of policies with a batch form (``nf``, a learned ``.npz``)
-can run through the vector env, every cell's seeds at once and one policy call per step for
-all cells of a formation (:mod:`~formation_env.apps.compare.batched`; ``batched=`` or
-``--batch``): the same episodes within 1e-9; by default only cells of at least
-:data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds, where it is faster.
+can run through the vector env, every cell of a policy and formation (leader programs × starts
+× seeds) in one vector env with one policy call per step
+(:mod:`~formation_env.apps.compare.batched`; ``batched=`` or ``--batch``): the same episodes
+within 1e-9; by default when such a group holds at least
+:data:`~formation_env.apps.compare.batched.AUTO_MIN_ENVS` episodes, where it is faster.
 
 Episodes run in a pool of ``workers`` processes (default: the cores); each
 builds its own env and policy from the job's names and seeds, so results do not
@@ -101,7 +102,7 @@ from pathlib import Path
 from typing import Any
 
 import baselines
-from formation_env.apps.compare.batched import AUTO_MIN_SEEDS, plan, run_group
+from formation_env.apps.compare.batched import AUTO_MIN_ENVS, plan, run_group
 from formation_env.apps.compare.figures import (  # noqa: F401  (re-exported)
     plot_errors,
     plot_gamma,
@@ -179,12 +180,12 @@ def _run_all(jobs: Sequence[Job], workers: int, progress: bool | ProgressBar, of
 def _run_local(jobs: Sequence[Job], workers: int, bar: ProgressBar, batched: bool | None) -> list[Episode]:
     """The episodes of ``jobs`` in their order: unless ``batched`` is false, the kinematic cells of
     the policies that answer a batch through the vector env (:mod:`~formation_env.apps.compare.batched`,
-    in this process, the bar advancing with their steps; with ``batched=None`` only cells of at least
-    :data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds), then the rest by :func:`_run_all`."""
+    in this process, the bar advancing with their steps; with ``batched=None`` only groups of at least
+    :data:`~formation_env.apps.compare.batched.AUTO_MIN_ENVS` episodes), then the rest by :func:`_run_all`."""
     if batched is False:
         groups, serial = [], list(range(len(jobs)))
     else:
-        groups, serial = plan(jobs, 1 if batched else AUTO_MIN_SEEDS)
+        groups, serial = plan(jobs, 1 if batched else AUTO_MIN_ENVS)
     if not groups:
         return _run_all(jobs, workers, bar)
     results: dict[Job, Episode] = {}
@@ -262,8 +263,8 @@ def run_compare(
     are listed in ``report.not_run`` and marked in the per-formation table.
     ``batched=True`` runs the kinematic cells of the policies that answer a batch through the
     vector env (:mod:`~formation_env.apps.compare.batched`): the same episodes (within 1e-9),
-    fewer Python calls; ``None`` (default) does so for cells of at least
-    :data:`~formation_env.apps.compare.batched.AUTO_MIN_SEEDS` seeds, where it is faster; ``False``
+    fewer Python calls; ``None`` (default) does so for groups (policy × formation) of at least
+    :data:`~formation_env.apps.compare.batched.AUTO_MIN_ENVS` episodes, where it is faster; ``False``
     never. Ray runs every episode on its own.
     ``ValueError`` for an unknown policy, suite, formation, dynamics, an
     unusable ``out_dir`` or a bad number; a missing shipped learned policy is

@@ -2,11 +2,12 @@
 
 A comparison's episodes on the kinematic world whose policy answers a whole batch
 (``policy.batch(observations, fresh)``: the navigation functions, a learned ``.npz``) are run
-here instead of one episode at a time: every cell (formation × leader program × start) is one
-:func:`formation_env.leader_follower_v0.vector_env` of its seeds (env ``i`` reset with seed
-``seeds[i]``, which draws what the single env reset with that seed draws), and all the cells of
-one policy and formation step in lockstep, their observations stacked along the env axis so
-that one ``batch`` call per step answers every follower of every episode. Policies without
+here instead of one episode at a time: all the cells (leader program × start × seeds) of one
+policy and formation are one :func:`formation_env.leader_follower_v0.vector_env` with a leader
+program and a start per env (``leader=[...]``, ``init=[...]``: env ``i`` built with its cell's
+program and start and reset with its seed draws what the single env of that cell reset with
+that seed draws), so that one vector env step and one ``batch`` call per step answer every
+follower of every episode of the group. Policies without
 ``batch`` (Desai's, a user's), episodes that keep their full record (the plotted
 representative ones) and other worlds keep the per-episode path
 (:func:`formation_env.apps.jobs.run_job`).
@@ -36,10 +37,11 @@ from formation_env.metrics import episode_metrics, error_norm
 FIGURES = ("local_error", "global_error", "min_center_distance", "collision", "saturated")
 #: lockstep steps between two updates of the progress bar
 PROGRESS_EVERY = 20
-#: the fewest seeds of a cell that ``run_compare(batched=None)`` runs batched: a vector env step
-#: costs about ten single-env steps at one to a few envs (its fixed cost per step dominates),
-#: so small cells run faster one episode at a time (``benchmarks/compare_time.py`` measures both)
-AUTO_MIN_SEEDS = 16
+#: the fewest episodes of a group (one policy and formation, every leader program, start and
+#: seed) that ``run_compare(batched=None)`` runs batched: a vector env step costs several
+#: single-env steps at one to a few envs (its fixed cost per step dominates), so smaller groups
+#: run faster one episode at a time (``benchmarks/compare_time.py`` measures both)
+AUTO_MIN_ENVS = 4
 
 
 @dataclass
@@ -54,10 +56,11 @@ class Group:
         return [job for cell in self.cells for job in cell]
 
 
-def plan(jobs: Sequence[Job], min_seeds: int = 1) -> tuple[list[Group], list[int]]:
-    """Split ``jobs`` into the groups that run batched and the indices of those that keep the
-    per-episode path (not kinematic, a kept record, a policy without ``batch``, or a cell of fewer
-    than ``min_seeds`` batchable episodes)."""
+def plan(jobs: Sequence[Job], min_envs: int = 1) -> tuple[list[Group], list[int]]:
+    """Split ``jobs`` into the groups that run batched (one per policy and formation, its cells
+    in the order of ``jobs``) and the indices of those that keep the per-episode path (not
+    kinematic, a kept record, a policy without ``batch``, or a group of fewer than ``min_envs``
+    batchable episodes)."""
     serial: list[int] = []
     keyed: dict[tuple, dict[tuple, list[Job]]] = {}
     policies: dict[tuple, object] = {}
@@ -65,7 +68,7 @@ def plan(jobs: Sequence[Job], min_seeds: int = 1) -> tuple[list[Group], list[int
         if job.dynamics != "kinematic" or job.keep_record:
             serial.append(index)
             continue
-        key = (job.policy, job.spec, job.formation, job.max_cycles)
+        key = (job.policy, job.spec, job.formation, job.max_cycles, job.neighbours)
         if key not in policies:
             env = job.recipe().make_env()
             policy = make_policy(job.spec, env, seed=job.seed)
@@ -76,11 +79,13 @@ def plan(jobs: Sequence[Job], min_seeds: int = 1) -> tuple[list[Group], list[int
             continue
         keyed.setdefault(key, {}).setdefault((job.leader, job.start), []).append(job)
     groups = []
+    where = _index(jobs)
     for key, cells in keyed.items():
-        kept = [cell for cell in cells.values() if len(cell) >= min_seeds]
-        serial += [index for cell in cells.values() if len(cell) < min_seeds for index in map(_index(jobs), cell)]
-        if kept:
-            groups.append(Group(policies[key], kept))
+        group = Group(policies[key], list(cells.values()))
+        if len(group.jobs) >= min_envs:
+            groups.append(group)
+        else:
+            serial += [where(job) for job in group.jobs]
     return groups, sorted(serial)
 
 
@@ -92,40 +97,36 @@ def _index(jobs: Sequence[Job]) -> Callable[[Job], int]:
 def run_group(group: Group, progress: Callable[[float], None] | None = None) -> list[Episode]:
     """Every episode of ``group`` (in the order of ``group.jobs``); ``progress(share)`` is called
     with the share of the group's steps done."""
-    envs = [leader_follower_v0.vector_env(len(cell), **cell[0].recipe().env_kwargs()) for cell in group.cells]
-    sizes = [len(cell) for cell in group.cells]
-    splits = np.cumsum(sizes)[:-1]
-    steps = group.cells[0][0].max_cycles
-    recorders = [_Recorder(env, steps) for env in envs]
-    observations = []
-    for env, cell, recorder in zip(envs, group.cells, recorders):
-        obs, infos = env.reset(seed=[job.seed for job in cell])
-        observations.append(obs)
-        recorder.sample(0, infos)
+    env = group_env(group)
+    jobs = group.jobs
+    steps = jobs[0].max_cycles
+    recorder = _Recorder(env, steps)
+    obs, infos = env.reset(seed=[job.seed for job in jobs])
+    recorder.sample(0, infos)
     policy = group.policy
     policy.reset_batch()
-    fresh = np.ones(sum(sizes), dtype=bool)
+    fresh = np.ones(len(jobs), dtype=bool)
     for step in range(1, steps + 1):
-        actions = policy.batch(np.concatenate(observations), fresh=fresh)
-        fresh = np.zeros_like(fresh)
-        restarted = []
-        for i, (env, recorder, part) in enumerate(zip(envs, recorders, np.split(actions, splits))):
-            obs, _, terminated, truncated, infos = env.step(part)
-            observations[i] = obs
-            recorder.action(step, part)
-            done = terminated | truncated
-            figures = infos["final_info"] if done.any() else infos
-            recorder.sample(step, figures, terminated, done)
-            restarted.append(done)
-        fresh = np.concatenate(restarted)  # a restarted env's next episode starts the policy afresh
+        actions = policy.batch(obs, fresh=fresh)
+        obs, _, terminated, truncated, infos = env.step(actions)
+        recorder.action(step, actions)
+        fresh = terminated | truncated  # a restarted env's next episode starts the policy afresh
+        recorder.sample(step, infos["final_info"] if fresh.any() else infos, terminated, fresh)
         if progress is not None and (step % PROGRESS_EVERY == 0 or step == steps):
             progress(step / steps)
-        if all(recorder.finished for recorder in recorders):
+        if recorder.finished:
             break
-    episodes = []
-    for cell, recorder in zip(group.cells, recorders):
-        episodes += [recorder.episode(i, job) for i, job in enumerate(cell)]
-    return episodes
+    return [recorder.episode(i, job) for i, job in enumerate(jobs)]
+
+
+def group_env(group: Group):
+    """The vector env of ``group``: one env per job, each with its cell's leader program and start
+    (one program object per cell, so a cell's envs share one batched member)."""
+    kwargs = [cell[0].recipe().env_kwargs() for cell in group.cells]
+    sizes = [len(cell) for cell in group.cells]
+    per_env = {key: [value[key] for value, size in zip(kwargs, sizes) for _ in range(size)] for key in ("leader", "init")}
+    shared = {key: value for key, value in kwargs[0].items() if key not in per_env}
+    return leader_follower_v0.vector_env(sum(sizes), **shared, **per_env)
 
 
 class _Recorder:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from formation_env.apps.compare.batched import AUTO_MIN_SEEDS
+from formation_env.apps.compare.batched import AUTO_MIN_ENVS
 from formation_env.apps.compare.suites import (
     DEFAULT_OUT,
     DEFAULT_POLICIES,
@@ -49,8 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                              "new local instance); results are the same as a local run")
     parser.add_argument("--batch", choices=("auto", "on", "off"), default="auto",
                         help="run the kinematic cells of policies with a batch form (nf, learned) through the "
-                             "vector env, the same episodes: on, off, or auto (default: cells of at least "
-                             f"{AUTO_MIN_SEEDS} seeds, where it is faster)")
+                             "vector env, the same episodes: on, off, or auto (default: a policy and formation's "
+                             f"cells together when they hold at least {AUTO_MIN_ENVS} episodes, where it is faster)")
     parser.add_argument("--no-plots", action="store_true", help="write the tables only")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
