@@ -428,6 +428,7 @@ class BatchedLeader:
         self._input = np.zeros((num_envs, 2))  # external: each env's (v0, ω0)
         self._index = np.zeros(num_envs, dtype=np.intp)  # mixed: each env's program
         self._members: list[BatchedLeader] = []
+        self._rows: list[tuple[int, np.ndarray, np.ndarray]] | None = None  # mixed: _member_rows
         if self._kind is MixedLeader:
             self._members = [
                 BatchedLeader(member, num_envs, [c.programs[m] for c in self.copies])  # type: ignore[attr-defined]
@@ -485,6 +486,7 @@ class BatchedLeader:
             self._input[envs] = [copies[i]._u for i in envs]
         elif self._kind is MixedLeader:
             self._index[envs] = [copies[i].index for i in envs]
+            self._rows = None
             for m, member in enumerate(self._members):
                 member._load(envs[self._index[envs] == m])
 
@@ -540,15 +542,27 @@ class BatchedLeader:
         return out[:, 0].copy(), out[:, 1].copy()
 
     def _mixed(self, t: np.ndarray, pose: np.ndarray, envs: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
-        """:class:`MixedLeader`: each member program on the envs that drew it."""
-        index = self._index[envs]
-        every = np.arange(self.num_envs)[envs]  # env numbers of the rows
+        """:class:`MixedLeader`: each member program on the envs that drew it (for all envs, the
+        members' rows are kept from one reset to the next: :meth:`_member_rows`)."""
+        if isinstance(envs, slice) and envs == slice(None):
+            parts = self._member_rows()
+        else:
+            index = self._index[envs]
+            every = np.arange(self.num_envs)[envs]  # env numbers of the rows
+            parts = [(m, rows, every[rows]) for m in range(len(self._members))
+                     if len(rows := np.flatnonzero(index == m))]
         v, w = np.zeros_like(t), np.zeros_like(t)
-        for m, member in enumerate(self._members):
-            rows = np.flatnonzero(index == m)
-            if len(rows):
-                v[rows], w[rows] = member._evaluate(t[rows], pose[rows], every[rows])
+        for m, rows, numbers in parts:
+            v[rows], w[rows] = self._members[m]._evaluate(t[rows], pose[rows], numbers)
         return v, w
+
+    def _member_rows(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """``(member, rows, env numbers)`` of every member that drives some env, all envs in order;
+        computed after a reset changed the choice (:meth:`_load` clears it)."""
+        if self._rows is None:
+            self._rows = [(m, rows, rows) for m in range(len(self._members))
+                          if len(rows := np.flatnonzero(self._index == m))]
+        return self._rows
 
     def _waypoints(self, pose: np.ndarray, envs: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`Waypoints.__call__` of every env: at most one lap of reached waypoints per call

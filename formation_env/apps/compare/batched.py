@@ -38,10 +38,11 @@ FIGURES = ("local_error", "global_error", "min_center_distance", "collision", "s
 #: lockstep steps between two updates of the progress bar
 PROGRESS_EVERY = 20
 #: the fewest episodes of a group (one policy and formation, every leader program, start and
-#: seed) that ``run_compare(batched=None)`` runs batched: a vector env step costs several
-#: single-env steps at one to a few envs (its fixed cost per step dominates), so smaller groups
+#: seed) that ``run_compare(batched=None)`` runs batched: a vector env step with the NF batch
+#: costs about ten single-env episode steps at one to a few envs (their fixed costs per step
+#: dominate; measured break-even 8–12 envs for ``nf``, 5–6 for ``learned``), so smaller groups
 #: run faster one episode at a time (``benchmarks/compare_time.py`` measures both)
-AUTO_MIN_ENVS = 4
+AUTO_MIN_ENVS = 12
 
 
 @dataclass
@@ -121,8 +122,11 @@ def run_group(group: Group, progress: Callable[[float], None] | None = None) -> 
 
 def group_env(group: Group):
     """The vector env of ``group``: one env per job, each with its cell's leader program and start
-    (one program object per cell, so a cell's envs share one batched member)."""
+    (one program object per leader configuration, so the envs of its cells share one batched member)."""
     kwargs = [cell[0].recipe().env_kwargs() for cell in group.cells]
+    programs: dict[str, object] = {}
+    for cell, values in zip(group.cells, kwargs):
+        values["leader"] = programs.setdefault(cell[0].leader, values["leader"])
     sizes = [len(cell) for cell in group.cells]
     per_env = {key: [value[key] for value, size in zip(kwargs, sizes) for _ in range(size)] for key in ("leader", "init")}
     shared = {key: value for key, value in kwargs[0].items() if key not in per_env}
