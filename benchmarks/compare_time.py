@@ -15,6 +15,13 @@ comparison one episode at a time (``batched=False``), both in this one process, 
 ``--batch-seeds`` seeds per cell (default 2, the suite's, and 32) on the ``quick`` suite
 (240-step episodes); every figure of the two is checked equal within 1e-9.
 
+Last, the ``--kinematic-suite`` (default: the ``default`` suite, its default policies, 1200-step
+episodes) with ``--dynamics kinematic`` in one process, one episode at a time
+(``batched=False``), with ``--batch auto`` (``batched=None``: the groups of at least
+``AUTO_MIN_ENVS`` episodes batched) and with ``--batch on`` (every batchable group), wall times
+and ratios against the per-episode run, and the largest difference of any episode's figure.
+``--no-pool`` skips the serial-against-pool run (the longest part).
+
 Run from the repository root::
 
     python benchmarks/compare_time.py                    # full suite, writes benchmarks/RESULTS.md
@@ -35,6 +42,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import torch
 from _common import RESULTS, machine_facts, section_foot, section_head, write_section
 
 from formation_env.apps import compare
@@ -74,6 +82,51 @@ def same_figures(a, b, tol: float = 1e-9) -> bool:
     return True
 
 
+def largest_difference(a, b) -> tuple[float, int]:
+    """The largest absolute difference of any metric of any episode of two reports of the same
+    episodes (NaN equal to NaN; a NaN against a number counts as infinite), and how many of the
+    figures differ by more than 1e-9."""
+    keys = [(e.policy, e.formation, e.leader, e.start, e.seed) for e in a.episodes]
+    if keys != [(e.policy, e.formation, e.leader, e.start, e.seed) for e in b.episodes]:
+        return math.inf, -1
+    worst, beyond = 0.0, 0
+    for x, y in zip(a.episodes, b.episodes):
+        for key, value in x.metrics.items():
+            other = y.metrics[key]
+            if value == other or (math.isnan(value) and math.isnan(other)):
+                continue
+            gap = abs(value - other) if math.isfinite(value - other) else math.inf
+            worst = max(worst, gap)
+            beyond += gap > 1e-9
+    return worst, beyond
+
+
+def timed_suite(suite: str, batched: bool | None) -> tuple[float, object]:
+    """Wall time (s) of ``suite`` with its default policies on the kinematic world in one process
+    (nothing written), batched as ``batched``, and its report."""
+    started = time.perf_counter()
+    report = compare.run_compare(suite=suite, dynamics="kinematic", out_dir=None, workers=1, progress=False,
+                                 plots=False, batched=batched)
+    return time.perf_counter() - started, report
+
+
+def suite_rows(suite: str) -> list[str]:
+    """The per-episode, auto and batched runs of the kinematic ``suite``, side by side."""
+    serial, a = timed_suite(suite, False)
+    lines = [f"Kinematic world, the `{suite}` suite with its default policies ({len(a.episodes)} episodes), one "
+             "process: one episode at a time (`--batch off`), the groups (policy × formation: every leader, start "
+             f"and seed) of at least {compare.AUTO_MIN_ENVS} episodes batched (`--batch auto`, the default), "
+             "every batchable group batched (`--batch on`):", "",
+             "| run | wall time (s) | speed-up vs per episode | largest figure difference | figures > 1e-9 apart |",
+             "|---|---:|---:|---:|---:|",
+             f"| per episode (`--batch off`) | {serial:.1f} | 1.00× | – | – |"]
+    for label, batched in (("`--batch auto`", None), ("`--batch on`", True)):
+        wall, b = timed_suite(suite, batched)
+        worst, beyond = largest_difference(a, b)
+        lines.append(f"| {label} | {wall:.1f} | {serial / wall:.2f}× | {worst:.1e} | {beyond} |")
+    return lines
+
+
 def batch_rows(seed_counts: list[int]) -> tuple[list[str], bool]:
     """The batched-against-serial table of the kinematic suite, and whether every run agreed."""
     agreed = True
@@ -99,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"processes of the parallel run (default: the cores, here {compare.default_workers()})")
     p.add_argument("--batch-seeds", type=int, nargs="+", default=None,
                    help="seeds per cell of the batched-vs-serial kinematic runs (default: 2 32; quick: 2)")
+    p.add_argument("--kinematic-suite", default=None, choices=list(compare.SUITES),
+                   help="suite of the kinematic per-episode / auto / batched runs (default: default; quick: quick)")
+    p.add_argument("--no-pool", action="store_true", help="skip the serial-against-pool run (the longest part)")
     p.add_argument("--quick", action="store_true", help="the quick suite, short episodes; does not write RESULTS.md")
     p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
     args = p.parse_args(argv)
@@ -106,37 +162,46 @@ def main(argv: list[str] | None = None) -> int:
     max_cycles = args.max_cycles if args.max_cycles is not None else (40 if args.quick else None)
     if args.workers < 2:
         p.error("--workers must be ≥ 2 (the parallel run is compared with the serial one)")
+    torch.set_num_threads(1)
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-    with tempfile.TemporaryDirectory() as scratch:
-        serial, serial_table = timed_run(1, Path(scratch) / "serial", suite, args.seeds, max_cycles)
-        parallel, parallel_table = timed_run(args.workers, Path(scratch) / "parallel", suite, args.seeds, max_cycles)
-    identical = serial_table == parallel_table
-    episodes = serial_table.count(b"\n") - 1
-    ratio = serial / parallel
     command = " ".join(["python benchmarks/compare_time.py", *map(shlex.quote, argv)])
-    rows = [
-        ("serial (workers=1)", f"{serial:.1f}"),
-        (f"parallel (workers={args.workers})", f"{parallel:.1f}"),
-        ("speed-up serial / parallel", f"{ratio:.2f}×"),
-        ("episode tables identical", "yes" if identical else "NO"),
-    ]
-    lines = [
-        f"suite {suite}, {episodes} episodes, tables only (no plots); load average before: "
-        f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}",
-        "",
-        "| run | wall time (s) |",
-        "|---|---:|",
-        *[f"| {name} | {value} |" for name, value in rows],
-    ]
+    identical = True
+    lines = [f"Load average before: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}", ""]
+    if args.no_pool:
+        lines += ["The serial-against-pool run was skipped (`--no-pool`)."]
+    else:
+        with tempfile.TemporaryDirectory() as scratch:
+            serial, serial_table = timed_run(1, Path(scratch) / "serial", suite, args.seeds, max_cycles)
+            parallel, parallel_table = timed_run(args.workers, Path(scratch) / "parallel", suite, args.seeds,
+                                                 max_cycles)
+        identical = serial_table == parallel_table
+        episodes = serial_table.count(b"\n") - 1
+        rows = [
+            ("serial (workers=1)", f"{serial:.1f}"),
+            (f"parallel (workers={args.workers})", f"{parallel:.1f}"),
+            ("speed-up serial / parallel", f"{serial / parallel:.2f}×"),
+            ("episode tables identical", "yes" if identical else "NO"),
+        ]
+        lines += [
+            f"suite {suite}, {episodes} episodes, tables only (no plots):",
+            "",
+            "| run | wall time (s) |",
+            "|---|---:|",
+            *[f"| {name} | {value} |" for name, value in rows],
+        ]
     batch_seeds = args.batch_seeds or ([2] if args.quick else [2, 32])
     lines += ["", f"Kinematic world, `run_compare(batched=True)` against `batched=False` ({', '.join(BATCH_POLICIES)}, "
               "quick suite, 240-step episodes, one process):", ""]
     rows_batch, agreed = batch_rows(batch_seeds)
     lines += rows_batch
+    lines += ["", *suite_rows(args.kinematic_suite or ("quick" if args.quick else "default"))]
     load_after = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    if math.isfinite(load[0]) and load[0] > 0.5:
+        lines += ["", "The machine was busy (other jobs on its cores): every run is slowed; the ratios are of runs "
+                      "made one after the other in the same conditions."]
     lines += ["", f"Load average after the runs: {load_after[0]:.2f} {load_after[1]:.2f} {load_after[2]:.2f}"]
     cores = compare.default_workers()
-    if math.isfinite(load[0]) and load[0] > 0.5:
+    if math.isfinite(load[0]) and load[0] > 0.5 and not args.no_pool:
         lines += ["", f"Note: the machine was busy before the runs (load average {load[0]:.2f} on {cores} cores): "
                       "the pool gets only the share of the cores the other jobs leave, so its speed-up is below "
                       "what an idle machine gives."]
@@ -146,8 +211,9 @@ def main(argv: list[str] | None = None) -> int:
             *section_head("compare_time", "Comparison wall time (`benchmarks/compare_time.py`)",
                           machine_facts("numpy", "pymunk")),
             "",
-            "Method: `run_compare` twice in one process, serial then parallel, same suite and seeds, tables "
-            "written to a scratch folder, plots off; wall time by `time.perf_counter`.",
+            "Method: `run_compare` in one process per run, same suite and seeds, plots off (the pool run: "
+            "serial then parallel, tables written to a scratch folder); wall time by `time.perf_counter`; "
+            "torch one thread.",
             "",
             *lines,
             "",
