@@ -263,7 +263,9 @@ class LeaderFollowerVectorEnv:
         env's, naming the env, for a value not finite or outside the program's bounds."""
         if self._leader._fixed is not None or not isinstance(self.spec.leader, External):
             leader = self.spec.leader if self._leader._fixed is None else "a program per env"
-            raise RuntimeError(f"set_leader_input needs leader='external' for every env; this env's leader is {leader!r}")
+            raise RuntimeError(
+                f"set_leader_input needs leader='external' for every env; this env's leader is {leader!r}"
+            )
         self._leader.set_inputs(np.broadcast_to(v, (self.num_envs,)), np.broadcast_to(omega, (self.num_envs,)))
 
     def poses(self) -> np.ndarray:

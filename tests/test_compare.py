@@ -16,8 +16,8 @@ import baselines
 from formation_env import leader_follower_v0
 from formation_env.apps import compare
 from formation_env.apps import jobs as jobs_module
-from formation_env.apps.compare import batched as batched_module
 from formation_env.apps.cli import main
+from formation_env.apps.compare import batched as batched_module
 from formation_env.leaders import LeaderChoice
 from formation_env.metrics import METRICS
 

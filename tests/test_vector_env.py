@@ -174,7 +174,7 @@ def _run_twins(config: dict, seeds: list[int], steps: int, action_seed: int, per
     n_env = len(seeds)
     per_env = per_env or {}
     vec = leader_follower_v0.vector_env(n_env, **config, **per_env)
-    singles = [leader_follower_v0.parallel_env(dynamics="kinematic", **{**config, **{k: v[i] for k, v in per_env.items()}})
+    singles = [leader_follower_v0.parallel_env(dynamics="kinematic", **config, **{k: v[i] for k, v in per_env.items()})
                for i in range(n_env)]
     agents = singles[0].possible_agents
     labels = _labels(agents, vec.single_observation_space.shape[0])

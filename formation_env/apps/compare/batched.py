@@ -128,7 +128,8 @@ def group_env(group: Group):
     for cell, values in zip(group.cells, kwargs):
         values["leader"] = programs.setdefault(cell[0].leader, values["leader"])
     sizes = [len(cell) for cell in group.cells]
-    per_env = {key: [value[key] for value, size in zip(kwargs, sizes) for _ in range(size)] for key in ("leader", "init")}
+    per_env = {key: [value[key] for value, size in zip(kwargs, sizes) for _ in range(size)]
+               for key in ("leader", "init")}
     shared = {key: value for key, value in kwargs[0].items() if key not in per_env}
     return leader_follower_v0.vector_env(sum(sizes), **shared, **per_env)
 
