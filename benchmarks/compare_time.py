@@ -19,7 +19,9 @@ Last, the ``--kinematic-suite`` (default: the ``default`` suite, its default pol
 episodes) with ``--dynamics kinematic`` in one process, one episode at a time
 (``batched=False``), with ``--batch auto`` (``batched=None``: the groups of at least
 ``AUTO_MIN_ENVS`` episodes batched) and with ``--batch on`` (every batchable group), wall times
-and ratios against the per-episode run, and the largest difference of any episode's figure.
+and ratios against the per-episode run, and the largest difference of any episode's figure;
+then the same with the batchable policies only (``nf``, ``learned``: where the modes differ),
+each mode ``--repeats`` times in turn, the fastest kept.
 ``--no-pool`` skips the serial-against-pool run (the longest part).
 
 Run from the repository root::
@@ -101,29 +103,45 @@ def largest_difference(a, b) -> tuple[float, int]:
     return worst, beyond
 
 
-def timed_suite(suite: str, batched: bool | None) -> tuple[float, object]:
-    """Wall time (s) of ``suite`` with its default policies on the kinematic world in one process
-    (nothing written), batched as ``batched``, and its report."""
+def timed_suite(suite: str, batched: bool | None, policies: list[str] | None) -> tuple[float, object]:
+    """Wall time (s) of ``suite`` with ``policies`` (``None``: its default ones) on the kinematic
+    world in one process (nothing written), batched as ``batched``, and its report."""
     started = time.perf_counter()
-    report = compare.run_compare(suite=suite, dynamics="kinematic", out_dir=None, workers=1, progress=False,
-                                 plots=False, batched=batched)
+    report = compare.run_compare(policies, suite=suite, dynamics="kinematic", out_dir=None, workers=1,
+                                 progress=False, plots=False, batched=batched)
     return time.perf_counter() - started, report
 
 
-def suite_rows(suite: str) -> list[str]:
-    """The per-episode, auto and batched runs of the kinematic ``suite``, side by side."""
-    serial, a = timed_suite(suite, False)
-    lines = [f"Kinematic world, the `{suite}` suite with its default policies ({len(a.episodes)} episodes), one "
-             "process: one episode at a time (`--batch off`), the groups (policy × formation: every leader, start "
-             f"and seed) of at least {compare.AUTO_MIN_ENVS} episodes batched (`--batch auto`, the default), "
-             "every batchable group batched (`--batch on`):", "",
-             "| run | wall time (s) | speed-up vs per episode | largest figure difference | figures > 1e-9 apart |",
-             "|---|---:|---:|---:|---:|",
-             f"| per episode (`--batch off`) | {serial:.1f} | 1.00× | – | – |"]
-    for label, batched in (("`--batch auto`", None), ("`--batch on`", True)):
-        wall, b = timed_suite(suite, batched)
-        worst, beyond = largest_difference(a, b)
-        lines.append(f"| {label} | {wall:.1f} | {serial / wall:.2f}× | {worst:.1e} | {beyond} |")
+#: the runs of :func:`suite_rows`: label, ``batched``
+MODES = (("per episode (`--batch off`)", False), ("`--batch auto` (default)", None), ("`--batch on`", True))
+
+
+def suite_rows(suite: str, policies: list[str] | None, repeats: int) -> list[str]:
+    """The per-episode, auto and batched runs of the kinematic ``suite``, side by side: the modes
+    taken in turn ``repeats`` times (so a change of the machine's load hits each alike), the
+    fastest wall time of each kept."""
+    walls: dict[bool | None, list[float]] = {batched: [] for _, batched in MODES}
+    reports: dict[bool | None, object] = {}
+    for _ in range(repeats):
+        for _, batched in MODES:
+            wall, reports[batched] = timed_suite(suite, batched, policies)
+            walls[batched].append(wall)
+    a = reports[False]
+    serial = min(walls[False])
+    who = "its default policies" if policies is None else ", ".join(policies)
+    lines = [f"Kinematic world, the `{suite}` suite with {who} ({len(a.episodes)} episodes), one process; "
+             f"fastest of {repeats} runs of each mode, the modes in turn: one episode at a time, the groups "
+             f"(policy × formation: every leader, start and seed) of at least {compare.AUTO_MIN_ENVS} episodes "
+             "batched (auto), every batchable group batched (on):", "",
+             "| run | wall times (s) | fastest (s) | speed-up vs per episode | largest figure difference | "
+             "figures > 1e-9 apart |",
+             "|---|---|---:|---:|---:|---:|"]
+    for label, batched in MODES:
+        worst, beyond = largest_difference(a, reports[batched])
+        times = " ".join(f"{w:.1f}" for w in walls[batched])
+        diff = ("–", "–") if batched is False else (f"{worst:.1e}", str(beyond))
+        lines.append(f"| {label} | {times} | {min(walls[batched]):.1f} | {serial / min(walls[batched]):.2f}× | "
+                     f"{diff[0]} | {diff[1]} |")
     return lines
 
 
@@ -154,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="seeds per cell of the batched-vs-serial kinematic runs (default: 2 32; quick: 2)")
     p.add_argument("--kinematic-suite", default=None, choices=list(compare.SUITES),
                    help="suite of the kinematic per-episode / auto / batched runs (default: default; quick: quick)")
+    p.add_argument("--repeats", type=int, default=2,
+                   help="runs of each mode of the kinematic suite with the batchable policies only (default 2)")
     p.add_argument("--no-pool", action="store_true", help="skip the serial-against-pool run (the longest part)")
     p.add_argument("--quick", action="store_true", help="the quick suite, short episodes; does not write RESULTS.md")
     p.add_argument("--no-write", action="store_true", help=f"do not update {RESULTS.name}")
@@ -194,7 +214,9 @@ def main(argv: list[str] | None = None) -> int:
               "quick suite, 240-step episodes, one process):", ""]
     rows_batch, agreed = batch_rows(batch_seeds)
     lines += rows_batch
-    lines += ["", *suite_rows(args.kinematic_suite or ("quick" if args.quick else "default"))]
+    kinematic = args.kinematic_suite or ("quick" if args.quick else "default")
+    lines += ["", *suite_rows(kinematic, None, 1)]
+    lines += ["", *suite_rows(kinematic, BATCH_POLICIES, args.repeats)]
     load_after = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     if math.isfinite(load[0]) and load[0] > 0.5:
         lines += ["", "The machine was busy (other jobs on its cores): every run is slowed; the ratios are of runs "
