@@ -520,7 +520,7 @@ def test_a_batched_group_is_one_vector_env_with_episodes_that_end_early(monkeypa
     batched = compare.run_compare(["nf"], batched=True, **kwargs)
     assert len(built) == 1 and built[0][0] == 12  # 3 leaders × 2 starts × 2 seeds, one vector env
     assert built[0][2] == ["random", "random", "paper_outside", "paper_outside"] * 3
-    assert len({id(program) for program in built[0][1]}) == 6  # one program per cell
+    assert len({id(program) for program in built[0][1]}) == 3  # one program per leader configuration
     early = [e for e in batched.episodes if e.terminated]
     assert early and all(e.leader == "fast" and e.steps < 500 for e in early)
     assert any(e.steps == 500 for e in batched.episodes)
