@@ -178,6 +178,19 @@ class Diagnostics:
     switches: int = 0  #: function switches since reset
 
 
+def _robot_constants(controller: Any, robot: RobotParams, options: NFOptions, first_parent_is_leader: bool) -> None:
+    """The robot's constants a controller (scalar or batched) reads: output-point offset ``d``,
+    body radius ``h`` (m), limits (m/s, rad/s), wheel base (m) and, with ``dead_band="lift"``, the
+    band (m/s) and the lifted wheel speed (§11)."""
+    controller.d, controller.h = robot.d, robot.body_radius
+    controller.first_parent_is_leader = first_parent_is_leader
+    controller.v_max, controller.omega_max = robot.v_max, robot.omega_max
+    controller.wheel_base = robot.wheel_base
+    controller.band = robot.dead_band if options.dead_band == "lift" else 0.0
+    controller.lift_target = min(options.lift_margin * controller.band, robot.wheel_speed_max)
+    controller.options = options
+
+
 class FollowerController:
     """The law of one follower with one or two parents; stateful (§3 switching, §4, §5)."""
 
@@ -190,14 +203,7 @@ class FollowerController:
     ) -> None:
         self.geometry = geometry
         self.two = isinstance(geometry, TwoParentGeometry)
-        self.d = robot.d
-        self.h = robot.body_radius
-        self.first_parent_is_leader = first_parent_is_leader
-        self.v_max, self.omega_max = robot.v_max, robot.omega_max
-        self.wheel_base = robot.wheel_base
-        self.band = robot.dead_band if options.dead_band == "lift" else 0.0
-        self.lift_target = min(options.lift_margin * self.band, robot.wheel_speed_max)
-        self.options = options
+        _robot_constants(self, robot, options, first_parent_is_leader)
         self.reset()
 
     def reset(self) -> None:
@@ -380,14 +386,7 @@ class BatchFollowerController:
         self.two = isinstance(geometry, TwoParentRows)
         self.names = FUNCTIONS[2 if self.two else 1]
         self.n_env = len(geometry[0])
-        self.d = robot.d
-        self.h = robot.body_radius
-        self.first_parent_is_leader = first_parent_is_leader
-        self.v_max, self.omega_max = robot.v_max, robot.omega_max
-        self.wheel_base = robot.wheel_base
-        self.band = robot.dead_band if options.dead_band == "lift" else 0.0
-        self.lift_target = min(options.lift_margin * self.band, robot.wheel_speed_max)
-        self.options = options
+        _robot_constants(self, robot, options, first_parent_is_leader)
         n = self.n_env
         self.active = np.full(n, NO_FUNCTION, dtype=np.intp)
         self.recovering = np.zeros(n, dtype=bool)
