@@ -379,12 +379,40 @@ def test_train_residual_general_writes_a_residual_policy_that_any_formation_load
     (["--formation", "general", "--no-vector"], "vector env"),
     (["--algo", "residual", "--dynamics", "pymunk"], "vector env"),
     (["--formation", "general", "--random-formations", "-1"], "random-formations"),
+    (["--leader-mix", "fast"], "--leader-mix fast needs --formation general"),
 ])
 def test_train_refuses_bad_residual_and_general_options(tmp_path, capsys, argv, message):
     from formation_env.apps.cli import main
 
     assert main(["train", *argv, "--timesteps", "10", "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_fast_leader_mix_adds_faster_programs_and_keeps_the_members():
+    """``--leader-mix fast`` draws the default programs and the faster ones, and changes nothing
+    else of the task: the same formations, robots, noise and latency from the same seed."""
+    from baselines.rl.tasks import DEFAULT_LEADERS, FAST_LEADERS, LEADER_MIXES, mixed_leader
+
+    assert LEADER_MIXES["fast"][:len(DEFAULT_LEADERS)] == DEFAULT_LEADERS
+    fast_v = [choice.kwargs.get("v", 0.0) for choice, _ in FAST_LEADERS]
+    assert max(fast_v) > max(choice.kwargs.get("v", 0.0) for choice, _ in DEFAULT_LEADERS)
+    assert max(fast_v) <= RobotParams().v_max
+    default, fast = general.GeneralTask(seed=2), general.GeneralTask(seed=2, leaders="fast")
+    strip = [{k: v for k, v in m.to_dict().items() if k != "leaders"} for m in default.members()]
+    assert strip == [{k: v for k, v in m.to_dict().items() if k != "leaders"} for m in fast.members()]
+    assert {m.leaders for m in fast.members()} == {"fast"} and fast.to_dict()["leaders"] == "fast"
+    # the fast mixture's leader draws one of its 18 programs per reset, faster ones among them
+    env = leader_follower_v0.parallel_env(formation="triangle", leader=mixed_leader("fast"), max_cycles=5)
+    speeds = set()
+    for seed in range(60):
+        env.reset(seed=seed)
+        _, _, _, _, infos = env.step({a: np.zeros(2, np.float32) for a in env.agents})
+        speeds.add(round(float(next(iter(infos.values()))["leader_input"][0]), 3))
+    assert max(speeds) > 0.15
+    with pytest.raises(ValueError, match="leader mix 'slow'"):
+        mixed_leader("slow")
+    with pytest.raises(ValueError, match="leader mix"):
+        general.GeneralTask(leaders="slow")
 
 
 def test_random_formations_where_the_law_collides_are_drawn_again():

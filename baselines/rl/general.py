@@ -33,7 +33,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from baselines.learned import FORMATION_GENERAL
 from baselines.nf_policy import NavigationFunctionPolicy
 from baselines.residual import FEATURE_SIZE, GateOptions, ResidualCore
-from baselines.rl.tasks import DEFAULT_COLLISION_PENALTY, mixed_leader, mixed_start
+from baselines.rl.tasks import DEFAULT_COLLISION_PENALTY, LEADER_MIXES, mixed_leader, mixed_start
 from baselines.rl.vec_env import NORMALISED_ACTIONS, VectorFollowerVecEnv
 from formation_env import leader_follower_v0
 from formation_env.formation import PRESETS, FollowerSpec, FormationSpec, preset
@@ -114,10 +114,13 @@ class Member:
     pose_noise: float
     heading_noise: float
     latency: int
+    #: the leader mixture of its envs (:data:`baselines.rl.tasks.LEADER_MIXES`)
+    leaders: str = "default"
 
     def recipe(self, max_cycles: int, collision_penalty: float, error_scale: float = 0.1,
                effort_weight: float = 0.01) -> Recipe:
-        return Recipe(formation=self.formation, leader=PerEnv(lambda formation: mixed_leader(), "mixed"),
+        return Recipe(formation=self.formation, leader=PerEnv(lambda formation: mixed_leader(self.leaders),
+                                                                   "mixed" if self.leaders == "default" else f"mixed_{self.leaders}"),
                       init=PerEnv(mixed_start, "mixed"), world="kinematic", robot=RobotParams(**self.robot),
                       max_cycles=max_cycles, pose_noise=self.pose_noise, heading_noise=self.heading_noise,
                       latency=self.latency, collision_penalty=collision_penalty, error_scale=error_scale,
@@ -128,7 +131,7 @@ class Member:
             "formation": self.formation.name,
             "followers": [{"parents": list(f.parents), "desired": list(f.desired)} for f in self.formation.followers],
             "robot": self.robot, "pose_noise": self.pose_noise, "heading_noise": self.heading_noise,
-            "latency": self.latency,
+            "latency": self.latency, "leaders": self.leaders,
         }
 
 
@@ -148,8 +151,12 @@ class GeneralTask:
     #: episodes (:func:`nf_collides`) are drawn again: a formation whose every episode risks a
     #: collision penalty the correction cannot avoid gives PPO's value function returns it cannot fit
     screen_episodes: int = 4
+    #: the leader programs of every member: a name of :data:`baselines.rl.tasks.LEADER_MIXES`
+    leaders: str = "default"
 
     def __post_init__(self) -> None:
+        if self.leaders not in LEADER_MIXES:
+            raise ValueError(f"unknown leader mix {self.leaders!r}; choose one of {sorted(LEADER_MIXES)}")
         integer("seed", self.seed, minimum=0)
         integer("n_random (random formations)", self.n_random, minimum=0, maximum=100)
         integer("screen_episodes", self.screen_episodes, minimum=0, maximum=100)
@@ -180,7 +187,7 @@ class GeneralTask:
             robot = {} if nominal else {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in ROBOT_RANGES.items()}
             noise = NOISE_CHOICES[0] if nominal else NOISE_CHOICES[int(rng.integers(len(NOISE_CHOICES)))]
             latency = 0 if nominal else int(LATENCY_CHOICES[int(rng.integers(len(LATENCY_CHOICES)))])
-            out.append(Member(formation, robot, noise[0], noise[1], latency))
+            out.append(Member(formation, robot, noise[0], noise[1], latency, self.leaders))
         return out
 
     def to_dict(self) -> dict[str, Any]:

@@ -86,7 +86,10 @@ def task_from_args(args: argparse.Namespace):
         extra = {name: getattr(args, name) for name in ("error_scale", "effort_weight", "collision_penalty")
                  if getattr(args, name, None) is not None}
         return GeneralTask(seed=args.seed, n_random=getattr(args, "random_formations", 3),
-                           max_cycles=args.max_cycles, **extra)
+                           max_cycles=args.max_cycles, leaders=getattr(args, "leader_mix", "default"), **extra)
+    if getattr(args, "leader_mix", "default") != "default":
+        raise ValueError(f"--leader-mix {args.leader_mix} needs --formation general (the task of one preset "
+                         "takes --leader)")
     reward = {
         name: getattr(args, name)
         for name in ("error_scale", "effort_weight", "collision_penalty")

@@ -38,7 +38,7 @@ from formation_env.robot import RobotParams
 from formation_env.starts import INITS, check_init_name, make_start
 
 __all__ = ["DEFAULT_LEADERS", "DEFAULT_STARTS", "DEFAULT_TASK", "MixedLeader", "MixedStart", "Task", "evaluate",
-           "mixed_leader", "mixed_start"]
+           "mixed_leader", "mixed_start", "FAST_LEADERS", "LEADER_MIXES"]
 
 
 class MixedStart:
@@ -84,9 +84,33 @@ DEFAULT_LEADERS: tuple[tuple[LeaderChoice, float], ...] = (
 DEFAULT_STARTS: dict[str, float] = {"formation": 1.0, "random": 3.0, "paper_outside": 0.5, "paper_inside": 0.5}
 
 
-def mixed_leader() -> MixedLeader:
-    """A fresh :class:`MixedLeader` of :data:`DEFAULT_LEADERS`."""
-    return MixedLeader([choice.build() for choice, _ in DEFAULT_LEADERS], [w for _, w in DEFAULT_LEADERS])
+#: leader programs a formation-general run may add to :data:`DEFAULT_LEADERS` (``--leader-mix fast``):
+#: faster circles, arcs and lines (up to 0.25 m/s) and stop-and-go of other speeds and periods,
+#: so that the learner sees the leader faster than 0.15 m/s and stopping at other rhythms
+FAST_LEADERS: tuple[tuple[LeaderChoice, float], ...] = (
+    (LeaderChoice("straight", {"v": 0.22}, "straight 0.22 m/s"), 1.0),
+    (LeaderChoice("circle", {"v": 0.2, "radius": 1.5}, "circle 0.2 m/s, r 1.5 m (left)"), 1.0),
+    (LeaderChoice("circle", {"v": 0.25, "radius": 2.0}, "circle 0.25 m/s, r 2 m (left)"), 1.0),
+    (LeaderChoice("arc", {"v": 0.2, "omega": -0.25}, "arc 0.2 m/s, r 0.8 m (right)"), 1.0),
+    (LeaderChoice("stop_and_go", {"v": 0.15, "radius": 1.5, "go": 6.0, "stop": 3.0},
+                  "stop_and_go 0.15 m/s, r 1.5 m, 6 s / 3 s"), 1.0),
+    (LeaderChoice("stop_and_go", {"v": 0.08, "radius": 0.75, "go": 5.0, "stop": 5.0},
+                  "stop_and_go 0.08 m/s, r 0.75 m, 5 s / 5 s"), 1.0),
+)
+#: the leader mixtures by the name ``--leader-mix`` takes
+LEADER_MIXES: dict[str, tuple[tuple[LeaderChoice, float], ...]] = {
+    "default": DEFAULT_LEADERS,
+    "fast": DEFAULT_LEADERS + FAST_LEADERS,
+}
+
+
+def mixed_leader(mix: str = "default") -> MixedLeader:
+    """A fresh :class:`MixedLeader` of the mixture ``mix`` of :data:`LEADER_MIXES` (default:
+    :data:`DEFAULT_LEADERS`); ``ValueError`` naming the known mixtures for another name."""
+    if mix not in LEADER_MIXES:
+        raise ValueError(f"unknown leader mix {mix!r}; choose one of {sorted(LEADER_MIXES)}")
+    choices = LEADER_MIXES[mix]
+    return MixedLeader([choice.build() for choice, _ in choices], [w for _, w in choices])
 
 
 def mixed_start(formation: FormationSpec) -> MixedStart:

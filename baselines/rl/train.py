@@ -65,7 +65,7 @@ from baselines.rl.runs import (
     use_vector,
     versions,
 )
-from baselines.rl.tasks import DEFAULT_DYNAMICS, EVALUATION_DYNAMICS
+from baselines.rl.tasks import DEFAULT_DYNAMICS, EVALUATION_DYNAMICS, LEADER_MIXES
 from formation_env.formation import PRESETS
 from formation_env.leader_follower_v0 import LeaderFollowerEnv
 from formation_env.leaders import LEADERS
@@ -84,6 +84,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="with --formation general: random valid formations beside the presets (default 3)")
     g.add_argument("--leader", default="mixed", choices=["mixed", *sorted(p for p in LEADERS if p != "external")],
                    help="leader program, or 'mixed' (a program drawn at every reset; default)")
+    g.add_argument("--leader-mix", default="default", choices=sorted(LEADER_MIXES),
+                   help="with --formation general: the leader programs of the mixture (default: those of the "
+                        "default task; fast: also faster circles, arcs and lines up to 0.25 m/s and stop-and-go "
+                        "of other rhythms, baselines.rl.tasks.FAST_LEADERS)")
     g.add_argument("--init", default="mixed", choices=["mixed", *INITS.names()],
                    help="start, or 'mixed' (a start drawn at every reset; default)")
     g.add_argument("--dynamics", default=DEFAULT_DYNAMICS, choices=WORLDS.names(),
