@@ -372,6 +372,23 @@ def test_train_residual_general_writes_a_residual_policy_that_any_formation_load
         assert isinstance(policy, ResidualPolicy)
 
 
+def test_train_residual_records_the_gate_window_it_trained_with(tmp_path):
+    """The gate of the learning env and of the file are the window given: the policy loaded from
+    the file thresholds with that window's noise (eq. R3), as during training."""
+    from formation_env.apps.cli import main
+
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "residual", "--formation", "triangle", "--gate-window", "10", "--leader-mix",
+            "default", "--timesteps", "200", "--n-envs", "4", "--n-steps", "16", "--batch-size", "64",
+            "--n-epochs", "1", "--max-cycles", "20", "--eval-episodes", "0", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    arrays = read_policy_arrays(out / "policy.npz")
+    assert int(arrays["gate_window"]) == 10
+    policy = make_policy(str(out / "policy.npz"), leader_follower_v0.parallel_env(formation="triangle"))
+    assert policy.gate_options.window == 10
+    assert policy.core.gate.noise == pytest.approx(slope_noise(10, 0.05))
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--algo", "residual", "--delta-max", "0.1"], "--delta-max"),
     (["--algo", "residual", "--delta-max", "0.1,nan"], "--delta-max"),
@@ -380,6 +397,7 @@ def test_train_residual_general_writes_a_residual_policy_that_any_formation_load
     (["--algo", "residual", "--dynamics", "pymunk"], "vector env"),
     (["--formation", "general", "--random-formations", "-1"], "random-formations"),
     (["--leader-mix", "fast"], "--leader-mix fast needs --formation general"),
+    (["--algo", "residual", "--gate-window", "2"], "--gate-window"),
 ])
 def test_train_refuses_bad_residual_and_general_options(tmp_path, capsys, argv, message):
     from formation_env.apps.cli import main

@@ -65,6 +65,7 @@ from baselines.rl.runs import (
     use_vector,
     versions,
 )
+from baselines.residual import GateOptions
 from baselines.rl.tasks import DEFAULT_DYNAMICS, EVALUATION_DYNAMICS, LEADER_MIXES
 from formation_env.formation import PRESETS
 from formation_env.leader_follower_v0 import LeaderFollowerEnv
@@ -108,6 +109,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "that vanishes with the parents at rest (baselines.residual)")
     g.add_argument("--delta-max", default=None,
                    help="residual: the correction's bound 'v,omega' in m/s and rad/s (default 0.2,2.5)")
+    g.add_argument("--gate-window", type=int, default=None,
+                   help="residual: samples of the motion gate's least-squares fit (default 20 = 1 s; its "
+                        "threshold follows the window, eq. R3 of docs/residual.md)")
     g.add_argument("--timesteps", type=int, default=1_000_000, help="follower-steps to train (default 1M)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--n-envs", type=int, default=None,
@@ -202,6 +206,7 @@ def _check(args: argparse.Namespace) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be ≥ {minimum}, got {getattr(args, name)}")
     if args.algo == "residual":
         delta_max(args)
+        gate_options(args)
         if args.history != 1:
             raise ValueError("--algo residual stacks no history (its gate keeps the parents' motion): use --history 1")
 
@@ -232,6 +237,18 @@ def delta_max(args: argparse.Namespace) -> tuple[float, float]:
     return values
 
 
+def gate_options(args: argparse.Namespace) -> GateOptions:
+    """The residual's motion gate of ``--gate-window`` (default :class:`baselines.residual.GateOptions`);
+    ``ValueError`` naming the option for a window outside 3–10000 samples."""
+    window = getattr(args, "gate_window", None)
+    if window is None:
+        return GateOptions()
+    try:
+        return GateOptions(window=window)
+    except ValueError as err:
+        raise ValueError(f"--gate-window: {err}") from None
+
+
 def make_venv(args: argparse.Namespace, task, n_envs: int | None = None):
     """The SB3 ``VecEnv`` a run trains on (``n_envs`` copies, default ``--n-envs``): the
     formation-general members (:mod:`baselines.rl.general`), one task's vector env or its env
@@ -242,10 +259,10 @@ def make_venv(args: argparse.Namespace, task, n_envs: int | None = None):
     n_envs = args.n_envs if n_envs is None else n_envs
     residual = args.algo == "residual"
     if isinstance(task, GeneralTask):
-        return build_general_env(task, n_envs, residual, delta_max(args))
+        return build_general_env(task, n_envs, residual, delta_max(args), gate_options(args) if residual else None)
     if residual:
         venv = VectorFollowerVecEnv(task, n_envs=n_envs)
-        return residual_single_env(venv, task.recipe().formation, delta_max(args))
+        return residual_single_env(venv, task.recipe().formation, delta_max(args), gate_options(args))
     adapter = VectorFollowerVecEnv if use_vector(args) else FollowerVecEnv
     return adapter(task, n_envs=n_envs, history=args.history)
 
@@ -328,7 +345,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     wrapped.save(str(out / "vecnormalize.pkl"))
     metadata = {"config": config, "timesteps": int(model.num_timesteps), "eval_curve": progress.points}
     if args.algo == "residual":
-        npz = export_residual(model, out / "policy.npz", delta_max=delta_max(args), vec_normalize=wrapped,
+        npz = export_residual(model, out / "policy.npz", delta_max=delta_max(args), gate=gate_options(args),
+                              vec_normalize=wrapped,
                               env_settings=task.to_dict(), metadata=metadata)
     else:
         npz = export_policy(
