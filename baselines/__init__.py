@@ -31,6 +31,8 @@ from formation_env.registry import Registry
 SHIPPED_POLICY = Path(__file__).resolve().parent / "trained" / "ppo_triangle.npz"
 #: the residual policy the project ships, if any (see baselines/trained/README.md)
 SHIPPED_RESIDUAL = Path(__file__).resolve().parent / "trained" / "residual.npz"
+#: the plain formation-general PPO policy the project ships for comparison (baselines/trained/README.md)
+SHIPPED_PPO_GENERAL = Path(__file__).resolve().parent / "trained" / "ppo_general.npz"
 
 
 def learned_file(path: str | os.PathLike[str]) -> Path:
@@ -65,6 +67,14 @@ POLICIES.register("lpsi+ff", factory(SeparationBearingPolicy, feedforward="privi
 POLICIES.register("zero", factory(ZeroPolicy), summary="standing still")
 POLICIES.register("random", factory(RandomPolicy), summary="uniform random commands, seeded")
 POLICIES.register("learned", make_learned, summary="the shipped learned policy (triangle)")
+def make_ppo_general(env: Any, seed: int | None = None) -> NumpyMLPPolicy:
+    """The shipped plain formation-general PPO policy (:data:`SHIPPED_PPO_GENERAL`, read when
+    called) for ``env``: any formation (its file records ``"general"``)."""
+    return NumpyMLPPolicy.for_env(env, learned_file(SHIPPED_PPO_GENERAL))
+
+
+POLICIES.register("ppo_general", make_ppo_general,
+                  summary="plain PPO trained on every preset and random formations (for comparison)")
 POLICIES.register("residual", make_residual,
                   summary="navigation functions plus a learned correction that vanishes with the parents at rest")
 
@@ -149,6 +159,7 @@ def _check_options(what: str, function: Any, options: dict[str, Any], skip: tupl
 __all__ = [
     "POLICIES",
     "SHIPPED_POLICY",
+    "SHIPPED_PPO_GENERAL",
     "NavigationFunctionPolicy",
     "NumpyMLPPolicy",
     "Policy",

@@ -43,7 +43,7 @@ FUZZ = settings(
 )
 
 #: every name the command line and the applications offered before the registry, the residual and the filtered ones
-NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned", "residual",
+NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned", "residual", "ppo_general",
          "nf+filter", "ll+filter", "lpsi+filter", "learned+filter", "residual+filter")
 
 
