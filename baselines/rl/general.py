@@ -119,8 +119,8 @@ class Member:
 
     def recipe(self, max_cycles: int, collision_penalty: float, error_scale: float = 0.1,
                effort_weight: float = 0.01) -> Recipe:
-        return Recipe(formation=self.formation, leader=PerEnv(lambda formation: mixed_leader(self.leaders),
-                                                                   "mixed" if self.leaders == "default" else f"mixed_{self.leaders}"),
+        label = "mixed" if self.leaders == "default" else f"mixed_{self.leaders}"
+        return Recipe(formation=self.formation, leader=PerEnv(lambda formation: mixed_leader(self.leaders), label),
                       init=PerEnv(mixed_start, "mixed"), world="kinematic", robot=RobotParams(**self.robot),
                       max_cycles=max_cycles, pose_noise=self.pose_noise, heading_noise=self.heading_noise,
                       latency=self.latency, collision_penalty=collision_penalty, error_scale=error_scale,

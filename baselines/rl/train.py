@@ -51,6 +51,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from baselines.residual import GateOptions
 from baselines.rl.export import export_policy, export_residual
 from baselines.rl.rllib_train import add_rllib_arguments, run_rllib_from_args
 from baselines.rl.runs import (
@@ -65,7 +66,6 @@ from baselines.rl.runs import (
     use_vector,
     versions,
 )
-from baselines.residual import GateOptions
 from baselines.rl.tasks import DEFAULT_DYNAMICS, EVALUATION_DYNAMICS, LEADER_MIXES
 from formation_env.formation import PRESETS
 from formation_env.leader_follower_v0 import LeaderFollowerEnv
