@@ -173,6 +173,27 @@ def test_a_parent_moving_at_a_known_velocity_is_measured_in_the_follower_frame()
     assert math.isclose(out["motion"][0], math.hypot(0.1, 0.05), rel_tol=1e-9)
 
 
+@given(window=st.integers(3, 40), speed=st.floats(0.03, 0.3), moving=st.integers(1, 80))
+@settings(max_examples=40, deadline=None)
+def test_the_gate_shuts_at_most_one_window_after_the_parent_stops(window, speed, moving):
+    """The delay of ``docs/residual.md`` ("late to shut") is bounded by the window: once the last
+    ``W`` samples are of a parent at rest the fitted velocity is 0 and the gate is shut, exactly;
+    it opens within the window after a start fast enough to clear the threshold."""
+    gate = MotionGate(1, RobotParams(), 0.05, options=GateOptions(window=window))
+    obs = np.zeros((1, 16))
+    obs[0, 0], obs[0, 3] = 1.0, 1.0
+    x, opened, shut = 0.5, [], []
+    for t in range(window + moving + window + 2):
+        if window <= t < window + moving:
+            x += speed * 0.05
+        obs[0, 1] = x
+        out = gate.update(np.array([0]), obs)
+        (opened if t < window + moving else shut).append(float(out["gate"][0]))
+    assert all(g == 0.0 for g in shut[window - 1:])  # W samples at rest: shut
+    if moving >= window and speed >= 0.02:  # a whole window of motion, twice the 0.01 m/s floor
+        assert opened[-1] == 1.0
+
+
 @given(pose=st.floats(0.0, 0.02), heading=st.floats(0.0, 0.1), window=st.integers(3, 60),
        kappa=st.floats(1.0, 10.0))
 @settings(max_examples=50, deadline=None)
