@@ -460,7 +460,8 @@ class ResidualPolicy:
         if not agents:
             return {}
         # the law's own checks (shape, finite, masks), naming the follower, before any state changes
-        parents = [observed_parents(a, observations[a], self.core.n_parents[self._rows[a]]) for a in agents]
+        parents = [observed_parents(a, observations[a], self.core.n_parents[self._rows[a]], shape="parent")
+                   for a in agents]
         idx = np.array([self._rows[a] for a in agents], dtype=np.intp)
         obs = np.array([np.asarray(observations[a], dtype=np.float64)[:OBS_SIZE] for a in agents])
         u, seen = self._act(self.core, idx, obs, parents)

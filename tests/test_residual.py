@@ -487,6 +487,18 @@ def test_the_shipped_residual_records_how_it_was_made_and_serves_every_preset():
             obs, *_ = env.step(actions)
 
 
+def test_an_observation_of_the_leader_frame_layout_is_refused_naming_the_follower(policy_path):
+    """Two v0 observations end to end (32 entries = the leader-frame layout with 4 neighbour
+    slots) are not a parent-mode observation: the residual acts on the paper's goals only."""
+    env = leader_follower_v0.parallel_env(formation="triangle", init="random")
+    obs, _ = env.reset(seed=0)
+    policy = make_policy(str(policy_path), env)
+    agent = env.agents[0]
+    with pytest.raises(ValueError, match=agent):
+        policy({**obs, agent: np.concatenate([obs[agent], obs[agent]])})
+    assert all(np.all(np.isfinite(a)) for a in policy(obs).values())
+
+
 def test_the_residual_policy_refuses_an_env_of_leader_frame_goals():
     """It acts on the paper's goals (v0's 16-entry prefix, parent-frame chart goals): in a
     leader-shape env it would silently hold the wrong shape, so it says what it needs."""
