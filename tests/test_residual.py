@@ -173,6 +173,27 @@ def test_a_parent_moving_at_a_known_velocity_is_measured_in_the_follower_frame()
     assert math.isclose(out["motion"][0], math.hypot(0.1, 0.05), rel_tol=1e-9)
 
 
+@given(window=st.integers(3, 40), speed=st.floats(0.03, 0.3), moving=st.integers(1, 80))
+@settings(max_examples=40, deadline=None)
+def test_the_gate_shuts_at_most_one_window_after_the_parent_stops(window, speed, moving):
+    """The delay of ``docs/residual.md`` ("late to shut") is bounded by the window: once the last
+    ``W`` samples are of a parent at rest the fitted velocity is 0 and the gate is shut, exactly;
+    it opens within the window after a start fast enough to clear the threshold."""
+    gate = MotionGate(1, RobotParams(), 0.05, options=GateOptions(window=window))
+    obs = np.zeros((1, 16))
+    obs[0, 0], obs[0, 3] = 1.0, 1.0
+    x, opened, shut = 0.5, [], []
+    for t in range(window + moving + window + 2):
+        if window <= t < window + moving:
+            x += speed * 0.05
+        obs[0, 1] = x
+        out = gate.update(np.array([0]), obs)
+        (opened if t < window + moving else shut).append(float(out["gate"][0]))
+    assert all(g == 0.0 for g in shut[window - 1:])  # W samples at rest: shut
+    if moving >= window and speed >= 0.02:  # a whole window of motion, twice the 0.01 m/s floor
+        assert opened[-1] == 1.0
+
+
 @given(pose=st.floats(0.0, 0.02), heading=st.floats(0.0, 0.1), window=st.integers(3, 60),
        kappa=st.floats(1.0, 10.0))
 @settings(max_examples=50, deadline=None)
@@ -372,6 +393,23 @@ def test_train_residual_general_writes_a_residual_policy_that_any_formation_load
         assert isinstance(policy, ResidualPolicy)
 
 
+def test_train_residual_records_the_gate_window_it_trained_with(tmp_path):
+    """The gate of the learning env and of the file are the window given: the policy loaded from
+    the file thresholds with that window's noise (eq. R3), as during training."""
+    from formation_env.apps.cli import main
+
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "residual", "--formation", "triangle", "--gate-window", "10", "--leader-mix",
+            "default", "--timesteps", "200", "--n-envs", "4", "--n-steps", "16", "--batch-size", "64",
+            "--n-epochs", "1", "--max-cycles", "20", "--eval-episodes", "0", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    arrays = read_policy_arrays(out / "policy.npz")
+    assert int(arrays["gate_window"]) == 10
+    policy = make_policy(str(out / "policy.npz"), leader_follower_v0.parallel_env(formation="triangle"))
+    assert policy.gate_options.window == 10
+    assert policy.core.gate.noise == pytest.approx(slope_noise(10, 0.05))
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--algo", "residual", "--delta-max", "0.1"], "--delta-max"),
     (["--algo", "residual", "--delta-max", "0.1,nan"], "--delta-max"),
@@ -379,12 +417,41 @@ def test_train_residual_general_writes_a_residual_policy_that_any_formation_load
     (["--formation", "general", "--no-vector"], "vector env"),
     (["--algo", "residual", "--dynamics", "pymunk"], "vector env"),
     (["--formation", "general", "--random-formations", "-1"], "random-formations"),
+    (["--leader-mix", "fast"], "--leader-mix fast needs --formation general"),
+    (["--algo", "residual", "--gate-window", "2"], "--gate-window"),
 ])
 def test_train_refuses_bad_residual_and_general_options(tmp_path, capsys, argv, message):
     from formation_env.apps.cli import main
 
     assert main(["train", *argv, "--timesteps", "10", "--out", str(tmp_path / "x"), "--quiet"]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_fast_leader_mix_adds_faster_programs_and_keeps_the_members():
+    """``--leader-mix fast`` draws the default programs and the faster ones, and changes nothing
+    else of the task: the same formations, robots, noise and latency from the same seed."""
+    from baselines.rl.tasks import DEFAULT_LEADERS, FAST_LEADERS, LEADER_MIXES, mixed_leader
+
+    assert LEADER_MIXES["fast"][:len(DEFAULT_LEADERS)] == DEFAULT_LEADERS
+    fast_v = [choice.kwargs.get("v", 0.0) for choice, _ in FAST_LEADERS]
+    assert max(fast_v) > max(choice.kwargs.get("v", 0.0) for choice, _ in DEFAULT_LEADERS)
+    assert max(fast_v) <= RobotParams().v_max
+    default, fast = general.GeneralTask(seed=2), general.GeneralTask(seed=2, leaders="fast")
+    strip = [{k: v for k, v in m.to_dict().items() if k != "leaders"} for m in default.members()]
+    assert strip == [{k: v for k, v in m.to_dict().items() if k != "leaders"} for m in fast.members()]
+    assert {m.leaders for m in fast.members()} == {"fast"} and fast.to_dict()["leaders"] == "fast"
+    # the fast mixture's leader draws one of its 18 programs per reset, faster ones among them
+    env = leader_follower_v0.parallel_env(formation="triangle", leader=mixed_leader("fast"), max_cycles=5)
+    speeds = set()
+    for seed in range(60):
+        env.reset(seed=seed)
+        _, _, _, _, infos = env.step({a: np.zeros(2, np.float32) for a in env.agents})
+        speeds.add(round(float(next(iter(infos.values()))["leader_input"][0]), 3))
+    assert max(speeds) > 0.15
+    with pytest.raises(ValueError, match="leader mix 'slow'"):
+        mixed_leader("slow")
+    with pytest.raises(ValueError, match="leader mix"):
+        general.GeneralTask(leaders="slow")
 
 
 def test_random_formations_where_the_law_collides_are_drawn_again():
@@ -418,6 +485,18 @@ def test_the_shipped_residual_records_how_it_was_made_and_serves_every_preset():
             actions = policy(obs)
             assert all(np.all(np.isfinite(a)) for a in actions.values())
             obs, *_ = env.step(actions)
+
+
+def test_an_observation_of_the_leader_frame_layout_is_refused_naming_the_follower(policy_path):
+    """Two v0 observations end to end (32 entries = the leader-frame layout with 4 neighbour
+    slots) are not a parent-mode observation: the residual acts on the paper's goals only."""
+    env = leader_follower_v0.parallel_env(formation="triangle", init="random")
+    obs, _ = env.reset(seed=0)
+    policy = make_policy(str(policy_path), env)
+    agent = env.agents[0]
+    with pytest.raises(ValueError, match=agent):
+        policy({**obs, agent: np.concatenate([obs[agent], obs[agent]])})
+    assert all(np.all(np.isfinite(a)) for a in policy(obs).values())
 
 
 def test_the_residual_policy_refuses_an_env_of_leader_frame_goals():
