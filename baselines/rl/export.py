@@ -130,6 +130,19 @@ def actor_arrays(model: Any) -> dict[str, Any]:
     return arrays
 
 
+
+def normalisation_arrays(vec_normalize: Any) -> dict[str, np.ndarray]:
+    """The observation normalisation of a ``VecNormalize`` (``None``: none) as policy-file arrays:
+    ``obs_norm`` and, when on, the running mean, variance, epsilon and clip the numpy inference
+    applies."""
+    norm = vec_normalize is not None and getattr(vec_normalize, "norm_obs", False)
+    arrays = {"obs_norm": np.int64(1 if norm else 0)}
+    if norm:
+        rms = vec_normalize.obs_rms
+        arrays.update(obs_mean=np.asarray(rms.mean, dtype=np.float64), obs_var=np.asarray(rms.var, dtype=np.float64),
+                      obs_eps=np.float64(vec_normalize.epsilon), obs_clip=np.float64(vec_normalize.clip_obs))
+    return arrays
+
 def export_policy(
     model: Any,
     path: str | Path,
@@ -162,16 +175,7 @@ def export_policy(
         env_json=np.str_(json.dumps(env_settings or {}, sort_keys=True, default=str)),
         meta_json=np.str_(json.dumps(metadata or {}, sort_keys=True, default=str)),
     )
-    norm = vec_normalize is not None and getattr(vec_normalize, "norm_obs", False)
-    arrays["obs_norm"] = np.int64(1 if norm else 0)
-    if norm:
-        rms = vec_normalize.obs_rms
-        arrays.update(
-            obs_mean=np.asarray(rms.mean, dtype=np.float64),
-            obs_var=np.asarray(rms.var, dtype=np.float64),
-            obs_eps=np.float64(vec_normalize.epsilon),
-            obs_clip=np.float64(vec_normalize.clip_obs),
-        )
+    arrays.update(normalisation_arrays(vec_normalize))
     return write_policy_npz(arrays, path)
 
 
@@ -197,12 +201,7 @@ def export_residual(
         env_json=np.str_(json.dumps(env_settings or {}, sort_keys=True, default=str)),
         meta_json=np.str_(json.dumps(metadata or {}, sort_keys=True, default=str)),
     )
-    norm = vec_normalize is not None and getattr(vec_normalize, "norm_obs", False)
-    arrays["obs_norm"] = np.int64(1 if norm else 0)
-    if norm:
-        rms = vec_normalize.obs_rms
-        arrays.update(obs_mean=np.asarray(rms.mean, dtype=np.float64), obs_var=np.asarray(rms.var, dtype=np.float64),
-                      obs_eps=np.float64(vec_normalize.epsilon), obs_clip=np.float64(vec_normalize.clip_obs))
+    arrays.update(normalisation_arrays(vec_normalize))
     return write_policy_npz(residual_file_arrays(arrays, delta_max=delta_max, gate=gate or GateOptions()), path)
 
 
