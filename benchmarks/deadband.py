@@ -35,7 +35,7 @@ from baselines.policy import factory
 from formation_env import RobotParams, leader_follower_v0
 from formation_env.apps import compare
 from formation_env.formation import PRESETS
-from formation_env.robot import wheel_speeds
+from formation_env.metrics import wheel_sign_changes
 
 STEPS = 1200  #: 60 s at dt = 0.05 s
 TAIL = 400  #: the last 20 s, "at rest"
@@ -51,25 +51,20 @@ def episode(formation: str, dynamics: str, seed: int, compensation: str):
     )
     obs, infos = env.reset(seed=seed)
     policy = NavigationFunctionPolicy.for_env(env, dead_band=compensation)
-    signs: dict[str, np.ndarray] = {}
-    changes = 0
+    spec = env.unwrapped.spec
+    tail = []  # the commands of the last TAIL steps, (TAIL, followers, 2)
     for t in range(STEPS):
         actions = policy(obs)
         if t >= STEPS - TAIL:
-            for agent, (v, w) in actions.items():
-                s = np.sign(wheel_speeds(float(v), float(w), robot.wheel_base))
-                if agent in signs:
-                    changes += int(np.sum(s * signs[agent] < 0))
-                signs[agent] = s
+            tail.append([actions[agent] for agent in spec.formation.agents])
         obs, _, terminations, _, infos = env.step(actions)
         if any(terminations.values()):
             env.close()
             return None
-    dt = env.unwrapped.spec.dt
     env.close()
     local = [i["local_error"] for i in infos.values()]
     global_ = [i["global_error"] for i in infos.values()]
-    return local, global_, changes / (TAIL * dt)
+    return local, global_, wheel_sign_changes(tail, robot.wheel_base, spec.dt)
 
 
 def cell(formation: str, dynamics: str, compensation: str, seeds: int) -> dict:

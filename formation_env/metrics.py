@@ -55,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+from formation_env.robot import wheel_speeds
 from formation_env.validation import integer
 
 #: relative part of the settling band: a share of the peak error
@@ -425,3 +426,21 @@ def episode_metrics(
     if saturated is not None:
         out["time_saturated"] = saturation_share(np.asarray(saturated)[1:])
     return out
+
+
+def wheel_sign_changes(actions: Any, wheel_base: float, dt: float) -> float:
+    """Wheel-command sign changes per second (1/s) over commands ``(S, F, 2)`` (``v`` m/s,
+    ``ω`` rad/s of ``F`` followers at ``S`` steps of ``dt`` s): how often a wheel's commanded rim
+    speed (:func:`formation_env.robot.wheel_speeds`, ``wheel_base`` m) reverses from one step to
+    the next, summed over followers and wheels, divided by the span ``S·dt``: the chattering of a
+    controller at rest. ``nan`` for ``S = 0``."""
+    a = np.asarray(actions, dtype=np.float64)
+    if a.ndim != 3 or a.shape[2] != 2:
+        raise ValueError(f"actions must have shape (S, F, 2) = (v, ω), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("actions contain NaN or infinite values")
+    wheel_base, dt = _positive("wheel_base", wheel_base), _positive("dt", dt)
+    if a.shape[0] == 0:
+        return math.nan
+    signs = np.sign(np.stack(wheel_speeds(a[..., 0], a[..., 1], wheel_base), axis=-1))
+    return int(np.sum(signs[1:] * signs[:-1] < 0)) / (a.shape[0] * dt)

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import os
 
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -26,6 +25,7 @@ from baselines.observations import observed_parents
 from formation_env import RobotParams, leader_follower_v0
 from formation_env.formation import PRESETS, preset
 from formation_env.geometry import centre_from_output_point
+from formation_env.metrics import wheel_sign_changes
 from formation_env.robot import wheel_speeds
 
 #: examples per fuzz test: bounded in CI; ``FUZZ_EXAMPLES=2000`` digs deeper
@@ -54,21 +54,16 @@ def settle(formation, dynamics: str, seed: int, robot: RobotParams = ROBOT, step
     obs, infos = env.reset(seed=seed)
     policy = NavigationFunctionPolicy.for_env(env, **options)
     spec = env.unwrapped.spec
-    signs: dict[str, np.ndarray] = {}
-    changes = 0
+    tail = []  # the commands of the last TAIL steps, (TAIL, followers, 2)
     for t in range(steps):
         actions = policy(obs)
         if t >= steps - TAIL:
-            for agent, (v, w) in actions.items():
-                s = np.sign(wheel_speeds(float(v), float(w), robot.wheel_base))
-                if agent in signs:
-                    changes += int(np.sum(s * signs[agent] < 0))
-                signs[agent] = s
+            tail.append([actions[agent] for agent in spec.formation.agents])
         obs, _, terminations, _, infos = env.step(actions)
         if any(terminations.values()):
             return None
     env.close()
-    return infos, changes / (TAIL * spec.dt)
+    return infos, wheel_sign_changes(tail, robot.wheel_base, spec.dt)
 
 
 def worst(formation, dynamics, seeds=SEEDS, **options):

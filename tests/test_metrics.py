@@ -232,3 +232,22 @@ def test_metrics_are_ordered_and_scale_with_the_error(values, u):
     assert M.lfs_gain(t, 2.0 * e, u, settle=0.0, min_start=0.0) == pytest.approx(2.0 * gamma)
     settle = M.settling_time(t, e, hold=0.0)
     assert math.isnan(settle) or t[0] <= settle <= t[-1]
+
+
+def test_wheel_sign_changes_count_every_reversal_of_every_wheel_per_second():
+    base = 0.1
+    # one follower: forward, turning left hard (right wheel +, left wheel −), forward, backward
+    actions = [[(0.1, 0.0)], [(0.0, 4.0)], [(0.1, 0.0)], [(-0.1, 0.0)]]
+    # right wheel: + + + −  → 1 change; left wheel: + − + −  → 3 changes; over 4 steps of 0.5 s
+    assert M.wheel_sign_changes(actions, base, 0.5) == pytest.approx(4 / 2.0)
+    # a wheel at exactly zero is neither sign: no reversal through it is counted
+    assert M.wheel_sign_changes([[(0.0, 0.0)], [(0.1, 0.0)], [(0.0, 0.0)]], base, 1.0) == 0.0
+    # followers add up; no step: nan
+    two = [[(0.1, 0.0), (0.1, 0.0)], [(-0.1, 0.0), (0.1, 0.0)]]
+    assert M.wheel_sign_changes(two, base, 1.0) == pytest.approx(2 / 2.0)
+    assert math.isnan(M.wheel_sign_changes(np.zeros((0, 2, 2)), base, 0.05))
+    for bad in (np.zeros((3, 2)), [[(math.nan, 0.0)]]):
+        with pytest.raises(ValueError, match="actions"):
+            M.wheel_sign_changes(bad, base, 0.05)
+    with pytest.raises(ValueError, match="dt"):
+        M.wheel_sign_changes(two, base, 0.0)
