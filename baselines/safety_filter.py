@@ -454,12 +454,12 @@ class SafetyFilter:
         agents = [a for a in self.agents if a in observations]
         if not agents:
             return {}
-        for a in agents:  # shape first: the wrapped policy sees only its part
+        inner_obs = {}
+        for a in agents:  # shape first, every follower before the policy: it sees only its part
             obs = observations[a]
             if getattr(obs, "ndim", 1) != 1:
                 raise ValueError(f"observation of {a} must be a vector, got shape {np.shape(obs)}")
-            self._split(np.asarray(obs), a)
-        inner_obs = {a: self._split(np.asarray(observations[a]), a)[1] for a in agents}
+            inner_obs[a] = self._split(np.asarray(obs), a)[1]
         commands = self.policy(inner_obs, infos)
         quick = [self._quick(a, observations[a], commands[a]) for a in agents]
         if not any(violated for violated, _ in quick):  # nothing to change: the policy's own arrays
