@@ -94,10 +94,13 @@ def test_the_qp_meets_every_constraint_and_no_feasible_command_is_closer(problem
     slack = normals[valid] @ w - bounds[valid]
     assert (slack >= -1e-9).all(), slack
     ref = _reference_qp(w0, normals, bounds, valid) if scipy_optimize is not None else None
+    change = ((w - w0) ** 2).sum()
+    # round-off of a squared distance: a few ulps of its size (at 2e7, one ulp is 4e-9)
+    ulps = 1e-12 * change
     if ref is not None:  # minimal change: no feasible point closer to w0 than the exact answer
-        assert ((w - w0) ** 2).sum() <= ref.fun + 1e-9
+        assert change <= ref.fun + 1e-9 + ulps
     if on_grid.any():  # nor a feasible point of the grid
-        assert (((grid[on_grid] - w0) ** 2).sum(1) >= ((w - w0) ** 2).sum() - 1e-9).all()
+        assert (((grid[on_grid] - w0) ** 2).sum(1) >= change - 1e-9 - ulps).all()
     rng = np.random.default_rng(0)  # and none on a cloud of random points around it
     cloud = w + rng.normal(scale=0.3, size=(4000, 2))
     feasible = ((cloud @ normals[valid].T - bounds[valid]) >= 0.0).all(axis=1)
