@@ -86,7 +86,8 @@ from formation_env.observation import (
 from formation_env.robot import RobotParams, drive_step_array, lag_factor
 from formation_env.validation import integer, number
 
-__all__ = ["FEATURE_SIZE", "GateOptions", "MotionGate", "ResidualCore", "ResidualPolicy", "features", "nf_batch"]
+__all__ = ["FEATURE_SIZE", "GateOptions", "MotionGate", "ResidualCore", "ResidualPolicy", "feedforward_command",
+           "features", "goal_velocity", "nf_batch"]
 
 #: the feature layout of this module (:func:`features`), as the policy file names it
 FEATURES = "residual_v1"
@@ -106,12 +107,17 @@ class GateOptions:
     floor: float = 0.01  #: τ_min, m/s: the threshold without noise (dead-reckoning error in pymunk)
     #: β: the share of the follower's own motion its dead reckoning may miss (pymunk's joints)
     own: float = 0.05
+    #: whether the gated correction carries the goal's estimated velocity (eqs. R6–R8) besides
+    #: the learned term; files written before it existed have none (``False``)
+    feedforward: bool = False
 
     def __post_init__(self) -> None:
         integer("gate window (samples)", self.window, minimum=3, maximum=10_000)
         number("gate kappa", self.kappa, positive=True, maximum=100.0)
         number("gate floor (m/s)", self.floor, positive=True, maximum=10.0)
         number("gate own-motion share", self.own, minimum=0.0, maximum=10.0)
+        if not isinstance(self.feedforward, (bool, np.bool_)):
+            raise TypeError(f"feedforward must be True or False, got {self.feedforward!r}")
 
 
 def slope_weights(window: int) -> np.ndarray:
@@ -215,7 +221,20 @@ class MotionGate:
         count = np.where(fresh, 1, np.minimum(self.count[idx] + 1, self.options.window))
         self.count[idx] = count
         self.started[idx] = True
-        return self._estimate(samples, count, obs, cos, sin, own.max(axis=1))
+        out = self._estimate(samples, count, obs, cos, sin, own.max(axis=1))
+        out["turn"] = ring[:, -1, 2] - td  # own rotation since the observation was taken (rad)
+        if self.options.feedforward:
+            out["feedforward"] = feedforward_command(obs, out["velocity"], out["turn"], self.lag, d)
+        else:
+            out["feedforward"] = np.zeros((len(idx), 2))
+        return out
+
+    @property
+    def lag(self) -> float:
+        """s: how old the fitted velocities are, ``((W − 1) / 2 + latency) Δt`` (eq. R7): a
+        least-squares slope is the velocity at its window's centre, and the window ends at the
+        observation, ``latency`` steps old."""
+        return ((self.options.window - 1) / 2.0 + self.latency) * self.dt
 
     def _estimate(self, samples: np.ndarray, count: np.ndarray, obs: np.ndarray, cos: np.ndarray,
                   sin: np.ndarray, own: np.ndarray) -> dict[str, np.ndarray]:
@@ -247,6 +266,52 @@ class MotionGate:
             "threshold": tau[rows, worst],
             "velocity": velocity,
         }
+
+
+def goal_velocity(obs: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The velocity (m/s) of the follower's goal and the parents' mean turn rate (rad/s), in the
+    follower's frame at the observation, from each observed parent ``k``'s fitted velocity
+    ``ṙ_k`` and turn rate ``φ̇_k`` (``velocity``, ``(n, slots, 3)``, as :meth:`MotionGate.update`
+    returns it) and its goal offset seen from the follower, ``o_k = R(φ_k − θ) goal_k``::
+
+        ġ_k = ṙ_k + φ̇_k J o_k,     J (x, y) = (−y, x)                                  (R6)
+
+    averaged over the parents present (one formation moving rigidly gives every parent the same
+    ``ġ``). Returns ``(ġx, ġy, φ̄̇)``, each ``(n,)``."""
+    n = len(obs)
+    gx, gy, turn, count = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
+    for k in range(MAX_PARENTS):
+        base = k * SLOT_SIZE
+        present = obs[:, base + MASK] > 0.5
+        c, s = obs[:, base + HEADING], obs[:, base + HEADING + 1]
+        ox = c * obs[:, base + GOAL] - s * obs[:, base + GOAL + 1]
+        oy = s * obs[:, base + GOAL] + c * obs[:, base + GOAL + 1]
+        w = velocity[:, k, 2]
+        gx += np.where(present, velocity[:, k, 0] - w * oy, 0.0)
+        gy += np.where(present, velocity[:, k, 1] + w * ox, 0.0)
+        turn += np.where(present, w, 0.0)
+        count += present
+    count = np.maximum(count, 1.0)
+    return gx / count, gy / count, turn / count
+
+
+def feedforward_command(obs: np.ndarray, velocity: np.ndarray, turn: np.ndarray, lag: float,
+                        d: float) -> np.ndarray:
+    """The command ``(v, ω)`` (m/s, rad/s, ``(n, 2)``) that moves the follower's output point with
+    its goal: ``ġ`` of :func:`goal_velocity`, turned forward by what the formation turned during the
+    estimate's age ``lag`` (s) and back by the follower's own rotation ``turn`` (rad) since the
+    observation, into the follower's present frame::
+
+        ġ' = R(φ̄̇ lag − turn) ġ                                                          (R7)
+        u_ff = (ġ'_x, ġ'_y / d)          (the output point moves as ṗ = (v, d ω))          (R8)
+    """
+    gx, gy, rate = goal_velocity(obs, velocity)
+    angle = rate * lag - turn
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.empty((len(obs), 2))
+    out[:, 0] = c * gx - s * gy
+    out[:, 1] = (s * gx + c * gy) / d
+    return out
 
 
 def features(obs: np.ndarray, u_nf: np.ndarray, gate: np.ndarray, velocity: np.ndarray,
@@ -351,13 +416,19 @@ class ResidualCore:
         out["features"] = features(obs, u_nf, out["gate"], out["velocity"], self.robot.v_max, self.robot.omega_max)
         return out
 
-    def compose(self, u_nf: np.ndarray, gate: np.ndarray, correction: np.ndarray) -> np.ndarray:
-        """Eq. (R1): ``sat(u_NF + g δ_max ⊙ clip(a, −1, 1))`` for corrections ``a`` ``(n, 2)``;
-        a row with ``g = 0`` is ``u_NF`` exactly (not even saturated again)."""
+    def compose(self, u_nf: np.ndarray, gate: np.ndarray, correction: np.ndarray,
+                feedforward: np.ndarray | None = None) -> np.ndarray:
+        """Eq. (R1): ``sat(u_NF + g δ_max ⊙ clip(a, −1, 1))`` for corrections ``a`` ``(n, 2)``,
+        or with the ``feedforward`` ``u_ff`` of eq. (R8) ``sat(u_NF + g clip(u_ff + δ_max ⊙ clip(a,
+        −1, 1), −δ_max, δ_max))`` (R1'); a row with ``g = 0`` is ``u_NF`` exactly (not even
+        saturated again)."""
         u = np.array(u_nf, dtype=np.float64)
         open_ = gate > 0.0
         if open_.any():
-            delta = gate[open_, None] * self.delta_max * np.clip(correction[open_], -1.0, 1.0)
+            delta = self.delta_max * np.clip(correction[open_], -1.0, 1.0)
+            if feedforward is not None:
+                delta = np.clip(feedforward[open_] + delta, -self.delta_max, self.delta_max)
+            delta = gate[open_, None] * delta
             v, w = saturate_scale(u[open_, 0] + delta[:, 0], u[open_, 1] + delta[:, 1],
                                   self.robot.v_max, self.robot.omega_max)
             u[open_, 0], u[open_, 1] = v, w
@@ -398,7 +469,8 @@ class ResidualPolicy:
         mlp["format"] = np.str_(FORMAT)
         self.mlp = NumpyMLPPolicy(mlp, source)
         self.source = source
-        self.gate_options = GateOptions(checked["gate_window"], checked["gate_kappa"], checked["gate_floor"])
+        self.gate_options = GateOptions(checked["gate_window"], checked["gate_kappa"], checked["gate_floor"],
+                                        feedforward=checked["gate_feedforward"])
         options = dict(checked["nf_options"])
         if (pose_noise > 0 or heading_noise > 0) and "ridge_delta" not in checked["nf_options_given"]:
             options["ridge_delta"] = 0.05  # as NavigationFunctionPolicy.for_env does with noise (§5)
@@ -469,7 +541,8 @@ class ResidualPolicy:
         correction = np.zeros((len(idx), 2))
         if (gate > 0).any():
             correction[gate > 0] = self.mlp.normalised_actions(seen["features"][gate > 0])
-        return core.compose(seen["u_nf"], gate, correction), seen
+        ff = seen["feedforward"] if self.gate_options.feedforward else None
+        return core.compose(seen["u_nf"], gate, correction, ff), seen
 
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
         """``(v, ω)`` (m/s, rad/s, float32) of every observed follower; ``infos`` is not used."""
@@ -491,6 +564,7 @@ class ResidualPolicy:
                 "gate": float(seen["gate"][j]), "motion": float(seen["motion"][j]),
                 "threshold": float(seen["threshold"][j]),
                 "delta": (float(u[j, 0] - seen["u_nf"][j, 0]), float(u[j, 1] - seen["u_nf"][j, 1])),
+                "feedforward": (float(seen["feedforward"][j, 0]), float(seen["feedforward"][j, 1])),
                 "nf": self.core.diagnostics[idx[j]],
             }
         return out
@@ -534,6 +608,7 @@ def residual_file_arrays(mlp_arrays: Mapping[str, Any], *, delta_max: Sequence[f
         format=np.str_(RESIDUAL_FORMAT), format_version=np.int64(1), features=np.str_(FEATURES),
         obs_size=np.int64(FEATURE_SIZE), history=np.int64(1), action_low=-delta, action_high=delta,
         gate_window=np.int64(gate.window), gate_kappa=np.float64(gate.kappa), gate_floor=np.float64(gate.floor),
+        gate_feedforward=np.int64(gate.feedforward),
         nf_json=np.str_(json.dumps(options, sort_keys=True)),
     )
     return arrays

@@ -51,9 +51,12 @@ def random_arrays(seed: int = 0, hidden: int = 32, delta_max=(0.3, 3.0), gate: G
     return residual_file_arrays(mlp, delta_max=delta_max, gate=gate or GateOptions())
 
 
-@pytest.fixture(scope="module")
-def policy_path(tmp_path_factory):
-    return write_policy_npz(random_arrays(), tmp_path_factory.mktemp("residual") / "residual.npz")
+@pytest.fixture(scope="module", params=[False, True], ids=["learned", "feedforward"])
+def policy_path(tmp_path_factory, request):
+    """A random strong residual, with and without the goal-velocity feedforward (R6–R8): the
+    guarantee at rest must hold for both structures."""
+    arrays = random_arrays(gate=GateOptions(feedforward=request.param))
+    return write_policy_npz(arrays, tmp_path_factory.mktemp("residual") / "residual.npz")
 
 
 def run(env, policy, seed):
@@ -385,7 +388,9 @@ def test_train_residual_general_writes_a_residual_policy_that_any_formation_load
 
     config = json.loads((out / "config.json").read_text())
     assert config["task"]["formation"] == "general" and len(config["task"]["members"]) == len(PRESETS.names()) + 1
-    assert config["delta_max"] == [0.2, 2.5] and "--algo residual" in config["command"]
+    assert config["delta_max"] == [0.3, 2.5] and "--algo residual" in config["command"]
+    assert config["feedforward"] is True and "--feedforward" in config["command"]
+    assert int(read_policy_arrays(out / "policy.npz")["gate_feedforward"]) == 1
     curve = (out / "eval_curve.csv").read_text().splitlines()
     assert curve[0].startswith("timesteps,eval_error_m") and len(curve) >= 3
     for name in PRESETS.names():

@@ -310,9 +310,11 @@ def _local_errors(venv: Any) -> np.ndarray:
     return np.asarray(infos.get("final_info", infos)["local_error"], dtype=np.float64).reshape(-1)
 
 
-#: the residual's correction bound of a training run (m/s, rad/s): about the leader's top speed in
-#: v, and in ω the turn rate that moves the output point sideways at 0.1 m/s (ṗ_y = d ω, d = 0.04 m)
-DELTA_MAX = (0.2, 2.5)
+#: the residual's correction bound of a training run (m/s, rad/s): in v the speed of a goal on the
+#: outside of the fastest turn trained on (0.25 m/s leaders; a goal 0.3 m out on a 1 m radius moves
+#: 1.3 times as fast as the leader), in ω the turn rate that moves the output point sideways at
+#: 0.1 m/s (ṗ_y = d ω, d = 0.04 m)
+DELTA_MAX = (0.3, 2.5)
 
 
 class ResidualVecEnv(VecEnvWrapper):
@@ -347,7 +349,8 @@ class ResidualVecEnv(VecEnvWrapper):
 
     def step_async(self, actions: np.ndarray) -> None:
         a = np.asarray(actions, dtype=np.float64).reshape(-1, 2)
-        u = self.core.compose(self._seen["u_nf"], self._seen["gate"], a)
+        ff = self._seen["feedforward"] if self.core.gate.options.feedforward else None
+        u = self.core.compose(self._seen["u_nf"], self._seen["gate"], a, ff)
         base = _base(self.venv)
         self.venv.step_async((u - base._centre) / base._half)
 

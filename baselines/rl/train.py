@@ -108,10 +108,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="ppo, sac, or residual: PPO learns a bounded correction of the navigation function "
                         "that vanishes with the parents at rest (baselines.residual)")
     g.add_argument("--delta-max", default=None,
-                   help="residual: the correction's bound 'v,omega' in m/s and rad/s (default 0.2,2.5)")
+                   help="residual: the correction's bound 'v,omega' in m/s and rad/s (default 0.3,2.5)")
     g.add_argument("--gate-window", type=int, default=None,
                    help="residual: samples of the motion gate's least-squares fit (default 20 = 1 s; its "
                         "threshold follows the window, eq. R3 of docs/residual.md)")
+    g.add_argument("--feedforward", action=argparse.BooleanOptionalAction, default=None,
+                   help="residual: the gated correction carries the goal's estimated velocity besides the learned "
+                        "term (eqs. R6-R8 of docs/residual.md; the default); --no-feedforward: the learned term alone")
     g.add_argument("--timesteps", type=int, default=1_000_000, help="follower-steps to train (default 1M)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--n-envs", type=int, default=None,
@@ -185,10 +188,12 @@ def command_line(args: argparse.Namespace, task=None, params: dict[str, Any] | N
         values.pop("random_formations", None)
     if "vector" in values and values["vector"] is None:  # resolved, so that the command says which env
         values["vector"] = values.get("dynamics") == "kinematic"
+    if values.get("algo") == "residual" and values.get("feedforward") is None:
+        values["feedforward"] = True
     parts = ["formation-env", "train"]
     for key, value in values.items():
-        if key == "vector" and value is False:
-            parts.append("--no-vector")
+        if key in ("vector", "feedforward") and value is False:
+            parts.append("--no-" + key)
             continue
         if value is None or value is False:
             continue
@@ -204,6 +209,10 @@ def _check(args: argparse.Namespace) -> None:
                           ("max_cycles", 1), ("eval_episodes", 0), ("eval_every", 0), ("random_formations", 0)):
         if getattr(args, name, minimum) < minimum:
             raise ValueError(f"--{name.replace('_', '-')} must be ≥ {minimum}, got {getattr(args, name)}")
+    if args.algo != "residual":
+        for name in ("feedforward", "gate_window", "delta_max"):
+            if getattr(args, name, None) is not None:
+                raise ValueError(f"--{name.replace('_', '-')} is an option of --algo residual, not --algo {args.algo}")
     if args.algo == "residual":
         delta_max(args)
         gate_options(args)
@@ -238,13 +247,15 @@ def delta_max(args: argparse.Namespace) -> tuple[float, float]:
 
 
 def gate_options(args: argparse.Namespace) -> GateOptions:
-    """The residual's motion gate of ``--gate-window`` (default :class:`baselines.residual.GateOptions`);
-    ``ValueError`` naming the option for a window outside 3–10000 samples."""
+    """The residual's motion gate of ``--gate-window`` (default :class:`baselines.residual.GateOptions`)
+    and ``--feedforward`` (default on); ``ValueError`` naming the option for a window outside
+    3–10000 samples."""
     window = getattr(args, "gate_window", None)
-    if window is None:
-        return GateOptions()
+    feedforward = getattr(args, "feedforward", None)
+    feedforward = True if feedforward is None else bool(feedforward)
     try:
-        return GateOptions(window=window)
+        return GateOptions(feedforward=feedforward) if window is None else GateOptions(window=window,
+                                                                                        feedforward=feedforward)
     except ValueError as err:
         raise ValueError(f"--gate-window: {err}") from None
 
@@ -325,6 +336,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "followers": venv.agents,
         "history": args.history,
         "delta_max": list(delta_max(args)) if args.algo == "residual" else None,
+        "feedforward": gate_options(args).feedforward if args.algo == "residual" else None,
         "action_low": venv.robot_action_space.low.tolist(),
         "action_high": venv.robot_action_space.high.tolist(),
         "versions": versions(),

@@ -1,0 +1,179 @@
+"""The residual's feedforward (eqs. R6–R8 of ``docs/residual.md``): the goal's velocity from the
+parents' fitted motion, and the command that moves the output point with it.
+
+Spec: for a formation moving rigidly, the goal velocity read from each parent is the true velocity
+of the follower's goal; the command moves the output point at exactly that velocity; inside the
+residual it is gated (shut with the parents at rest, ``tests/test_residual.py``) and bounded by
+``δ_max``; in closed loop on a steady circle it removes most of the navigation function's lag.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from baselines.nf_policy import NavigationFunctionPolicy
+from baselines.policy_file import read_policy_arrays
+from baselines.residual import (
+    FEATURE_SIZE,
+    GateOptions,
+    ResidualPolicy,
+    feedforward_command,
+    goal_velocity,
+    residual_file_arrays,
+)
+from formation_env import leader_follower_v0
+from formation_env.leaders import Circle
+from formation_env.observation import GOAL, HEADING, MASK, OBS_SIZE, REF, SLOT_SIZE
+
+write_policy_npz = pytest.importorskip("baselines.rl.export", reason="the rl extra").write_policy_npz
+
+FUZZ = settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", "40")), deadline=None,
+                suppress_health_check=[HealthCheck.too_slow])
+coord = st.floats(-2.0, 2.0, allow_nan=False)
+angle = st.floats(-math.pi, math.pi, allow_nan=False)
+speed = st.floats(-0.5, 0.5, allow_nan=False)
+
+
+def rot(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+J = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+@FUZZ
+@given(follower=st.tuples(coord, coord, angle), parents=st.lists(st.tuples(coord, coord, angle), min_size=1,
+       max_size=2), goal=st.tuples(coord, coord), centre=st.tuples(coord, coord), v=st.tuples(speed, speed),
+       omega=st.floats(-1.0, 1.0, allow_nan=False))
+def test_a_rigid_motion_gives_every_parent_the_goals_true_velocity(follower, parents, goal, centre, v, omega):
+    """Every point x of a formation moving rigidly has the velocity V + Ω J (x − c). The parents'
+    fitted motion (their reference points' velocities and turn rate, in the follower's frame) and
+    their goal offsets give the follower's goal exactly that velocity (R6), whether it has one parent
+    or two."""
+    p, theta = np.array(follower[:2]), follower[2]
+    g, c, V = np.array(goal), np.array(centre), np.array(v)
+    obs = np.zeros((1, OBS_SIZE))
+    velocity = np.zeros((1, 2, 3))
+    to_follower = rot(-theta)
+    for k, (x, y, phi) in enumerate(parents):
+        r = np.array([x, y])
+        base = k * SLOT_SIZE
+        obs[0, base + MASK] = 1.0
+        obs[0, base + REF:base + REF + 2] = to_follower @ (r - p)
+        obs[0, base + HEADING:base + HEADING + 2] = (math.cos(phi - theta), math.sin(phi - theta))
+        obs[0, base + GOAL:base + GOAL + 2] = rot(-phi) @ (g - r)  # the offset in the parent's frame
+        velocity[0, k, :2] = to_follower @ (V + omega * J @ (r - c))
+        velocity[0, k, 2] = omega
+    gx, gy, rate = goal_velocity(obs, velocity)
+    expected = to_follower @ (V + omega * J @ (g - c))
+    assert gx[0] == pytest.approx(expected[0], abs=1e-12)
+    assert gy[0] == pytest.approx(expected[1], abs=1e-12)
+    assert rate[0] == pytest.approx(omega, abs=1e-15)
+
+
+@FUZZ
+@given(gv=st.tuples(speed, speed), rate=st.floats(-1.0, 1.0, allow_nan=False), lag=st.floats(0.0, 2.0),
+       turn=st.floats(-1.0, 1.0, allow_nan=False), d=st.floats(0.01, 0.2))
+def test_the_command_moves_the_output_point_with_the_goal_turned_to_now(gv, rate, lag, turn, d):
+    """(R7)–(R8): the output point of a unicycle moves as ṗ = (v, d ω) in its own frame, so the
+    command is the goal velocity turned by what the formation turned during the estimate's age and
+    back by the follower's own rotation since the observation, with its lateral part over d."""
+    obs = np.zeros((1, OBS_SIZE))
+    obs[0, MASK] = 1.0
+    obs[0, HEADING] = 1.0  # zero goal offset: ġ is the parent's velocity
+    velocity = np.array([[[gv[0], gv[1], rate], [0.0, 0.0, 0.0]]])
+    u = feedforward_command(obs, velocity, np.array([turn]), lag, d)
+    now = rot(rate * lag - turn) @ np.array(gv)
+    assert u[0, 0] == pytest.approx(now[0], abs=1e-12)
+    assert u[0, 1] * d == pytest.approx(now[1], abs=1e-12)
+    assert np.hypot(u[0, 0], u[0, 1] * d) == pytest.approx(math.hypot(*gv), abs=1e-12)
+
+
+def zero_correction_file(tmp_path, feedforward: bool, delta_max=(0.3, 2.5)):
+    """A residual whose learned term is zero: the correction is the feedforward alone (or nothing)."""
+    hidden = 8
+    mlp = {"n_layers": np.int64(2), "activation": np.str_("tanh"), "output": np.str_("clip"),
+           "mean_clip": np.float64(np.inf), "algo": np.str_("ppo"),
+           "W0": np.ones((hidden, FEATURE_SIZE), np.float32), "b0": np.zeros(hidden, np.float32),
+           "W1": np.zeros((2, hidden), np.float32), "b1": np.zeros(2, np.float32),
+           "obs_norm": np.int64(0), "env_json": np.str_("{}"), "meta_json": np.str_("{}")}
+    arrays = residual_file_arrays(mlp, delta_max=delta_max, gate=GateOptions(feedforward=feedforward))
+    return write_policy_npz(arrays, tmp_path / f"ff_{int(feedforward)}.npz")
+
+
+def episode(env, policy, seed=0):
+    obs, _ = env.reset(seed=seed)
+    policy.reset()
+    errors, deltas = [], []
+    while env.agents:
+        a = policy(obs)
+        if isinstance(policy, ResidualPolicy):
+            deltas.append([policy.diagnostics[k]["delta"] for k in sorted(a)])
+        obs, _, _, _, infos = env.step(a)
+        errors.append([infos[k]["local_error"] for k in sorted(infos)])
+    return np.array(errors), np.array(deltas)
+
+
+def test_on_a_steady_circle_the_feedforward_removes_most_of_the_laws_lag(tmp_path):
+    """Triangle on the 0.2 m/s circle (radius 1 m), started in formation: the navigation function
+    trails by about 0.1 m; with the goal's velocity fed forward the steady error (last 20 s) is below
+    a quarter of it, and every step's correction stays within δ_max."""
+    env = leader_follower_v0.parallel_env(formation="triangle", leader=Circle(v=0.2, radius=1.0),
+                                          init="formation", dynamics="kinematic", max_cycles=1200)
+    nf, _ = episode(env, NavigationFunctionPolicy.for_env(env))
+    ff, deltas = episode(env, ResidualPolicy.for_env(env, zero_correction_file(tmp_path, True)))
+    off, off_deltas = episode(env, ResidualPolicy.for_env(env, zero_correction_file(tmp_path, False)))
+    steady = slice(-400, None)
+    assert nf[steady].mean() > 0.05
+    assert ff[steady].mean() < 0.25 * nf[steady].mean()
+    assert np.array_equal(off, nf) and np.all(off_deltas == 0.0)  # no feedforward, zero MLP: NF itself
+    assert np.all(np.abs(deltas[..., 0]) <= 0.3 + 1e-6) and np.all(np.abs(deltas[..., 1]) <= 2.5 + 1e-6)
+    assert np.abs(deltas[..., 0]).max() > 0.1  # the feedforward acted
+
+
+def test_a_file_without_the_key_has_no_feedforward(tmp_path):
+    path = zero_correction_file(tmp_path, False)
+    arrays = dict(read_policy_arrays(path))
+    arrays.pop("gate_feedforward")
+    path = write_policy_npz(arrays, tmp_path / "old.npz")
+    env = leader_follower_v0.parallel_env(formation="triangle")
+    assert ResidualPolicy.for_env(env, path).gate_options.feedforward is False
+
+
+@pytest.mark.parametrize("value", [2, -1])
+def test_a_bad_feedforward_key_is_refused_naming_it(tmp_path, value):
+    from baselines.policy_file import PolicyFileError
+
+    arrays = dict(read_policy_arrays(zero_correction_file(tmp_path, True)))
+    arrays["gate_feedforward"] = np.int64(value)
+    path = write_policy_npz(arrays, tmp_path / "bad.npz")
+    with pytest.raises(PolicyFileError, match="gate_feedforward"):
+        ResidualPolicy.for_env(leader_follower_v0.parallel_env(formation="triangle"), path)
+
+
+def test_feedforward_must_be_a_bool():
+    with pytest.raises(TypeError, match="feedforward"):
+        GateOptions(feedforward=1)
+
+
+def test_train_records_no_feedforward_and_refuses_it_outside_the_residual(tmp_path):
+    from formation_env.apps.cli import main
+
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "residual", "--formation", "triangle", "--no-feedforward", "--timesteps", "200",
+            "--n-envs", "4", "--n-steps", "16", "--batch-size", "64", "--n-epochs", "1", "--max-cycles", "20",
+            "--eval-episodes", "0", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    assert int(read_policy_arrays(out / "policy.npz")["gate_feedforward"]) == 0
+    import json
+
+    config = json.loads((out / "config.json").read_text())
+    assert config["feedforward"] is False and "--no-feedforward" in config["command"]
+    assert main(["train", "--algo", "ppo", "--feedforward", "--timesteps", "10", "--out", str(tmp_path / "x"),
+                 "--quiet"]) == 2
