@@ -55,7 +55,7 @@ def make_residual(env: Any, seed: int | None = None, path: str | os.PathLike[str
 
 
 #: policies by the name the command line uses, each a factory ``f(env, seed=None, **options)``;
-#: "+ff" marks privileged feed-forward. Register your own with one line (README, "Extending").
+#: "+ff" marks privileged feed-forward, "+ff_est" one estimated from the observations. Register your own with one line (README, "Extending").
 POLICIES: Registry[PolicyFactory] = Registry("policy")
 POLICIES.register("nf", factory(NavigationFunctionPolicy), summary="navigation functions (the paper's law)")
 POLICIES.register("ll", factory(SeparationSeparationPolicy), summary="separation-separation (l-l), no feed-forward")
@@ -75,6 +75,14 @@ def make_ppo_general(env: Any, seed: int | None = None) -> NumpyMLPPolicy:
 
 POLICIES.register("ppo_general", make_ppo_general,
                   summary="plain PPO trained on every preset and random formations (for comparison)")
+def make_nf_ff_est(env: Any, seed: int | None = None) -> ResidualPolicy:
+    """The navigation function plus the feedforward of its goal's estimated velocity, gated and
+    bounded as in the residual policy, with no learned term (:meth:`ResidualPolicy.feedforward_only`)."""
+    return ResidualPolicy.feedforward_only(env)
+
+
+POLICIES.register("nf+ff_est", make_nf_ff_est,
+                  summary="navigation functions plus the goal's velocity estimated from the observations, fed forward")
 POLICIES.register("residual", make_residual,
                   summary="navigation functions plus a learned correction that vanishes with the parents at rest")
 
@@ -114,6 +122,8 @@ for _name in ("nf", "ll", "lpsi"):
                       summary=f"{_name} inside the safety filter (needs neighbours in the observation)")
 POLICIES.register("learned" + FILTER_SUFFIX, filtered(make_learned_inner, ("allow_other_formation",)),
                   summary="the shipped learned policy inside the safety filter (needs neighbours)")
+POLICIES.register("nf+ff_est" + FILTER_SUFFIX, filtered(make_nf_ff_est),
+                  summary="nf+ff_est inside the safety filter (needs neighbours)")
 POLICIES.register("residual" + FILTER_SUFFIX, filtered(make_residual, ("path",)),
                   summary="the residual policy inside the safety filter (needs neighbours)")
 

@@ -96,6 +96,8 @@ FEATURE_SIZE = RESIDUAL_FEATURES[FEATURES]
 #: velocity features are in units of this speed (m/s) and turn rate (rad/s), so they are O(1)
 VELOCITY_UNIT = 0.1
 TURN_UNIT = 1.0
+#: the feedforward-only follower's bound (m/s, rad/s): the training default's
+FEEDFORWARD_BOUND = (0.3, 2.5)
 
 
 @dataclass(frozen=True)
@@ -521,6 +523,23 @@ class ResidualPolicy:
                    spec.pose_noise, spec.heading_noise, source=str(path), agents=list(env.possible_agents),
                    substep=world_substep(spec))
 
+    @classmethod
+    def feedforward_only(cls, env: Any, delta_max: Sequence[float] = FEEDFORWARD_BOUND) -> ResidualPolicy:
+        """The navigation function plus the gated feedforward alone (eqs. R1, R6–R8 with a zero
+        learned term): an analytic follower that estimates its goal's velocity from what it
+        observes (no privileged state). ``delta_max`` (m/s, rad/s) bounds the feedforward."""
+        spec = _spec(env)
+        if getattr(spec, "shape", "parent") != "parent":
+            raise ValueError(f"nf+ff_est acts on the paper's goals (shape='parent'); this env has shape={spec.shape!r}")
+        bound = tuple(number(f"delta_max[{i}]", x, minimum=0.0) for i, x in enumerate(delta_max))
+        if len(bound) != 2:
+            raise ValueError(f"delta_max must be (v m/s, ω rad/s), got {delta_max!r}")
+        policy = cls(zero_correction_arrays(bound), spec.formation, spec.robot, spec.dt, spec.latency,
+                     spec.pose_noise, spec.heading_noise, source="nf+ff_est", agents=list(env.possible_agents),
+                     substep=world_substep(spec))
+        policy.label = "nf+ff_est"
+        return policy
+
     def check_formation(self, formation: FormationSpec, *, allow_other_formation: bool = False) -> None:
         """Any formation the navigation function serves: the correction is bounded and vanishes
         with the parents at rest, so nothing depends on the formation trained on."""
@@ -612,3 +631,13 @@ def residual_file_arrays(mlp_arrays: Mapping[str, Any], *, delta_max: Sequence[f
         nf_json=np.str_(json.dumps(options, sort_keys=True)),
     )
     return arrays
+
+
+def zero_correction_arrays(delta_max: Sequence[float]) -> dict[str, Any]:
+    """The arrays of a residual whose learned term is zero everywhere and whose correction is the
+    feedforward alone (:meth:`ResidualPolicy.feedforward_only`)."""
+    mlp = {"n_layers": np.int64(1), "activation": np.str_("tanh"), "output": np.str_("clip"),
+           "mean_clip": np.float64(np.inf), "algo": np.str_("none"),
+           "W0": np.zeros((2, FEATURE_SIZE), np.float32), "b0": np.zeros(2, np.float32),
+           "obs_norm": np.int64(0), "env_json": np.str_("{}"), "meta_json": np.str_("{}")}
+    return residual_file_arrays(mlp, delta_max=delta_max, gate=GateOptions(feedforward=True))

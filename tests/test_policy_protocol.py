@@ -44,7 +44,8 @@ FUZZ = settings(
 
 #: every name the command line and the applications offered before the registry, the residual and the filtered ones
 NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned", "residual", "ppo_general",
-         "nf+filter", "ll+filter", "lpsi+filter", "learned+filter", "residual+filter")
+         "nf+ff_est", "nf+filter", "ll+filter", "lpsi+filter", "learned+filter", "nf+ff_est+filter",
+         "residual+filter")
 
 
 def triangle_env(neighbours=0):

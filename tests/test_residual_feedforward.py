@@ -177,3 +177,18 @@ def test_train_records_no_feedforward_and_refuses_it_outside_the_residual(tmp_pa
     assert config["feedforward"] is False and "--no-feedforward" in config["command"]
     assert main(["train", "--algo", "ppo", "--feedforward", "--timesteps", "10", "--out", str(tmp_path / "x"),
                  "--quiet"]) == 2
+
+
+def test_nf_ff_est_is_the_residual_with_the_feedforward_alone(tmp_path):
+    """The registered analytic follower ``nf+ff_est`` is the residual structure with a zero learned
+    term: the same commands, step for step, as a residual file whose MLP outputs zero."""
+    from baselines import make_policy
+
+    env = leader_follower_v0.parallel_env(formation="diamond", leader="random", init="random", dynamics="kinematic",
+                                          max_cycles=300, pose_noise=0.002, latency=1)
+    mine, _ = episode(env, make_policy("nf+ff_est", env), seed=3)
+    theirs, _ = episode(env, ResidualPolicy.for_env(env, zero_correction_file(tmp_path, True)), seed=3)
+    assert np.array_equal(mine, theirs)
+    assert make_policy("nf+ff_est", env).label == "nf+ff_est"
+    with pytest.raises(ValueError, match="shape"):
+        make_policy("nf+ff_est", __import__("formation_env").leader_follower_v1.parallel_env())
