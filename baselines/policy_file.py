@@ -22,7 +22,7 @@ FORMAT = "formation_env.mlp_policy"
 #: the format of a residual policy file (:mod:`baselines.residual`): an MLP file's keys plus the gate's
 RESIDUAL_FORMAT = "formation_env.residual_policy"
 #: the residual feature layouts this reader knows, with their sizes (:func:`baselines.residual.features`)
-RESIDUAL_FEATURES = {"residual_v1": 25}
+RESIDUAL_FEATURES = {"residual_v1": 25, "residual_v2": 28}
 #: the format versions this reader understands
 FORMAT_VERSIONS = (1,)
 #: the hidden-layer activations the reader can evaluate

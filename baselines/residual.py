@@ -90,8 +90,9 @@ __all__ = ["FEATURE_SIZE", "GateOptions", "MotionGate", "ResidualCore", "Residua
            "features", "goal_velocity", "nf_batch"]
 
 #: the feature layout of this module (:func:`features`), as the policy file names it
-FEATURES = "residual_v1"
-#: entries of :func:`features`: observation, u_NF (2), gate (1), per parent slot (vx, vy, φ̇)
+FEATURES = "residual_v2"
+#: entries of :func:`features`: observation, u_NF (2), gate (1), per parent slot (vx, vy, φ̇), and
+#: (``residual_v2``) the feedforward u_ff (2) and the gate's threshold τ (1)
 FEATURE_SIZE = RESIDUAL_FEATURES[FEATURES]
 #: velocity features are in units of this speed (m/s) and turn rate (rad/s), so they are O(1)
 VELOCITY_UNIT = 0.1
@@ -317,18 +318,31 @@ def feedforward_command(obs: np.ndarray, velocity: np.ndarray, turn: np.ndarray,
 
 
 def features(obs: np.ndarray, u_nf: np.ndarray, gate: np.ndarray, velocity: np.ndarray,
-             v_max: float, omega_max: float) -> np.ndarray:
-    """The learned correction's input, ``(n, FEATURE_SIZE)`` float64: the 16-entry observation,
-    ``u_NF`` as shares of ``(v_max, ω_max)``, the gate, and per parent slot its velocity in units
-    of :data:`VELOCITY_UNIT` and turn rate in units of :data:`TURN_UNIT`."""
+             v_max: float, omega_max: float, layout: str = FEATURES, feedforward: np.ndarray | None = None,
+             threshold: np.ndarray | None = None) -> np.ndarray:
+    """The learned correction's input, ``(n, size)`` float64 (``size`` of the ``layout``): the
+    16-entry observation, ``u_NF`` as shares of ``(v_max, ω_max)``, the gate, per parent slot its
+    velocity in units of :data:`VELOCITY_UNIT` and turn rate in units of :data:`TURN_UNIT`
+    (``residual_v1``: 25 entries), then the feedforward ``u_ff`` as shares of ``(v_max, ω_max)``
+    and the gate's threshold ``τ`` in units of :data:`VELOCITY_UNIT` (``residual_v2``: 28). ``τ``
+    tells the correction how noisy its motion estimate is (eq. R4: it grows with the env's pose and
+    heading noise), so that one policy can trust the feedforward where the estimate is clean and
+    temper it where it is not."""
     n = len(obs)
-    out = np.empty((n, FEATURE_SIZE))
+    out = np.empty((n, RESIDUAL_FEATURES[layout]))
     out[:, :OBS_SIZE] = obs[:, :OBS_SIZE]
     out[:, OBS_SIZE] = u_nf[:, 0] / v_max
     out[:, OBS_SIZE + 1] = u_nf[:, 1] / omega_max
     out[:, OBS_SIZE + 2] = gate
     scaled = velocity / np.array([VELOCITY_UNIT, VELOCITY_UNIT, TURN_UNIT])
-    out[:, OBS_SIZE + 3:] = scaled.reshape(n, -1)
+    end = RESIDUAL_FEATURES["residual_v1"]
+    out[:, OBS_SIZE + 3:end] = scaled.reshape(n, -1)
+    if layout == "residual_v2":
+        if feedforward is None or threshold is None:
+            raise ValueError("the residual_v2 features need the feedforward and the threshold")
+        out[:, end] = feedforward[:, 0] / v_max
+        out[:, end + 1] = feedforward[:, 1] / omega_max
+        out[:, end + 2] = threshold / VELOCITY_UNIT
     return out
 
 
@@ -378,8 +392,12 @@ class ResidualCore:
     def __init__(self, members: Sequence[tuple[FormationSpec, int]], robot: RobotParams, dt: float,
                  latency: int = 0, pose_noise: float = 0.0, heading_noise: float = 0.0,
                  options: NFOptions | None = None, gate: GateOptions | None = None,
-                 delta_max: Sequence[float] = (0.0, 0.0), substep: float = 0.0) -> None:
-        """``members[i] = (formation, k)``: row ``i`` is follower ``k`` (1-based) of ``formation``."""
+                 delta_max: Sequence[float] = (0.0, 0.0), substep: float = 0.0, layout: str = FEATURES) -> None:
+        """``members[i] = (formation, k)``: row ``i`` is follower ``k`` (1-based) of ``formation``;
+        ``layout`` the features' (:func:`features`)."""
+        if layout not in RESIDUAL_FEATURES:
+            raise ValueError(f"unknown feature layout {layout!r}; known: {list(RESIDUAL_FEATURES)}")
+        self.layout = layout
         self.options = options or NFOptions()
         self.robot = robot
         geometries: dict[tuple[int, int], Any] = {}
@@ -415,7 +433,8 @@ class ResidualCore:
             self.diagnostics[i] = diag
         out = self.gate.update(idx, obs)
         out["u_nf"] = u_nf
-        out["features"] = features(obs, u_nf, out["gate"], out["velocity"], self.robot.v_max, self.robot.omega_max)
+        out["features"] = features(obs, u_nf, out["gate"], out["velocity"], self.robot.v_max, self.robot.omega_max,
+                                   self.layout, out["feedforward"], out["threshold"])
         return out
 
     def compose(self, u_nf: np.ndarray, gate: np.ndarray, correction: np.ndarray,
@@ -481,6 +500,7 @@ class ResidualPolicy:
         except (TypeError, ValueError) as err:
             raise PolicyFileError(f"{source or 'policy arrays'}: key 'nf_json' holds bad options: {err}") from None
         self.delta_max = checked["delta_max"]
+        self.layout = checked["features"]
         self.formation, self.robot = formation, robot
         self.env = {"dt": dt, "latency": latency, "pose_noise": pose_noise, "heading_noise": heading_noise,
                     "substep": substep}
@@ -496,7 +516,7 @@ class ResidualPolicy:
     def _core(self, n_envs: int) -> ResidualCore:
         members = [(self.formation, k) for _ in range(n_envs) for k in range(1, len(self.agents) + 1)]
         return ResidualCore(members, self.robot, options=self.nf_options, gate=self.gate_options,
-                            delta_max=self.delta_max, **self.env)
+                            delta_max=self.delta_max, layout=self.layout, **self.env)
 
     @classmethod
     def load_arrays(cls, path: str | Path) -> dict[str, np.ndarray]:

@@ -144,7 +144,9 @@ def test_a_moving_leader_opens_the_gate_and_the_correction_acts(policy_path):
         obs, *_ = env.step(a)
     gates = np.array(gates)
     assert np.all(gates[:GateOptions().window - 1] == 0.0)  # too few samples yet: shut
-    assert np.mean(gates[40:] == 1.0) > 0.9
+    # open on (nearly) every step once the window is full; the strong random correction makes the
+    # follower's own motion large, which raises the threshold (R4'), so the gate need not be wide open
+    assert np.mean(gates[40:] > 0.0) > 0.9 and gates.max() == 1.0
     assert np.abs(np.array(deltas)[40:]).max() > 0.01
     bound = np.array([0.3, 3.0])
     assert np.all(np.abs(np.array(deltas)) <= bound + 1e-6)

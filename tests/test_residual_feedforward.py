@@ -192,3 +192,34 @@ def test_nf_ff_est_is_the_residual_with_the_feedforward_alone(tmp_path):
     assert make_policy("nf+ff_est", env).label == "nf+ff_est"
     with pytest.raises(ValueError, match="shape"):
         make_policy("nf+ff_est", __import__("formation_env").leader_follower_v1.parallel_env())
+
+
+def test_the_v2_features_carry_the_feedforward_and_the_threshold_and_v1_files_still_act(tmp_path):
+    """``residual_v2`` appends u_ff (as shares of the limits) and τ (in units of 0.1 m/s) to the 25
+    entries of ``residual_v1``, which stay as they were; a v1 file builds v1 features."""
+    from baselines.residual import VELOCITY_UNIT, features
+
+    rng = np.random.default_rng(0)
+    obs, u, gate = rng.normal(size=(5, OBS_SIZE)), rng.normal(size=(5, 2)), rng.uniform(size=5)
+    velocity, ff, tau = rng.normal(size=(5, 2, 3)), rng.normal(size=(5, 2)), rng.uniform(0.01, 0.1, 5)
+    v1 = features(obs, u, gate, velocity, 0.5, 6.0, "residual_v1")
+    v2 = features(obs, u, gate, velocity, 0.5, 6.0, "residual_v2", ff, tau)
+    assert v1.shape == (5, 25) and v2.shape == (5, 28) and np.array_equal(v2[:, :25], v1)
+    assert np.allclose(v2[:, 25], ff[:, 0] / 0.5) and np.allclose(v2[:, 26], ff[:, 1] / 6.0)
+    assert np.allclose(v2[:, 27], tau / VELOCITY_UNIT)
+    with pytest.raises(ValueError, match="feedforward"):
+        features(obs, u, gate, velocity, 0.5, 6.0, "residual_v2")
+    # a file of the first layout: 25 inputs, read as such
+    hidden = 4
+    mlp = {"n_layers": np.int64(2), "activation": np.str_("tanh"), "output": np.str_("clip"),
+           "mean_clip": np.float64(np.inf), "algo": np.str_("ppo"),
+           "W0": rng.normal(size=(hidden, 25)).astype(np.float32), "b0": np.zeros(hidden, np.float32),
+           "W1": rng.normal(size=(2, hidden)).astype(np.float32), "b1": np.zeros(2, np.float32),
+           "obs_norm": np.int64(0), "env_json": np.str_("{}"), "meta_json": np.str_("{}")}
+    arrays = residual_file_arrays(mlp, delta_max=(0.2, 2.5), gate=GateOptions())
+    arrays.update(features=np.str_("residual_v1"), obs_size=np.int64(25))
+    env = leader_follower_v0.parallel_env(formation="triangle", leader="straight", dynamics="kinematic",
+                                          max_cycles=60)
+    policy = ResidualPolicy.for_env(env, write_policy_npz(arrays, tmp_path / "v1.npz"))
+    errors, deltas = episode(env, policy)
+    assert policy.core.layout == "residual_v1" and np.abs(deltas).max() > 0  # it acted on 25 features
