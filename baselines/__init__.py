@@ -55,7 +55,8 @@ def make_residual(env: Any, seed: int | None = None, path: str | os.PathLike[str
 
 
 #: policies by the name the command line uses, each a factory ``f(env, seed=None, **options)``;
-#: "+ff" marks privileged feed-forward, "+ff_est" one estimated from the observations. Register your own with one line (README, "Extending").
+#: "+ff" marks privileged feed-forward, "+ff_est" one estimated from the observations. Register
+#: your own with one line (README, "Extending").
 POLICIES: Registry[PolicyFactory] = Registry("policy")
 POLICIES.register("nf", factory(NavigationFunctionPolicy), summary="navigation functions (the paper's law)")
 POLICIES.register("ll", factory(SeparationSeparationPolicy), summary="separation-separation (l-l), no feed-forward")
