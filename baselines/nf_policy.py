@@ -51,6 +51,7 @@ option               values (default first)     meaning
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -394,6 +395,24 @@ class BatchFollowerController:
         self.switches = np.zeros(n, dtype=np.int64)
         self.resting = np.zeros(n, dtype=bool)
         self.last_lift = np.full((n, 2), np.nan)  #: NaN rows: no lifted command last step
+
+    #: the switching state, one entry per row (what :meth:`reset` clears, :meth:`take` copies)
+    STATE = ("active", "recovering", "previous_psi", "switches", "resting", "last_lift")
+
+    def take(self, rows: np.ndarray) -> BatchFollowerController:
+        """A controller of the rows ``rows`` (indices) alone: their chart constants and a copy of
+        their state, to act on a subset of the batch; :meth:`put` writes its state back."""
+        sub = copy.copy(self)
+        sub.geometry = type(self.geometry)(*(x[rows] for x in self.geometry))
+        sub.n_env = len(sub.geometry[0])
+        for name in self.STATE:
+            setattr(sub, name, getattr(self, name)[rows])
+        return sub
+
+    def put(self, rows: np.ndarray, sub: BatchFollowerController) -> None:
+        """Write the state of ``sub`` (:meth:`take` of the same ``rows``) back into ``rows``."""
+        for name in self.STATE:
+            getattr(self, name)[rows] = getattr(sub, name)
 
     def reset(self, rows: np.ndarray) -> None:
         """:meth:`FollowerController.reset` of the envs ``rows`` (a ``(num_envs,)`` bool mask)."""

@@ -42,8 +42,9 @@ Before ``window`` samples of an episode the gate is shut. The gate ramps from 0 
 ``ResidualPolicy.for_env(env, path)`` reads a residual policy file
 (:func:`baselines.policy_file.check_residual_arrays`); ``policy.batch(obs, fresh)`` acts on
 ``(num_envs, n_followers, 16)`` observations of the vector env, one state per env × follower.
-:func:`nf_batch` is the one place the navigation function is evaluated for a batch (today a
-loop over the scalar law).
+The batch evaluates the navigation function with the batched twin of the law, grouped by the kind
+of follower (:class:`GroupedNF`); one env's dict call with the scalar law (:class:`ScalarNF`), which
+keeps each follower's diagnostics. The two are equal within 1e-9 (``tests/test_residual_batch.py``).
 """
 
 from __future__ import annotations
@@ -57,11 +58,13 @@ from typing import Any
 
 import numpy as np
 
+from baselines.barriers import TwoParentGeometry
 from baselines.checks import check_agents
 from baselines.learned import NumpyMLPPolicy
 from baselines.navigation import Gains
-from baselines.nf_policy import FollowerController, NFOptions, follower_geometry
-from baselines.observations import observed_parents
+from baselines.nf_batch import OneParentRows, TwoParentRows
+from baselines.nf_policy import BatchFollowerController, FollowerController, NFOptions, follower_geometry
+from baselines.observations import MASK_THRESHOLD, SLOTS, observed_parents
 from baselines.policy_file import (
     FORMAT,
     RESIDUAL_FEATURES,
@@ -70,7 +73,7 @@ from baselines.policy_file import (
     check_residual_arrays,
     read_policy_arrays,
 )
-from formation_env.formation import FormationSpec
+from formation_env.formation import LEADER, FormationSpec
 from formation_env.geometry import unicycle_arcs
 from formation_env.observation import (
     GOAL,
@@ -86,7 +89,8 @@ from formation_env.observation import (
 from formation_env.robot import RobotParams, drive_step_array, lag_factor
 from formation_env.validation import integer, number
 
-__all__ = ["FEATURE_SIZE", "GateOptions", "MotionGate", "ResidualCore", "ResidualPolicy", "features", "nf_batch"]
+__all__ = ["FEATURE_SIZE", "GateOptions", "GroupedNF", "MotionGate", "ResidualCore", "ResidualPolicy", "ScalarNF",
+           "features"]
 
 #: the feature layout of this module (:func:`features`), as the policy file names it
 FEATURES = "residual_v1"
@@ -265,21 +269,116 @@ def features(obs: np.ndarray, u_nf: np.ndarray, gate: np.ndarray, velocity: np.n
     return out
 
 
-def nf_batch(controllers: Sequence[FollowerController], names: Sequence[str], n_parents: Sequence[int],
-             obs: np.ndarray, parents: Sequence[Any] | None = None) -> tuple[np.ndarray, list[Any]]:
-    """The navigation function's ``(v, ω)`` (m/s, rad/s, ``(n, 2)`` float64) of each row ``i``
-    from ``controllers[i]`` on ``obs[i]`` (or on its decoded ``parents[i]``), and its diagnostics.
-    The batch's one call of the law: a loop over the scalar controllers (each keeps its own
-    switching state)."""
-    out = np.empty((len(obs), 2))
-    diags = []
-    if parents is None:
-        parents = [observed_parents(name, row, n, "parent") for name, row, n in zip(names, obs, n_parents)]
-    for i, (controller, seen) in enumerate(zip(controllers, parents)):
-        v, w, diag = controller.command(seen)
-        out[i, 0], out[i, 1] = v, w
-        diags.append(diag)
-    return out, diags
+class ScalarNF:
+    """The navigation function of every row through its own scalar
+    :class:`~baselines.nf_policy.FollowerController` (the reference law), with each row's
+    :class:`~baselines.nf_policy.Diagnostics`: what one env's :meth:`ResidualPolicy.__call__`
+    uses (on a handful of rows the scalar law is about 20× faster than the batched twin)."""
+
+    def __init__(self, members: Sequence[tuple[FormationSpec, int]], robot: RobotParams, options: NFOptions) -> None:
+        geometries: dict[tuple[int, int], Any] = {}
+        self.controllers: list[FollowerController] = []
+        for formation, k in members:
+            key = (id(formation), k)
+            if key not in geometries:
+                geometries[key] = follower_geometry(formation, k, robot, options)
+            self.controllers.append(FollowerController(geometries[key], robot, options))
+        #: per row, the diagnostics of its last command
+        self.diagnostics: list[Any] = [None] * len(self.controllers)
+
+    def restart(self, idx: np.ndarray) -> None:
+        for i in idx:
+            self.controllers[i].reset()
+
+    def command(self, idx: np.ndarray, obs: np.ndarray, names: Sequence[str], n_parents: Sequence[int],
+                parents: Sequence[Any] | None = None) -> np.ndarray:
+        """``(v, ω)`` (m/s, rad/s, ``(n, 2)``) of rows ``idx`` on ``obs`` (or their decoded ``parents``)."""
+        out = np.empty((len(obs), 2))
+        if parents is None:
+            parents = [observed_parents(names[i], row, n_parents[i], "parent") for i, row in zip(idx, obs)]
+        for j, (i, seen) in enumerate(zip(idx, parents)):
+            out[j, 0], out[j, 1], self.diagnostics[i] = self.controllers[i].command(seen)
+        return out
+
+
+@dataclass
+class _Group:
+    """The rows of one kind of follower (:class:`GroupedNF`) and their batched controller."""
+
+    rows: np.ndarray  #: the core's rows, in the controller's order
+    n_parents: int
+    controller: BatchFollowerController
+
+
+class GroupedNF:
+    """The navigation function of every row through the batched twin
+    (:class:`~baselines.nf_policy.BatchFollowerController`, equal to the scalar law within 1e-9),
+    the rows grouped by the kind of their follower's functions: one parent or two, and whether the
+    first parent is the leader. The chart constants are per row, so the rows of every formation and
+    follower of one kind share one controller, each row with its own switching state; a call on a
+    subset of the rows acts on that subset alone (:meth:`BatchFollowerController.take`). What
+    :meth:`ResidualPolicy.batch` and the training env use; it keeps no per-row diagnostics."""
+
+    def __init__(self, members: Sequence[tuple[FormationSpec, int]], robot: RobotParams, options: NFOptions) -> None:
+        geometries: dict[tuple[int, int], Any] = {}
+        kinds: dict[tuple[bool, bool], list[int]] = {}
+        per_row = []
+        for i, (formation, k) in enumerate(members):
+            key = (id(formation), k)
+            if key not in geometries:
+                geometries[key] = follower_geometry(formation, k, robot, options)
+            per_row.append(geometries[key])
+            kind = (isinstance(geometries[key], TwoParentGeometry), formation.parents(k)[0] == LEADER)
+            kinds.setdefault(kind, []).append(i)
+        self.rows = len(members)
+        self.groups: list[_Group] = []
+        self.group_of = np.empty(self.rows, dtype=np.intp)  #: each row's group
+        self.local = np.empty(self.rows, dtype=np.intp)  #: each row's place in its group's controller
+        for (two, leader_first), rows in kinds.items():
+            fields = TwoParentRows._fields if two else OneParentRows._fields
+            constants = (TwoParentRows if two else OneParentRows)(
+                *(np.array([float(getattr(per_row[i], name)) for i in rows]) for name in fields))
+            self.group_of[rows] = len(self.groups)
+            self.local[rows] = np.arange(len(rows))
+            controller = BatchFollowerController(constants, robot, options, leader_first)
+            self.groups.append(_Group(np.array(rows, dtype=np.intp), 2 if two else 1, controller))
+
+    def restart(self, idx: np.ndarray) -> None:
+        for g, group in enumerate(self.groups):
+            mine = idx[self.group_of[idx] == g]
+            if mine.size:
+                fresh = np.zeros(len(group.rows), dtype=bool)
+                fresh[self.local[mine]] = True
+                group.controller.reset(fresh)
+
+    def command(self, idx: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """``(v, ω)`` (m/s, rad/s, ``(n, 2)``) of rows ``idx`` (distinct) on ``obs``."""
+        out = np.empty((len(obs), 2))
+        whole = len(idx) == self.rows and bool((idx == np.arange(self.rows)).all())
+        if not whole:
+            place = np.full(self.rows, -1, dtype=np.intp)
+            place[idx] = np.arange(len(idx))
+        for group in self.groups:
+            controller, local = group.controller, None
+            if whole:
+                at = group.rows
+            else:
+                at = place[group.rows]
+                local = np.flatnonzero(at >= 0)
+                if local.size == 0:
+                    continue
+                if local.size == len(at):
+                    local = None
+                else:
+                    at = at[local]
+                    controller = controller.take(local)
+            seen = obs[at]
+            parents = [tuple(seen[:, base + offset] for offset in (REF, REF + 1, HEADING, HEADING + 1))
+                       for base in SLOTS[: group.n_parents]]
+            out[at] = controller.command(parents).command
+            if local is not None:
+                group.controller.put(local, controller)
+        return out
 
 
 def saturate_scale(v: np.ndarray, w: np.ndarray, v_max: float, omega_max: float) -> tuple[np.ndarray, np.ndarray]:
@@ -306,46 +405,49 @@ def flat_nf_options(options: NFOptions) -> dict[str, Any]:
 
 class ResidualCore:
     """Rows of followers (any mix of formations), each with its NF controller and gate state:
-    :meth:`observe` gives ``u_NF``, the gate and the features, :meth:`compose` eq. (R1)."""
+    :meth:`observe` gives ``u_NF``, the gate and the features, :meth:`compose` eq. (R1).
+
+    The navigation function is evaluated by :class:`GroupedNF` (the batched twin, grouped by the
+    kind of follower: the vector env's batch and the training env), or with ``scalar=True`` by
+    :class:`ScalarNF` (one scalar controller per row, its diagnostics in :attr:`diagnostics`: one
+    env's dict call)."""
 
     def __init__(self, members: Sequence[tuple[FormationSpec, int]], robot: RobotParams, dt: float,
                  latency: int = 0, pose_noise: float = 0.0, heading_noise: float = 0.0,
                  options: NFOptions | None = None, gate: GateOptions | None = None,
-                 delta_max: Sequence[float] = (0.0, 0.0), substep: float = 0.0) -> None:
+                 delta_max: Sequence[float] = (0.0, 0.0), substep: float = 0.0, scalar: bool = False) -> None:
         """``members[i] = (formation, k)``: row ``i`` is follower ``k`` (1-based) of ``formation``."""
+        if not isinstance(scalar, bool):
+            raise TypeError(f"scalar must be True or False, got {scalar!r}")
         self.options = options or NFOptions()
         self.robot = robot
-        geometries: dict[tuple[int, int], Any] = {}
-        self.controllers: list[FollowerController] = []
-        self.names: list[str] = []
-        self.n_parents: list[int] = []
-        for formation, k in members:
-            key = (id(formation), k)
-            if key not in geometries:
-                geometries[key] = follower_geometry(formation, k, robot, self.options)
-            self.controllers.append(FollowerController(geometries[key], robot, self.options))
-            self.names.append(formation.agents[k - 1])
-            self.n_parents.append(len(formation.parents(k)))
-        self.rows = len(self.controllers)
+        self.names = [formation.agents[k - 1] for formation, k in members]
+        self.n_parents = [len(formation.parents(k)) for formation, k in members]
+        self.rows = len(members)
+        self.nf: ScalarNF | GroupedNF = (ScalarNF if scalar else GroupedNF)(members, robot, self.options)
         self.gate = MotionGate(self.rows, robot, dt, latency, pose_noise, heading_noise, gate, substep)
         self.delta_max = np.asarray(delta_max, dtype=np.float64)
-        self.diagnostics: list[Any] = [None] * self.rows
+
+    @property
+    def diagnostics(self) -> list[Any]:
+        """Per row, the NF diagnostics of its last step (``scalar=True``; else ``None``)."""
+        return self.nf.diagnostics if isinstance(self.nf, ScalarNF) else [None] * self.rows
 
     def restart(self, rows: Any = None) -> None:
         """Start a new episode for ``rows`` (default all): NF state and gate state cleared."""
         idx = np.arange(self.rows) if rows is None else np.asarray(rows, dtype=np.intp).reshape(-1)
-        for i in idx:
-            self.controllers[i].reset()
+        self.nf.restart(idx)
         self.gate.restart(idx)
 
     def observe(self, idx: np.ndarray, obs: np.ndarray, parents: Sequence[Any] | None = None) -> dict[str, np.ndarray]:
-        """One step of rows ``idx`` on ``obs`` (float64; ``parents``: the rows' decoded parents, if
-        the caller decoded them): ``u_nf`` ``(n, 2)``, ``gate``, ``motion``, ``threshold``,
-        ``velocity`` and ``features`` ``(n, FEATURE_SIZE)``."""
-        u_nf, diags = nf_batch([self.controllers[i] for i in idx], [self.names[i] for i in idx],
-                               [self.n_parents[i] for i in idx], obs, parents)
-        for i, diag in zip(idx, diags):
-            self.diagnostics[i] = diag
+        """One step of rows ``idx`` (distinct) on ``obs`` (float64; ``parents``: the rows' decoded
+        parents, if the caller decoded them, read by the scalar evaluation): ``u_nf`` ``(n, 2)``,
+        ``gate``, ``motion``, ``threshold``, ``velocity`` and ``features`` ``(n, FEATURE_SIZE)``."""
+        idx = np.asarray(idx, dtype=np.intp)
+        if isinstance(self.nf, ScalarNF):
+            u_nf = self.nf.command(idx, obs, self.names, self.n_parents, parents)
+        else:
+            u_nf = self.nf.command(idx, obs)
         out = self.gate.update(idx, obs)
         out["u_nf"] = u_nf
         out["features"] = features(obs, u_nf, out["gate"], out["velocity"], self.robot.v_max, self.robot.omega_max)
@@ -412,17 +514,19 @@ class ResidualPolicy:
                     "substep": substep}
         self.agents = list(agents if agents is not None else formation.agents)
         self._rows = {a: i for i, a in enumerate(self.agents)}
-        self.core = self._core(1)
+        self.core = self._core(1, scalar=True)
         self._batch_core: ResidualCore | None = None
         self._batch_shape: tuple[int, int] | None = None
         self.diagnostics: dict[str, dict[str, Any]] = {}
         self.env_settings: dict[str, Any] = checked["env_settings"]
         self.metadata: dict[str, Any] = checked["metadata"]
 
-    def _core(self, n_envs: int) -> ResidualCore:
+    def _core(self, n_envs: int, scalar: bool = False) -> ResidualCore:
+        """The core of ``n_envs`` envs' followers: the scalar law for the dict call (``scalar``,
+        with its diagnostics), the batched twin for :meth:`batch`."""
         members = [(self.formation, k) for _ in range(n_envs) for k in range(1, len(self.agents) + 1)]
         return ResidualCore(members, self.robot, options=self.nf_options, gate=self.gate_options,
-                            delta_max=self.delta_max, **self.env)
+                            delta_max=self.delta_max, scalar=scalar, **self.env)
 
     @classmethod
     def load_arrays(cls, path: str | Path) -> dict[str, np.ndarray]:
@@ -498,12 +602,16 @@ class ResidualPolicy:
     def batch(self, observations: Any, fresh: Any = None) -> np.ndarray:
         """``(v, ω)`` (m/s, rad/s, float32) ``(num_envs, n_followers, 2)`` for the observations
         ``(num_envs, n_followers, ≥16)`` of a vector env; ``fresh`` ``(num_envs,)`` bool marks the
-        envs whose episode starts with these observations (the first call starts all)."""
+        envs whose episode starts with these observations (the first call starts all). The
+        navigation function runs batched (:class:`GroupedNF`), so ``diagnostics`` are the dict
+        call's only. ``ValueError`` naming the env and follower for an observation the dict call
+        refuses (not finite, or masks that contradict the formation); nothing is changed then."""
         obs = np.asarray(observations, dtype=np.float64)
         if obs.ndim != 3 or obs.shape[1] != len(self.agents) or not _parent_layout(obs.shape[2]):
             raise ValueError(f"batch observations must have shape (num_envs, {len(self.agents)}, {OBS_SIZE} + 3 K), "
                              f"got {obs.shape}")
         n_env, n_fol = obs.shape[:2]
+        self._check_batch(obs)
         if self._batch_core is None or self._batch_shape != (n_env, n_fol):
             self._batch_core, self._batch_shape = self._core(n_env), (n_env, n_fol)
             start = np.ones(n_env, dtype=bool)
@@ -513,13 +621,26 @@ class ResidualPolicy:
                 raise ValueError(f"fresh must be {n_env} booleans (one per env), got shape {start.shape}")
         core = self._batch_core
         rows = obs[:, :, :OBS_SIZE].reshape(n_env * n_fol, OBS_SIZE)
-        if not np.isfinite(rows).all():
-            i = int(np.argwhere(~np.isfinite(rows).all(axis=1))[0, 0])
-            raise ValueError(f"observation of {self.agents[i % n_fol]} in env {i // n_fol} is not finite")
         if start.any():
             core.restart(np.flatnonzero(np.repeat(start, n_fol)))
         u, _ = self._act(core, np.arange(n_env * n_fol), rows)
         return u.astype(np.float32).reshape(n_env, n_fol, 2)
+
+    def _check_batch(self, obs: np.ndarray) -> None:
+        """``ValueError`` naming the env and follower for the first row of ``obs`` ``(num_envs,
+        n_followers, ≥16)`` that :func:`~baselines.observations.observed_parents` refuses."""
+        finite = np.isfinite(obs[:, :, :OBS_SIZE]).all(axis=-1)
+        masks = obs[:, :, [base + MASK for base in SLOTS]] > MASK_THRESHOLD
+        n_parents = self.core.n_parents
+        expected = np.array([[slot < n_parents[k] for slot in range(len(SLOTS))] for k in range(len(self.agents))])
+        bad = ~finite | (masks != expected).any(axis=-1)
+        if bad.any():
+            i, k = np.argwhere(bad)[0]
+            agent = self.agents[k]
+            try:
+                observed_parents(agent, obs[i, k, :OBS_SIZE], n_parents[k], "parent")
+            except ValueError as err:
+                raise ValueError(f"env {i}: {err}") from None
 
 
 def residual_file_arrays(mlp_arrays: Mapping[str, Any], *, delta_max: Sequence[float], gate: GateOptions,
