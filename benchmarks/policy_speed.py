@@ -19,6 +19,11 @@ round); the reported time per call is the median over rounds.
 
 Target (default env): one policy call < 0.5 × one env step.
 
+The residual rows time ``ResidualPolicy.batch`` (the shipped ``baselines/trained/residual.npz``)
+at 1024 envs of the triangle and the wedge, its navigation function through the batched twin,
+against the same batch with one scalar controller per row (the residual's batch before it used
+the twin), in the same run on the same recording.
+
 Run from the repository root::
 
     python benchmarks/policy_speed.py            # full run, writes benchmarks/RESULTS.md
@@ -43,13 +48,16 @@ from collections.abc import Callable
 import numpy as np
 from _common import RESULTS, machine_facts, section_foot, section_head, write_section
 
-from baselines import NavigationFunctionPolicy
+from baselines import SHIPPED_RESIDUAL, NavigationFunctionPolicy, ResidualPolicy
 from formation_env import leader_follower_v0, leader_follower_v1
 
 #: batch sizes of the batched policy's rows (envs of the kinematic vector env)
 BATCH_ENVS = (1, 64, 1024, 4096)
 #: batch size of the leader-mode row (``leader_follower_v1``, chart goals from the relayed leader frame)
 LEADER_ENVS = 1024
+#: batch size and formations of the residual policy's rows (the shipped residual file)
+RESIDUAL_ENVS = 1024
+RESIDUAL_FORMATIONS = ("triangle", "wedge")
 TARGET_RATIO = 0.5  # policy call < 0.5 × env step (default env: triangle, substeps=5)
 SEED = 0
 
@@ -190,6 +198,63 @@ def batch_system(name: str, policy, batches: list[np.ndarray], calls: int) -> Sy
     return System(name, run, reset, calls)
 
 
+class ScalarLoopResidual:
+    """``ResidualPolicy.batch`` with the navigation function evaluated by one scalar controller per
+    row (``ResidualCore(scalar=True)``, the dict call's law): the residual's batch as it was before it
+    used the batched twin, timed beside it."""
+
+    def __init__(self, policy: ResidualPolicy, num_envs: int) -> None:
+        self.policy, self.num_envs = policy, num_envs
+
+    def reset_batch(self) -> None:
+        p = self.policy
+        p._batch_core, p._batch_shape = p._core(self.num_envs, scalar=True), (self.num_envs, len(p.agents))
+
+    def batch(self, obs: np.ndarray, fresh: np.ndarray | None = None) -> np.ndarray:
+        return self.policy.batch(obs, fresh)
+
+
+def residual_recording(formation: str, num_envs: int, samples: int) -> tuple[list[np.ndarray], object]:
+    """The first ``samples`` observation batches of the kinematic ``leader_follower_v0.vector_env``
+    (``formation``, leader circle, env ``i`` seeded ``SEED + i``) driven by the residual policy's
+    batch from ``reset(seed=SEED)``, and that env's single twin."""
+    env = leader_follower_v0.vector_env(num_envs, formation=formation, leader="circle")
+    policy = ResidualPolicy.for_env(env.single_env, SHIPPED_RESIDUAL)
+    obs, _ = env.reset(seed=SEED)
+    recorded, fresh = [], np.ones(num_envs, dtype=bool)
+    for _ in range(samples):
+        recorded.append(obs.copy())
+        obs, _, _, _, infos = env.step(policy.batch(obs, fresh=fresh))
+        fresh = infos.get("_final_obs", np.zeros(num_envs, dtype=bool))
+    return recorded, env.single_env
+
+
+def residual_systems(calls: int, samples: int, notes: list[str]) -> list[tuple[str, System, System, int]]:
+    """Per formation of :data:`RESIDUAL_FORMATIONS`: the residual batch (batched NF) and the same
+    with the scalar-loop NF on the same recording, and the followers per env; the largest difference
+    of their actions on the recording goes into ``notes``."""
+    if not SHIPPED_RESIDUAL.is_file():
+        notes.append(f"note: no residual policy at {SHIPPED_RESIDUAL}: its rows are left out")
+        return []
+    out = []
+    n = RESIDUAL_ENVS
+    block = max(2, -(-calls * 2 // (5 * n)))
+    for formation in RESIDUAL_FORMATIONS:
+        batches, single = residual_recording(formation, n, min(samples, max(4, 2 * block)))
+        batched = ResidualPolicy.for_env(single, SHIPPED_RESIDUAL)
+        loop = ScalarLoopResidual(ResidualPolicy.for_env(single, SHIPPED_RESIDUAL), n)
+        batched.reset_batch(), loop.reset_batch()
+        gap = max(float(np.abs(batched.batch(o) - loop.batch(o)).max()) for o in batches)
+        notes.append(f"note: residual {formation}, {n} envs: batched and scalar-loop NF differ by at most "
+                     f"{gap:.1e} (m/s, rad/s) over the recording")
+        n_fol = batches[0].shape[1]
+        out.append((formation,
+                    batch_system(f"residual.batch, {formation}, {n} envs (batched NF)", batched, batches, block),
+                    batch_system(f"residual.batch, {formation}, {n} envs, scalar-loop NF (before)", loop, batches,
+                                 block), n_fol))
+    return out
+
+
 # --- measurement ------------------------------------------------------------------------
 
 
@@ -270,7 +335,12 @@ def build_report(args, rows, ratios, notes, elapsed, command) -> tuple[str, str]
         "with the relayed leader frame and 3 neighbour slots; the chart goals and their constants "
         f"rebuilt from the observations at every call) at {LEADER_ENVS} envs, against the parent "
         "mode's batch at the same size and the dict call on a `leader_follower_v1.parallel_env` "
-        "triangle (pymunk, 5 substeps) in the same run.",
+        "triangle (pymunk, 5 substeps) in the same run. The residual rows: `ResidualPolicy.batch` of "
+        "the shipped residual file (`baselines/trained/residual.npz`) on the same kind of recording "
+        f"(driven by itself) of the triangle and the wedge at {RESIDUAL_ENVS} envs, with the navigation "
+        "function through the batched twin grouped by the kind of follower (`baselines.residual.GroupedNF`) "
+        "against the same batch with one scalar controller per row (`ResidualCore(scalar=True)`, the "
+        "residual's batch before it used the twin), in µs per follower row.",
         "",
         f"Method: {method}",
         "",
@@ -358,7 +428,9 @@ def main(argv: list[str] | None = None) -> int:
         NavigationFunctionPolicy.for_env(envs["tri5_leader"]),
         batch_recording(LEADER_ENVS, min(args.samples, max(4, 2 * block)), leader_follower_v1), block,
     )
-    systems = list(keys.values()) + list(batched.values()) + [leader_batch]
+    residual = residual_systems(args.calls, args.samples, notes)
+    systems = (list(keys.values()) + list(batched.values()) + [leader_batch]
+               + [s for _, fast, slow, _ in residual for s in (fast, slow)])
     measure(systems, args.rounds, args.calls, args.warmup)
     elapsed = time.perf_counter() - t0
 
@@ -394,6 +466,12 @@ def main(argv: list[str] | None = None) -> int:
          f"{leader_per / parent_per:.2f}× the parent mode's batch, {leader_scalar / leader_per:.1f}× faster "
          "than the scalar leader mode"),
     ]
+    for formation, fast, slow, n_fol in residual:
+        per_fast = med_us(fast) / (RESIDUAL_ENVS * n_fol)
+        per_slow = med_us(slow) / (RESIDUAL_ENVS * n_fol)
+        ratios.append((f"residual.batch µs per follower, {formation}, {RESIDUAL_ENVS} envs (scalar-loop NF "
+                       f"{per_slow:.2f}, NF batch alone {parent_per:.2f} on the triangle)", f"{per_fast:.2f}", "—",
+                       f"{per_slow / per_fast:.1f}× faster than the scalar-loop NF"))
     notes.append(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
     command = " ".join(["python benchmarks/policy_speed.py", *map(shlex.quote, argv)])
