@@ -15,8 +15,11 @@
    episode and over its final 10 s), the final error, the filter's share of follower-steps it acted
    on, its infeasible steps and the smallest body gap seen; every filtered row against the
    unfiltered one of the same run, and issue 17's targets (the residual against NF on the same
-   episodes). ``--policy`` restricts the rows; ``--save``/``--load`` split a run over processes
-   (each part saves its rows, one more invocation loads them and writes the section).
+   episodes). ``--policy`` restricts the rows; ``--residual PATH`` takes another residual policy
+   file than the shipped one for the residual rows; ``--save``/``--load`` split a run over
+   processes (each part saves its rows, one more invocation loads them and writes the section).
+   Every row runs batched (the residual's batch evaluates the navigation function with the batched
+   twin): all rows at 1000 episodes fit in one run (the command below).
 2. **Mean-error cost on the ``compare`` suite** (``formation-env compare`` default suite, its own
    world): the filtered policies' mean and steady error against the unfiltered, per formation.
 3. **Time.** µs per follower of the filter on top of its policy: the per-follower call (NF inside)
@@ -28,6 +31,7 @@
 Run from the repository root::
 
     python benchmarks/contacts.py                      # full run, writes its section of RESULTS.md
+    python benchmarks/contacts.py --skip-compare --residual runs/res/policy.npz   # another residual file
     python benchmarks/contacts.py --episodes 20 --quick   # smoke run, prints only
     python benchmarks/contacts.py --skip-compare ...   # the suite's cost table: benchmarks/lfs_gains.py
 """
@@ -54,6 +58,7 @@ from _common import machine_facts, section_foot, section_head, write_section  # 
 import baselines  # noqa: E402
 from baselines import SafetyFilter, make_policy  # noqa: E402
 from baselines.learned import OtherFormationWarning  # noqa: E402
+from baselines.policy_file import RESIDUAL_FORMAT, PolicyFileError, file_format  # noqa: E402
 from formation_env import FollowerSpec, FormationSpec, leader_follower_v1  # noqa: E402
 from formation_env.apps.compare import run_compare  # noqa: E402
 from formation_env.formation import PRESETS  # noqa: E402
@@ -86,9 +91,16 @@ def env_kwargs(formation: str, steps: int, shape: str = "parent") -> dict:
             "max_cycles": steps + 1, "terminate_on_collision": False, "shape": shape, "neighbours": NEIGHBOURS}
 
 
+#: the residual policy file of the residual rows (``--residual``); ``None``: the shipped one
+RESIDUAL: dict[str, str | None] = {"path": None}
+
+
 def build(name: str, env) -> object:
-    """The policy ``name`` for ``env``; the learned one on any preset, fed the v0 prefix."""
+    """The policy ``name`` for ``env``; the learned one on any preset, fed the v0 prefix; the
+    residual one from :data:`RESIDUAL`'s file."""
     options = {"allow_other_formation": True} if name.startswith("learned") else {}
+    if name.startswith("residual") and RESIDUAL["path"] is not None:
+        options["path"] = RESIDUAL["path"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", OtherFormationWarning)
         if name == "learned":
@@ -398,7 +410,8 @@ def part_command(args, formations: list[str] | None) -> str:
     """The command that runs the episodes of this invocation."""
     return (f"python benchmarks/contacts.py --episodes {args.episodes} --steps {args.steps} --shape {args.shape}"
             + "".join(f" --formation {f}" for f in (formations or []))
-            + "".join(f" --policy {p}" for p in (args.policy or [])))
+            + "".join(f" --policy {p}" for p in (args.policy or []))
+            + (f" --residual {args.residual}" if args.residual else ""))
 
 
 def run_or_load(args, formations: list[str]) -> tuple[dict, list[str], list[str]]:
@@ -445,6 +458,9 @@ def main(argv: list[str] | None = None) -> int:
                              "filter), or both (default)")
     parser.add_argument("--policy", action="append", choices=POLICIES,
                         help="only these rows (repeatable; default: every row of the shapes run)")
+    parser.add_argument("--residual", metavar="NPZ",
+                        help="the residual policy file of the residual rows (default: the shipped one, "
+                             "baselines/trained/residual.npz)")
     parser.add_argument("--save", metavar="JSON", help="write the contact rows to this file (a part of a split run)")
     parser.add_argument("--load", metavar="JSON", action="append",
                         help="read the contact rows from this file instead of running them (repeatable)")
@@ -457,6 +473,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--contacts-only", action="store_true", help="only the contact rows (with --save)")
     parser.add_argument("--quick", action="store_true", help="prints, writes nothing")
     args = parser.parse_args(argv)
+    if args.residual is not None:
+        try:
+            found = file_format(args.residual)
+        except PolicyFileError as err:
+            parser.error(f"--residual: {err}")
+        if found != RESIDUAL_FORMAT:
+            parser.error(f"--residual: {args.residual} is a {found!r} file, not a residual policy "
+                         f"({RESIDUAL_FORMAT!r})")
+        RESIDUAL["path"] = args.residual
     _threads()
     formations = args.formation or list(PRESETS.names())
     results, shapes, commands = run_or_load(args, formations)

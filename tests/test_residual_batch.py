@@ -10,7 +10,9 @@ observes the restarted rows alone), and on random observations far from any form
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -226,3 +228,65 @@ def test_a_bad_mask_in_the_batch_names_the_env_and_follower_and_changes_nothing(
 def test_the_core_refuses_a_scalar_flag_that_is_not_a_bool():
     with pytest.raises(TypeError, match="scalar must be True or False"):
         ResidualCore([(preset("triangle"), 1)], RobotParams(), 0.05, scalar="yes")
+
+
+# --- benchmarks/contacts.py: the residual and leader-frame rows run batched ----------------------
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture
+def contacts_bench(monkeypatch):
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # the script pins them on import
+        monkeypatch.setenv(var, os.environ.get(var, "1"))
+    monkeypatch.syspath_prepend(str(BENCH))
+    spec = importlib.util.spec_from_file_location("contacts_bench", BENCH / "contacts.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("shape, name", [("parent", "residual"), ("parent", "residual+filter"),
+                                         ("leader", "nf"), ("leader", "nf+filter")])
+def test_the_contacts_rows_of_the_residual_and_of_leader_frame_goals_run_batched(contacts_bench, policy_path,
+                                                                                  shape, name):
+    """The rows that ran one policy per env (or a scalar loop inside the batch) now take the batch
+    path, and its commands over a few closed-loop steps are those of one policy per env."""
+    from formation_env import leader_follower_v1
+
+    contacts_bench.RESIDUAL["path"] = str(policy_path)
+    kwargs = contacts_bench.env_kwargs("wedge", 30, shape)
+    env = leader_follower_v1.parallel_env(**kwargs)
+    venv = leader_follower_v1.vector_env(3, **kwargs)
+    obs, _ = venv.reset(seed=4)
+    runner = contacts_bench.Runner(name, env, 3, obs)
+    assert runner.batch is not None and runner.why == ""
+    ones = [contacts_bench.build(name, env) for _ in range(3)]
+    for p in ones:
+        p.reset(0)
+    agents = env.possible_agents
+    fresh = np.ones(3, dtype=bool)
+    for _ in range(12):
+        actions = runner(obs, fresh)
+        fresh = None
+        for i, p in enumerate(ones):
+            view = obs[i] if not hasattr(p, "obs_size") else obs[i, :, : p.obs_size]
+            mine = p({a: view[k] for k, a in enumerate(agents)})
+            np.testing.assert_allclose(actions[i], [mine[a] for a in agents], rtol=0, atol=1e-6)
+        obs, *_ = venv.step(actions)
+    if name.startswith("residual"):  # the file of --residual, not the shipped one
+        inner = runner.batch.policy if hasattr(runner.batch, "policy") else runner.batch
+        assert inner.source == str(policy_path)
+
+
+def test_contacts_takes_a_residual_file_and_refuses_one_that_is_not(contacts_bench, policy_path, tmp_path, capsys):
+    not_residual = Path(__file__).resolve().parents[1] / "baselines" / "trained" / "ppo_triangle.npz"
+    for bad, message in ((tmp_path / "missing.npz", "--residual: "), (not_residual, "not a residual policy")):
+        with pytest.raises(SystemExit) as exit_:
+            contacts_bench.main(["--residual", str(bad), "--quick", "--contacts-only", "--episodes", "2"])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
+    assert contacts_bench.main(["--residual", str(policy_path), "--episodes", "2", "--steps", "3", "--formation",
+                                "triangle", "--shape", "parent", "--policy", "residual", "--contacts-only",
+                                "--quick"]) == 0
+    out = capsys.readouterr().out
+    assert "triangle parent residual: " in out and contacts_bench.RESIDUAL["path"] == str(policy_path)
