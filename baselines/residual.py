@@ -434,8 +434,9 @@ class ResidualCore:
         return self.nf.diagnostics if isinstance(self.nf, ScalarNF) else [None] * self.rows
 
     def restart(self, rows: Any = None) -> None:
-        """Start a new episode for ``rows`` (default all): NF state and gate state cleared."""
-        idx = np.arange(self.rows) if rows is None else np.asarray(rows, dtype=np.intp).reshape(-1)
+        """Start a new episode for ``rows`` (default all; row indices or a ``(rows,)`` bool mask):
+        NF state and gate state cleared."""
+        idx = np.arange(self.rows) if rows is None else self._rows(rows, "restart", distinct=False)
         self.nf.restart(idx)
         self.gate.restart(idx)
 
@@ -443,7 +444,7 @@ class ResidualCore:
         """One step of rows ``idx`` (distinct) on ``obs`` (float64; ``parents``: the rows' decoded
         parents, if the caller decoded them, read by the scalar evaluation): ``u_nf`` ``(n, 2)``,
         ``gate``, ``motion``, ``threshold``, ``velocity`` and ``features`` ``(n, FEATURE_SIZE)``."""
-        idx = np.asarray(idx, dtype=np.intp)
+        idx = self._rows(idx, "observe")
         if isinstance(self.nf, ScalarNF):
             u_nf = self.nf.command(idx, obs, self.names, self.n_parents, parents)
         else:
@@ -452,6 +453,24 @@ class ResidualCore:
         out["u_nf"] = u_nf
         out["features"] = features(obs, u_nf, out["gate"], out["velocity"], self.robot.v_max, self.robot.omega_max)
         return out
+
+    def _rows(self, rows: Any, what: str, distinct: bool = True) -> np.ndarray:
+        """``rows`` as row indices: a ``(rows,)`` bool mask or integers in ``[0, rows)`` (distinct
+        for ``observe``: each row takes one observation per step); ``ValueError`` otherwise."""
+        given = np.asarray(rows)
+        if given.dtype == bool:
+            if given.shape != (self.rows,):
+                raise ValueError(f"{what}: a mask of rows must have shape ({self.rows},), got {given.shape}")
+            return np.flatnonzero(given)
+        idx = given.reshape(-1)
+        if idx.size == 0:
+            return np.empty(0, dtype=np.intp)
+        if idx.dtype.kind not in "iu" or idx.min() < 0 or idx.max() >= self.rows:
+            raise ValueError(f"{what}: rows must be indices in [0, {self.rows}) or a bool mask, got {rows!r}")
+        idx = idx.astype(np.intp, copy=False)
+        if distinct and idx.size > 1 and np.unique(idx).size != idx.size:
+            raise ValueError(f"{what}: rows must be distinct (one observation per row and step), got {rows!r}")
+        return idx
 
     def compose(self, u_nf: np.ndarray, gate: np.ndarray, correction: np.ndarray) -> np.ndarray:
         """Eq. (R1): ``sat(u_NF + g δ_max ⊙ clip(a, −1, 1))`` for corrections ``a`` ``(n, 2)``;

@@ -290,3 +290,32 @@ def test_contacts_takes_a_residual_file_and_refuses_one_that_is_not(contacts_ben
                                 "--quick"]) == 0
     out = capsys.readouterr().out
     assert "triangle parent residual: " in out and contacts_bench.RESIDUAL["path"] == str(policy_path)
+
+
+@pytest.mark.parametrize("scalar", [True, False])
+def test_restart_takes_a_mask_as_the_rows_it_marks_and_refuses_rows_it_does_not_have(scalar):
+    """A bool mask restarts the rows it marks (it was read as the indices 0 and 1); rows out of
+    range, not integers, or repeated in one observation are refused naming the call."""
+    members = [(preset("diamond"), k) for _ in range(4) for k in range(1, 4)]
+    by_mask, by_index = (ResidualCore(members, RobotParams(), 0.05, gate=GateOptions(window=4), scalar=scalar)
+                         for _ in range(2))
+    rng = np.random.default_rng(3)
+    obs = random_rows(rng, members, 0.6)
+    everyone = np.arange(len(members))
+    for step in range(8):
+        walk = obs + 0.01 * rng.normal(size=obs.shape)
+        walk[:, [MASK, SLOT_SIZE + MASK]] = obs[:, [MASK, SLOT_SIZE + MASK]]
+        if step == 5:
+            mask = np.zeros(len(members), dtype=bool)
+            mask[[4, 7, 11]] = True
+            by_mask.restart(mask)
+            by_index.restart([4, 7, 11])
+        assert_same(by_mask.observe(everyone, walk), by_index.observe(everyone, walk), f"at step {step}")
+    assert (by_mask.gate.count[[4, 7, 11]] < by_mask.gate.count[0]).all()
+    for bad, message in (([len(members)], r"restart: rows must be indices in \[0, 12\)"), ([0.5], "indices"),
+                         (np.ones(3, dtype=bool), r"shape \(12,\)")):
+        with pytest.raises(ValueError, match=message):
+            by_mask.restart(bad)
+    with pytest.raises(ValueError, match="observe: rows must be distinct"):
+        by_mask.observe(np.array([1, 1]), obs[:2])
+    by_mask.restart([])  # nothing to restart
