@@ -19,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from baselines.nf_policy import NFOptions
+from baselines.nf_policy import Diagnostics, NFOptions
 from baselines.residual import (
     FEATURE_SIZE,
     GateOptions,
@@ -189,6 +189,8 @@ def run_both(policy_path, formation: str, n_env: int, steps: int, **kwargs) -> i
                 p.reset()
             b = p({k: obs[i, j] for j, k in enumerate(agents)})
             np.testing.assert_allclose(a[i], np.array([b[k] for k in agents]), rtol=0, atol=TOL)
+            # the dict call keeps the scalar law's diagnostics per follower
+            assert all(isinstance(p.diagnostics[k]["nf"], Diagnostics) for k in agents)
         obs, _, term, trunc, _ = venv.step(a)
         fresh = term | trunc
         restarted += int(fresh.sum())
