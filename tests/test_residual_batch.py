@@ -88,7 +88,7 @@ def test_the_batched_core_equals_the_scalar_core_on_visited_observations_of_mixe
     members = [(formations[rows[r][0]], rows[r][2]) for r in order]
     scalar, batched = cores(members, latency=1, pose_noise=0.003, heading_noise=0.01,
                             options=NFOptions(ridge_delta=0.05))
-    assert len(batched.nf.groups) >= 3  # one parent (the leader), one parent (a follower), two parents
+    assert len(batched.nf.groups) == 4  # one parent or two, the first the leader or a follower
     place = np.argsort(order)  # row r of the formations' (env, follower) order sits at place[r] in the core
     where = {name: place[[r for r, row in enumerate(rows) if row[0] == name]] for name in envs}
 
