@@ -43,8 +43,9 @@ Before ``window`` samples of an episode the gate is shut. The gate ramps from 0 
 (:func:`baselines.policy_file.check_residual_arrays`); ``policy.batch(obs, fresh)`` acts on
 ``(num_envs, n_followers, 16)`` observations of the vector env, one state per env × follower.
 The batch evaluates the navigation function with the batched twin of the law, grouped by the kind
-of follower (:class:`GroupedNF`); one env's dict call with the scalar law (:class:`ScalarNF`), which
-keeps each follower's diagnostics. The two are equal within 1e-9 (``tests/test_residual_batch.py``).
+of follower (:class:`GroupedNF`), from :data:`SCALAR_ROWS` rows on; one env's dict call, and a batch
+of fewer rows, with the scalar law (:class:`ScalarNF`), the dict call keeping each follower's
+diagnostics. The two are equal within 1e-9 (``tests/test_residual_batch.py``).
 """
 
 from __future__ import annotations
@@ -89,13 +90,17 @@ from formation_env.observation import (
 from formation_env.robot import RobotParams, drive_step_array, lag_factor
 from formation_env.validation import integer, number
 
-__all__ = ["FEATURE_SIZE", "GateOptions", "GroupedNF", "MotionGate", "ResidualCore", "ResidualPolicy", "ScalarNF",
-           "features"]
+__all__ = ["FEATURE_SIZE", "SCALAR_ROWS", "GateOptions", "GroupedNF", "MotionGate", "ResidualCore", "ResidualPolicy",
+           "ScalarNF", "features"]
 
 #: the feature layout of this module (:func:`features`), as the policy file names it
 FEATURES = "residual_v1"
 #: entries of :func:`features`: observation, u_NF (2), gate (1), per parent slot (vx, vy, φ̇)
 FEATURE_SIZE = RESIDUAL_FEATURES[FEATURES]
+#: a core of fewer rows evaluates the navigation function with the scalar law, one of more with the
+#: batched twin: the twin's cost per call is nearly fixed up to about a hundred rows (measured: the
+#: scalar law faster up to 64 rows, the twin 1.2–1.5× faster at 128, ~5× at 2048)
+SCALAR_ROWS = 96
 #: velocity features are in units of this speed (m/s) and turn rate (rad/s), so they are O(1)
 VELOCITY_UNIT = 0.1
 TURN_UNIT = 1.0
@@ -408,17 +413,21 @@ class ResidualCore:
     :meth:`observe` gives ``u_NF``, the gate and the features, :meth:`compose` eq. (R1).
 
     The navigation function is evaluated by :class:`GroupedNF` (the batched twin, grouped by the
-    kind of follower: the vector env's batch and the training env), or with ``scalar=True`` by
-    :class:`ScalarNF` (one scalar controller per row, its diagnostics in :attr:`diagnostics`: one
-    env's dict call)."""
+    kind of follower), or with ``scalar=True`` by :class:`ScalarNF` (one scalar controller per row,
+    its diagnostics in :attr:`diagnostics`: one env's dict call); ``scalar=None`` (the default)
+    takes the scalar law below :data:`SCALAR_ROWS` rows, the twin from there (the vector env's
+    batch and the training env)."""
 
     def __init__(self, members: Sequence[tuple[FormationSpec, int]], robot: RobotParams, dt: float,
                  latency: int = 0, pose_noise: float = 0.0, heading_noise: float = 0.0,
                  options: NFOptions | None = None, gate: GateOptions | None = None,
-                 delta_max: Sequence[float] = (0.0, 0.0), substep: float = 0.0, scalar: bool = False) -> None:
+                 delta_max: Sequence[float] = (0.0, 0.0), substep: float = 0.0,
+                 scalar: bool | None = None) -> None:
         """``members[i] = (formation, k)``: row ``i`` is follower ``k`` (1-based) of ``formation``."""
-        if not isinstance(scalar, bool):
-            raise TypeError(f"scalar must be True or False, got {scalar!r}")
+        if scalar is not None and not isinstance(scalar, bool):
+            raise TypeError(f"scalar must be True, False or None (by the number of rows), got {scalar!r}")
+        if scalar is None:
+            scalar = len(members) < SCALAR_ROWS
         self.options = options or NFOptions()
         self.robot = robot
         self.names = [formation.agents[k - 1] for formation, k in members]
@@ -540,9 +549,9 @@ class ResidualPolicy:
         self.env_settings: dict[str, Any] = checked["env_settings"]
         self.metadata: dict[str, Any] = checked["metadata"]
 
-    def _core(self, n_envs: int, scalar: bool = False) -> ResidualCore:
+    def _core(self, n_envs: int, scalar: bool | None = None) -> ResidualCore:
         """The core of ``n_envs`` envs' followers: the scalar law for the dict call (``scalar``,
-        with its diagnostics), the batched twin for :meth:`batch`."""
+        with its diagnostics); for :meth:`batch` by the number of rows (:data:`SCALAR_ROWS`)."""
         members = [(self.formation, k) for _ in range(n_envs) for k in range(1, len(self.agents) + 1)]
         return ResidualCore(members, self.robot, options=self.nf_options, gate=self.gate_options,
                             delta_max=self.delta_max, scalar=scalar, **self.env)
@@ -622,9 +631,10 @@ class ResidualPolicy:
         """``(v, ω)`` (m/s, rad/s, float32) ``(num_envs, n_followers, 2)`` for the observations
         ``(num_envs, n_followers, ≥16)`` of a vector env; ``fresh`` ``(num_envs,)`` bool marks the
         envs whose episode starts with these observations (the first call starts all). The
-        navigation function runs batched (:class:`GroupedNF`), so ``diagnostics`` are the dict
-        call's only. ``ValueError`` naming the env and follower for an observation the dict call
-        refuses (not finite, or masks that contradict the formation); nothing is changed then."""
+        navigation function runs batched (:class:`GroupedNF`) from :data:`SCALAR_ROWS` follower
+        rows on, with the scalar law below; ``diagnostics`` are the dict call's only. ``ValueError``
+        naming the env and follower for an observation the dict call refuses (not finite, or masks
+        that contradict the formation); nothing is changed then."""
         obs = np.asarray(observations, dtype=np.float64)
         if obs.ndim != 3 or obs.shape[1] != len(self.agents) or not _parent_layout(obs.shape[2]):
             raise ValueError(f"batch observations must have shape (num_envs, {len(self.agents)}, {OBS_SIZE} + 3 K), "

@@ -19,6 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from baselines import residual
 from baselines.nf_policy import Diagnostics, NFOptions
 from baselines.residual import (
     FEATURE_SIZE,
@@ -60,7 +61,7 @@ def policy_path(tmp_path_factory):
 def cores(members, **kwargs) -> tuple[ResidualCore, ResidualCore]:
     """The scalar-law core and the batched core of the same rows and settings."""
     kwargs = {"robot": RobotParams(), "dt": 0.05, "gate": GateOptions(window=8), "delta_max": (0.3, 3.0), **kwargs}
-    scalar, batched = ResidualCore(members, scalar=True, **kwargs), ResidualCore(members, **kwargs)
+    scalar, batched = ResidualCore(members, scalar=True, **kwargs), ResidualCore(members, scalar=False, **kwargs)
     assert isinstance(scalar.nf, ScalarNF) and isinstance(batched.nf, GroupedNF)
     return scalar, batched
 
@@ -179,6 +180,9 @@ def run_both(policy_path, formation: str, n_env: int, steps: int, **kwargs) -> i
     batch = ResidualPolicy.for_env(single, policy_path)
     ones = [ResidualPolicy.for_env(single, policy_path) for _ in range(n_env)]
     obs, _ = venv.reset(seed=11)
+    batch.batch(obs, np.ones(n_env, dtype=bool))
+    assert isinstance(batch._batch_core.nf, GroupedNF if residual.SCALAR_ROWS <= n_env * obs.shape[1] else ScalarNF)
+    batch.reset_batch()
     fresh = np.ones(n_env, dtype=bool)
     agents = single.possible_agents
     restarted = 0
@@ -198,7 +202,9 @@ def run_both(policy_path, formation: str, n_env: int, steps: int, **kwargs) -> i
 
 
 @pytest.mark.parametrize("formation", PRESETS.names())
-def test_the_policy_batch_equals_one_dict_policy_per_env_in_closed_loop(policy_path, formation):
+def test_the_policy_batch_equals_one_dict_policy_per_env_in_closed_loop(policy_path, formation, monkeypatch):
+    """The batch on the batched twin (however few its rows) against the dict call's scalar law."""
+    monkeypatch.setattr(residual, "SCALAR_ROWS", 0)
     assert run_both(policy_path, formation, 5, 120, max_cycles=50, pose_noise=0.002, heading_noise=0.01,
                     latency=2) >= 10
 
@@ -225,11 +231,6 @@ def test_a_bad_mask_in_the_batch_names_the_env_and_follower_and_changes_nothing(
         actions = policy.batch(obs)
         assert np.array_equal(actions, twin.batch(obs))
         obs, *_ = venv.step(actions)
-
-
-def test_the_core_refuses_a_scalar_flag_that_is_not_a_bool():
-    with pytest.raises(TypeError, match="scalar must be True or False"):
-        ResidualCore([(preset("triangle"), 1)], RobotParams(), 0.05, scalar="yes")
 
 
 # --- benchmarks/contacts.py: the residual and leader-frame rows run batched ----------------------
@@ -321,3 +322,15 @@ def test_restart_takes_a_mask_as_the_rows_it_marks_and_refuses_rows_it_does_not_
     with pytest.raises(ValueError, match="observe: rows must be distinct"):
         by_mask.observe(np.array([1, 1]), obs[:2])
     by_mask.restart([])  # nothing to restart
+
+
+def test_a_core_takes_the_scalar_law_below_scalar_rows_and_the_twin_from_there():
+    """The default evaluation by the number of rows; both kinds of core give the same commands."""
+    members = [(preset("wedge"), k) for k in range(1, 5)]
+    small = members * (residual.SCALAR_ROWS // 4 - 1) + members[: residual.SCALAR_ROWS % 4 + 3]
+    large = small + members[:1]
+    assert len(small) == residual.SCALAR_ROWS - 1 and len(large) == residual.SCALAR_ROWS
+    assert isinstance(ResidualCore(small, RobotParams(), 0.05).nf, ScalarNF)
+    assert isinstance(ResidualCore(large, RobotParams(), 0.05).nf, GroupedNF)
+    with pytest.raises(TypeError, match="scalar must be True, False or None"):
+        ResidualCore(small, RobotParams(), 0.05, scalar=1)
