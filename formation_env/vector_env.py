@@ -75,11 +75,26 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
-from formation_env.geometry import frame_geometry, last_axis_min
+from formation_env.formation import FormationSpec, parent_table
+from formation_env.geometry import frame_geometry, lengths, wrap_angles
 from formation_env.leaders import BatchedLeader, External, LeaderProgram
-from formation_env.observation import LEADER_FRAME_SIZE, leader_estimates, observe, parent_velocities
-from formation_env.reward import chart_error, global_error, local_error, nearest_distances, outside, reward
-from formation_env.robot import drive_step_array, lag_factor
+from formation_env.observation import (
+    GOAL,
+    HEADING,
+    LAST_ACTION,
+    LEADER_FRAME,
+    LEADER_FRAME_SIZE,
+    MASK,
+    MAX_PARENTS,
+    OBS_SIZE,
+    REF,
+    SLOT_SIZE,
+    leader_estimates,
+    leader_frame_block,
+    neighbour_block,
+)
+from formation_env.reward import RewardWeights, _pairs
+from formation_env.robot import RobotParams, drive_step_array, lag_factor
 from formation_env.starts import make_start
 from formation_env.validation import integer
 from formation_env.worlds.batched import BatchedKinematicWorld
@@ -139,6 +154,8 @@ class LeaderFollowerVectorEnv:
         self.action_space = _batched_box(self.single_action_space, (n_env, self.n_followers))
         self._bound = single._observer.bound
         self._neighbours = single._observer.neighbours
+        self._neighbour_start = single._observer.layout.neighbour_start
+        self._batch = BatchFrame(spec.formation, spec.robot, self._bound, spec.shape, spec.reward, spec.dt, spec.arena)
         self._n = n = spec.formation.n_robots
         self._alpha = lag_factor(spec.robot, spec.dt)
         self._world = BatchedKinematicWorld(n_env, n, spec.dt)
@@ -445,43 +462,234 @@ class LeaderFollowerVectorEnv:
         """Observations, rewards, contact and outside flags, the infos' figures and (``shape="leader"``)
         the robots' estimates of the leader frame of the envs ``envs`` (all by default) from their
         true ``poses`` and ``observed`` ones, ``received`` the relayed estimates (``None``: relayed
-        without latency) (the reference functions of :mod:`formation_env.observation` and
-        :mod:`formation_env.reward`). ``known`` (a step, all envs): the headings' cos/sin are those
-        the step carried (true) and measured (the latency ring's); otherwise computed from the
-        poses' ``θ`` and kept."""
-        spec = self.spec
+        without latency): :class:`BatchFrame`, the twin of the reference functions of
+        :mod:`formation_env.observation` and :mod:`formation_env.reward`. ``known`` (a step, all
+        envs): the headings' cos/sin are those the step carried (true) and measured (the latency
+        ring's); otherwise computed from the poses' ``θ`` and kept."""
+        spec, frame = self.spec, self._batch
         formation, robot, shape = spec.formation, spec.robot, self._shape
-        last = self._last[envs]
-        # each frame's shared geometry, computed once
-        true = frame_geometry(poses, robot.d, self._heading if known else None)
-        if observed is poses:
-            seen = true
-        else:  # the measured headings' cos/sin: the latency ring's slot read out with the poses
-            ring = self._seen_heading[(self._head + 1) % len(self._history)] if known else None
-            seen = frame_geometry(observed, robot.d, ring)
+        last = self._last[envs].transpose(2, 1, 0)  # (v | ω, robot, env)
+        # each frame's shared geometry, computed once, env axis last
+        p, g = frame.geometry(poses, self._heading if known else None)
+        ring = self._seen_heading[(self._head + 1) % len(self._history)] if known else None
+        p_seen, g_seen = (p, g) if observed is poses else frame.geometry(observed, ring)
         if not known:  # for the next step's arcs
-            self._heading[0][envs], self._heading[1][envs] = true.cos, true.sin
-        estimates = leader_estimates(formation, seen, received) if shape == "leader" else None
-        obs = observe(
-            formation, seen, last, robot.d, self._bound, self._neighbours, shape, estimates
-        ).astype(np.float32)
-        errors, nearest = local_error(formation, true, robot.d, shape), nearest_distances(true)
-        rewards = reward(formation, true, last, robot, spec.reward, spec.dt, errors=errors, nearest=nearest)
-        two_h = 2.0 * robot.body_radius
-        contact = last_axis_min(nearest) < two_h
+            self._heading[0][envs], self._heading[1][envs] = g[0].T, g[1].T
+        count = p.shape[-1]
+        obs = np.empty((count, self.n_followers, self.single_observation_space.shape[0]), dtype=np.float32)
+        obs[..., :OBS_SIZE] = frame.observe(g_seen, last)
+        estimates = None
+        if shape == "leader" or self._neighbours:  # the references' blocks, on the env-first geometry
+            seen = frame_geometry(observed, robot.d, None if ring is None else (ring[0], ring[1]))
+            if shape == "leader":
+                estimates = leader_estimates(formation, seen, received)
+                obs[..., LEADER_FRAME : LEADER_FRAME + LEADER_FRAME_SIZE] = leader_frame_block(
+                    formation, estimates, self._bound
+                )
+            if self._neighbours:
+                obs[..., self._neighbour_start :] = neighbour_block(seen, self._neighbours, self._bound)
+        local_x, local_y, global_x, global_y = frame.goals(p, g)
+        rx, ry = g[2, 1:], g[3, 1:]
+        errors = lengths(rx - local_x, ry - local_y)  # |p_k − local goal|
+        errors_global = errors if shape == "leader" else lengths(rx - global_x, ry - global_y)
+        nearest = frame.nearest(p)
+        touching = nearest[1:] < frame.two_h
+        rewards = frame.reward(errors, last, touching)
+        contact = nearest.min(axis=0) < frame.two_h
         figures = {
-            "local_error": errors,
-            "global_error": global_error(formation, true, robot.d),
-            "chart_error": chart_error(formation, true, robot.d, shape),
-            "min_center_distance": nearest[:, 1:],
-            "collision": nearest[:, 1:] < two_h,
+            "local_error": _env_first(errors),
+            "global_error": _env_first(errors_global),
+            "chart_error": _env_first(frame.chart(p, g, global_x, global_y)),
+            "min_center_distance": _env_first(nearest[1:]),
+            "collision": _env_first(touching),
             "saturated": self._saturated[envs, 1:].copy(),
             "leader_input": self._u0[envs].copy(),
-            "parent_velocities": parent_velocities(formation, self._body[envs]),
+            "parent_velocities": frame.parent_velocities(self._body[envs].transpose(2, 1, 0)),
             "parent_mask": self._mask[envs],
             "time": self._cycle[envs] * spec.dt,
         }
-        return obs, rewards, contact, outside(true, spec.arena), figures, estimates
+        return obs, _env_first(rewards), contact, frame.outside(p), figures, estimates
+
+
+def _env_first(rows: np.ndarray) -> np.ndarray:
+    """An array ``[..., N]`` with the env axis last as a new C-ordered ``[N, ...]`` array."""
+    return np.ascontiguousarray(np.moveaxis(rows, -1, 0))
+
+
+class BatchFrame:
+    """The frame's reference functions for one formation on a batch, computed with the **env axis
+    last**: every intermediate is a ``(rows, N)`` array whose rows are robots, followers or parent
+    slots, so that each numpy operation runs one long contiguous loop (the references' arrays are
+    ``[N, followers, slots]``, whose short inner axes make numpy loop per env).
+
+    The reference is :func:`formation_env.observation.observe` (its first :data:`OBS_SIZE` entries;
+    the leader frame and neighbour blocks are the references' own, appended by the env),
+    :func:`formation_env.observation.parent_velocities` and :mod:`formation_env.reward`'s
+    :func:`~formation_env.reward.local_error`, :func:`~formation_env.reward.global_error`,
+    :func:`~formation_env.reward.chart_error`, :func:`~formation_env.reward.nearest_distances`,
+    :func:`~formation_env.reward.outside` and :func:`~formation_env.reward.reward`: the same formulas
+    in the same order of operations, the goals and the parents' frame turn computed once and shared
+    by the local error, the reward and the chart error (``tests/test_vector_env.py`` holds every
+    output equal to the references' within 1e-12 on random poses of random formations). Units:
+    m, s, rad."""
+
+    def __init__(
+        self, formation: FormationSpec, robot: RobotParams, bound: float, shape: str,
+        weights: RewardWeights, dt: float, arena: float | None,
+    ) -> None:
+        self.n = n = formation.n_robots
+        self.robot, self.d, self.bound, self.shape = robot, robot.d, bound, shape
+        self.weights, self.dt, self.arena = weights, dt, arena
+        self.two_h = 2.0 * robot.body_radius
+        table = parent_table(formation)
+        m = n - 1
+        self._k = np.arange(1, n)  # the followers' robot indices
+        self._a, self._b = table.parents[:, 0].copy(), table.parents[:, 1].copy()  # first and last parent
+        self._two = np.flatnonzero(table.mask[:, 1])  # followers with two parents
+        self._a2, self._b2 = self._a[self._two], self._b[self._two]
+        w = table.offsets[self._two, 0] - table.offsets[self._two, 1]  # o_a − o_b (desired base)
+        self._wx, self._wy = w[:, 0, None], w[:, 1, None]
+        self._w_norm = np.hypot(w[:, 0], w[:, 1])[:, None]
+        o_b = np.where(table.mask[:, 1, None], table.offsets[:, 1], table.offsets[:, 0])  # o_b, or o
+        self._ox, self._oy = o_b[:, 0, None], o_b[:, 1, None]
+        self._px, self._py = table.desired[:, 0, None], table.desired[:, 1, None]
+        self._l_des, self._psi_des = table.chart_goals[:, 0, None], table.chart_goals[:, 1, None]
+        # the parent slots that hold a parent: follower row f, slot s, parent j, follower robot k
+        f, s = np.nonzero(table.mask)
+        self._slot_k, self._slot_j = f + 1, table.parents[f, s]
+        # their rows in the (follower, entry)-flattened observation core
+        base = f * OBS_SIZE + s * SLOT_SIZE
+        self._rows = np.concatenate([base + REF, base + REF + 1, base + HEADING, base + HEADING + 1])
+        self._last_rows = np.concatenate([np.arange(m) * OBS_SIZE + LAST_ACTION, np.arange(m) * OBS_SIZE + LAST_ACTION + 1])
+        core = np.zeros((m, OBS_SIZE))  # the constant entries: masks and desired offsets
+        core[:, : MAX_PARENTS * SLOT_SIZE].reshape(m, MAX_PARENTS, SLOT_SIZE)[..., MASK] = table.mask
+        slots = core[:, : MAX_PARENTS * SLOT_SIZE].reshape(m, MAX_PARENTS, SLOT_SIZE)
+        slots[..., GOAL : GOAL + 2] = table.offsets
+        self._core = core.reshape(-1, 1)
+        # parent velocities: the (follower, slot, v | ω) rows and the body-velocity rows they copy
+        self._pv_rows = np.concatenate([(f * MAX_PARENTS + s) * 2, (f * MAX_PARENTS + s) * 2 + 1])
+        self._pv_from = np.concatenate([self._slot_j, n + self._slot_j])
+        i, j, incident = _pairs(n) if n > 1 else (np.zeros(0, np.intp),) * 3
+        self._pair_i, self._pair_j, self._incident = i, j, incident
+
+    def geometry(
+        self, poses: np.ndarray, heading: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``poses[N, n, 3]`` as ``(P, G)``: ``P[3, n, N]`` the poses ``X, Y, θ`` and ``G[4, n, N]``
+        :func:`formation_env.geometry.frame_geometry`'s rows ``cos θ, sin θ, rx, ry`` (the reference
+        points, m), with the env axis last; ``heading`` the ``(cos θ, sin θ)`` ``[N, n]`` known."""
+        p = np.ascontiguousarray(poses.transpose(2, 1, 0))
+        g = np.empty((4,) + p.shape[1:])
+        c, s, rx, ry = g
+        if heading is None:
+            np.cos(p[2], out=c)
+            np.sin(p[2], out=s)
+        else:
+            c[...], s[...] = heading[0].T, heading[1].T
+        np.add(p[0], np.multiply(c, self.d, out=rx), out=rx)  # p_i = c_i + d (cos θ_i, sin θ_i)
+        np.add(p[1], np.multiply(s, self.d, out=ry), out=ry)
+        rx[0], ry[0] = p[0, 0], p[1, 0]  # the leader is referenced by its centre
+        return p, g
+
+    def observe(self, g: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """The first :data:`OBS_SIZE` entries of every follower's observation, ``[N, n − 1, 16]``
+        float64, from the measured poses' rows ``g`` (:meth:`geometry`) and the commands
+        ``last[2, n, N]`` (``v, ω`` rows) of the step."""
+        c, s, rx, ry = g
+        k, j = self._slot_k, self._slot_j
+        ck, sk, cj, sj = c[k], s[k], c[j], s[j]
+        dx, dy = rx[j] - rx[k], ry[j] - ry[k]  # r_j − p_k (world, §1)
+        size = len(k)
+        values = np.empty((4 * size, c.shape[-1]))
+        ref_x, ref_y = values[:size], values[size : 2 * size]
+        np.add(ck * dx, sk * dy, out=ref_x)  # R(θ_k)ᵀ (r_j − p_k), follower frame
+        np.subtract(ck * dy, sk * dx, out=ref_y)
+        np.minimum(np.maximum(values[: 2 * size], -self.bound, out=values[: 2 * size]), self.bound,
+                   out=values[: 2 * size])  # clipped to ±bound
+        np.add(cj * ck, sj * sk, out=values[2 * size : 3 * size])  # cos(θ_j − θ_k)
+        np.subtract(sj * ck, cj * sk, out=values[3 * size :])  # sin(θ_j − θ_k)
+        core = np.empty((len(self._core), c.shape[-1]))
+        core[...] = self._core
+        core[self._rows] = values
+        core[self._last_rows] = last[:, 1:].reshape(-1, c.shape[-1])  # the follower's last (v, ω)
+        return core.reshape(self.n - 1, OBS_SIZE, -1).transpose(2, 0, 1)
+
+    def goals(self, p: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(local x, local y, global x, global y)``, each ``[n − 1, N]`` (m, world): the goals of
+        :func:`formation_env.reward.local_goal` (the ``shape`` mode's) and
+        :func:`formation_env.reward.global_goal`, from the true poses' ``p``, ``g``."""
+        c, s, rx, ry = g
+        c0, s0 = c[0], s[0]
+        px, py = self._px, self._py
+        gx = p[0, 0] + (c0 * px - s0 * py)  # c0 + R(θ0) p_des
+        gy = p[1, 0] + (s0 * px + c0 * py)
+        if self.shape == "leader":
+            return gx, gy, gx, gy
+        tc, ts = c[self._a], s[self._a]  # one parent: cos θ_j, sin θ_j (§2)
+        if len(self._two):  # two parents: the turn of w = o_a − o_b onto u = r_b − r_a (§3)
+            a, b = self._a2, self._b2
+            ux, uy = rx[b] - rx[a], ry[b] - ry[a]
+            norm = lengths(ux, uy) * self._w_norm
+            apart = norm != 0.0
+            norm[~apart] = 1.0
+            tc[self._two] = np.where(apart, (ux * self._wx + uy * self._wy) / norm, 1.0)
+            ts[self._two] = np.where(apart, (self._wx * uy - self._wy * ux) / norm, 0.0)
+        b, ox, oy = self._b, self._ox, self._oy
+        return rx[b] + (tc * ox - ts * oy), ry[b] + (ts * ox + tc * oy), gx, gy  # r_b + R o_b
+
+    def chart(self, p: np.ndarray, g: np.ndarray, goal_x: np.ndarray, goal_y: np.ndarray) -> np.ndarray:
+        """:func:`formation_env.reward.chart_error` ``[n − 1, 2, N]`` (m, rad); ``goal_x, goal_y``
+        the global goals (used with ``shape="leader"``)."""
+        rx, ry = g[2], g[3]
+        b = self._b
+        fx, fy = rx[1:] - rx[b], ry[1:] - ry[b]  # p − r_b
+        out = np.empty((self.n - 1, 2, rx.shape[-1]))
+        if self.shape == "leader":
+            gx, gy = goal_x - rx[b], goal_y - ry[b]  # g_k − r_b
+            np.subtract(np.hypot(fx, fy), np.hypot(gx, gy), out=out[:, 0])
+            out[:, 1] = wrap_angles(np.arctan2(fy, fx) - np.arctan2(gy, gx))
+            return out
+        base = p[2, self._a]  # one parent: θ_r
+        if len(self._two):
+            a, b2 = self._a2, self._b2
+            base[self._two] = np.arctan2(ry[b2] - ry[a], rx[b2] - rx[a])
+        np.subtract(lengths(fx, fy), self._l_des, out=out[:, 0])
+        out[:, 1] = wrap_angles(np.arctan2(fy, fx) - base - self._psi_des)
+        return out
+
+    def nearest(self, p: np.ndarray) -> np.ndarray:
+        """:func:`formation_env.reward.nearest_distances` ``[n, N]`` (m) from the centres of ``p``."""
+        x, y = p[0], p[1]
+        if self.n == 1:
+            return np.full(x.shape, np.inf)
+        i, j = self._pair_i, self._pair_j
+        gaps = np.hypot(x[j] - x[i], y[j] - y[i])  # |c_j − c_i| per pair
+        nearest = gaps[self._incident[:, 0]]
+        for column in self._incident.T[1:]:
+            np.minimum(nearest, gaps[column], out=nearest)
+        return nearest
+
+    def outside(self, p: np.ndarray) -> np.ndarray:
+        """:func:`formation_env.reward.outside` ``[N]``."""
+        if self.arena is None:
+            return np.zeros(p.shape[-1], dtype=bool)
+        return np.abs(p[:2]).reshape(-1, p.shape[-1]).max(axis=0) > self.arena
+
+    def reward(self, errors: np.ndarray, last: np.ndarray, touching: np.ndarray) -> np.ndarray:
+        """:func:`formation_env.reward.reward` ``[n − 1, N]`` from the local errors ``[n − 1, N]``,
+        the commands ``last[2, n, N]`` and the contact flags of the followers ``[n − 1, N]``."""
+        robot, weights = self.robot, self.weights
+        v, w = last[0, 1:], last[1, 1:]
+        effort = (v / robot.v_max) ** 2 + (w / robot.omega_max) ** 2
+        cost = ((errors / weights.error_scale) ** 2 + weights.effort_weight * effort) * self.dt
+        return -cost - weights.collision_penalty * touching
+
+    def parent_velocities(self, body: np.ndarray) -> np.ndarray:
+        """:func:`formation_env.observation.parent_velocities` ``[N, n − 1, 2, 2]`` from the body
+        velocities ``body[2, n, N]`` (``v, ω`` rows)."""
+        rows = np.zeros(((self.n - 1) * MAX_PARENTS * 2, body.shape[-1]))
+        rows[self._pv_rows] = body.reshape(-1, body.shape[-1])[self._pv_from]
+        return np.ascontiguousarray(rows.reshape(self.n - 1, MAX_PARENTS, 2, -1).transpose(3, 0, 1, 2))
 
 
 def noise_block(num_envs: int, n_robots: int) -> int:
@@ -497,4 +705,4 @@ def _batched_box(box: spaces.Box, lead: tuple[int, ...]) -> spaces.Box:
     return spaces.Box(np.broadcast_to(box.low, shape), np.broadcast_to(box.high, shape), dtype=box.dtype)
 
 
-__all__ = ["LeaderFollowerVectorEnv", "NOISE_BLOCK", "noise_block"]
+__all__ = ["BatchFrame", "LeaderFollowerVectorEnv", "NOISE_BLOCK", "noise_block"]

@@ -640,3 +640,54 @@ def test_a_leader_input_not_finite_or_out_of_bounds_raises_naming_the_env(bad):
         vec.step(zero)
     with pytest.raises(ValueError, match=r"in env 0: not finite or outside its declared bounds"):
         vec.step(zero)
+
+
+@settings(max_examples=150, deadline=None)
+@given(formation=formations, seed=st.integers(0, 2**32), batch=st.integers(1, 6),
+       shape=st.sampled_from(("parent", "leader")), arena=st.one_of(st.none(), st.floats(0.5, 3.0)),
+       coincide=st.booleans())
+def test_the_batch_frame_is_the_reference_functions(formation, seed, batch, shape, arena, coincide):
+    """``BatchFrame`` (env axis last) against the references it is the twin of: the observation's
+    first 16 entries, the local, global and chart errors, separations, arena check, reward and
+    parent velocities, on random poses (some robots on top of each other: coincident parents)."""
+    from formation_env.observation import observe, parent_velocities
+    from formation_env.reward import (
+        RewardWeights, chart_error, global_error, local_error, nearest_distances, outside, reward,
+    )
+    from formation_env.geometry import lengths
+    from formation_env.vector_env import BatchFrame, _env_first
+
+    rng = np.random.default_rng(seed)
+    robot = RobotParams()
+    n = formation.n_robots
+    poses = rng.normal(scale=1.0, size=(batch, n, 3)) * [1.0, 1.0, 4.0]
+    if coincide:  # every follower at one pose: parents that are followers coincide
+        poses[..., 2:, :] = poses[..., 1:2, :]
+    last = rng.normal(scale=0.3, size=(batch, n, 2))
+    body = rng.normal(scale=0.3, size=(batch, n, 2))
+    weights = RewardWeights(error_scale=float(rng.uniform(0.05, 1.0)), effort_weight=float(rng.uniform(0, 2)))
+    frame = BatchFrame(formation, robot, 1.5, shape, weights, 0.05, arena)
+    p, g = frame.geometry(poses)
+    ref = dict(
+        obs=observe(formation, poses, last, robot.d, 1.5)[..., :16],
+        local=local_error(formation, poses, robot.d, shape), glob=global_error(formation, poses, robot.d),
+        chart=chart_error(formation, poses, robot.d, shape), nearest=nearest_distances(poses),
+        outside=outside(poses, arena), pv=parent_velocities(formation, body),
+        reward=reward(formation, poses, last, robot, weights, 0.05, shape=shape),
+    )
+    rows = last.transpose(2, 1, 0)
+    lx, ly, gx, gy = frame.goals(p, g)
+    errors = _env_first(lengths(g[2, 1:] - lx, g[3, 1:] - ly))
+    nearest = frame.nearest(p)
+    twin = dict(
+        obs=frame.observe(g, rows), local=errors, glob=_env_first(lengths(g[2, 1:] - gx, g[3, 1:] - gy)),
+        chart=_env_first(frame.chart(p, g, gx, gy)), nearest=_env_first(nearest), outside=frame.outside(p),
+        pv=frame.parent_velocities(body.transpose(2, 1, 0)),
+        reward=_env_first(frame.reward(errors.T, rows, nearest[1:] < frame.two_h)),
+    )
+    for key, value in ref.items():
+        assert twin[key].shape == value.shape, key
+        if value.dtype == bool:
+            assert np.array_equal(twin[key], value), key
+        else:
+            assert np.allclose(twin[key], value, rtol=1e-12, atol=1e-12), f"{key}: {twin[key]} != {value}"
