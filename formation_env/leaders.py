@@ -397,6 +397,10 @@ def make_leader(leader: str | LeaderProgram | Callable, v_limit: float, omega_li
 
 # --- batched programs: one program, many envs (numpy arrays over the env axis) ----------
 
+#: calls of a stepped ``random`` program (:meth:`BatchedLeader.__call__` with ``dt``) between two
+#: computations of its phases from ``t`` (each angle-addition turn adds ~1e-16 of rounding)
+RANDOM_REFRESH = 64
+
 
 class BatchedLeader:
     """One leader program for ``num_envs`` envs, seeded per env: :meth:`reset` takes one
@@ -438,6 +442,12 @@ class BatchedLeader:
             self._points = np.array(program.points, dtype=float)  # type: ignore[attr-defined]
         #: :meth:`per_env`: each env's program (index into the mixture's members), not drawn
         self._fixed: np.ndarray | None = None
+        # random, stepped (:meth:`__call__` with ``dt``): sin and cos of every term's phase at each
+        # env's last time, that time, the turn (cos, sin)(2π f_k dt) and the calls since the refresh
+        self._sin = self._cos = self._turn_cos = self._turn_sin = np.zeros((0, 2, num_envs))
+        self._last_t = np.full(num_envs, np.nan)  # NaN: no phase kept (never called, or reset since)
+        self._turn_dt: float | None = None
+        self._carried = 0
 
     @classmethod
     def per_env(cls, programs: Sequence[LeaderProgram]) -> BatchedLeader:
@@ -480,6 +490,10 @@ class BatchedLeader:
             terms = np.array([copies[i]._terms for i in envs], dtype=float).reshape(len(envs), 2, modes, 3)
             terms = terms.transpose(3, 2, 1, 0)  # (a_k, 2π f_k, φ_k), mode, v|ω, env
             self._amp[..., envs], self._omega[..., envs], self._phase[..., envs] = terms
+            self._last_t[envs] = np.nan  # new terms: their phases are computed from t at the next call
+            if self._turn_dt is not None and self._turn_cos.shape == self._omega.shape:  # and their turns now
+                delta = self._omega[..., envs] * self._turn_dt
+                self._turn_cos[..., envs], self._turn_sin[..., envs] = np.cos(delta), np.sin(delta)
         elif self._kind is Waypoints:
             self._target[envs] = [copies[i]._target for i in envs]
         elif self._kind is External:
@@ -502,8 +516,49 @@ class BatchedLeader:
             program.set_input(v[i], omega[i])  # type: ignore[attr-defined]
         self._input[:, 0], self._input[:, 1] = v, omega
 
-    def __call__(self, t: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, t: np.ndarray, pose: np.ndarray, dt: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(v0[N], ω0[N])`` at times ``t[N]`` (s) and leader poses ``pose[N, 3]``. ``dt`` (s): the
+        caller steps time by ``dt`` from its last call (an env reset since then excepted): ``random``
+        then turns its terms' phases on by angle addition (:meth:`_random_stepped`)."""
+        if dt is not None and self._kind is RandomSmooth:
+            return self._random_stepped(t, dt)
         return self._evaluate(t, pose, slice(None))
+
+    def _random_stepped(self, t: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """``random`` at times ``t`` that are the last call's plus ``dt``: each term's phase
+        ``ψ = 2π f_k t + φ_k`` turned on by ``δ = 2π f_k dt``, ``sin(ψ + δ) = sin ψ cos δ + cos ψ sin δ``,
+        ``cos(ψ + δ) = cos ψ cos δ − sin ψ sin δ``, no trigonometry of ``ψ``; every env whose time is
+        not its last plus ``dt`` (within 1e-9 s: reset, or first called) and, every
+        :data:`RANDOM_REFRESH` calls, every env has its phases computed from ``t`` again, so that the
+        rounding each turn adds (~1e-16) stays below 1e-13. The reference is :meth:`_evaluate`."""
+        p: RandomSmooth = self.program  # type: ignore[assignment]
+        if self._turn_dt != dt or self._carried >= RANDOM_REFRESH or self._sin.shape != self._omega.shape:
+            delta = self._omega * dt
+            self._turn_cos, self._turn_sin = np.cos(delta), np.sin(delta)
+            self._turn_dt = dt
+            self._sin, self._cos = np.empty_like(self._omega), np.empty_like(self._omega)
+            fresh = np.arange(self.num_envs)
+            self._carried = 0
+        else:
+            stepped = np.abs(t - self._last_t - dt) <= 1e-9  # False for NaN: no phase kept
+            fresh = np.flatnonzero(~stepped)
+            s, c, tc, ts = self._sin, self._cos, self._turn_cos, self._turn_sin
+            new_s = s * tc
+            new_s += c * ts
+            c *= tc
+            c -= s * ts
+            s[...] = new_s
+            self._carried += 1
+        if len(fresh):  # the phases from t: ψ = 2π f_k t + φ_k
+            psi = np.multiply(self._omega[..., fresh], t[fresh])
+            psi += self._phase[..., fresh]
+            self._sin[..., fresh], self._cos[..., fresh] = np.sin(psi), np.cos(psi)
+        self._last_t[...] = t
+        terms = self._sin * self._amp
+        total = terms[0].copy()  # Σ a_k sin ψ_k, summed in the scalar order
+        for term in terms[1:]:
+            total += term
+        return p.v_mean + p.v_amp * total[0], p.omega_amp * total[1]
 
     def _evaluate(self, t: np.ndarray, pose: np.ndarray, envs: np.ndarray | slice) -> tuple[np.ndarray, np.ndarray]:
         """``(v0, ω0)`` of the envs ``envs`` (indices, or all) at their times ``t`` and poses ``pose``."""

@@ -230,7 +230,7 @@ class LeaderFollowerVectorEnv:
         spec = self.spec
         t = self._cycle * spec.dt
         w = self._world
-        v0, w0 = self._leader(t, w.array[:, 0])
+        v0, w0 = self._leader(t, w.array[:, 0], spec.dt)  # t: the last step's + dt
         self._check_leader(v0, w0, t)
         commands[:, 0, 0], commands[:, 0, 1] = v0, w0
         self._right, self._left, v_body, w_body, self._saturated = drive_step_array(

@@ -691,3 +691,48 @@ def test_the_batch_frame_is_the_reference_functions(formation, seed, batch, shap
             assert np.array_equal(twin[key], value), key
         else:
             assert np.allclose(twin[key], value, rtol=1e-12, atol=1e-12), f"{key}: {twin[key]} != {value}"
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32), n_env=st.integers(1, 6), modes=st.integers(1, 6),
+       f_max=st.floats(0.05, 2.0), dt=st.floats(0.001, 0.5))
+def test_a_stepped_random_leader_is_the_program_over_many_refresh_periods(seed, n_env, modes, f_max, dt):
+    """``random`` called with ``dt`` turns its phases on by angle addition: over five refresh
+    periods, with envs reset at random times and some times that are not the last plus ``dt``,
+    every env's input stays within 1e-12 of its own scalar program's, and is the direct
+    evaluation exactly at each refresh."""
+    from formation_env.leaders import RANDOM_REFRESH
+
+    program = RandomSmooth(modes=modes, f_max=f_max)
+    batched = BatchedLeader(program, n_env)
+    rng = np.random.default_rng(seed)
+    twins = [copy.deepcopy(program) for _ in range(n_env)]
+    seeds = rng.integers(0, 2**32, n_env)
+    batched.reset(np.arange(n_env), [np.random.default_rng(s) for s in seeds])
+    for twin, s in zip(twins, seeds):
+        twin.reset(np.random.default_rng(s))
+    cycle = np.zeros(n_env, dtype=np.int64)
+    pose = np.zeros((n_env, 3))
+    worst, turned = 0.0, 0
+    for step in range(5 * RANDOM_REFRESH + 7):
+        t = cycle * dt
+        v, w = batched(t, pose, dt)
+        turned += batched._carried > 0
+        if batched._carried == 0:  # a refresh: the phases are computed from t
+            direct = batched._evaluate(t, pose, slice(None))
+            assert np.array_equal(v, direct[0]) and np.array_equal(w, direct[1])
+        for i, twin in enumerate(twins):
+            want = twin(float(t[i]), (0.0, 0.0, 0.0))
+            worst = max(worst, abs(v[i] - want[0]), abs(w[i] - want[1]))
+        cycle += 1
+        again = np.flatnonzero(rng.random(n_env) < 0.03)
+        if len(again):  # reset: a new program, time 0
+            seeds = rng.integers(0, 2**32, len(again))
+            batched.reset(again, [np.random.default_rng(s) for s in seeds])
+            for i, s in zip(again, seeds):
+                twins[i].reset(np.random.default_rng(s))
+            cycle[again] = 0
+        jump = rng.random(n_env) < 0.02  # not the last time plus dt
+        cycle[jump] += 5
+    assert turned > 4 * RANDOM_REFRESH  # the angle addition ran
+    assert worst <= 1e-12, worst
