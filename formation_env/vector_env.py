@@ -106,6 +106,8 @@ NOISE_BLOCK = 256
 NOISE_BUDGET = 1 << 23
 #: fewest steps of a noise block
 MIN_NOISE_BLOCK = 16
+#: most envs whose blocks are drawn into one scratch array at a time (bounds its size)
+REFILL_ENVS = 256
 #: most envs in one vector env
 MAX_ENVS = 1 << 20
 #: steps the true headings' cos/sin are carried by the arcs' angle addition (each step adds its
@@ -168,17 +170,13 @@ class LeaderFollowerVectorEnv:
         self._noise_rngs: list[np.random.Generator] = [np.random.default_rng(0)] * n_env
         #: steps of noise drawn per env and generator call (:func:`noise_block`)
         self.noise_block = block = noise_block(n_env, n)
-        # each env's standard normal draws as its generator gives them: (env, step, x y θ, robot),
-        # flat; a step gathers its (x y θ, robot) numbers in the poses' (robot, x y θ) order
-        self._noise = np.zeros((n_env if self._noisy else 0, block, 3, n))
-        self._noise_flat = self._noise.reshape(-1)
-        turn = (np.arange(3)[None, :] * n + np.arange(n)[:, None]).reshape(-1)  # (robot, x y θ) ← (x y θ, robot)
-        # per env, where in _noise_flat its block's first step keeps each robot's x, y, θ numbers
-        self._numbers = (np.arange(n_env) * (block * 3 * n))[:, None] + turn
-        self._scale = np.ascontiguousarray(  # (σ_p, σ_p, σ_θ) for every robot of every env
-            np.broadcast_to([spec.pose_noise, spec.pose_noise, spec.heading_noise], (n_env, n, 3))
-        )
-        self._noise_pos = np.zeros(n_env, dtype=np.intp)
+        # every env's noise σ · N(0, 1) drawn ahead, (slot, env, robot, x y θ): the numbers of global step
+        # g in slot g mod block, so that a step reads one contiguous slice
+        self._noise = np.zeros((block if self._noisy else 0, n_env, n, 3))
+        self._noise_scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])  # σ_p, σ_p, σ_θ
+        self._noise_step = 0  # the global step whose numbers were read last
+        self._noise_due = np.zeros(n_env, dtype=np.int64)  # the first global step each env's block lacks
+        self._noise_next = 0  # the smallest of _noise_due
         self._history = np.zeros((spec.latency + 1, n_env, n, 3))  # the latency ring (slot, env, robot, x y θ)
         # cos, sin of every slot's measured headings (slot, cos | sin, env, robot): the measured frame's
         self._seen_heading = np.zeros((spec.latency + 1, 2, n_env, n))
@@ -323,7 +321,6 @@ class LeaderFollowerVectorEnv:
             i = envs[np.flatnonzero((np.abs(poses[..., :2]) > spec.arena).any(axis=(-2, -1)))[0]]
             raise ValueError(f"start of env {i} is outside the arena (half-width {spec.arena} m)")
         self._leader.reset(envs, leader_rngs)
-        self._noise_pos[envs] = self.noise_block  # the block is drawn at the first measurement
         self._world.reset(envs, poses)
         self._state_zero(envs)
 
@@ -368,57 +365,70 @@ class LeaderFollowerVectorEnv:
                 "not finite or outside its declared bounds"
             )
 
-    def _measured_poses(
-        self, poses: np.ndarray, envs: np.ndarray | None = None, out: np.ndarray | None = None, turns: bool = False
-    ) -> np.ndarray | None:
-        """Poses as the camera sees them: ``poses + (σ_p, σ_p, σ_θ) · N(0, 1)`` from each env's
-        own noise generator (the single env's ``_measure``), for all envs or those in ``envs``;
-        written to ``out`` if given. ``turns``: return the heading noise ``σ_θ · N(0, 1)``
-        (``None`` without noise) instead of the poses."""
-        if not self._noisy:
-            if out is None:
-                return None if turns else poses
-            out[...] = poses
-            return None if turns else out
-        pos, block, size = self._noise_pos, self.noise_block, 3 * self._n
-        if envs is None:  # every env (a step): slices, no gathers of env indices
-            if pos.max() >= block:
-                self._refill(np.flatnonzero(pos >= block))
-            where = np.add(self._numbers, np.multiply(pos, size)[:, None])  # (env, robot · x y θ) indices
-            pos += 1
-        else:
-            empty = envs[pos[envs] >= block]
-            if len(empty):
-                self._refill(empty)
-            where = self._numbers[envs] + pos[envs, None] * size
-            pos[envs] += 1
-        draws = self._noise_flat.take(where).reshape(poses.shape)  # N(0, 1) in the poses' (robot, x y θ) order
-        draws *= self._scale[: len(draws)]  # (σ_p, σ_p, σ_θ) · N(0, 1)
-        measured = np.add(poses, draws, out=out)
-        return draws[..., 2] if turns else measured
+    def _step_noise(self) -> np.ndarray:
+        """This step's noise ``σ · N(0, 1)`` ``(num_envs, n, 3)`` in the poses' order (m, m, rad; a view
+        of the blocks, valid until the next draw): the next numbers of every env's own noise
+        generator (the single env's ``_measure``)."""
+        self._noise_step = g = self._noise_step + 1
+        if self._noise_next <= g:
+            self._refill(np.flatnonzero(self._noise_due <= g), g)
+        return self._noise[g % self.noise_block]
 
-    def _refill(self, envs: np.ndarray) -> None:
-        """Draw the next block of the envs ``envs``: one generator call per env gives the numbers
-        of ``noise_block`` single-env calls (the generator fills ``out`` in order)."""
-        noise, rngs = self._noise, self._noise_rngs
-        for i in envs.tolist():
-            rngs[i].standard_normal(out=noise[i])  # (step, x y θ, robot), as the single env's calls
-        self._noise_pos[envs] = 0
+    def _refill(self, envs: np.ndarray, first: int) -> None:
+        """Draw the next blocks of the envs ``envs`` (sorted indices), for the global steps from
+        ``first`` on: one generator call per env gives the numbers of ``noise_block`` single-env
+        calls (the generator fills ``out`` in order, ``(step, x y θ, robot)``), scaled and turned
+        into the blocks' order, step ``first + s`` at slot ``(first + s) mod noise_block``, by
+        :data:`REFILL_ENVS` envs at a time."""
+        block, n, rngs = self.noise_block, self._n, self._noise_rngs
+        start = first % block
+        for lo in range(0, len(envs), REFILL_ENVS):
+            part = envs[lo : lo + REFILL_ENVS]
+            unit = np.empty((len(part), block, 3, n))
+            for m, i in enumerate(part.tolist()):
+                rngs[i].standard_normal(out=unit[m])
+            steps = unit.transpose(1, 0, 3, 2)  # (step, env, robot, x y θ)
+            if part[-1] - part[0] == len(part) - 1:  # a run of envs: scaled straight into the blocks
+                run = slice(int(part[0]), int(part[-1]) + 1)
+                np.multiply(steps[: block - start], self._noise_scale, out=self._noise[start:, run])
+                np.multiply(steps[block - start :], self._noise_scale, out=self._noise[:start, run])
+            else:
+                scaled = steps * self._noise_scale
+                self._noise[start:, part] = scaled[: block - start]
+                self._noise[:start, part] = scaled[block - start :]
+        self._noise_due[envs] = first + block
+        self._noise_next = int(self._noise_due.min())
+
+    def _reset_noise(self, envs: np.ndarray) -> np.ndarray:
+        """The two measurements' noise of the envs' resets, ``σ · N(0, 1)`` ``(2, len(envs), n, 3)``
+        in the poses' order, from their new generators, whose next numbers then fill their blocks
+        from the next global step on."""
+        n = self._n
+        unit = np.empty((len(envs), 2, 3, n))  # (env, measurement, x y θ, robot)
+        for m, i in enumerate(envs.tolist()):
+            self._noise_rngs[i].standard_normal(out=unit[m])
+        self._refill(envs, self._noise_step + 1)
+        return unit.transpose(1, 0, 3, 2) * self._noise_scale
 
     def _measure_step(self, poses: np.ndarray) -> np.ndarray:
         """This step's measurement into the latency ring; the one ``latency`` steps old out."""
         size = self.spec.latency + 1
         self._head = head = (self._head + 1) % size
-        noise = self._measured_poses(poses, out=self._history[head], turns=True)
         self._seen_heading[head] = self._heading  # cos θ, sin θ of the true headings ...
-        if noise is not None:  # ... turned by the heading noise ε: cos(θ + ε), sin(θ + ε) (angle addition)
-            c, s = self._seen_heading[head]
-            cos_e, sin_e = np.cos(noise), np.sin(noise)
-            c_new = c * cos_e
-            c_new -= s * sin_e
-            s *= cos_e
-            s += self._heading[0] * sin_e
-            c[...] = c_new
+        if not self._noisy:
+            self._history[head] = poses
+            return self._history[(head + 1) % size]
+        draws = self._step_noise()
+        np.add(poses, draws, out=self._history[head])
+        noise = draws[..., 2]  # σ_θ · N(0, 1)
+        # ... turned by the heading noise ε: cos(θ + ε), sin(θ + ε) (angle addition)
+        c, s = self._seen_heading[head]
+        cos_e, sin_e = np.cos(noise), np.sin(noise)
+        c_new = c * cos_e
+        c_new -= s * sin_e
+        s *= cos_e
+        s += self._heading[0] * sin_e
+        c[...] = c_new
         return self._history[(head + 1) % size]
 
     def _measure_reset(self, envs: np.ndarray) -> np.ndarray:
@@ -428,8 +438,12 @@ class LeaderFollowerVectorEnv:
         if not self._measured:
             return poses
         size = self.spec.latency + 1
-        self._history[:, envs] = self._measured_poses(poses, envs)
-        self._history[self._head, envs] = self._measured_poses(poses, envs)
+        if self._noisy:
+            first, second = poses + self._reset_noise(envs)
+        else:
+            first = second = poses
+        self._history[:, envs] = first
+        self._history[self._head, envs] = second
         theta = self._history[:, envs][..., 2]  # (slot, env, robot)
         ring_cos, ring_sin = self._seen_heading[:, 0], self._seen_heading[:, 1]  # (slot, env, robot) views
         ring_cos[:, envs], ring_sin[:, envs] = np.cos(theta), np.sin(theta)

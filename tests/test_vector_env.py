@@ -736,3 +736,16 @@ def test_a_stepped_random_leader_is_the_program_over_many_refresh_periods(seed, 
         cycle[jump] += 5
     assert turned > 4 * RANDOM_REFRESH  # the angle addition ran
     assert worst <= 1e-12, worst
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 3])
+def test_noise_blocks_drawn_a_few_envs_at_a_time_are_the_single_envs_draws(monkeypatch, chunk):
+    """The blocks are drawn ``REFILL_ENVS`` envs at a time (runs of envs scaled straight into the
+    blocks, scattered envs through a copy): with small chunks, five envs over more than two blocks,
+    with resets at different steps, are still the single envs."""
+    from formation_env import vector_env
+
+    monkeypatch.setattr(vector_env, "REFILL_ENVS", chunk)
+    config = {"formation": "wedge", "leader": "random", "init": "random", "pose_noise": 0.02,
+              "heading_noise": 0.05, "latency": 1, "max_cycles": 97}
+    assert _run_twins(config, [1, 2, 3, 4, 5], 2 * NOISE_BLOCK + 40, 3) >= 5 * 5
