@@ -173,7 +173,10 @@ class LeaderFollowerVectorEnv:
         # every env's noise σ · N(0, 1) drawn ahead, (slot, env, robot, x y θ): the numbers of global step
         # g in slot g mod block, so that a step reads one contiguous slice
         self._noise = np.zeros((block if self._noisy else 0, n_env, n, 3))
-        self._noise_scale = np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])  # σ_p, σ_p, σ_θ
+        # σ_p, σ_p, σ_θ of every number of a block in the draws' order (step, x y θ, robot)
+        self._block_scale = np.ascontiguousarray(np.broadcast_to(
+            np.array([spec.pose_noise, spec.pose_noise, spec.heading_noise])[:, None], (block, 3, n)
+        ))
         self._noise_step = 0  # the global step whose numbers were read last
         self._noise_due = np.zeros(n_env, dtype=np.int64)  # the first global step each env's block lacks
         self._noise_next = 0  # the smallest of _noise_due
@@ -379,7 +382,7 @@ class LeaderFollowerVectorEnv:
         ``first`` on: one generator call per env gives the numbers of ``noise_block`` single-env
         calls (the generator fills ``out`` in order, ``(step, x y θ, robot)``), scaled and turned
         into the blocks' order, step ``first + s`` at slot ``(first + s) mod noise_block``, by
-        :data:`REFILL_ENVS` envs at a time."""
+        :data:`REFILL_ENVS` envs at a time (a run of envs as a slice, scattered envs by index)."""
         block, n, rngs = self.noise_block, self._n, self._noise_rngs
         start = first % block
         for lo in range(0, len(envs), REFILL_ENVS):
@@ -387,15 +390,11 @@ class LeaderFollowerVectorEnv:
             unit = np.empty((len(part), block, 3, n))
             for m, i in enumerate(part.tolist()):
                 rngs[i].standard_normal(out=unit[m])
+            np.multiply(unit, self._block_scale, out=unit)  # σ · N(0, 1), in the draws' order
             steps = unit.transpose(1, 0, 3, 2)  # (step, env, robot, x y θ)
-            if part[-1] - part[0] == len(part) - 1:  # a run of envs: scaled straight into the blocks
-                run = slice(int(part[0]), int(part[-1]) + 1)
-                np.multiply(steps[: block - start], self._noise_scale, out=self._noise[start:, run])
-                np.multiply(steps[block - start :], self._noise_scale, out=self._noise[:start, run])
-            else:
-                scaled = steps * self._noise_scale
-                self._noise[start:, part] = scaled[: block - start]
-                self._noise[:start, part] = scaled[block - start :]
+            cols = slice(int(part[0]), int(part[-1]) + 1) if part[-1] - part[0] == len(part) - 1 else part
+            self._noise[start:, cols] = steps[: block - start]
+            self._noise[:start, cols] = steps[block - start :]
         self._noise_due[envs] = first + block
         self._noise_next = int(self._noise_due.min())
 
@@ -408,7 +407,7 @@ class LeaderFollowerVectorEnv:
         for m, i in enumerate(envs.tolist()):
             self._noise_rngs[i].standard_normal(out=unit[m])
         self._refill(envs, self._noise_step + 1)
-        return unit.transpose(1, 0, 3, 2) * self._noise_scale
+        return unit.transpose(1, 0, 3, 2) * self._block_scale[0, :, 0]  # (σ_p, σ_p, σ_θ)
 
     def _measure_step(self, poses: np.ndarray) -> np.ndarray:
         """This step's measurement into the latency ring; the one ``latency`` steps old out."""
