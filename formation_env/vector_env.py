@@ -244,8 +244,9 @@ class LeaderFollowerVectorEnv:
             np.cos(w.theta, out=self._heading[0])
             np.sin(w.theta, out=self._heading[1])
         self._cycle += 1
-        self._last, self._body = commands, np.stack((v_body, w_body), axis=-1)
-        self._u0 = np.stack((v0, w0), axis=-1)
+        self._last, self._body = commands, np.stack((v_body, w_body))  # (v | ω, env, robot): contiguous rows
+        self._u0 = u0 = np.empty((self.num_envs, 2))  # a new array: the infos' leader_input
+        u0[:, 0], u0[:, 1] = v0, w0
         poses = w.array  # read only below: the frame's functions return new arrays
         observed = self._measure_step(poses) if self._measured else poses
         obs, rewards, contact, out, figures, estimates = self._frame(
@@ -333,11 +334,12 @@ class LeaderFollowerVectorEnv:
         if not hasattr(self, "_cycle"):
             self._cycle = np.zeros(n_env, dtype=np.int64)
             self._right, self._left = np.zeros((n_env, n)), np.zeros((n_env, n))
-            self._last, self._body = np.zeros((n_env, n, 2)), np.zeros((n_env, n, 2))
+            self._last, self._body = np.zeros((n_env, n, 2)), np.zeros((2, n_env, n))
             self._saturated = np.zeros((n_env, n), dtype=bool)
             self._u0 = np.zeros((n_env, 2))
-        for array in (self._cycle, self._right, self._left, self._last, self._body, self._saturated, self._u0):
+        for array in (self._cycle, self._right, self._left, self._last, self._saturated, self._u0):
             array[envs] = 0
+        self._body[:, envs] = 0
 
     def _parse(self, actions: Any) -> np.ndarray:
         """``(num_envs, n_robots, 2)`` commands, followers' clipped, slot 0 left for the leader."""
@@ -516,8 +518,8 @@ class LeaderFollowerVectorEnv:
             "min_center_distance": _env_first(nearest[1:]),
             "collision": _env_first(touching),
             "saturated": self._saturated[envs, 1:].copy(),
-            "leader_input": self._u0[envs].copy(),
-            "parent_velocities": frame.parent_velocities(self._body[envs].transpose(2, 1, 0)),
+            "leader_input": self._u0[envs] if known else self._u0[envs].copy(),  # a step's is new
+            "parent_velocities": frame.parent_velocities(self._body[:, envs].transpose(0, 2, 1)),
             "parent_mask": self._mask[envs],
             "time": self._cycle[envs] * spec.dt,
         }
@@ -526,7 +528,8 @@ class LeaderFollowerVectorEnv:
 
 def _env_first(rows: np.ndarray) -> np.ndarray:
     """An array ``[..., N]`` with the env axis last as a new C-ordered ``[N, ...]`` array."""
-    return np.ascontiguousarray(np.moveaxis(rows, -1, 0))
+    last = rows.ndim - 1
+    return np.ascontiguousarray(rows.transpose(last, *range(last)))  # np.moveaxis(rows, -1, 0), without its checks
 
 
 class BatchFrame:
@@ -579,6 +582,7 @@ class BatchFrame:
         slots = core[:, : MAX_PARENTS * SLOT_SIZE].reshape(m, MAX_PARENTS, SLOT_SIZE)
         slots[..., GOAL : GOAL + 2] = table.offsets
         self._core = core.reshape(-1, 1)
+        self._kept: np.ndarray | None = None  # _core_rows' array
         # parent velocities: the (follower, slot, v | ω) rows and the body-velocity rows they copy
         self._pv_rows = np.concatenate([(f * MAX_PARENTS + s) * 2, (f * MAX_PARENTS + s) * 2 + 1])
         self._pv_from = np.concatenate([self._slot_j, n + self._slot_j])
@@ -607,7 +611,8 @@ class BatchFrame:
     def observe(self, g: np.ndarray, last: np.ndarray) -> np.ndarray:
         """The first :data:`OBS_SIZE` entries of every follower's observation, ``[N, n − 1, 16]``
         float64, from the measured poses' rows ``g`` (:meth:`geometry`) and the commands
-        ``last[2, n, N]`` (``v, ω`` rows) of the step."""
+        ``last[2, n, N]`` (``v, ω`` rows) of the step: a view of an array the next call of the same
+        size rewrites (the env copies it into the ``float32`` observation at once)."""
         c, s, rx, ry = g
         k, j = self._slot_k, self._slot_j
         ck, sk, cj, sj = c[k], s[k], c[j], s[j]
@@ -621,11 +626,22 @@ class BatchFrame:
                    out=values[: 2 * size])  # clipped to ±bound
         np.add(cj * ck, sj * sk, out=values[2 * size : 3 * size])  # cos(θ_j − θ_k)
         np.subtract(sj * ck, cj * sk, out=values[3 * size :])  # sin(θ_j − θ_k)
-        core = np.empty((len(self._core), c.shape[-1]))
-        core[...] = self._core
+        core = self._core_rows(c.shape[-1])
         core[self._rows] = values
         core[self._last_rows] = last[:, 1:].reshape(-1, c.shape[-1])  # the follower's last (v, ω)
         return core.reshape(self.n - 1, OBS_SIZE, -1).transpose(2, 0, 1)
+
+    def _core_rows(self, count: int) -> np.ndarray:
+        """``(n − 1) · 16`` rows of ``count`` envs with the constant entries filled in: one array kept
+        for the size of the first call (the whole batch; its other rows are rewritten by every
+        call), new ones for other sizes (resets of a few envs)."""
+        if self._kept is not None and self._kept.shape[-1] == count:
+            return self._kept
+        rows = np.empty((len(self._core), count))
+        rows[...] = self._core
+        if self._kept is None:
+            self._kept = rows
+        return rows
 
     def goals(self, p: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(local x, local y, global x, global y)``, each ``[n − 1, N]`` (m, world): the goals of
@@ -643,10 +659,14 @@ class BatchFrame:
             a, b = self._a2, self._b2
             ux, uy = rx[b] - rx[a], ry[b] - ry[a]
             norm = lengths(ux, uy) * self._w_norm
-            apart = norm != 0.0
-            norm[~apart] = 1.0
-            tc[self._two] = np.where(apart, (ux * self._wx + uy * self._wy) / norm, 1.0)
-            ts[self._two] = np.where(apart, (self._wx * uy - self._wy * ux) / norm, 0.0)
+            if norm.all():  # the usual case: no parents coincide
+                tc[self._two] = (ux * self._wx + uy * self._wy) / norm
+                ts[self._two] = (self._wx * uy - self._wy * ux) / norm
+            else:  # coincident parents: no direction to turn onto, the leader frame kept
+                apart = norm != 0.0
+                norm[~apart] = 1.0
+                tc[self._two] = np.where(apart, (ux * self._wx + uy * self._wy) / norm, 1.0)
+                ts[self._two] = np.where(apart, (self._wx * uy - self._wy * ux) / norm, 0.0)
         b, ox, oy = self._b, self._ox, self._oy
         return rx[b] + (tc * ox - ts * oy), ry[b] + (ts * ox + tc * oy), gx, gy  # r_b + R o_b
 

@@ -749,3 +749,24 @@ def test_noise_blocks_drawn_a_few_envs_at_a_time_are_the_single_envs_draws(monke
     config = {"formation": "wedge", "leader": "random", "init": "random", "pose_noise": 0.02,
               "heading_noise": 0.05, "latency": 1, "max_cycles": 97}
     assert _run_twins(config, [1, 2, 3, 4, 5], 2 * NOISE_BLOCK + 40, 3) >= 5 * 5
+
+
+def test_the_batch_frame_keeps_the_leader_frame_where_two_parents_coincide():
+    """Diamond's follower 3 has parents 1 and 2: where they stand on one pose (some envs) the turn
+    onto their base is undefined and the reference keeps the leader frame; the twin's two paths
+    (all apart, some coincident) give the reference's goals and errors in every env."""
+    from formation_env.reward import RewardWeights, chart_error, local_error
+    from formation_env.vector_env import BatchFrame, _env_first
+
+    env = leader_follower_v0.vector_env(1, formation="diamond")
+    formation, robot = env.spec.formation, env.spec.robot
+    poses = np.random.default_rng(0).normal(size=(4, formation.n_robots, 3))
+    poses[1:3, 2] = poses[1:3, 1]  # envs 1 and 2: follower 2 on follower 1's pose
+    frame = BatchFrame(formation, robot, 2.0, "parent", RewardWeights(), 0.05, None)
+    for batch in (poses, poses[[0, 3]]):  # with coincident parents, and without
+        p, g = frame.geometry(batch)
+        lx, ly, gx, gy = frame.goals(p, g)
+        errors = _env_first(np.sqrt((g[2, 1:] - lx) ** 2 + (g[3, 1:] - ly) ** 2))
+        assert np.allclose(errors, local_error(formation, batch, robot.d), rtol=0.0, atol=1e-12)
+        assert np.allclose(_env_first(frame.chart(p, g, gx, gy)), chart_error(formation, batch, robot.d),
+                           rtol=0.0, atol=1e-12)
