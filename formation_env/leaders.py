@@ -416,6 +416,8 @@ class BatchedLeader:
     programs (callables, user subclasses) keep one copy per env and are called env by env.
     Each env keeps a copy of the program (:attr:`copies`) that draws its parameters at
     :meth:`reset` exactly as the single env's program does; the arrays are read from it.
+    Called with the time step ``dt`` (the vector env's steps), ``random`` turns its terms'
+    phases on by angle addition instead of taking their sines (:meth:`_random_stepped`).
     """
 
     def __init__(self, program: LeaderProgram, num_envs: int, copies: Sequence[LeaderProgram] | None = None) -> None:

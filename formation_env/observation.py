@@ -66,7 +66,8 @@ their :class:`formation_env.geometry.FrameGeometry` (cos/sin of every heading an
 reference points, computed once per frame and shared with the errors of
 :mod:`formation_env.reward`).
 :class:`formation_env.frame.FrameKernel` is its fast scalar twin on the env's hot
-path, held equal to it by ``tests/test_frame.py``.
+path, held equal to it by ``tests/test_frame.py``; :class:`formation_env.vector_env.BatchFrame`
+its batched twin (the env axis last) in the vector env, held to it by ``tests/test_vector_env.py``.
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ The functions here are the reference, written as the math reads on numpy arrays
 with any leading batch dimensions (``poses[..., n, 3]``, leader first, or their
 :class:`formation_env.geometry.FrameGeometry`, computed once per frame and shared);
 :class:`formation_env.frame.FrameKernel` is their fast scalar twin on the env's hot
-path, held equal to them by ``tests/test_frame.py``. Errors of follower ``k`` (m):
+path, held equal to them by ``tests/test_frame.py``, :class:`formation_env.vector_env.BatchFrame`
+their batched twin in the vector env, held to them by ``tests/test_vector_env.py``. Errors of follower ``k`` (m):
 
 * :func:`local_error` — distance of its output point from the point its parents'
   *actual* poses ask for (:func:`local_goal`: chart (3) for one parent, chart (6)

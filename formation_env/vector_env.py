@@ -33,11 +33,15 @@ seed per env (``None`` entries: from entropy). Env ``i`` then draws exactly what
 env reset with its seed draws: each env owns the single env's generators (start,
 leader program, measurement noise). Noise is drawn per env in blocks of
 :func:`noise_block` steps (up to :data:`NOISE_BLOCK`; one generator call per env per block,
-the same numbers as one call per step, gathered by index each step in the poses' order);
-that per-env call, and drawing the normals themselves, is the cost of matching the single
-env. Leader programs run batched without per-env Python (:class:`~formation_env.leaders.BatchedLeader`;
-callables excepted). ``tests/test_vector_env.py`` holds every env of the batch equal to a single
-kinematic env (within 1e-9) over random configurations, seeds and actions.
+the same numbers as one call per step) into a ring of slots, the numbers of global step ``g``
+of every env in slot ``g mod block`` (each env's block turned to start at the slot of its first
+step), so that a step reads one contiguous slice; at a reset the env's two first measurements
+are drawn at once and its block from the next step on. That per-env call, and drawing the
+normals themselves, is the cost of matching the single env. Leader programs run batched
+without per-env Python (:class:`~formation_env.leaders.BatchedLeader`, ``random`` turning its
+phases on by angle addition step by step; callables excepted). ``tests/test_vector_env.py``
+holds every env of the batch equal to a single kinematic env (within 1e-9) over random
+configurations, seeds and actions.
 
 Per-env leader programs and starts: ``vector_env(n, leader=[...], init=[...])`` (sequences of
 length ``n``; either or both) gives env ``i`` the program ``leader[i]`` and the start ``init[i]``,
@@ -51,12 +55,14 @@ With ``shape="leader"`` every env keeps the single env's relay history (``relay_
 of every robot's estimate of the leader frame, :func:`formation_env.observation.leader_estimates`),
 filled at each env's reset with the reset's estimates.
 
-The math is not copied: observations are :func:`formation_env.observation.observe`,
-rewards :func:`formation_env.reward.reward`, the errors and flags the other reference
-functions of :mod:`formation_env.reward`, all handed one
-:func:`formation_env.geometry.frame_geometry` per frame (headings' cos/sin and reference
-points computed once for the true and once for the measured poses), the drive model
-:func:`formation_env.robot.drive_step_array`, the world
+The math: observations, rewards, errors and flags are :class:`BatchFrame`, the batched twin of
+the reference functions of :mod:`formation_env.observation` and :mod:`formation_env.reward`
+(they are the reference; the twin computes the same formulas with the env axis last, so that
+every numpy operation is one long contiguous loop, and shares the goals between the errors
+and the reward; ``tests/test_vector_env.py`` holds it to them within 1e-12), handed each
+frame's geometry once (headings' cos/sin and reference points for the true and for the
+measured poses); the relayed leader frame and the neighbour blocks are the references' own.
+The drive model is :func:`formation_env.robot.drive_step_array`, the world
 :class:`formation_env.worlds.batched.BatchedKinematicWorld`. One ``cos``/``sin`` per heading
 and step at most: the world's arcs turn the true headings' cos/sin on by angle addition
 (trigonometry of the half turn ``ω dt / 2`` only) and the true frame takes them, computed
@@ -576,7 +582,8 @@ class BatchFrame:
         # their rows in the (follower, entry)-flattened observation core
         base = f * OBS_SIZE + s * SLOT_SIZE
         self._rows = np.concatenate([base + REF, base + REF + 1, base + HEADING, base + HEADING + 1])
-        self._last_rows = np.concatenate([np.arange(m) * OBS_SIZE + LAST_ACTION, np.arange(m) * OBS_SIZE + LAST_ACTION + 1])
+        first = np.arange(m) * OBS_SIZE
+        self._last_rows = np.concatenate([first + LAST_ACTION, first + LAST_ACTION + 1])
         core = np.zeros((m, OBS_SIZE))  # the constant entries: masks and desired offsets
         core[:, : MAX_PARENTS * SLOT_SIZE].reshape(m, MAX_PARENTS, SLOT_SIZE)[..., MASK] = table.mask
         slots = core[:, : MAX_PARENTS * SLOT_SIZE].reshape(m, MAX_PARENTS, SLOT_SIZE)

@@ -585,6 +585,13 @@ def test_a_noise_block_is_the_single_envs_draws_step_by_step(n):
     rng = np.random.default_rng(9)
     steps = np.stack([rng.standard_normal((3, n)) for _ in range(NOISE_BLOCK)])
     assert np.array_equal(one, steps)
+    # the ring's draws: a reset's two measurements at once, then a block in two parts (its tail
+    # slots first), are the same consecutive numbers
+    rng = np.random.default_rng(9)
+    parts = [np.empty((2, 3, n)), np.empty((NOISE_BLOCK - 7, 3, n)), np.empty((5, 3, n))]
+    for part in parts:
+        rng.standard_normal(out=part)
+    assert np.array_equal(np.concatenate(parts), steps)
 
 
 def test_returned_arrays_are_not_changed_by_later_steps_and_resets():
@@ -650,11 +657,17 @@ def test_the_batch_frame_is_the_reference_functions(formation, seed, batch, shap
     """``BatchFrame`` (env axis last) against the references it is the twin of: the observation's
     first 16 entries, the local, global and chart errors, separations, arena check, reward and
     parent velocities, on random poses (some robots on top of each other: coincident parents)."""
+    from formation_env.geometry import lengths
     from formation_env.observation import observe, parent_velocities
     from formation_env.reward import (
-        RewardWeights, chart_error, global_error, local_error, nearest_distances, outside, reward,
+        RewardWeights,
+        chart_error,
+        global_error,
+        local_error,
+        nearest_distances,
+        outside,
+        reward,
     )
-    from formation_env.geometry import lengths
     from formation_env.vector_env import BatchFrame, _env_first
 
     rng = np.random.default_rng(seed)
@@ -714,7 +727,7 @@ def test_a_stepped_random_leader_is_the_program_over_many_refresh_periods(seed, 
     cycle = np.zeros(n_env, dtype=np.int64)
     pose = np.zeros((n_env, 3))
     worst, turned = 0.0, 0
-    for step in range(5 * RANDOM_REFRESH + 7):
+    for _ in range(5 * RANDOM_REFRESH + 7):
         t = cycle * dt
         v, w = batched(t, pose, dt)
         turned += batched._carried > 0
