@@ -492,8 +492,11 @@ class LeaderFollowerVectorEnv:
         last = self._last[envs].transpose(2, 1, 0)  # (v | ω, robot, env)
         # each frame's shared geometry, computed once, env axis last
         p, g = frame.geometry(poses, self._heading if known else None)
-        ring = self._seen_heading[(self._head + 1) % len(self._history)] if known else None
-        p_seen, g_seen = (p, g) if observed is poses else frame.geometry(observed, ring)
+        if observed is poses:
+            p_seen, g_seen, ring = p, g, self._heading if known else None
+        else:  # the measured headings' cos/sin: the latency ring's slot read out with the poses
+            ring = self._seen_heading[(self._head + 1) % len(self._history)] if known else None
+            p_seen, g_seen = frame.geometry(observed, ring)
         if not known:  # for the next step's arcs
             self._heading[0][envs], self._heading[1][envs] = g[0].T, g[1].T
         count = p.shape[-1]
@@ -501,7 +504,7 @@ class LeaderFollowerVectorEnv:
         obs[..., :OBS_SIZE] = frame.observe(g_seen, last)
         estimates = None
         if shape == "leader" or self._neighbours:  # the references' blocks, on the env-first geometry
-            seen = frame_geometry(observed, robot.d, None if ring is None else (ring[0], ring[1]))
+            seen = frame_geometry(observed, robot.d, None if ring is None else (ring[0], ring[1]))  # known headings
             if shape == "leader":
                 estimates = leader_estimates(formation, seen, received)
                 obs[..., LEADER_FRAME : LEADER_FRAME + LEADER_FRAME_SIZE] = leader_frame_block(

@@ -114,6 +114,9 @@ def vector_configs(draw) -> dict:
         "effort_weight": draw(st.floats(0.0, 10.0)),
         "collision_penalty": draw(st.floats(0.0, 100.0)),
         "terminate_on_collision": draw(st.booleans()),
+        "shape": draw(st.sampled_from(("parent", "leader"))),
+        "relay_latency": draw(st.integers(0, 3)),
+        "neighbours": draw(st.sampled_from((0, 0, 1, 4))),
     }
 
 
@@ -783,3 +786,13 @@ def test_the_batch_frame_keeps_the_leader_frame_where_two_parents_coincide():
         assert np.allclose(errors, local_error(formation, batch, robot.d), rtol=0.0, atol=1e-12)
         assert np.allclose(_env_first(frame.chart(p, g, gx, gy)), chart_error(formation, batch, robot.d),
                            rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape, neighbours", [("leader", 0), ("leader", 2), ("parent", 2)])
+@pytest.mark.parametrize("measured", [{}, {"latency": 1}, {"heading_noise": 0.05}])
+def test_the_leader_frame_and_neighbour_blocks_with_and_without_measurement(shape, neighbours, measured):
+    """The blocks the references append (relayed leader frame, neighbours) read the measured headings:
+    the latency ring's when the env measures, the true ones carried by the arcs when it does not."""
+    config = {"formation": "diamond", "leader": "random", "init": "random", "max_cycles": 70, "shape": shape,
+              "neighbours": neighbours, **measured}
+    assert _run_twins(config, [8, 9], 150, 1) >= 2
