@@ -553,8 +553,9 @@ class BatchFrame:
     :func:`~formation_env.reward.local_error`, :func:`~formation_env.reward.global_error`,
     :func:`~formation_env.reward.chart_error`, :func:`~formation_env.reward.nearest_distances`,
     :func:`~formation_env.reward.outside` and :func:`~formation_env.reward.reward`: the same formulas
-    in the same order of operations, the goals and the parents' frame turn computed once and shared
-    by the local error, the reward and the chart error (``tests/test_vector_env.py`` holds every
+    in the same order of operations, the goals (and the parents' frame turn) computed once and shared
+    by the local and global errors, the reward and, with ``shape="leader"``, the chart error
+    (``tests/test_vector_env.py`` holds every
     output equal to the references' within 1e-12 on random poses of random formations). Units:
     m, s, rad."""
 
