@@ -555,9 +555,8 @@ class BatchFrame:
     :func:`~formation_env.reward.outside` and :func:`~formation_env.reward.reward`: the same formulas
     in the same order of operations, the goals (and the parents' frame turn) computed once and shared
     by the local and global errors, the reward and, with ``shape="leader"``, the chart error
-    (``tests/test_vector_env.py`` holds every
-    output equal to the references' within 1e-12 on random poses of random formations). Units:
-    m, s, rad."""
+    (``tests/test_vector_env.py`` holds every output equal to the references' within 1e-12 on
+    random poses of random formations). Units: m, s, rad."""
 
     def __init__(
         self, formation: FormationSpec, robot: RobotParams, bound: float, shape: str,
