@@ -114,6 +114,9 @@ def vector_configs(draw) -> dict:
         "effort_weight": draw(st.floats(0.0, 10.0)),
         "collision_penalty": draw(st.floats(0.0, 100.0)),
         "terminate_on_collision": draw(st.booleans()),
+        "shape": draw(st.sampled_from(("parent", "leader"))),
+        "relay_latency": draw(st.integers(0, 3)),
+        "neighbours": draw(st.sampled_from((0, 0, 1, 4))),
     }
 
 
@@ -585,6 +588,13 @@ def test_a_noise_block_is_the_single_envs_draws_step_by_step(n):
     rng = np.random.default_rng(9)
     steps = np.stack([rng.standard_normal((3, n)) for _ in range(NOISE_BLOCK)])
     assert np.array_equal(one, steps)
+    # the ring's draws: a reset's two measurements at once, then a block in two parts (its tail
+    # slots first), are the same consecutive numbers
+    rng = np.random.default_rng(9)
+    parts = [np.empty((2, 3, n)), np.empty((NOISE_BLOCK - 7, 3, n)), np.empty((5, 3, n))]
+    for part in parts:
+        rng.standard_normal(out=part)
+    assert np.array_equal(np.concatenate(parts), steps)
 
 
 def test_returned_arrays_are_not_changed_by_later_steps_and_resets():
@@ -640,3 +650,149 @@ def test_a_leader_input_not_finite_or_out_of_bounds_raises_naming_the_env(bad):
         vec.step(zero)
     with pytest.raises(ValueError, match=r"in env 0: not finite or outside its declared bounds"):
         vec.step(zero)
+
+
+@settings(max_examples=150, deadline=None)
+@given(formation=formations, seed=st.integers(0, 2**32), batch=st.integers(1, 6),
+       shape=st.sampled_from(("parent", "leader")), arena=st.one_of(st.none(), st.floats(0.5, 3.0)),
+       coincide=st.booleans())
+def test_the_batch_frame_is_the_reference_functions(formation, seed, batch, shape, arena, coincide):
+    """``BatchFrame`` (env axis last) against the references it is the twin of: the observation's
+    first 16 entries, the local, global and chart errors, separations, arena check, reward and
+    parent velocities, on random poses (some robots on top of each other: coincident parents)."""
+    from formation_env.geometry import lengths
+    from formation_env.observation import observe, parent_velocities
+    from formation_env.reward import (
+        RewardWeights,
+        chart_error,
+        global_error,
+        local_error,
+        nearest_distances,
+        outside,
+        reward,
+    )
+    from formation_env.vector_env import BatchFrame, _env_first
+
+    rng = np.random.default_rng(seed)
+    robot = RobotParams()
+    n = formation.n_robots
+    poses = rng.normal(scale=1.0, size=(batch, n, 3)) * [1.0, 1.0, 4.0]
+    if coincide:  # every follower at one pose: parents that are followers coincide
+        poses[..., 2:, :] = poses[..., 1:2, :]
+    last = rng.normal(scale=0.3, size=(batch, n, 2))
+    body = rng.normal(scale=0.3, size=(batch, n, 2))
+    weights = RewardWeights(error_scale=float(rng.uniform(0.05, 1.0)), effort_weight=float(rng.uniform(0, 2)))
+    frame = BatchFrame(formation, robot, 1.5, shape, weights, 0.05, arena)
+    p, g = frame.geometry(poses)
+    ref = dict(
+        obs=observe(formation, poses, last, robot.d, 1.5)[..., :16],
+        local=local_error(formation, poses, robot.d, shape), glob=global_error(formation, poses, robot.d),
+        chart=chart_error(formation, poses, robot.d, shape), nearest=nearest_distances(poses),
+        outside=outside(poses, arena), pv=parent_velocities(formation, body),
+        reward=reward(formation, poses, last, robot, weights, 0.05, shape=shape),
+    )
+    rows = last.transpose(2, 1, 0)
+    lx, ly, gx, gy = frame.goals(p, g)
+    errors = _env_first(lengths(g[2, 1:] - lx, g[3, 1:] - ly))
+    nearest = frame.nearest(p)
+    twin = dict(
+        obs=frame.observe(g, rows), local=errors, glob=_env_first(lengths(g[2, 1:] - gx, g[3, 1:] - gy)),
+        chart=_env_first(frame.chart(p, g, gx, gy)), nearest=_env_first(nearest), outside=frame.outside(p),
+        pv=frame.parent_velocities(body.transpose(2, 1, 0)),
+        reward=_env_first(frame.reward(errors.T, rows, nearest[1:] < frame.two_h)),
+    )
+    for key, value in ref.items():
+        assert twin[key].shape == value.shape, key
+        if value.dtype == bool:
+            assert np.array_equal(twin[key], value), key
+        else:
+            assert np.allclose(twin[key], value, rtol=1e-12, atol=1e-12), f"{key}: {twin[key]} != {value}"
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32), n_env=st.integers(1, 6), modes=st.integers(1, 6),
+       f_max=st.floats(0.05, 2.0), dt=st.floats(0.001, 0.5))
+def test_a_stepped_random_leader_is_the_program_over_many_refresh_periods(seed, n_env, modes, f_max, dt):
+    """``random`` called with ``dt`` turns its phases on by angle addition: over five refresh
+    periods, with envs reset at random times and some times that are not the last plus ``dt``,
+    every env's input stays within 1e-12 of its own scalar program's, and is the direct
+    evaluation exactly at each refresh."""
+    from formation_env.leaders import RANDOM_REFRESH
+
+    program = RandomSmooth(modes=modes, f_max=f_max)
+    batched = BatchedLeader(program, n_env)
+    rng = np.random.default_rng(seed)
+    twins = [copy.deepcopy(program) for _ in range(n_env)]
+    seeds = rng.integers(0, 2**32, n_env)
+    batched.reset(np.arange(n_env), [np.random.default_rng(s) for s in seeds])
+    for twin, s in zip(twins, seeds):
+        twin.reset(np.random.default_rng(s))
+    cycle = np.zeros(n_env, dtype=np.int64)
+    pose = np.zeros((n_env, 3))
+    worst, turned = 0.0, 0
+    for _ in range(5 * RANDOM_REFRESH + 7):
+        t = cycle * dt
+        v, w = batched(t, pose, dt)
+        turned += batched._carried > 0
+        if batched._carried == 0:  # a refresh: the phases are computed from t
+            direct = batched._evaluate(t, pose, slice(None))
+            assert np.array_equal(v, direct[0]) and np.array_equal(w, direct[1])
+        for i, twin in enumerate(twins):
+            want = twin(float(t[i]), (0.0, 0.0, 0.0))
+            worst = max(worst, abs(v[i] - want[0]), abs(w[i] - want[1]))
+        cycle += 1
+        again = np.flatnonzero(rng.random(n_env) < 0.03)
+        if len(again):  # reset: a new program, time 0
+            seeds = rng.integers(0, 2**32, len(again))
+            batched.reset(again, [np.random.default_rng(s) for s in seeds])
+            for i, s in zip(again, seeds):
+                twins[i].reset(np.random.default_rng(s))
+            cycle[again] = 0
+        jump = rng.random(n_env) < 0.02  # not the last time plus dt
+        cycle[jump] += 5
+    assert turned > 4 * RANDOM_REFRESH  # the angle addition ran
+    assert worst <= 1e-12, worst
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 3])
+def test_noise_blocks_drawn_a_few_envs_at_a_time_are_the_single_envs_draws(monkeypatch, chunk):
+    """The blocks are drawn ``REFILL_ENVS`` envs at a time (runs of envs scaled straight into the
+    blocks, scattered envs through a copy): with small chunks, five envs over more than two blocks,
+    with resets at different steps, are still the single envs."""
+    from formation_env import vector_env
+
+    monkeypatch.setattr(vector_env, "REFILL_ENVS", chunk)
+    config = {"formation": "wedge", "leader": "random", "init": "random", "pose_noise": 0.02,
+              "heading_noise": 0.05, "latency": 1, "max_cycles": 97}
+    assert _run_twins(config, [1, 2, 3, 4, 5], 2 * NOISE_BLOCK + 40, 3) >= 5 * 5
+
+
+def test_the_batch_frame_keeps_the_leader_frame_where_two_parents_coincide():
+    """Diamond's follower 3 has parents 1 and 2: where they stand on one pose (some envs) the turn
+    onto their base is undefined and the reference keeps the leader frame; the twin's two paths
+    (all apart, some coincident) give the reference's goals and errors in every env."""
+    from formation_env.reward import RewardWeights, chart_error, local_error
+    from formation_env.vector_env import BatchFrame, _env_first
+
+    env = leader_follower_v0.vector_env(1, formation="diamond")
+    formation, robot = env.spec.formation, env.spec.robot
+    poses = np.random.default_rng(0).normal(size=(4, formation.n_robots, 3))
+    poses[1:3, 2] = poses[1:3, 1]  # envs 1 and 2: follower 2 on follower 1's pose
+    frame = BatchFrame(formation, robot, 2.0, "parent", RewardWeights(), 0.05, None)
+    for batch in (poses, poses[[0, 3]]):  # with coincident parents, and without
+        p, g = frame.geometry(batch)
+        lx, ly, gx, gy = frame.goals(p, g)
+        errors = _env_first(np.sqrt((g[2, 1:] - lx) ** 2 + (g[3, 1:] - ly) ** 2))
+        assert np.allclose(errors, local_error(formation, batch, robot.d), rtol=0.0, atol=1e-12)
+        assert np.allclose(_env_first(frame.chart(p, g, gx, gy)), chart_error(formation, batch, robot.d),
+                           rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape, neighbours", [("leader", 0), ("leader", 2), ("parent", 2)])
+@pytest.mark.parametrize("measured", [{}, {"latency": 1}, {"heading_noise": 0.05}])
+def test_the_leader_frame_and_neighbour_blocks_with_and_without_measurement(shape, neighbours, measured):
+    """The blocks the references append (relayed leader frame, neighbours) read the measured headings:
+    the latency ring's when the env measures, the true ones carried by the arcs when it does not."""
+    config = {"formation": "diamond", "leader": "random", "init": "random", "max_cycles": 70, "shape": shape,
+              "neighbours": neighbours, **measured}
+    assert _run_twins(config, [8, 9], 150, 1) >= 2
