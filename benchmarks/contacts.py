@@ -68,7 +68,8 @@ from formation_env.observation import neighbour_start  # noqa: E402
 #: shipped learned policy and the residual meet the same goals, and NF with and without the filter on
 #: v1's default leader-frame goals (the residual and the learned policy act on the paper's goals only)
 ROWS = {
-    "parent": ("nf", "nf+filter", "learned", "learned+filter", "residual", "residual+filter"),
+    "parent": ("nf", "nf+filter", "learned", "learned+filter", "nf+ff_est", "nf+ff_est+filter", "residual",
+               "residual+filter"),
     "leader": ("nf", "nf+filter"),
 }
 POLICIES = ROWS["parent"]

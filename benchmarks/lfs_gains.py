@@ -44,6 +44,7 @@ from formation_env.apps.compare import run_compare  # noqa: E402
 PLOT = Path(__file__).resolve().parent / "lfs_gains.png"
 #: bar colours: one hue per policy, the filtered one lighter
 COLOURS = {"nf": "#1f77b4", "nf+filter": "#9ecae1", "learned": "#d62728", "learned+filter": "#fc9272",
+           "nf+ff_est": "#9467bd", "nf+ff_est+filter": "#c5b0d5",
            "residual": "#2ca02c", "residual+filter": "#a1d99b"}
 
 

@@ -223,3 +223,22 @@ def test_the_v2_features_carry_the_feedforward_and_the_threshold_and_v1_files_st
     policy = ResidualPolicy.for_env(env, write_policy_npz(arrays, tmp_path / "v1.npz"))
     errors, deltas = episode(env, policy)
     assert policy.core.layout == "residual_v1" and np.abs(deltas).max() > 0  # it acted on 25 features
+
+
+def test_the_residual_learns_with_small_noise_and_steps_by_default():
+    """``--algo residual`` resolves PPO's learning rate to 5e-4 and the initial log std to −2.5
+    (the learned term starts beside a strong controller); given values win; plain PPO keeps its own."""
+    import argparse
+
+    from baselines.rl.runs import hyperparameters, log_std_init
+    from baselines.rl.train import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    residual = parser.parse_args(["--algo", "residual"])
+    params = hyperparameters(residual)
+    assert params["learning_rate"] == 5e-4 and params["policy_kwargs"]["log_std_init"] == -2.5
+    given = parser.parse_args(["--algo", "residual", "--lr", "0.001", "--log-std-init", "-1"])
+    assert hyperparameters(given)["learning_rate"] == 0.001 and log_std_init(given) == -1.0
+    ppo = parser.parse_args(["--algo", "ppo"])
+    assert hyperparameters(ppo)["learning_rate"] == 1.5e-3 and log_std_init(ppo) == -1.0

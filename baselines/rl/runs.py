@@ -47,6 +47,15 @@ VECTOR_N_ENVS = 256
 #: of its time on FollowerVecEnv); on 300k samples of the default task it reaches a lower error than
 #: the FollowerVecEnv defaults (benchmarks/RESULTS.md, train_throughput).
 PPO_VECTOR_DEFAULTS: dict[str, Any] = {"learning_rate": 1.5e-3, "n_steps": 64, "batch_size": 8192, "n_epochs": 3}
+#: PPO for ``--algo residual``: what differs again. The residual starts at the navigation function
+#: with its feedforward, already far better than NF on every moving-leader cell; PPO's exploration
+#: noise and large steps then drift the learned term away from that start on average (measured: with
+#: the log std at -1 and 1.5e-3 the evaluation error rose 29 % in 1M steps, at -2 by 5 %, at -2.5 and
+#: 5e-4 by 1.6 %; ``baselines/trained/README.md``), so the residual learns with small noise and steps.
+RESIDUAL_DEFAULTS: dict[str, Any] = {"learning_rate": 5e-4}
+#: the initial log std of the normalised actions: PPO's, and the residual's (see above)
+LOG_STD_INIT = -1.0
+RESIDUAL_LOG_STD_INIT = -2.5
 #: SAC hyperparameters of the default task
 SAC_DEFAULTS: dict[str, Any] = {
     "learning_rate": 3e-4,
@@ -138,6 +147,8 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     params = dict(PPO_DEFAULTS if ppo else SAC_DEFAULTS)
     if ppo and use_vector(args):
         params.update(PPO_VECTOR_DEFAULTS)
+    if args.algo == "residual":
+        params.update(RESIDUAL_DEFAULTS)
     for dest, key in HYPER_ARGS.items():
         value = getattr(args, dest, None)
         if value is None:
@@ -149,10 +160,19 @@ def hyperparameters(args: argparse.Namespace) -> dict[str, Any]:
     if not net or min(net) < 1:
         raise ValueError(f"--net must list positive layer sizes, got {args.net!r}")
     if ppo:
-        params["policy_kwargs"] = {"net_arch": {"pi": net, "vf": net}, "log_std_init": args.log_std_init}
+        params["policy_kwargs"] = {"net_arch": {"pi": net, "vf": net}, "log_std_init": log_std_init(args)}
     else:
         params["policy_kwargs"] = {"net_arch": net}
     return params
+
+
+def log_std_init(args: argparse.Namespace) -> float:
+    """``--log-std-init``, or its default: :data:`RESIDUAL_LOG_STD_INIT` for ``--algo residual``,
+    else :data:`LOG_STD_INIT`."""
+    given = getattr(args, "log_std_init", None)
+    if given is not None:
+        return float(given)
+    return RESIDUAL_LOG_STD_INIT if getattr(args, "algo", "ppo") == "residual" else LOG_STD_INIT
 
 
 def versions() -> dict[str, str]:

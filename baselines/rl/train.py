@@ -61,6 +61,7 @@ from baselines.rl.runs import (
     evaluate_general,
     evaluate_run,
     hyperparameters,
+    log_std_init,
     resolve_n_envs,
     task_from_args,
     use_vector,
@@ -125,9 +126,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "default when --dynamics is kinematic, which it needs); --no-vector: one env per copy")
     g.add_argument("--history", type=int, default=1, help="observations stacked per follower (default 1: none)")
     g.add_argument("--net", default="128,128", help="hidden layer sizes of actor and critic (default 128,128)")
-    g.add_argument("--log-std-init", type=float, default=-1.0,
-                   help="PPO: initial log std of the normalised actions (default -1)")
-    g.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4; PPO on the vector env 1.5e-3)")
+    g.add_argument("--log-std-init", type=float, default=None,
+                   help="PPO: initial log std of the normalised actions (default -1; --algo residual -2.5)")
+    g.add_argument("--lr", type=float, default=None,
+                   help="learning rate (default 3e-4; PPO on the vector env 1.5e-3; --algo residual 5e-4)")
     g.add_argument("--lr-schedule", default="linear", choices=("constant", "linear"),
                    help="learning rate falling linearly to 0 at the end (default), or constant")
     g.add_argument("--n-steps", type=int, default=None,
@@ -188,6 +190,8 @@ def command_line(args: argparse.Namespace, task=None, params: dict[str, Any] | N
         values.pop("random_formations", None)
     if "vector" in values and values["vector"] is None:  # resolved, so that the command says which env
         values["vector"] = values.get("dynamics") == "kinematic"
+    if "log_std_init" in values and values["log_std_init"] is None and values.get("backend", "sb3") == "sb3":
+        values["log_std_init"] = log_std_init(args)  # resolved, so that the command says which
     if values.get("algo") == "residual" and values.get("feedforward") is None:
         values["feedforward"] = True
     parts = ["formation-env", "train"]
