@@ -50,8 +50,9 @@ PPO_VECTOR_DEFAULTS: dict[str, Any] = {"learning_rate": 1.5e-3, "n_steps": 64, "
 #: PPO for ``--algo residual``: what differs again. The residual starts at the navigation function
 #: with its feedforward, already far better than NF on every moving-leader cell; PPO's exploration
 #: noise and large steps then drift the learned term away from that start on average (measured: with
-#: the log std at -1 and 1.5e-3 the evaluation error rose 29 % in 1M steps, at -2 by 5 %, at -2.5 and
-#: 5e-4 by 1.6 %; ``baselines/trained/README.md``), so the residual learns with small noise and steps.
+#: the log std at -1 and 1.5e-3 the evaluation error rose 16-28 % in 1M steps, at -2 by 5 %, at -2.5
+#: and 5e-4 by 0.4-1.7 %; ``baselines/trained/README.md``), so the residual learns with small noise
+#: and steps.
 RESIDUAL_DEFAULTS: dict[str, Any] = {"learning_rate": 5e-4}
 #: the initial log std of the normalised actions: PPO's, and the residual's (see above)
 LOG_STD_INIT = -1.0
