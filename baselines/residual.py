@@ -280,30 +280,46 @@ class MotionGate:
 
 
 def goal_velocity(obs: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The velocity (m/s) of the follower's goal and the parents' mean turn rate (rad/s), in the
-    follower's frame at the observation, from each observed parent ``k``'s fitted velocity
-    ``ṙ_k`` and turn rate ``φ̇_k`` (``velocity``, ``(n, slots, 3)``, as :meth:`MotionGate.update`
-    returns it) and its goal offset seen from the follower, ``o_k = R(φ_k − θ) goal_k``::
+    """The velocity (m/s) of the follower's goal and the rate (rad/s) at which its frame turns, in the
+    follower's frame at the observation, from each observed parent ``k``'s fitted velocity ``ṙ_k``
+    and turn rate ``φ̇_k`` (``velocity``, ``(n, slots, 3)``, as :meth:`MotionGate.update` returns it).
 
-        ġ_k = ṙ_k + φ̇_k J o_k,     J (x, y) = (−y, x)                                  (R6)
+    One parent: the goal is fixed in the parent's frame (the l–ψ chart), at the offset seen from
+    the follower ``o = R(φ_1 − θ) goal_1``::
 
-    averaged over the parents present (one formation moving rigidly gives every parent the same
-    ``ġ``). Returns ``(ġx, ġy, φ̄̇)``, each ``(n,)``."""
-    n = len(obs)
-    gx, gy, turn, count = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
-    for k in range(MAX_PARENTS):
-        base = k * SLOT_SIZE
-        present = obs[:, base + MASK] > 0.5
-        c, s = obs[:, base + HEADING], obs[:, base + HEADING + 1]
-        ox = c * obs[:, base + GOAL] - s * obs[:, base + GOAL + 1]
-        oy = s * obs[:, base + GOAL] + c * obs[:, base + GOAL + 1]
-        w = velocity[:, k, 2]
-        gx += np.where(present, velocity[:, k, 0] - w * oy, 0.0)
-        gy += np.where(present, velocity[:, k, 1] + w * ox, 0.0)
-        turn += np.where(present, w, 0.0)
-        count += present
-    count = np.maximum(count, 1.0)
-    return gx / count, gy / count, turn / count
+        ġ = ṙ_1 + φ̇_1 J o,     J (x, y) = (−y, x),     turning at φ̇_1                     (R6)
+
+    Two parents: the goal is fixed by the parents' positions alone (the l–l chart: its distances to
+    both), so it moves with the segment between them, whatever their headings do. In complex
+    numbers, with the goal offsets ``z_k = goal_k`` (one common frame) ``g − r_1 = m (r_2 − r_1)``,
+    ``m = z_1 / (z_1 − z_2)``, and::
+
+        ġ = ṙ_1 + m (ṙ_2 − ṙ_1),     turning at Im((ṙ_2 − ṙ_1) / (r_2 − r_1))              (R6')
+
+    (a parent that spins on the spot to turn does not swing a two-parent goal). For a formation
+    moving rigidly both give the goal's true velocity. Returns ``(ġx, ġy, rate)``, each ``(n,)``."""
+    first = slice(0, SLOT_SIZE)
+    c, s = obs[:, first][:, HEADING], obs[:, first][:, HEADING + 1]
+    gx1, gy1 = obs[:, GOAL], obs[:, GOAL + 1]
+    ox, oy = c * gx1 - s * gy1, s * gx1 + c * gy1
+    w1 = velocity[:, 0, 2]
+    one = (velocity[:, 0, 0] - w1 * oy) + 1j * (velocity[:, 0, 1] + w1 * ox)  # (R6)
+    two = obs[:, SLOT_SIZE + MASK] > 0.5
+    gx, gy, rate = one.real.copy(), one.imag.copy(), w1.copy()
+    if two.any():
+        o = obs[two]
+        z1 = o[:, GOAL] + 1j * o[:, GOAL + 1]
+        z2 = o[:, SLOT_SIZE + GOAL] + 1j * o[:, SLOT_SIZE + GOAL + 1]
+        v1 = velocity[two, 0, 0] + 1j * velocity[two, 0, 1]
+        dv = velocity[two, 1, 0] + 1j * velocity[two, 1, 1] - v1
+        dr = (o[:, SLOT_SIZE + REF] - o[:, REF]) + 1j * (o[:, SLOT_SIZE + REF + 1] - o[:, REF + 1])
+        dz = z1 - z2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            m = np.where(np.abs(dz) > 0.0, z1 / np.where(np.abs(dz) > 0.0, dz, 1.0), 0.0)
+            turn = np.where(np.abs(dr) > 1e-9, (dv / np.where(np.abs(dr) > 1e-9, dr, 1.0)).imag, 0.0)
+        g = v1 + m * dv  # (R6')
+        gx[two], gy[two], rate[two] = g.real, g.imag, turn
+    return gx, gy, rate
 
 
 def feedforward_command(obs: np.ndarray, velocity: np.ndarray, turn: np.ndarray, lag: float,

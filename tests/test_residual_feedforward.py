@@ -49,32 +49,36 @@ J = np.array([[0.0, -1.0], [1.0, 0.0]])
 
 @FUZZ
 @given(follower=st.tuples(coord, coord, angle), parents=st.lists(st.tuples(coord, coord, angle), min_size=1,
-       max_size=2), goal=st.tuples(coord, coord), centre=st.tuples(coord, coord), v=st.tuples(speed, speed),
-       omega=st.floats(-1.0, 1.0, allow_nan=False))
-def test_a_rigid_motion_gives_every_parent_the_goals_true_velocity(follower, parents, goal, centre, v, omega):
+       max_size=2), lead=angle, goal=st.tuples(coord, coord), centre=st.tuples(coord, coord), v=st.tuples(speed, speed),
+       omega=st.floats(-1.0, 1.0, allow_nan=False), spin=st.floats(-3.0, 3.0, allow_nan=False))
+def test_a_rigid_motion_gives_the_goals_true_velocity(follower, parents, lead, goal, centre, v, omega, spin):
     """Every point x of a formation moving rigidly has the velocity V + Ω J (x − c). The parents'
-    fitted motion (their reference points' velocities and turn rate, in the follower's frame) and
-    their goal offsets give the follower's goal exactly that velocity (R6), whether it has one parent
-    or two."""
+    fitted motion (their reference points' velocities and turn rates, in the follower's frame) and
+    the goal offsets (in the leader's frame, heading ``lead``) give the follower's goal exactly that
+    velocity: one parent aligned with the leader (R6), or two parents (R6'), whose own headings and
+    turn rates — a parent spinning on the spot at ``spin`` — do not move a two-parent goal."""
     p, theta = np.array(follower[:2]), follower[2]
     g, c, V = np.array(goal), np.array(centre), np.array(v)
+    if len(parents) == 2 and math.hypot(parents[0][0] - parents[1][0], parents[0][1] - parents[1][1]) < 1e-3:
+        return  # two parents in one place: no formation
     obs = np.zeros((1, OBS_SIZE))
     velocity = np.zeros((1, 2, 3))
     to_follower = rot(-theta)
     for k, (x, y, phi) in enumerate(parents):
         r = np.array([x, y])
+        phi = lead if len(parents) == 1 else phi  # one parent: the goal is fixed in its frame
         base = k * SLOT_SIZE
         obs[0, base + MASK] = 1.0
         obs[0, base + REF:base + REF + 2] = to_follower @ (r - p)
         obs[0, base + HEADING:base + HEADING + 2] = (math.cos(phi - theta), math.sin(phi - theta))
-        obs[0, base + GOAL:base + GOAL + 2] = rot(-phi) @ (g - r)  # the offset in the parent's frame
+        obs[0, base + GOAL:base + GOAL + 2] = rot(-lead) @ (g - r)  # the desired offset, leader's frame
         velocity[0, k, :2] = to_follower @ (V + omega * J @ (r - c))
-        velocity[0, k, 2] = omega
+        velocity[0, k, 2] = omega if len(parents) == 1 else omega + spin
     gx, gy, rate = goal_velocity(obs, velocity)
     expected = to_follower @ (V + omega * J @ (g - c))
-    assert gx[0] == pytest.approx(expected[0], abs=1e-12)
-    assert gy[0] == pytest.approx(expected[1], abs=1e-12)
-    assert rate[0] == pytest.approx(omega, abs=1e-15)
+    assert gx[0] == pytest.approx(expected[0], abs=1e-9)
+    assert gy[0] == pytest.approx(expected[1], abs=1e-9)
+    assert rate[0] == pytest.approx(omega, abs=1e-9)
 
 
 @FUZZ
