@@ -4,8 +4,10 @@
 episodes from random starts with the leader stopped (pymunk world by default, 60 s, episode ``e``
 seeded ``seed + e``), once per policy (``nf`` always), and prints per preset and policy the mean
 and largest *final* local error (m: each episode's largest follower error at the last step),
-collisions, and per policy the largest difference from NF's final error over the episodes
-(the issue's target for the residual: within 1 mm). Pose noise and latency are options.
+collisions, per policy the largest difference from NF's final error over the episodes (the
+residual's target: within 1 mm), the mean local error over the episodes (m: the followers' mean,
+averaged over the steps) and its ratio to NF's over the episodes in which neither touched another
+robot (the residual's target: at most 1.05). Pose noise and latency are options.
 """
 
 from __future__ import annotations
@@ -31,18 +33,23 @@ def final_errors(spec: str, formation: str, episodes: int, seed: int = 20_000, d
                                           max_cycles=max_cycles, pose_noise=pose_noise,
                                           heading_noise=heading_noise, latency=latency)
     policy = make_policy(spec, env)
-    finals, collided = [], 0
+    finals, means, contact, collided = [], [], [], 0
     for e in range(episodes):
+        total, steps = 0.0, 0
         obs, infos = env.reset(seed=seed + e)
         policy.reset(seed + e)
         hit = False
         while env.agents:
             obs, _, _, _, infos = env.step(policy(obs, infos))
             hit |= any(i["collision"] for i in infos.values())
+            total += sum(i["local_error"] for i in infos.values()) / len(infos)
+            steps += 1
         finals.append(max(i["local_error"] for i in infos.values()))
+        means.append(total / max(steps, 1))
+        contact.append(bool(hit))
         collided += hit
     env.close()
-    return {"final": finals, "collisions": collided}
+    return {"final": finals, "mean": means, "contact": contact, "collisions": collided}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,19 +70,24 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--policy {text!r}: give LABEL=NAME_OR_PATH")
         policies[label] = spec
     out: dict[str, Any] = {}
-    print("| formation | policy | mean final error (m) | largest (m) | largest |Δ| to NF (m) | collisions |")
-    print("|---|---|---:|---:|---:|---:|")
+    print("| formation | policy | mean final error (m) | largest (m) | largest |Δ| to NF (m) | collisions "
+          "| mean error (m) | mean error / NF's, episodes without contact |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
     for formation in args.formation or PRESETS.names():
         rows = {label: final_errors(spec, formation, args.episodes, dynamics=args.dynamics,
                                     pose_noise=args.pose_noise, heading_noise=args.heading_noise,
                                     latency=args.latency)
                 for label, spec in policies.items()}
         nf = np.array(rows["nf"]["final"])
+        clean = ~np.array(rows["nf"]["contact"])
         for label, row in rows.items():
-            f = np.array(row["final"])
+            f, m = np.array(row["final"]), np.array(row["mean"])
+            both = clean & ~np.array(row["contact"])
             row["largest_difference_to_nf"] = float(np.max(np.abs(f - nf)))
+            ratio = (m[both].mean() / np.array(rows["nf"]["mean"])[both].mean()) if both.any() else float("nan")
+            row["mean_ratio_without_contact"] = float(ratio)
             print(f"| {formation} | {label} | {f.mean():.5f} | {f.max():.5f} | {row['largest_difference_to_nf']:.5f} "
-                  f"| {row['collisions']}/{len(f)} |")
+                  f"| {row['collisions']}/{len(f)} | {m.mean():.5f} | {ratio:.3f} ({int(both.sum())}) |")
         out[formation] = rows
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
