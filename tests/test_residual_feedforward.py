@@ -246,3 +246,22 @@ def test_the_residual_learns_with_small_noise_and_steps_by_default():
     assert hyperparameters(given)["learning_rate"] == 0.001 and log_std_init(given) == -1.0
     ppo = parser.parse_args(["--algo", "ppo"])
     assert hyperparameters(ppo)["learning_rate"] == 1.5e-3 and log_std_init(ppo) == -1.0
+
+
+@FUZZ
+@given(data=st.data(), n=st.integers(1, 6))
+def test_the_feedforward_is_finite_for_any_finite_observation(data, n):
+    """Random finite observations and velocities, parents coincident or not, goals equal or not: the
+    goal velocity and the command are finite (no division by a zero distance or offset leaks out)."""
+    values = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False)
+    obs = np.array(data.draw(st.lists(st.lists(values, min_size=OBS_SIZE, max_size=OBS_SIZE), min_size=n,
+                                      max_size=n)))
+    obs[:, MASK] = 1.0
+    obs[:, SLOT_SIZE + MASK] = np.array(data.draw(st.lists(st.sampled_from([0.0, 1.0]), min_size=n, max_size=n)))
+    if data.draw(st.booleans()):  # coincident parents and equal goals
+        obs[:, SLOT_SIZE + REF:SLOT_SIZE + REF + 2] = obs[:, REF:REF + 2]
+        obs[:, SLOT_SIZE + GOAL:SLOT_SIZE + GOAL + 2] = obs[:, GOAL:GOAL + 2]
+    velocity = np.array(data.draw(st.lists(values, min_size=6 * n, max_size=6 * n))).reshape(n, 2, 3)
+    gx, gy, rate = goal_velocity(obs, velocity)
+    u = feedforward_command(obs, velocity, np.zeros(n), 0.5, 0.04)
+    assert np.isfinite(gx).all() and np.isfinite(gy).all() and np.isfinite(rate).all() and np.isfinite(u).all()
