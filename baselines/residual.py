@@ -325,11 +325,11 @@ def goal_velocity(obs: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np
 def feedforward_command(obs: np.ndarray, velocity: np.ndarray, turn: np.ndarray, lag: float,
                         d: float) -> np.ndarray:
     """The command ``(v, ω)`` (m/s, rad/s, ``(n, 2)``) that moves the follower's output point with
-    its goal: ``ġ`` of :func:`goal_velocity`, turned forward by what the formation turned during the
-    estimate's age ``lag`` (s) and back by the follower's own rotation ``turn`` (rad) since the
-    observation, into the follower's present frame::
+    its goal: ``ġ`` of :func:`goal_velocity`, turned forward by what the goal's frame turned (its
+    turning rate ``ω_g`` of R6/R6') during the estimate's age ``lag`` (s) and back by the follower's
+    own rotation ``turn`` (rad) since the observation, into the follower's present frame::
 
-        ġ' = R(φ̄̇ lag − turn) ġ                                                          (R7)
+        ġ' = R(ω_g lag − turn) ġ                                                         (R7)
         u_ff = (ġ'_x, ġ'_y / d)          (the output point moves as ṗ = (v, d ω))          (R8)
     """
     gx, gy, rate = goal_velocity(obs, velocity)
