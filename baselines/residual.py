@@ -90,8 +90,8 @@ from formation_env.observation import (
 from formation_env.robot import RobotParams, drive_step_array, lag_factor
 from formation_env.validation import integer, number
 
-__all__ = ["FEATURE_SIZE", "SCALAR_ROWS", "GateOptions", "GroupedNF", "MotionGate", "ResidualCore", "ResidualPolicy",
-           "ScalarNF", "feedforward_command", "features", "goal_velocity"]
+__all__ = ["DELTA_MAX", "FEATURE_SIZE", "SCALAR_ROWS", "GateOptions", "GroupedNF", "MotionGate", "ResidualCore",
+           "ResidualPolicy", "ScalarNF", "feedforward_command", "features", "goal_velocity"]
 
 #: the feature layout of this module (:func:`features`), as the policy file names it
 FEATURES = "residual_v2"
@@ -105,8 +105,11 @@ SCALAR_ROWS = 96
 #: velocity features are in units of this speed (m/s) and turn rate (rad/s), so they are O(1)
 VELOCITY_UNIT = 0.1
 TURN_UNIT = 1.0
-#: the feedforward-only follower's bound (m/s, rad/s): the training default's
-FEEDFORWARD_BOUND = (0.3, 2.5)
+#: the correction's default bound δ_max (m/s, rad/s), of training runs and of the feedforward-only
+#: follower: in v the speed of a goal on the outside of the fastest turn trained on (0.25 m/s
+#: leaders; a goal 0.3 m out on a 1 m radius moves 1.3 times as fast as the leader), in ω the turn
+#: rate that moves the output point sideways at 0.1 m/s (ṗ_y = d ω, d = 0.04 m)
+DELTA_MAX = (0.3, 2.5)
 
 
 @dataclass(frozen=True)
@@ -298,8 +301,7 @@ def goal_velocity(obs: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np
 
     (a parent that spins on the spot to turn does not swing a two-parent goal). For a formation
     moving rigidly both give the goal's true velocity. Returns ``(ġx, ġy, rate)``, each ``(n,)``."""
-    first = slice(0, SLOT_SIZE)
-    c, s = obs[:, first][:, HEADING], obs[:, first][:, HEADING + 1]
+    c, s = obs[:, HEADING], obs[:, HEADING + 1]
     gx1, gy1 = obs[:, GOAL], obs[:, GOAL + 1]
     ox, oy = c * gx1 - s * gy1, s * gx1 + c * gy1
     w1 = velocity[:, 0, 2]
@@ -584,10 +586,10 @@ class ResidualCore:
 
     def compose(self, u_nf: np.ndarray, gate: np.ndarray, correction: np.ndarray,
                 feedforward: np.ndarray | None = None) -> np.ndarray:
-        """Eq. (R1): ``sat(u_NF + g δ_max ⊙ clip(a, −1, 1))`` for corrections ``a`` ``(n, 2)``,
-        or with the ``feedforward`` ``u_ff`` of eq. (R8) ``sat(u_NF + g clip(u_ff + δ_max ⊙ clip(a,
-        −1, 1), −δ_max, δ_max))`` (R1'); a row with ``g = 0`` is ``u_NF`` exactly (not even
-        saturated again)."""
+        """Eq. (R1): ``sat(u_NF + g clip(u_ff + δ_max ⊙ clip(a, −1, 1), −δ_max, δ_max))`` for
+        corrections ``a`` ``(n, 2)`` and the ``feedforward`` ``u_ff`` of eq. (R8) (``None``: zero, as
+        :meth:`MotionGate.update` gives it without the feedforward; the outer clip then changes
+        nothing); a row with ``g = 0`` is ``u_NF`` exactly (not even saturated again)."""
         u = np.array(u_nf, dtype=np.float64)
         open_ = gate > 0.0
         if open_.any():
@@ -691,7 +693,7 @@ class ResidualPolicy:
                    substep=world_substep(spec))
 
     @classmethod
-    def feedforward_only(cls, env: Any, delta_max: Sequence[float] = FEEDFORWARD_BOUND) -> ResidualPolicy:
+    def feedforward_only(cls, env: Any, delta_max: Sequence[float] = DELTA_MAX) -> ResidualPolicy:
         """The navigation function plus the gated feedforward alone (eqs. R1, R6–R8 with a zero
         learned term): an analytic follower that estimates its goal's velocity from what it
         observes (no privileged state). ``delta_max`` (m/s, rad/s) bounds the feedforward."""
@@ -727,8 +729,7 @@ class ResidualPolicy:
         correction = np.zeros((len(idx), 2))
         if (gate > 0).any():
             correction[gate > 0] = self.mlp.normalised_actions(seen["features"][gate > 0])
-        ff = seen["feedforward"] if self.gate_options.feedforward else None
-        return core.compose(seen["u_nf"], gate, correction, ff), seen
+        return core.compose(seen["u_nf"], gate, correction, seen["feedforward"]), seen
 
     def __call__(self, observations: dict[str, np.ndarray], infos: dict | None = None) -> dict[str, np.ndarray]:
         """``(v, ω)`` (m/s, rad/s, float32) of every observed follower; ``infos`` is not used."""

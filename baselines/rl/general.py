@@ -32,7 +32,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from baselines.learned import FORMATION_GENERAL
 from baselines.nf_policy import NavigationFunctionPolicy
-from baselines.residual import FEATURE_SIZE, GateOptions, ResidualCore
+from baselines.residual import DELTA_MAX, FEATURE_SIZE, GateOptions, ResidualCore
 from baselines.rl.tasks import DEFAULT_COLLISION_PENALTY, LEADER_MIXES, mixed_leader, mixed_start
 from baselines.rl.vec_env import NORMALISED_ACTIONS, VectorFollowerVecEnv
 from formation_env import leader_follower_v0
@@ -310,12 +310,6 @@ def _local_errors(venv: Any) -> np.ndarray:
     return np.asarray(infos.get("final_info", infos)["local_error"], dtype=np.float64).reshape(-1)
 
 
-#: the residual's correction bound of a training run (m/s, rad/s): in v the speed of a goal on the
-#: outside of the fastest turn trained on (0.25 m/s leaders; a goal 0.3 m out on a 1 m radius moves
-#: 1.3 times as fast as the leader), in ω the turn rate that moves the output point sideways at
-#: 0.1 m/s (ṗ_y = d ω, d = 0.04 m)
-DELTA_MAX = (0.3, 2.5)
-
 
 class ResidualVecEnv(VecEnvWrapper):
     """The residual policy's learning problem on one :class:`VectorFollowerVecEnv` (module
@@ -349,8 +343,7 @@ class ResidualVecEnv(VecEnvWrapper):
 
     def step_async(self, actions: np.ndarray) -> None:
         a = np.asarray(actions, dtype=np.float64).reshape(-1, 2)
-        ff = self._seen["feedforward"] if self.core.gate.options.feedforward else None
-        u = self.core.compose(self._seen["u_nf"], self._seen["gate"], a, ff)
+        u = self.core.compose(self._seen["u_nf"], self._seen["gate"], a, self._seen["feedforward"])
         base = _base(self.venv)
         self.venv.step_async((u - base._centre) / base._half)
 

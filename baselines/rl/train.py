@@ -51,7 +51,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from baselines.residual import GateOptions
+from baselines.residual import DELTA_MAX, GateOptions
 from baselines.rl.export import export_policy, export_residual
 from baselines.rl.rllib_train import add_rllib_arguments, run_rllib_from_args
 from baselines.rl.runs import (
@@ -235,8 +235,7 @@ class LinearSchedule:
 
 
 def delta_max(args: argparse.Namespace) -> tuple[float, float]:
-    """``--delta-max`` as ``(v m/s, ω rad/s)``, both ≥ 0 (default :data:`baselines.rl.general.DELTA_MAX`)."""
-    from baselines.rl.general import DELTA_MAX  # noqa: PLC0415 (needs SB3, the rl extra)
+    """``--delta-max`` as ``(v m/s, ω rad/s)``, both ≥ 0 (default :data:`baselines.residual.DELTA_MAX`)."""
 
     text = getattr(args, "delta_max", None)
     if text is None:
