@@ -140,6 +140,24 @@ class _Checker:
         return value
 
 
+def mlp_arrays(layers: list[tuple[np.ndarray, np.ndarray]], *, activation: str = "tanh", output: str = "clip",
+               mean_clip: float = float("inf"), algo: str = "ppo") -> dict[str, Any]:
+    """The MLP's arrays of a policy file from its layers' ``(W, b)`` (``W`` of shape
+    ``(outputs, inputs)``), the hidden layers' ``activation``, the head's ``output`` (``"clip"`` or
+    ``"tanh"``) and the SAC mean's ``mean_clip``; the exporters and hand-built files add the
+    normalisation, format and metadata keys."""
+    arrays: dict[str, Any] = {
+        "n_layers": np.int64(len(layers)),
+        "activation": np.str_(activation),
+        "output": np.str_(output),
+        "mean_clip": np.float64(mean_clip),
+        "algo": np.str_(algo),
+    }
+    for i, (w, b) in enumerate(layers):
+        arrays[f"W{i}"], arrays[f"b{i}"] = w, b
+    return arrays
+
+
 def check_policy_arrays(arrays: dict[str, Any], source: str = "") -> dict[str, Any]:
     """The checked contents of an exported policy's ``arrays`` (from ``source``, for messages):
     ``weights`` (float64, ``(in, out)``), ``biases``, ``activation``, ``output``, ``mean_clip``,

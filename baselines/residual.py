@@ -72,6 +72,7 @@ from baselines.policy_file import (
     RESIDUAL_FORMAT,
     PolicyFileError,
     check_residual_arrays,
+    mlp_arrays,
     read_policy_arrays,
 )
 from formation_env.formation import LEADER, FormationSpec
@@ -822,8 +823,6 @@ def residual_file_arrays(mlp_arrays: Mapping[str, Any], *, delta_max: Sequence[f
 def zero_correction_arrays(delta_max: Sequence[float]) -> dict[str, Any]:
     """The arrays of a residual whose learned term is zero everywhere and whose correction is the
     feedforward alone (:meth:`ResidualPolicy.feedforward_only`)."""
-    mlp = {"n_layers": np.int64(1), "activation": np.str_("tanh"), "output": np.str_("clip"),
-           "mean_clip": np.float64(np.inf), "algo": np.str_("none"),
-           "W0": np.zeros((2, FEATURE_SIZE), np.float32), "b0": np.zeros(2, np.float32),
-           "obs_norm": np.int64(0), "env_json": np.str_("{}"), "meta_json": np.str_("{}")}
+    mlp = mlp_arrays([(np.zeros((2, FEATURE_SIZE), np.float32), np.zeros(2, np.float32))], algo="none")
+    mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
     return residual_file_arrays(mlp, delta_max=delta_max, gate=GateOptions(feedforward=True))

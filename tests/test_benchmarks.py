@@ -75,18 +75,6 @@ def test_the_neighbours_benchmark_reports_a_ratio_per_world_and_k(neighbours_ben
     assert "NOT met" not in "\n".join(lines)
 
 
-@pytest.fixture
-def contacts_bench(monkeypatch):
-    import os
-
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # the script pins them on import
-        monkeypatch.setenv(var, os.environ.get(var, "1"))
-    monkeypatch.syspath_prepend(str(BENCH))
-    spec = importlib.util.spec_from_file_location("contacts_bench", BENCH / "contacts.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 def _per_env(contacts_bench, name, env, obs):
     """The commands of one fresh policy per env, called on its observation dict."""

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 import baselines
 from baselines import POLICIES, make_policy
 from baselines.nf_policy import NavigationFunctionPolicy
-from baselines.policy_file import PolicyFileError, read_policy_arrays
+from baselines.policy_file import PolicyFileError, mlp_arrays, read_policy_arrays
 from baselines.residual import (
     FEATURE_SIZE,
     GateOptions,
@@ -43,11 +43,9 @@ STAR = FormationSpec([FollowerSpec((0,), (-0.5, 0.4)), FollowerSpec((0,), (-0.5,
 
 def random_arrays(seed: int = 0, hidden: int = 32, delta_max=(0.3, 3.0), gate: GateOptions | None = None) -> dict:
     rng = np.random.default_rng(seed)
-    mlp = {"n_layers": np.int64(2), "activation": np.str_("tanh"), "output": np.str_("clip"),
-           "mean_clip": np.float64(np.inf), "algo": np.str_("ppo"),
-           "W0": rng.normal(0, 1, (hidden, FEATURE_SIZE)).astype(np.float32), "b0": np.zeros(hidden, np.float32),
-           "W1": rng.normal(0, 1, (2, hidden)).astype(np.float32), "b1": np.zeros(2, np.float32),
-           "obs_norm": np.int64(0), "env_json": np.str_("{}"), "meta_json": np.str_("{}")}
+    mlp = mlp_arrays([(rng.normal(0, 1, (hidden, FEATURE_SIZE)).astype(np.float32), np.zeros(hidden, np.float32)),
+                      (rng.normal(0, 1, (2, hidden)).astype(np.float32), np.zeros(2, np.float32))])
+    mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
     return residual_file_arrays(mlp, delta_max=delta_max, gate=gate or GateOptions())
 
 

@@ -10,7 +10,6 @@ observes the restarted rows alone), and on random observations far from any form
 
 from __future__ import annotations
 
-import importlib.util
 import os
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from hypothesis import strategies as st
 
 from baselines import residual
 from baselines.nf_policy import Diagnostics, NFOptions
+from baselines.policy_file import mlp_arrays
 from baselines.residual import (
     FEATURE_SIZE,
     GateOptions,
@@ -45,11 +45,9 @@ TOL = 1e-9
 def random_policy_arrays(seed: int = 0, hidden: int = 16) -> dict:
     """A residual policy file's arrays with a random, strong MLP (unit-scale weights)."""
     rng = np.random.default_rng(seed)
-    mlp = {"n_layers": np.int64(2), "activation": np.str_("tanh"), "output": np.str_("clip"),
-           "mean_clip": np.float64(np.inf), "algo": np.str_("ppo"),
-           "W0": rng.normal(0, 1, (hidden, FEATURE_SIZE)).astype(np.float32), "b0": np.zeros(hidden, np.float32),
-           "W1": rng.normal(0, 1, (2, hidden)).astype(np.float32), "b1": np.zeros(2, np.float32),
-           "obs_norm": np.int64(0), "env_json": np.str_("{}"), "meta_json": np.str_("{}")}
+    mlp = mlp_arrays([(rng.normal(0, 1, (hidden, FEATURE_SIZE)).astype(np.float32), np.zeros(hidden, np.float32)),
+                      (rng.normal(0, 1, (2, hidden)).astype(np.float32), np.zeros(2, np.float32))])
+    mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
     return residual_file_arrays(mlp, delta_max=(0.3, 3.0), gate=GateOptions(window=8))
 
 
@@ -234,20 +232,6 @@ def test_a_bad_mask_in_the_batch_names_the_env_and_follower_and_changes_nothing(
 
 
 # --- benchmarks/contacts.py: the residual and leader-frame rows run batched ----------------------
-
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-@pytest.fixture
-def contacts_bench(monkeypatch):
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # the script pins them on import
-        monkeypatch.setenv(var, os.environ.get(var, "1"))
-    monkeypatch.syspath_prepend(str(BENCH))
-    spec = importlib.util.spec_from_file_location("contacts_bench", BENCH / "contacts.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
 
 @pytest.mark.parametrize("shape, name", [("parent", "residual"), ("parent", "residual+filter"),
                                          ("leader", "nf"), ("leader", "nf+filter")])

@@ -18,7 +18,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from baselines.nf_policy import NavigationFunctionPolicy
-from baselines.policy_file import read_policy_arrays
+from baselines.policy_file import mlp_arrays, read_policy_arrays
 from baselines.residual import (
     FEATURE_SIZE,
     GateOptions,
@@ -102,11 +102,9 @@ def test_the_command_moves_the_output_point_with_the_goal_turned_to_now(gv, rate
 def zero_correction_file(tmp_path, feedforward: bool, delta_max=(0.3, 2.5)):
     """A residual whose learned term is zero: the correction is the feedforward alone (or nothing)."""
     hidden = 8
-    mlp = {"n_layers": np.int64(2), "activation": np.str_("tanh"), "output": np.str_("clip"),
-           "mean_clip": np.float64(np.inf), "algo": np.str_("ppo"),
-           "W0": np.ones((hidden, FEATURE_SIZE), np.float32), "b0": np.zeros(hidden, np.float32),
-           "W1": np.zeros((2, hidden), np.float32), "b1": np.zeros(2, np.float32),
-           "obs_norm": np.int64(0), "env_json": np.str_("{}"), "meta_json": np.str_("{}")}
+    mlp = mlp_arrays([(np.ones((hidden, FEATURE_SIZE), np.float32), np.zeros(hidden, np.float32)),
+                      (np.zeros((2, hidden), np.float32), np.zeros(2, np.float32))])
+    mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
     arrays = residual_file_arrays(mlp, delta_max=delta_max, gate=GateOptions(feedforward=feedforward))
     return write_policy_npz(arrays, tmp_path / f"ff_{int(feedforward)}.npz")
 
@@ -215,11 +213,9 @@ def test_the_v2_features_carry_the_feedforward_and_the_threshold_and_v1_files_st
         features(obs, u, gate, velocity, 0.5, 6.0, "residual_v2")
     # a file of the first layout: 25 inputs, read as such
     hidden = 4
-    mlp = {"n_layers": np.int64(2), "activation": np.str_("tanh"), "output": np.str_("clip"),
-           "mean_clip": np.float64(np.inf), "algo": np.str_("ppo"),
-           "W0": rng.normal(size=(hidden, 25)).astype(np.float32), "b0": np.zeros(hidden, np.float32),
-           "W1": rng.normal(size=(2, hidden)).astype(np.float32), "b1": np.zeros(2, np.float32),
-           "obs_norm": np.int64(0), "env_json": np.str_("{}"), "meta_json": np.str_("{}")}
+    mlp = mlp_arrays([(rng.normal(size=(hidden, 25)).astype(np.float32), np.zeros(hidden, np.float32)),
+                      (rng.normal(size=(2, hidden)).astype(np.float32), np.zeros(2, np.float32))])
+    mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
     arrays = residual_file_arrays(mlp, delta_max=(0.2, 2.5), gate=GateOptions())
     arrays.update(features=np.str_("residual_v1"), obs_size=np.int64(25))
     env = leader_follower_v0.parallel_env(formation="triangle", leader="straight", dynamics="kinematic",

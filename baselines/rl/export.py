@@ -39,9 +39,9 @@ from typing import Any
 
 import numpy as np
 
+from baselines.policy_file import FORMAT, mlp_arrays
 from baselines.residual import FEATURE_SIZE, GateOptions, residual_file_arrays
 
-FORMAT = "formation_env.mlp_policy"
 FORMAT_VERSION = 1
 
 
@@ -116,18 +116,7 @@ def actor_arrays(model: Any) -> dict[str, Any]:
         algo, output = "sac", "tanh"
     else:
         raise ValueError(f"only PPO and SAC models can be exported, got {type(model).__name__}")
-    layers = hidden + head
-    arrays: dict[str, Any] = {
-        "n_layers": np.int64(len(layers)),
-        "activation": np.str_(activation or "tanh"),
-        "output": np.str_(output),
-        "mean_clip": np.float64(mean_clip),
-        "algo": np.str_(algo),
-    }
-    for i, (w, b) in enumerate(layers):
-        arrays[f"W{i}"] = w
-        arrays[f"b{i}"] = b
-    return arrays
+    return mlp_arrays(hidden + head, activation=activation or "tanh", output=output, mean_clip=mean_clip, algo=algo)
 
 
 

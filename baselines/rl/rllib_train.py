@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from baselines.learned import NumpyMLPPolicy
+from baselines.policy_file import mlp_arrays
 from baselines.rl.export import FORMAT, FORMAT_VERSION, write_policy_npz
 from baselines.rl.runs import N_ENVS, PPO_DEFAULTS, evaluate_run, hyperparameters, task_from_args, versions
 from baselines.rl.tasks import Task
@@ -238,16 +239,7 @@ def actor_arrays(module: Any, action_dim: int) -> dict[str, Any]:
     if len(acts) > 1:
         raise ValueError(f"the hidden layers mix activations {sorted(acts)}")
     layers = hidden + [(w[:action_dim].copy(), b[:action_dim].copy())]
-    arrays: dict[str, Any] = {
-        "n_layers": np.int64(len(layers)),
-        "activation": np.str_(acts.pop() if acts else "tanh"),
-        "output": np.str_("clip"),
-        "mean_clip": np.float64(math.inf),
-        "algo": np.str_("ppo"),
-    }
-    for i, (wi, bi) in enumerate(layers):
-        arrays[f"W{i}"], arrays[f"b{i}"] = wi, bi
-    return arrays
+    return mlp_arrays(layers, activation=acts.pop() if acts else "tanh")
 
 
 def export_rllib_policy(module: Any, path: str | Path, *, action_low: np.ndarray, action_high: np.ndarray,
