@@ -221,6 +221,8 @@ def check_residual_arrays(arrays: dict[str, Any], source: str = "") -> dict[str,
     MLP's ``action_high``, with ``action_low = −action_high``), ``features`` (a known layout),
     ``gate_window`` (integer 3–10000 samples), ``gate_kappa`` (0–100], ``gate_floor`` (0–10] m/s,
     ``gate_feedforward`` (0 or 1, default 0: whether the correction carries the goal's velocity),
+    ``gate_relay`` (0 or 1, default 0: whether a follower parent's motion counts only as far as that
+    parent's own gate is open, eq. R5' of ``docs/residual.md``),
     ``nf_options`` (the JSON object ``nf_json``: navigation-function options) and
     ``nf_options_given`` (its keys). :class:`PolicyFileError` naming ``source`` and the key."""
     c = _Checker(arrays, source)
@@ -251,6 +253,7 @@ def check_residual_arrays(arrays: dict[str, Any], source: str = "") -> dict[str,
         raise c.fail("gate_floor", f"must be in (0, 10] m/s, got {floor}")
     out["gate_kappa"], out["gate_floor"] = kappa, floor
     out["gate_feedforward"] = bool(c.integer("gate_feedforward", minimum=0, maximum=1, default=0))
+    out["gate_relay"] = bool(c.integer("gate_relay", minimum=0, maximum=1, default=0))
     out["nf_options"] = c.json_object("nf_json")
     out["nf_options_given"] = sorted(out["nf_options"])
     return out

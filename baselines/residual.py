@@ -34,6 +34,13 @@ above ``κ`` such standard deviations (eq. R4)::
 (``ṗ_k``, ``φ̇_k``: parent ``k``'s fitted velocity and turn rate; ``ℓ_k``: the length of its goal
 offset, so ``|φ̇_k| ℓ_k`` is how fast a turning parent moves the goal; ``ρ_k``: its observed
 distance, along which heading noise becomes position noise; ``d``: the output point's offset.)
+With the relay (``GateOptions.relay``, every trained file), a follower parent's motion counts only
+as far as that parent's own gate of the previous step is open, the leader's as it is::
+
+    g  = max_k G_k clip((m_k − τ_k) / τ_k, 0, 1),   G_k = 1 (leader), g_parent(t − Δt)    (R5')
+
+so that with the leader at rest every follower's gate is shut, at any depth: a follower parent
+still approaching its own goal is not a moving formation (:func:`relay_rows`, ``docs/residual.md``).
 ``κ = 6`` makes a false opening at rest a 6σ event (below 1e-7 per step for Gaussian noise);
 ``τ_min = 0.01 m/s`` covers what dead reckoning misses in pymunk (its substeps, traction).
 Before ``window`` samples of an episode the gate is shut. The gate ramps from 0 at ``τ`` to 1 at
@@ -92,7 +99,7 @@ from formation_env.robot import RobotParams, drive_step_array, lag_factor
 from formation_env.validation import integer, number
 
 __all__ = ["DELTA_MAX", "FEATURE_SIZE", "SCALAR_ROWS", "GateOptions", "GroupedNF", "MotionGate", "ResidualCore",
-           "ResidualPolicy", "ScalarNF", "feedforward_command", "features", "goal_velocity"]
+           "ResidualPolicy", "ScalarNF", "feedforward_command", "features", "goal_velocity", "relay_rows"]
 
 #: the feature layout of this module (:func:`features`), as the policy file names it
 FEATURES = "residual_v2"
@@ -125,14 +132,20 @@ class GateOptions:
     #: whether the gated correction carries the goal's estimated velocity (eqs. R6–R8) besides
     #: the learned term; files written before it existed have none (``False``)
     feedforward: bool = False
+    #: whether a follower parent's motion opens the gate only as far as that parent's own gate is
+    #: open, relayed one period late (eq. R5'): the formation moves only if the leader does, so with
+    #: the leader at rest every follower is the navigation function; files written before it
+    #: existed have none (``False``)
+    relay: bool = False
 
     def __post_init__(self) -> None:
         integer("gate window (samples)", self.window, minimum=3, maximum=10_000)
         number("gate kappa", self.kappa, positive=True, maximum=100.0)
         number("gate floor (m/s)", self.floor, positive=True, maximum=10.0)
         number("gate own-motion share", self.own, minimum=0.0, maximum=10.0)
-        if not isinstance(self.feedforward, (bool, np.bool_)):
-            raise TypeError(f"feedforward must be True or False, got {self.feedforward!r}")
+        for name in ("feedforward", "relay"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
 
 
 def slope_weights(window: int) -> np.ndarray:
@@ -184,12 +197,13 @@ class MotionGate:
         """The next :meth:`update` of ``rows`` starts an episode (robots at rest, odometry at 0)."""
         self.started[rows] = False
 
-    def update(self, idx: np.ndarray, obs: np.ndarray) -> dict[str, np.ndarray]:
+    def update(self, idx: np.ndarray, obs: np.ndarray, relayed: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Advance rows ``idx`` by one observation each (``obs``: ``(len(idx), ≥16)`` float64) and
-        return, per row, ``gate`` (R5), ``motion`` (max over parents of R2, m/s), ``threshold``
-        (τ of that parent, m/s) and ``velocity`` ``(n, 2, 3)``: each parent slot's fitted
-        ``(vx, vy)`` (m/s, in the follower's delayed frame) and ``φ̇`` (rad/s), zeros where no
-        parent or fewer than ``window`` samples."""
+        return, per row, ``gate`` (R5, or R5' with ``relayed``: ``(len(idx), 2)``, each parent
+        slot's relayed gate ``G_k ∈ [0, 1]``, 1 for the leader), ``motion`` (max over parents of
+        R2, m/s), ``threshold`` (τ of that parent, m/s) and ``velocity`` ``(n, 2, 3)``: each parent
+        slot's fitted ``(vx, vy)`` (m/s, in the follower's delayed frame) and ``φ̇`` (rad/s), zeros
+        where no parent or fewer than ``window`` samples."""
         fresh = ~self.started[idx]
         right, left, v_body, w_body, _ = drive_step_array(
             self.robot, self.alpha, self.right[idx], self.left[idx], obs[:, LAST_ACTION], obs[:, LAST_ACTION + 1]
@@ -236,7 +250,7 @@ class MotionGate:
         count = np.where(fresh, 1, np.minimum(self.count[idx] + 1, self.options.window))
         self.count[idx] = count
         self.started[idx] = True
-        out = self._estimate(samples, count, obs, cos, sin, own.max(axis=1))
+        out = self._estimate(samples, count, obs, cos, sin, own.max(axis=1), relayed)
         out["turn"] = ring[:, -1, 2] - td  # own rotation since the observation was taken (rad)
         if self.options.feedforward:
             out["feedforward"] = feedforward_command(obs, out["velocity"], out["turn"], self.lag, d)
@@ -252,8 +266,8 @@ class MotionGate:
         return ((self.options.window - 1) / 2.0 + self.latency) * self.dt
 
     def _estimate(self, samples: np.ndarray, count: np.ndarray, obs: np.ndarray, cos: np.ndarray,
-                  sin: np.ndarray, own: np.ndarray) -> dict[str, np.ndarray]:
-        """Eqs. (R2)–(R5) from the rows' samples."""
+                  sin: np.ndarray, own: np.ndarray, relayed: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Eqs. (R2)–(R5), or (R5') with the parents' ``relayed`` gates, from the rows' samples."""
         full = count >= self.options.window
         rate = np.einsum("w,nwkc->nkc", self.weights, samples) / self.dt  # (n, parents, [vx, vy, φ̇])
         masks = np.stack([obs[:, k * SLOT_SIZE + MASK] > 0.5 for k in range(MAX_PARENTS)], axis=-1) & full[:, None]
@@ -269,6 +283,8 @@ class MotionGate:
         tau = np.maximum(o.floor, o.kappa * self.noise * (sigma + math.sqrt(2.0) * sh * goal))  # (R4)
         tau = tau + o.own * (own[:, None, 0] + own[:, None, 1] * reach)  # (R4'): dead reckoning's error
         opening = np.where(masks, np.clip((motion - tau) / tau, 0.0, 1.0), 0.0)  # (R5), per parent
+        if relayed is not None:
+            opening = opening * relayed  # (R5'): a follower parent's motion counts as far as its goal moves
         worst = np.argmax(np.where(masks, motion / tau, -1.0), axis=1)
         rows = np.arange(len(obs))
         velocity = rate.copy()
@@ -507,6 +523,28 @@ def flat_nf_options(options: NFOptions) -> dict[str, Any]:
     return out
 
 
+def relay_rows(members: Sequence[tuple[FormationSpec, int]]) -> np.ndarray:
+    """For eq. (R5'): per row of ``members`` and parent slot, the row of the parent follower whose
+    gate the row reads, ``−1`` where the parent is the leader or the slot is empty. The rows of one
+    formation copy must stand together in follower order, ``(formation, 1) … (formation, n)``, as
+    every env × follower layout of this module has them; ``ValueError`` naming the row if a
+    follower parent is not where that puts it."""
+    out = np.full((len(members), MAX_PARENTS), -1, dtype=np.intp)
+    for i, (formation, k) in enumerate(members):
+        for slot, parent in enumerate(formation.parents(k)):
+            if parent == LEADER:
+                continue
+            j = i - k + parent  # the parent's row in this copy of the formation
+            if not (0 <= j < len(members) and members[j][1] == parent
+                    and (members[j][0] is formation or members[j][0] == formation)):
+                raise ValueError(
+                    f"row {i} (follower {k} of {formation.name or 'a formation'}) relays the gate of its parent, "
+                    f"follower {parent}, which must be row {j} of the same formation copy: give each copy's "
+                    "followers together, in order")
+            out[i, slot] = j
+    return out
+
+
 class ResidualCore:
     """Rows of followers (any mix of formations), each with its NF controller and gate state:
     :meth:`observe` gives ``u_NF``, the gate and the features, :meth:`compose` eq. (R1).
@@ -539,6 +577,9 @@ class ResidualCore:
         self.nf: ScalarNF | GroupedNF = (ScalarNF if scalar else GroupedNF)(members, robot, self.options)
         self.gate = MotionGate(self.rows, robot, dt, latency, pose_noise, heading_noise, gate, substep)
         self.delta_max = np.asarray(delta_max, dtype=np.float64)
+        #: eq. (R5'): each row's parent rows (−1: the leader) and every row's gate of its last step
+        self.parent_rows = relay_rows(members) if self.gate.options.relay else None
+        self.last_gate = np.zeros(self.rows)
 
     @property
     def diagnostics(self) -> list[Any]:
@@ -551,6 +592,7 @@ class ResidualCore:
         idx = np.arange(self.rows) if rows is None else self._rows(rows, "restart", distinct=False)
         self.nf.restart(idx)
         self.gate.restart(idx)
+        self.last_gate[idx] = 0.0
 
     def observe(self, idx: np.ndarray, obs: np.ndarray, parents: Sequence[Any] | None = None) -> dict[str, np.ndarray]:
         """One step of rows ``idx`` (distinct) on ``obs`` (float64; ``parents``: the rows' decoded
@@ -561,7 +603,12 @@ class ResidualCore:
             u_nf = self.nf.command(idx, obs, self.names, self.n_parents, parents)
         else:
             u_nf = self.nf.command(idx, obs)
-        out = self.gate.update(idx, obs)
+        relayed = None
+        if self.parent_rows is not None:  # (R5'): the parents' gates of the previous step; the leader's 1
+            parents = self.parent_rows[idx]
+            relayed = np.where(parents >= 0, self.last_gate[parents], 1.0)
+        out = self.gate.update(idx, obs, relayed)
+        self.last_gate[idx] = out["gate"]
         out["u_nf"] = u_nf
         out["features"] = features(obs, u_nf, out["gate"], out["velocity"], self.robot.v_max, self.robot.omega_max,
                                    self.layout, out["feedforward"], out["threshold"])
@@ -639,7 +686,7 @@ class ResidualPolicy:
         self.mlp = NumpyMLPPolicy(mlp, source)
         self.source = source
         self.gate_options = GateOptions(checked["gate_window"], checked["gate_kappa"], checked["gate_floor"],
-                                        feedforward=checked["gate_feedforward"])
+                                        feedforward=checked["gate_feedforward"], relay=checked["gate_relay"])
         options = dict(checked["nf_options"])
         if (pose_noise > 0 or heading_noise > 0) and "ridge_delta" not in checked["nf_options_given"]:
             options["ridge_delta"] = 0.05  # as NavigationFunctionPolicy.for_env does with noise (§5)
@@ -814,7 +861,7 @@ def residual_file_arrays(mlp_arrays: Mapping[str, Any], *, delta_max: Sequence[f
         format=np.str_(RESIDUAL_FORMAT), format_version=np.int64(1), features=np.str_(FEATURES),
         obs_size=np.int64(FEATURE_SIZE), history=np.int64(1), action_low=-delta, action_high=delta,
         gate_window=np.int64(gate.window), gate_kappa=np.float64(gate.kappa), gate_floor=np.float64(gate.floor),
-        gate_feedforward=np.int64(gate.feedforward),
+        gate_feedforward=np.int64(gate.feedforward), gate_relay=np.int64(gate.relay),
         nf_json=np.str_(json.dumps(options, sort_keys=True)),
     )
     return arrays
@@ -825,4 +872,4 @@ def zero_correction_arrays(delta_max: Sequence[float]) -> dict[str, Any]:
     feedforward alone (:meth:`ResidualPolicy.feedforward_only`)."""
     mlp = mlp_arrays([(np.zeros((2, FEATURE_SIZE), np.float32), np.zeros(2, np.float32))], algo="none")
     mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
-    return residual_file_arrays(mlp, delta_max=delta_max, gate=GateOptions(feedforward=True))
+    return residual_file_arrays(mlp, delta_max=delta_max, gate=GateOptions(feedforward=True, relay=True))

@@ -48,7 +48,7 @@ def random_policy_arrays(seed: int = 0, hidden: int = 16) -> dict:
     mlp = mlp_arrays([(rng.normal(0, 1, (hidden, FEATURE_SIZE)).astype(np.float32), np.zeros(hidden, np.float32)),
                       (rng.normal(0, 1, (2, hidden)).astype(np.float32), np.zeros(2, np.float32))])
     mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
-    return residual_file_arrays(mlp, delta_max=(0.3, 3.0), gate=GateOptions(window=8))
+    return residual_file_arrays(mlp, delta_max=(0.3, 3.0), gate=GateOptions(window=8, feedforward=True, relay=True))
 
 
 @pytest.fixture(scope="module")

@@ -99,14 +99,15 @@ def test_the_command_moves_the_output_point_with_the_goal_turned_to_now(gv, rate
     assert np.hypot(u[0, 0], u[0, 1] * d) == pytest.approx(math.hypot(*gv), abs=1e-12)
 
 
-def zero_correction_file(tmp_path, feedforward: bool, delta_max=(0.3, 2.5)):
-    """A residual whose learned term is zero: the correction is the feedforward alone (or nothing)."""
+def zero_correction_file(tmp_path, feedforward: bool, delta_max=(0.3, 2.5), relay: bool = False):
+    """A residual whose learned term is zero: the correction is the feedforward alone (or nothing);
+    ``relay``: the gate of eq. R5'."""
     hidden = 8
     mlp = mlp_arrays([(np.ones((hidden, FEATURE_SIZE), np.float32), np.zeros(hidden, np.float32)),
                       (np.zeros((2, hidden), np.float32), np.zeros(2, np.float32))])
     mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
-    arrays = residual_file_arrays(mlp, delta_max=delta_max, gate=GateOptions(feedforward=feedforward))
-    return write_policy_npz(arrays, tmp_path / f"ff_{int(feedforward)}.npz")
+    arrays = residual_file_arrays(mlp, delta_max=delta_max, gate=GateOptions(feedforward=feedforward, relay=relay))
+    return write_policy_npz(arrays, tmp_path / f"ff_{int(feedforward)}_{int(relay)}.npz")
 
 
 def episode(env, policy, seed=0):
@@ -189,7 +190,7 @@ def test_nf_ff_est_is_the_residual_with_the_feedforward_alone(tmp_path):
     env = leader_follower_v0.parallel_env(formation="diamond", leader="random", init="random", dynamics="kinematic",
                                           max_cycles=300, pose_noise=0.002, latency=1)
     mine, _ = episode(env, make_policy("nf+ff_est", env), seed=3)
-    theirs, _ = episode(env, ResidualPolicy.for_env(env, zero_correction_file(tmp_path, True)), seed=3)
+    theirs, _ = episode(env, ResidualPolicy.for_env(env, zero_correction_file(tmp_path, True, relay=True)), seed=3)
     assert np.array_equal(mine, theirs)
     assert make_policy("nf+ff_est", env).label == "nf+ff_est"
     with pytest.raises(ValueError, match="shape"):

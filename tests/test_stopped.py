@@ -18,9 +18,12 @@ def test_final_errors_record_every_episode_with_its_mean_error_and_contact():
 def test_nf_against_itself_is_ratio_one_and_another_policy_is_measured(tmp_path, capsys):
     out = tmp_path / "stopped.json"
     assert main(["--formation", "wedge", "--episodes", "2", "--dynamics", "kinematic", "--policy", "same=nf",
-                 "--policy", "ff=nf+ff_est", "--json", str(out)]) == 0
+                 "--policy", "ff=nf+ff_est", "--policy", "still=zero", "--json", str(out)]) == 0
     results = json.loads(out.read_text())["results"]["wedge"]
     assert results["same"]["mean_ratio_without_contact"] == 1.0
     assert results["same"]["largest_difference_to_nf"] == 0.0
-    assert results["ff"]["mean"] != results["nf"]["mean"]  # the feedforward acts while parents move
+    # with the leader at rest the relayed gate (eq. R5') keeps every feedforward shut, however the
+    # followers below the first approach their goals: nf+ff_est is NF, episode for episode
+    assert results["ff"]["mean"] == results["nf"]["mean"] and results["ff"]["final"] == results["nf"]["final"]
+    assert results["still"]["mean"] != results["nf"]["mean"]  # another policy is measured, not NF again
     assert "| wedge | ff |" in capsys.readouterr().out

@@ -257,8 +257,8 @@ def gate_options(args: argparse.Namespace) -> GateOptions:
     feedforward = getattr(args, "feedforward", None)
     feedforward = True if feedforward is None else bool(feedforward)
     try:
-        return GateOptions(feedforward=feedforward) if window is None else GateOptions(window=window,
-                                                                                        feedforward=feedforward)
+        return GateOptions(feedforward=feedforward, relay=True) if window is None else GateOptions(
+            window=window, feedforward=feedforward, relay=True)
     except ValueError as err:
         raise ValueError(f"--gate-window: {err}") from None
 
