@@ -38,6 +38,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from _common import machine_facts, section_foot, section_head, write_section  # noqa: E402
 from contacts import POLICIES, cost_table  # noqa: E402
+from residual_cells import verdict  # noqa: E402
 
 from formation_env.apps.compare import run_compare  # noqa: E402
 
@@ -114,17 +115,16 @@ def verdict_table(report) -> tuple[list[str], dict]:
             fm = _pct(rf["mean_error_mean"], nf["mean_error_mean"]) if rf else math.nan
             fs = _pct(rf["steady_error_mean"], nf["steady_error_mean"]) if rf else math.nan
             tally["cells"] += 1
-            worse = max(m, s) > 5.0
-            tally["worse"] += worse
+            v = verdict(lead, (res["mean_error_mean"], res["steady_error_mean"]),
+                        (nf["mean_error_mean"], nf["steady_error_mean"]))
+            tally["worse"] += v["worse"]
             if lead == "stop":
-                ds = 1e3 * (res["steady_error_mean"] - nf["steady_error_mean"])
-                target = f"stopped: Δsteady {ds:+.2f} mm {'met' if abs(ds) <= 1.0 else 'MISSED'}"
+                target = f"stopped: Δsteady {v['delta_mm']:+.2f} mm {'met' if v['met'] else 'MISSED'}"
             else:
                 tally["moving"] += 1
-                met = m <= -30.0
-                tally["moving_met"] += met
-                target = f"moving: {-m:.0f} % lower {'met' if met else 'MISSED'}"
-            if worse:
+                tally["moving_met"] += v["met"]
+                target = f"moving: {100 * v['gain']:.0f} % lower {'met' if v['met'] else 'MISSED'}"
+            if v["worse"]:
                 target += "; worse than NF by > 5 %"
             lines.append(
                 f"| {f} | {lead} | {nf['n_episodes']} | {nf['mean_error_mean']:.4f} / {nf['steady_error_mean']:.4f} "

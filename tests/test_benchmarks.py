@@ -129,3 +129,51 @@ def test_the_contacts_timing_crowds_the_neighbour_slot_in_either_layout(contacts
     assert filt.counters.acted == 0  # in formation, nobody inside the barrier
     filt(crowded)
     assert filt.counters.acted == len(obs)  # every follower's command changed
+
+
+@pytest.fixture
+def residual_cells(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))
+    spec = importlib.util.spec_from_file_location("residual_cells", BENCH / "residual_cells.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _episodes_csv(folder: Path, rows: list[tuple]) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    head = ("policy,formation,leader,start,seed,mean_error,steady_error,gamma_hat,collided,min_separation,"
+            "global_mean_error")
+    lines = [head] + [",".join(map(str, (*r, "nan", 0, 0.5, 0.1))) for r in rows]
+    (folder / "compare_episodes.csv").write_text("\n".join(lines) + "\n")
+    return folder
+
+
+def test_the_residual_cells_judge_each_cell_against_nf(residual_cells, tmp_path, capsys):
+    """A moving cell 40 % lower (met), one 20 % lower (missed), a stopped cell 2 mm off at rest
+    (missed, and worse), a stopped cell at exact rest for both (met, not worse); means over seeds."""
+    folder = _episodes_csv(tmp_path / "cmp", [
+        ("nf", "column", "circle_0.1", "random", 0, 0.10, 0.05),
+        ("nf", "column", "circle_0.1", "random", 1, 0.20, 0.05),
+        ("res", "column", "circle_0.1", "random", 0, 0.06, 0.01),
+        ("res", "column", "circle_0.1", "random", 1, 0.12, 0.01),
+        ("nf", "wedge", "random", "random", 0, 0.10, 0.05), ("res", "wedge", "random", "random", 0, 0.08, 0.01),
+        ("nf", "wedge", "stop", "random", 0, 0.010, 0.0003), ("res", "wedge", "stop", "random", 0, 0.010, 0.0023),
+        ("nf", "line", "stop", "formation", 0, 0.0, 0.0), ("res", "line", "stop", "formation", 0, 0.0, 0.0),
+    ])
+    assert residual_cells.main([str(folder), "--residual", "res", "--quick"]) == 0
+    out = capsys.readouterr().out
+    assert "| column | circle_0.1 | random |" in out and "moving: 40 % lower met" in out
+    assert "moving: 20 % lower NOT met" in out
+    assert "stopped: Δsteady +2.00 mm NOT met; > 5 % worse" in out
+    assert "stopped: Δsteady +0.00 mm met |" in out
+    assert "1 of 2 cells" in out and "3 of 4 cells (worse: wedge/stop/random)" in out
+    assert residual_cells.main([str(folder), "--residual", "other", "--quick"]) == 2  # a label it does not have
+
+
+def test_a_cell_verdict_of_zero_errors_is_not_worse_and_any_error_beside_zero_is(residual_cells):
+    assert not residual_cells.verdict("stop", (0.0, 0.0), (0.0, 0.0))["worse"]
+    assert residual_cells.verdict("stop", (1e-6, 0.0), (0.0, 0.0))["worse"]
+    moving = residual_cells.verdict("circle_0.1", (0.06, 0.01), (0.1, 0.05))
+    assert moving["met"] and moving["gain"] == pytest.approx(0.4) and not moving["worse"]
+    assert residual_cells.verdict("circle_0.1", (0.1, 0.0526), (0.1, 0.05))["worse"]  # steady 5.2 % above

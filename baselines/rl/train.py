@@ -340,6 +340,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "history": args.history,
         "delta_max": list(delta_max(args)) if args.algo == "residual" else None,
         "feedforward": gate_options(args).feedforward if args.algo == "residual" else None,
+        "gate_relay": gate_options(args).relay if args.algo == "residual" else None,
         "action_low": venv.robot_action_space.low.tolist(),
         "action_high": venv.robot_action_space.high.tolist(),
         "versions": versions(),
