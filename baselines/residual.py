@@ -791,6 +791,8 @@ class ResidualPolicy:
                    for a in agents]
         idx = np.array([self._rows[a] for a in agents], dtype=np.intp)
         obs = np.array([np.asarray(observations[a], dtype=np.float64)[:OBS_SIZE] for a in agents])
+        if len(agents) < len(self.agents):  # a follower not observed this period relays a shut gate (R5')
+            self.core.last_gate[[self._rows[a] for a in self.agents if a not in observations]] = 0.0
         u, seen = self._act(self.core, idx, obs, parents)
         out = {}
         for j, a in enumerate(agents):

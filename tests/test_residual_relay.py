@@ -216,3 +216,19 @@ def test_the_training_cores_relay_within_each_env_copy():
         np.testing.assert_array_equal(rows[copy * n:(copy + 1) * n], relay_rows([(member.formation, k)
                                                                                 for k in range(1, n + 1)])
                                       + np.where(rows[:n] >= 0, copy * n, 0))
+
+
+def test_a_parent_missing_from_the_observations_relays_a_shut_gate():
+    """A follower absent from one step's observations (a robot that reported nothing) passes its
+    children a shut gate, so they fall back to the navigation function, not to a stale opening."""
+    env = leader_follower_v0.parallel_env(formation="column", leader="straight", init="formation",
+                                          dynamics="kinematic", max_cycles=200)
+    policy = ResidualPolicy.feedforward_only(env)
+    obs, _ = env.reset(seed=0)
+    policy.reset()
+    for _ in range(80):
+        obs, *_ = env.step(policy(obs))
+    assert policy.diagnostics["follower_2"]["gate"] > 0.0
+    policy({"follower_2": obs["follower_2"]})  # follower_1 not observed this period
+    assert policy.diagnostics["follower_2"]["gate"] == 0.0
+    assert policy.diagnostics["follower_2"]["delta"] == (0.0, 0.0)
