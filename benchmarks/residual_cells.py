@@ -7,9 +7,8 @@ ratios to NF and its verdict:
 
 * a cell with a moving leader: the residual's mean error at least 30 % below NF's;
 * a cell with the leader stopped: its steady error (the final rest) within 1 mm of NF's;
-* every cell: neither its mean nor its steady error more than 5 % above NF's (a cell where NF's
-  error is exactly zero, started in formation with the leader stopped, counts as not worse if
-  the residual's is zero too).
+* every cell: neither its mean nor its steady error more than 5 % above NF's (errors below 1e-9 m
+  are rounding: a formation started in place with the leader stopped has both at rest, not worse).
 
 Then the counts, and it writes its section of ``benchmarks/RESULTS.md`` (``--quick``: prints only)
 and, with ``--json``, every episode of the cells per policy (the shipped policy's evaluation
@@ -56,10 +55,15 @@ def cell_means(rows: list[dict]) -> tuple[float, float, int]:
     return mean, steady, sum(int(r["collided"]) for r in rows)
 
 
+#: m: errors below this are rounding (a formation started in place with the leader stopped)
+AT_REST = 1e-9
+
+
 def ratio(a: float, b: float) -> float:
-    if b > 0:
-        return a / b
-    return 1.0 if a == 0 else math.inf
+    """``a / b`` of two errors (m); 1 where both are at rest (below :data:`AT_REST`)."""
+    if a < AT_REST and b < AT_REST:
+        return 1.0
+    return a / b if b > 0 else math.inf
 
 
 def verdict(leader: str, res: tuple[float, ...], nf: tuple[float, ...]) -> dict:
@@ -109,8 +113,8 @@ def table(cells: dict, nf: str, residual: str, others: list[str]) -> tuple[list[
         if v["worse"]:
             tally["worse"].append("/".join(key))
             target += "; > 5 % worse"
-        rest = stats[nf][0] == 0 and stats[residual][0] == 0  # both exactly at rest: no ratio
-        ratios = " | ".join("nan" if rest else f"{v[r]:.2f}" for r in ("mean_ratio", "steady_ratio"))
+        rest = stats[nf][0] < AT_REST and stats[residual][0] < AT_REST  # both at rest: no ratio to show
+        ratios = " | ".join("at rest" if rest else f"{v[r]:.2f}" for r in ("mean_ratio", "steady_ratio"))
         lines.append(f"| {' | '.join(key)} | " + " | ".join(_shown(stats[p]) for p in labels)
                      + f" | {ratios} | {target} |")
     return lines, tally

@@ -173,6 +173,7 @@ def test_the_residual_cells_judge_each_cell_against_nf(residual_cells, tmp_path,
 
 def test_a_cell_verdict_of_zero_errors_is_not_worse_and_any_error_beside_zero_is(residual_cells):
     assert not residual_cells.verdict("stop", (0.0, 0.0), (0.0, 0.0))["worse"]
+    assert not residual_cells.verdict("stop", (1.1e-16, 5e-17), (5.5e-17, 5e-17))["worse"]  # rounding at rest
     assert residual_cells.verdict("stop", (1e-6, 0.0), (0.0, 0.0))["worse"]
     moving = residual_cells.verdict("circle_0.1", (0.06, 0.01), (0.1, 0.05))
     assert moving["met"] and moving["gain"] == pytest.approx(0.4) and not moving["worse"]

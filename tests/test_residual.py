@@ -477,7 +477,7 @@ def test_the_shipped_residual_records_how_it_was_made_and_serves_every_preset():
     meta = json.loads(str(arrays["meta_json"]))
     command = meta["config"]["command"]
     assert command.startswith("formation-env train") and "--algo residual" in command
-    assert "--formation general" in command and "--seed 1" in command and "--norm-reward" in command
+    assert "--formation general" in command and "--seed 2" in command and "--norm-reward" in command
     assert meta["config"]["versions"]["stable-baselines3"] and meta["config"]["torch_threads"] == 1
     assert json.loads(str(arrays["env_json"]))["formation"] == "general"
     assert "/tmp" not in str(arrays["meta_json"])
