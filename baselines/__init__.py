@@ -71,7 +71,9 @@ POLICIES.register("learned", make_learned, summary="the shipped learned policy (
 def make_ppo_general(env: Any, seed: int | None = None) -> NumpyMLPPolicy:
     """The shipped plain formation-general PPO policy (:data:`SHIPPED_PPO_GENERAL`, read when
     called) for ``env``: any formation (its file records ``"general"``)."""
-    return NumpyMLPPolicy.for_env(env, learned_file(SHIPPED_PPO_GENERAL))
+    policy = NumpyMLPPolicy.for_env(env, learned_file(SHIPPED_PPO_GENERAL))
+    policy.label = "ppo_general"
+    return policy
 
 
 POLICIES.register("ppo_general", make_ppo_general,
@@ -96,7 +98,19 @@ def make_learned_inner(env: Any, seed: int | None = None, *, allow_other_formati
     leading ``obs_size`` entries of a longer observation (the v0 layout is the prefix of v1's):
     bound to the followers without the length check of :meth:`NumpyMLPPolicy.bind_env`, with its
     formation check. ``ValueError`` if ``env``'s observations are shorter than the policy's."""
-    policy = NumpyMLPPolicy.load(learned_file(SHIPPED_POLICY))
+    return _mlp_inner(env, SHIPPED_POLICY, allow_other_formation)
+
+
+def make_ppo_general_inner(env: Any, seed: int | None = None) -> NumpyMLPPolicy:
+    """The shipped plain formation-general PPO policy fed by the safety filter as
+    :func:`make_learned_inner` feeds the learned one (any formation: its file records ``"general"``)."""
+    policy = _mlp_inner(env, SHIPPED_PPO_GENERAL, False)
+    policy.label = "ppo_general"
+    return policy
+
+
+def _mlp_inner(env: Any, path: Path, allow_other_formation: bool) -> NumpyMLPPolicy:
+    policy = NumpyMLPPolicy.load(learned_file(path))
     size = int(np.prod(env.observation_space(env.possible_agents[0]).shape))
     if size < policy.obs_size:
         raise ValueError(f"the policy {policy.source} takes observations of {policy.obs_size} entries; "
@@ -123,6 +137,8 @@ for _name in ("nf", "ll", "lpsi"):
                       summary=f"{_name} inside the safety filter (needs neighbours in the observation)")
 POLICIES.register("learned" + FILTER_SUFFIX, filtered(make_learned_inner, ("allow_other_formation",)),
                   summary="the shipped learned policy inside the safety filter (needs neighbours)")
+POLICIES.register("ppo_general" + FILTER_SUFFIX, filtered(make_ppo_general_inner),
+                  summary="the plain formation-general PPO policy inside the safety filter (needs neighbours)")
 POLICIES.register("nf+ff_est" + FILTER_SUFFIX, filtered(make_nf_ff_est),
                   summary="nf+ff_est inside the safety filter (needs neighbours)")
 POLICIES.register("residual" + FILTER_SUFFIX, filtered(make_residual, ("path",)),

@@ -5,7 +5,8 @@
    not ending the episode, ``--steps`` steps each), env ``i`` seeded ``i``. ``--shape parent`` (the
    paper's goals, v0's) runs ``nf``, ``nf+filter``, ``learned``, ``learned+filter`` (the shipped
    triangle policy, on the other presets with ``allow_other_formation=True``; it reads the v0 prefix
-   of the v1 observation), ``residual`` and ``residual+filter``, so that the three followers meet
+   of the v1 observation), ``ppo_general`` and ``ppo_general+filter`` (the plain formation-general
+   PPO policy, also fed the v0 prefix), ``residual`` and ``residual+filter``, so that they all meet
    the same goals; ``--shape leader`` (v1's default, goals in the leader's frame) runs ``nf`` and
    ``nf+filter``; ``both`` (default) runs all these rows. A policy runs on the whole batch with its
    ``batch`` where it has one and takes the observations; where it refuses them with a
@@ -68,8 +69,8 @@ from formation_env.observation import neighbour_start  # noqa: E402
 #: shipped learned policy and the residual meet the same goals, and NF with and without the filter on
 #: v1's default leader-frame goals (the residual and the learned policy act on the paper's goals only)
 ROWS = {
-    "parent": ("nf", "nf+filter", "learned", "learned+filter", "nf+ff_est", "nf+ff_est+filter", "residual",
-               "residual+filter"),
+    "parent": ("nf", "nf+filter", "learned", "learned+filter", "ppo_general", "ppo_general+filter", "nf+ff_est",
+               "nf+ff_est+filter", "residual", "residual+filter"),
     "leader": ("nf", "nf+filter"),
 }
 POLICIES = ROWS["parent"]
@@ -106,6 +107,8 @@ def build(name: str, env) -> object:
         warnings.simplefilter("ignore", OtherFormationWarning)
         if name == "learned":
             return baselines.make_learned_inner(env, **options)
+        if name == "ppo_general":  # fed the v0 prefix, as the filter feeds it
+            return baselines.make_ppo_general_inner(env)
         return make_policy(name, env, **options)
 
 
@@ -281,7 +284,7 @@ def cost_table(report) -> tuple[list[str], dict]:
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     worst = 0.0
     for f in report.suite.formations:
-        for name in ("nf", "learned", "residual"):
+        for name in ("nf", "learned", "ppo_general", "nf+ff_est", "residual"):
             a, b = rows.get((name, f)), rows.get((name + "+filter", f))
             if a is None or b is None:
                 lines.append(f"| {f} | {name} | not run | | | | | | | |")

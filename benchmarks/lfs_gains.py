@@ -1,5 +1,6 @@
-"""The LFS gain estimate γ̂ per leader program: NF, the shipped learned policy and the residual, each
-with and without the safety filter, on the ``compare`` suite.
+"""The LFS gain estimate γ̂ per leader program: NF, the shipped learned policies (the triangle's and the
+plain formation-general one), NF with the estimated feedforward and the residual, each with and
+without the safety filter, on the ``compare`` suite.
 
 γ̂ = sup_{t ≥ T_s} ‖x̃(t)‖ / sup_t ‖u0(t)‖ (s; ``formation_env.metrics.lfs_gain``, the figure the
 ``compare`` suite reports as ``gamma_hat``): the estimated asymptotic gain of the leader-to-formation
@@ -45,6 +46,7 @@ from formation_env.apps.compare import run_compare  # noqa: E402
 PLOT = Path(__file__).resolve().parent / "lfs_gains.png"
 #: bar colours: one hue per policy, the filtered one lighter
 COLOURS = {"nf": "#1f77b4", "nf+filter": "#9ecae1", "learned": "#d62728", "learned+filter": "#fc9272",
+           "ppo_general": "#ff7f0e", "ppo_general+filter": "#fdd0a2",
            "nf+ff_est": "#9467bd", "nf+ff_est+filter": "#c5b0d5",
            "residual": "#2ca02c", "residual+filter": "#a1d99b"}
 
@@ -225,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
         f"![γ̂ per leader program]({PLOT.name})", "",
         "γ̂ = sup_{t ≥ T_s} ‖x̃‖ / sup ‖u0‖ with T_s = max(settling time, 10 s) (`formation_env.metrics.lfs_gain`); "
         "the leader stopped (`stop`) has no γ̂ (sup ‖u0‖ = 0) and is left out. Lower is a formation that lags its "
-        "leader less per unit of the leader's speed. The learned policy (plain PPO, the shipped triangle policy) "
+        "leader less per unit of the leader's speed. `ppo_general` is the plain formation-general PPO policy; "
+        "the learned policy (plain PPO, the shipped triangle policy) "
         "runs on the triangle only.",
         "", "### Residual against NF per cell (issue 17's targets on this suite)", "", *verdict, "",
         f"Moving-leader cells with ≥ 30 % lower mean error than NF: {tally['moving_met']} of {tally['moving']}; "

@@ -45,7 +45,7 @@ FUZZ = settings(
 #: every name the command line and the applications offered before the registry, the residual and the filtered ones
 NAMES = ("nf", "ll", "ll+ff", "lpsi", "lpsi+ff", "zero", "random", "learned", "residual", "ppo_general",
          "nf+ff_est", "nf+filter", "ll+filter", "lpsi+filter", "learned+filter", "nf+ff_est+filter",
-         "residual+filter")
+         "residual+filter", "ppo_general+filter")
 
 
 def triangle_env(neighbours=0):

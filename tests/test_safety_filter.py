@@ -510,3 +510,17 @@ def test_a_non_finite_relayed_frame_is_refused_naming_the_follower(name):
         o["follower_2"][index] = np.nan
         with pytest.raises(ValueError, match="follower_2"):
             policy(o)
+
+
+def test_the_plain_general_policy_is_registered_inside_the_filter_for_any_formation():
+    """``ppo_general+filter``: the plain formation-general PPO policy fed the v0 prefix of the v1
+    observation, on a formation other than the triangle; far apart in formation the filter passes
+    its commands through unchanged."""
+    env = leader_follower_v1.parallel_env(formation="wedge", shape="parent")
+    filtered_policy = make_policy("ppo_general+filter", env)
+    assert filtered_policy.label == "ppo_general+filter" and policy_neighbours("ppo_general+filter") > 0
+    obs, _ = env.reset(seed=0)
+    plain = make_policy("ppo_general", leader_follower_v0.parallel_env(formation="wedge"))
+    assert plain.label == "ppo_general"
+    got, want = filtered_policy(obs), plain({a: o[: observation_size(0)] for a, o in obs.items()})
+    assert all(np.array_equal(got[a], want[a]) for a in want)
