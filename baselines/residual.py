@@ -553,7 +553,9 @@ class ResidualCore:
     kind of follower), or with ``scalar=True`` by :class:`ScalarNF` (one scalar controller per row,
     its diagnostics in :attr:`diagnostics`: one env's dict call); ``scalar=None`` (the default)
     takes the scalar law below :data:`SCALAR_ROWS` rows, the twin from there (the vector env's
-    batch and the training env)."""
+    batch and the training env). With the relay (``GateOptions.relay``, eq. R5') each row reads
+    its follower parents' gates of the previous :meth:`observe` (:func:`relay_rows`: the rows of
+    one formation copy together and in order); a restarted row relays a shut gate."""
 
     def __init__(self, members: Sequence[tuple[FormationSpec, int]], robot: RobotParams, dt: float,
                  latency: int = 0, pose_noise: float = 0.0, heading_noise: float = 0.0,

@@ -44,6 +44,8 @@ from residual_cells import verdict  # noqa: E402
 from formation_env.apps.compare import run_compare  # noqa: E402
 
 PLOT = Path(__file__).resolve().parent / "lfs_gains.png"
+#: s: the plot's lowest γ̂ (log scale); a smaller median is drawn at it
+FLOOR = 1e-3
 #: bar colours: one hue per policy, the filtered one lighter
 COLOURS = {"nf": "#1f77b4", "nf+filter": "#9ecae1", "learned": "#d62728", "learned+filter": "#fc9272",
            "ppo_general": "#ff7f0e", "ppo_general+filter": "#fdd0a2",
@@ -147,6 +149,9 @@ def plot(rows: list[dict], programs: dict[str, list[str]], path: Path) -> Path:
     axes = [fig.add_subplot(grid[0, :])] + [fig.add_subplot(grid[1, i]) for i in range(len(forms) - 1)]
     bar = 0.8 / len(POLICIES)
     top = max((r["gamma_hat_max"] for r in rows if r.get("gamma_hat_n")), default=1.0)
+    # a log scale: the gains span four decades (the feedforward's milliseconds to a plain policy's
+    # seconds); a median below FLOOR is drawn at it
+    floor = FLOOR
     for ax, f in zip(axes, forms):
         leads = programs[f]
         for j, p in enumerate(POLICIES):
@@ -156,17 +161,19 @@ def plot(rows: list[dict], programs: dict[str, list[str]], path: Path) -> Path:
                 if row is None or not row["gamma_hat_n"]:
                     continue
                 xs.append(i + (j - (len(POLICIES) - 1) / 2) * bar)
-                med.append(row["gamma_hat_median"])
-                lo.append(row["gamma_hat_median"] - row["gamma_hat_min"])
-                hi.append(row["gamma_hat_max"] - row["gamma_hat_median"])
+                m = max(row["gamma_hat_median"], floor)
+                med.append(m)
+                lo.append(m - max(row["gamma_hat_min"], floor))
+                hi.append(max(row["gamma_hat_max"], floor) - m)
             if xs:
-                ax.bar(xs, med, bar, yerr=[lo, hi], color=COLOURS[p], label=p, capsize=1.5,
-                       error_kw={"elinewidth": 0.6})
+                ax.bar(xs, [m - floor for m in med], bar, bottom=floor, yerr=[lo, hi], color=COLOURS[p], label=p,
+                       capsize=1.5, error_kw={"elinewidth": 0.6})
         ax.set_xticks(range(len(leads)))
         ax.set_xticklabels(leads, rotation=20, ha="right", fontsize=8)
         ax.set_title(f, fontsize=10)
-        ax.set_ylim(0, 1.08 * top)
-        ax.grid(axis="y", alpha=0.3)
+        ax.set_yscale("log")
+        ax.set_ylim(floor, 2.0 * top)
+        ax.grid(axis="y", alpha=0.3, which="both")
     axes[0].set_ylabel(r"$\hat\gamma$ (s)")
     axes[1].set_ylabel(r"$\hat\gamma$ (s)")
     handles, labels = [], []
@@ -175,11 +182,12 @@ def plot(rows: list[dict], programs: dict[str, list[str]], path: Path) -> Path:
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
-    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.965), ncol=len(POLICIES), fontsize=9,
-               frameon=False)
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.965), ncol=(len(POLICIES) + 1) // 2,
+               fontsize=9, frameon=False)
     fig.suptitle(r"LFS gain estimate $\hat\gamma$ per leader program: median over the cell's episodes, "
-                 "whiskers min–max (compare suite, pymunk)", y=0.995, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.93))
+                 f"whiskers min–max (compare suite, pymunk; log scale, below {FLOOR:g} s drawn at {FLOOR:g} s)",
+                 y=0.995, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.90))
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

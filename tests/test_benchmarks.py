@@ -178,3 +178,17 @@ def test_a_cell_verdict_of_zero_errors_is_not_worse_and_any_error_beside_zero_is
     moving = residual_cells.verdict("circle_0.1", (0.06, 0.01), (0.1, 0.05))
     assert moving["met"] and moving["gain"] == pytest.approx(0.4) and not moving["worse"]
     assert residual_cells.verdict("circle_0.1", (0.1, 0.0526), (0.1, 0.05))["worse"]  # steady 5.2 % above
+
+
+def test_the_lfs_plot_draws_gains_over_decades_and_zero_at_its_floor(monkeypatch, tmp_path):
+    """γ̂ from 0 (an exact feedforward) to seconds (a plain policy) on one log axis, zero at the floor."""
+    pytest.importorskip("matplotlib")
+    monkeypatch.syspath_prepend(str(BENCH))
+    spec = importlib.util.spec_from_file_location("lfs_gains", BENCH / "lfs_gains.py")
+    lfs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lfs)
+    rows = [{"policy": p, "formation": f, "leader": "straight", "gamma_hat_n": 2, "gamma_hat_median": g,
+             "gamma_hat_min": g, "gamma_hat_max": 1.1 * g}
+            for f in ("triangle", "line") for p, g in (("nf", 0.5), ("ppo_general", 7.0), ("nf+ff_est", 0.0))]
+    path = lfs.plot(rows, {"triangle": ["straight"], "line": ["straight"]}, tmp_path / "g.png")
+    assert path.stat().st_size > 10_000
