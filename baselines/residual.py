@@ -37,7 +37,7 @@ distance, along which heading noise becomes position noise; ``d``: the output po
 With the relay (``GateOptions.relay``, every trained file), a follower parent's motion counts only
 as far as that parent's own gate of the previous step is open, the leader's as it is::
 
-    g  = max_k G_k clip((m_k − τ_k) / τ_k, 0, 1),   G_k = 1 (leader), g_parent(t − Δt)    (R5')
+    g  = max_k G_k clip((m_k − τ_k) / τ_k, 0, 1),   G_k = 1 (leader), else parent k's g at t − Δt   (R5')
 
 so that with the leader at rest every follower's gate is shut, at any depth: a follower parent
 still approaching its own goal is not a moving formation (:func:`relay_rows`, ``docs/residual.md``).
@@ -526,11 +526,21 @@ def flat_nf_options(options: NFOptions) -> dict[str, Any]:
 def relay_rows(members: Sequence[tuple[FormationSpec, int]]) -> np.ndarray:
     """For eq. (R5'): per row of ``members`` and parent slot, the row of the parent follower whose
     gate the row reads, ``−1`` where the parent is the leader or the slot is empty. The rows of one
-    formation copy must stand together in follower order, ``(formation, 1) … (formation, n)``, as
-    every env × follower layout of this module has them; ``ValueError`` naming the row if a
-    follower parent is not where that puts it."""
+    formation copy must stand together, whole and in follower order, ``(formation, 1) …
+    (formation, n)``, as every env × follower layout of this module has them; ``ValueError``
+    naming the first row that breaks this."""
     out = np.full((len(members), MAX_PARENTS), -1, dtype=np.intp)
     for i, (formation, k) in enumerate(members):
+        above = members[i - 1] if i > 0 else None
+        below = members[i + 1] if i + 1 < len(members) else None
+        if k > 1 and not (above is not None and above[1] == k - 1
+                          and (above[0] is formation or above[0] == formation)):
+            raise ValueError(f"row {i} (follower {k} of {formation.name or 'a formation'}) does not follow its "
+                             f"copy's follower {k - 1}: give each copy's followers together, in order")
+        if k < formation.n_followers and not (below is not None and below[1] == k + 1
+                                              and (below[0] is formation or below[0] == formation)):
+            raise ValueError(f"row {i} (follower {k} of {formation.name or 'a formation'}) ends its copy before "
+                             f"follower {formation.n_followers}: give each copy's followers together, in order")
         for slot, parent in enumerate(formation.parents(k)):
             if parent == LEADER:
                 continue
@@ -554,8 +564,11 @@ class ResidualCore:
     its diagnostics in :attr:`diagnostics`: one env's dict call); ``scalar=None`` (the default)
     takes the scalar law below :data:`SCALAR_ROWS` rows, the twin from there (the vector env's
     batch and the training env). With the relay (``GateOptions.relay``, eq. R5') each row reads
-    its follower parents' gates of the previous :meth:`observe` (:func:`relay_rows`: the rows of
-    one formation copy together and in order); a restarted row relays a shut gate."""
+    its follower parents' gates as they stood before this :meth:`observe` (:func:`relay_rows`: the
+    rows of one formation copy together and in order), so observe each formation copy in one call
+    per period: a copy split over two calls in one period would give a child its parent's gate of
+    this period or of the last, by call order. A restarted row, and one passed to :meth:`silence`, relays
+    a shut gate."""
 
     def __init__(self, members: Sequence[tuple[FormationSpec, int]], robot: RobotParams, dt: float,
                  latency: int = 0, pose_noise: float = 0.0, heading_noise: float = 0.0,
@@ -607,14 +620,20 @@ class ResidualCore:
             u_nf = self.nf.command(idx, obs)
         relayed = None
         if self.parent_rows is not None:  # (R5'): the parents' gates of the previous step; the leader's 1
-            parents = self.parent_rows[idx]
-            relayed = np.where(parents >= 0, self.last_gate[parents], 1.0)
+            parent_rows = self.parent_rows[idx]
+            relayed = np.where(parent_rows >= 0, self.last_gate[parent_rows], 1.0)
         out = self.gate.update(idx, obs, relayed)
         self.last_gate[idx] = out["gate"]
         out["u_nf"] = u_nf
         out["features"] = features(obs, u_nf, out["gate"], out["velocity"], self.robot.v_max, self.robot.omega_max,
                                    self.layout, out["feedforward"], out["threshold"])
         return out
+
+    def silence(self, rows: Any) -> None:
+        """``rows`` relay a shut gate to their children's next :meth:`observe` (eq. R5'): a
+        follower that reported nothing this period (row indices or a ``(rows,)`` bool mask). Their
+        children fall back to the navigation function, not to a stale opening."""
+        self.last_gate[self._rows(rows, "silence", distinct=False)] = 0.0
 
     def _rows(self, rows: Any, what: str, distinct: bool = True) -> np.ndarray:
         """``rows`` as row indices: a ``(rows,)`` bool mask or integers in ``[0, rows)`` (distinct
@@ -794,7 +813,7 @@ class ResidualPolicy:
         idx = np.array([self._rows[a] for a in agents], dtype=np.intp)
         obs = np.array([np.asarray(observations[a], dtype=np.float64)[:OBS_SIZE] for a in agents])
         if len(agents) < len(self.agents):  # a follower not observed this period relays a shut gate (R5')
-            self.core.last_gate[[self._rows[a] for a in self.agents if a not in observations]] = 0.0
+            self.core.silence(np.array([self._rows[a] for a in self.agents if a not in observations], dtype=np.intp))
         u, seen = self._act(self.core, idx, obs, parents)
         out = {}
         for j, a in enumerate(agents):

@@ -39,7 +39,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from _common import machine_facts, section_foot, section_head, write_section  # noqa: E402
 from contacts import POLICIES, cost_table  # noqa: E402
-from residual_cells import verdict  # noqa: E402
+from residual_cells import ratio, verdict  # noqa: E402
 
 from formation_env.apps.compare import run_compare  # noqa: E402
 
@@ -95,10 +95,8 @@ def gamma_table(report) -> list[str]:
 
 
 def _pct(a: float, b: float) -> float:
-    """100 (a / b − 1), 0 where both are 0 (an exact rest)."""
-    if b == 0.0:
-        return 0.0 if a == 0.0 else math.inf
-    return 100.0 * (a / b - 1.0)
+    """100 (a / b − 1) by the verdict's own ratio (0 where both are at rest)."""
+    return 100.0 * (ratio(a, b) - 1.0)
 
 
 def verdict_table(report) -> tuple[list[str], dict]:
@@ -216,9 +214,9 @@ def main(argv: list[str] | None = None) -> int:
                          plots=False, seeds=args.seeds)
     elapsed = time.perf_counter() - started
     gammas = gamma_table(report)
-    verdict, tally = verdict_table(report)
+    per_cell, tally = verdict_table(report)
     cost, summary = cost_table(report)
-    for block in (gammas, verdict, cost):
+    for block in (gammas, per_cell, cost):
         print("\n".join(block), flush=True)
     if args.save:
         with open(args.save, "w", encoding="utf-8") as fh:
@@ -238,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         "leader less per unit of the leader's speed. `ppo_general` is the plain formation-general PPO policy; "
         "the learned policy (plain PPO, the shipped triangle policy) "
         "runs on the triangle only.",
-        "", "### Residual against NF per cell (issue 17's targets on this suite)", "", *verdict, "",
+        "", "### Residual against NF per cell (issue 17's targets on this suite)", "", *per_cell, "",
         f"Moving-leader cells with ≥ 30 % lower mean error than NF: {tally['moving_met']} of {tally['moving']}; "
         f"cells where the residual is worse than NF by more than 5 % (mean or steady): {tally['worse']} of "
         f"{tally['cells']}. Mean over the cell's episodes (its starts and seeds).",

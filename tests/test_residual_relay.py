@@ -83,9 +83,11 @@ def test_each_row_reads_its_follower_parents_rows_in_its_own_copy():
     [(preset("column"), 2)],  # the parent follower is not in the core
     [(preset("column"), 2), (preset("column"), 1)],  # out of order
     [(preset("column"), 1), (preset("wedge"), 2)],  # another formation where the parent should be
+    [(preset("wedge"), 1), (preset("wedge"), 2), (preset("wedge"), 3)],  # a copy cut short, another begun
+    [(preset("wedge"), 1), (preset("wedge"), 3)],  # a follower left out of its copy
 ])
 def test_a_core_whose_rows_do_not_hold_a_parent_refuses_the_relay_naming_the_row(members):
-    with pytest.raises(ValueError, match="row 0|row 1"):
+    with pytest.raises(ValueError, match=r"row \d"):
         ResidualCore(members, RobotParams(), 0.05, gate=GateOptions(relay=True))
     ResidualCore(members, RobotParams(), 0.05, gate=GateOptions(relay=False))  # without it no parent is read
 
@@ -119,7 +121,9 @@ def test_without_the_relay_a_follower_of_a_follower_acts_on_its_parents_approach
     nf = run(env, NavigationFunctionPolicy.for_env(env), 3)
     gates: list = []
     old = run(env, ResidualPolicy.for_env(env, unrelayed), 3, gates)
-    assert np.max(gates) > 0 and not np.array_equal(old, nf)
+    spec = preset(formation)
+    deeper = [k - 1 for k in range(1, spec.n_followers + 1) if any(spec.parents(k))]  # a follower parent
+    assert np.max(np.array(gates)[:, deeper]) > 0 and not np.array_equal(old, nf)
     pymunk = leader_follower_v0.parallel_env(formation=formation, leader="stop", init="random", dynamics="pymunk",
                                              max_cycles=240)
     assert np.array_equal(run(pymunk, ResidualPolicy.for_env(pymunk, relayed), 3),
@@ -211,11 +215,43 @@ def test_the_training_cores_relay_within_each_env_copy():
                                                                  task.effort_weight).env_kwargs(), n_envs=8)
     core = member_core(member, venv, (0.3, 2.5), GateOptions(feedforward=True, relay=True))
     n = member.formation.n_followers
-    rows = core.parent_rows
+    single = relay_rows([(member.formation, k) for k in range(1, n + 1)])
     for copy in range(venv.n_copies):
-        np.testing.assert_array_equal(rows[copy * n:(copy + 1) * n], relay_rows([(member.formation, k)
-                                                                                for k in range(1, n + 1)])
-                                      + np.where(rows[:n] >= 0, copy * n, 0))
+        np.testing.assert_array_equal(core.parent_rows[copy * n:(copy + 1) * n],
+                                      single + np.where(single >= 0, copy * n, 0))
+
+
+def test_the_training_env_with_zero_corrections_is_nf_ff_est_through_its_restarts():
+    """The residual's training env (one core over env copies × followers, episodes ending and
+    restarting, the ended rows' last and first observations as it handles them) with the relay and
+    the feedforward and a zero learned term gives every step the commands of ``nf+ff_est``'s batch
+    on a twin vector env seeded alike: the relay crosses neither episodes nor copies."""
+    from baselines.rl import general
+    from baselines.rl.vec_env import VectorFollowerVecEnv
+
+    kwargs = dict(formation="wedge", leader="straight", init="random", max_cycles=45)
+    n_env = 3
+    venv = general.residual_single_env(VectorFollowerVecEnv(env_kwargs=kwargs, n_envs=n_env), preset("wedge"),
+                                       (0.3, 2.5), GateOptions(feedforward=True, relay=True))
+    venv.seed(5)
+    venv.reset()
+    twin = leader_follower_v0.vector_env(n_env, **kwargs)
+    obs, _ = twin.reset(seed=5)
+    policy = ResidualPolicy.feedforward_only(leader_follower_v0.parallel_env(dynamics="kinematic", **kwargs))
+    fresh, restarts, opened = np.ones(n_env, dtype=bool), 0, 0
+    for _ in range(120):
+        _, _, dones, _ = venv.step(np.zeros((venv.num_envs, 2), np.float32))
+        actions = policy.batch(obs, fresh)
+        opened += int((policy._batch_core.last_gate[2::4] > 0).sum())  # follower_3: its parent is follower_1
+        obs, _, term, trunc, infos = twin.step(actions)
+        fresh = term | trunc
+        restarts += int(fresh.sum())
+        mine = general._local_errors(venv)
+        theirs = infos.get("final_info", infos)["local_error"].reshape(-1)
+        # the batch answers in float32, the training env keeps float64: equal to float32 rounding;
+        # a gate relayed across an episode or a copy would move a follower by millimetres
+        np.testing.assert_allclose(mine, theirs, rtol=0, atol=1e-6)
+    assert restarts >= 2 * n_env and opened > 0
 
 
 def test_a_parent_missing_from_the_observations_relays_a_shut_gate():

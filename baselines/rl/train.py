@@ -257,8 +257,7 @@ def gate_options(args: argparse.Namespace) -> GateOptions:
     feedforward = getattr(args, "feedforward", None)
     feedforward = True if feedforward is None else bool(feedforward)
     try:
-        return GateOptions(feedforward=feedforward, relay=True) if window is None else GateOptions(
-            window=window, feedforward=feedforward, relay=True)
+        return GateOptions(**({} if window is None else {"window": window}), feedforward=feedforward, relay=True)
     except ValueError as err:
         raise ValueError(f"--gate-window: {err}") from None
 
