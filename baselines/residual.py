@@ -189,7 +189,10 @@ class MotionGate:
         self.pose = np.zeros((rows, 3))  #: dead-reckoned (x, y, θ) of the centre, odometry frame
         self.ring = np.zeros((rows, self.latency + 1, 3))  #: the last latency + 1 poses, oldest first
         self.samples = np.zeros((rows, W, MAX_PARENTS, 3))  #: (x, y, φ) of each parent, oldest first
-        self.own = np.zeros((rows, W, 2))  #: |v|, |ω| of the follower's own dead-reckoned motion
+        #: |v|, |ω| of the follower's own dead-reckoned motion, oldest first (window last: the max
+        #: over a trailing axis is several times faster than over a middle one)
+        self.own = np.zeros((rows, 2, W))
+        self._every = np.arange(rows)
         self.count = np.zeros(rows, dtype=np.int64)
         self.started = np.zeros(rows, dtype=bool)
 
@@ -205,6 +208,8 @@ class MotionGate:
         slot's fitted ``(vx, vy)`` (m/s, in the follower's delayed frame) and ``φ̇`` (rad/s), zeros
         where no parent or fewer than ``window`` samples."""
         fresh = ~self.started[idx]
+        # every row in order (the batch and the training env): the windows shift in place
+        whole = len(idx) == self.rows and bool((idx == self._every).all())
         right, left, v_body, w_body, _ = drive_step_array(
             self.robot, self.alpha, self.right[idx], self.left[idx], obs[:, LAST_ACTION], obs[:, LAST_ACTION + 1]
         )
@@ -235,22 +240,22 @@ class MotionGate:
             points[:, k, 0] = px + cos * rx - sin * ry
             points[:, k, 1] = py + sin * rx + cos * ry
             points[:, k, 2] = td + np.arctan2(obs[:, base + HEADING + 1], obs[:, base + HEADING])
-        samples = self.samples[idx]
+        samples = self.samples if whole else self.samples[idx]
         last = samples[:, -1, :, 2]
         unwrapped = last + np.remainder(points[:, :, 2] - last + math.pi, 2.0 * math.pi) - math.pi
         points[:, :, 2] = np.where(fresh[:, None], points[:, :, 2], unwrapped)
         samples[:, :-1] = samples[:, 1:]
         samples[:, -1] = points
-        self.samples[idx] = samples
-        own = self.own[idx]
-        own[:, :-1] = own[:, 1:]
-        own[:, -1, 0], own[:, -1, 1] = np.abs(body[:, 0]), np.abs(body[:, 1])
+        own = self.own if whole else self.own[idx]
+        own[:, :, :-1] = own[:, :, 1:]
+        own[:, 0, -1], own[:, 1, -1] = np.abs(body[:, 0]), np.abs(body[:, 1])
         own[fresh] = 0.0
-        self.own[idx] = own
+        if not whole:
+            self.samples[idx], self.own[idx] = samples, own
         count = np.where(fresh, 1, np.minimum(self.count[idx] + 1, self.options.window))
         self.count[idx] = count
         self.started[idx] = True
-        out = self._estimate(samples, count, obs, cos, sin, own.max(axis=1), relayed)
+        out = self._estimate(samples, count, obs, cos, sin, own.max(axis=-1), relayed)
         out["turn"] = ring[:, -1, 2] - td  # own rotation since the observation was taken (rad)
         if self.options.feedforward:
             out["feedforward"] = feedforward_command(obs, out["velocity"], out["turn"], self.lag, d)

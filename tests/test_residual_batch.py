@@ -318,3 +318,36 @@ def test_a_core_takes_the_scalar_law_below_scalar_rows_and_the_twin_from_there()
     assert isinstance(ResidualCore(large, RobotParams(), 0.05).nf, GroupedNF)
     with pytest.raises(TypeError, match="scalar must be True, False or None"):
         ResidualCore(small, RobotParams(), 0.05, scalar=1)
+
+
+@FUZZ
+@given(seed=st.integers(0, 2**31 - 1), latency=st.integers(0, 2))
+def test_the_gate_of_every_row_at_once_equals_the_gate_of_its_rows_in_parts(seed, latency):
+    """``MotionGate.update`` on every row in order shifts its windows in place; on a subset it
+    gathers and scatters them. The same observations, all rows at once or split in two calls per
+    step (with restarts in between), give the same gates, motions and velocities bit for bit."""
+    rng = np.random.default_rng(seed)
+    formations = [preset(name) for name in PRESETS.names()]
+    members = [(f, k) for f in formations for k in range(1, f.n_followers + 1)]
+    gates = [residual.MotionGate(len(members), RobotParams(), 0.05, latency, pose_noise=0.002,
+                                 options=GateOptions(window=6, feedforward=True)) for _ in range(2)]
+    obs = random_rows(rng, members, 0.6)
+    every = np.arange(len(members))
+    opened = 0
+    for step in range(25):
+        if rng.random() < 0.2:
+            again = rng.choice(len(members), size=3, replace=False)
+            for g in gates:
+                g.restart(again)
+        obs = obs + 0.01 * (random_rows(rng, members, 0.6) - obs)
+        obs[:, [MASK, SLOT_SIZE + MASK]] = random_rows(rng, members, 0.6)[:, [MASK, SLOT_SIZE + MASK]]
+        whole = gates[0].update(every, obs)
+        part = rng.permutation(len(members))
+        a, b = np.sort(part[: len(part) // 2]), np.sort(part[len(part) // 2:])
+        first, second = gates[1].update(a, obs[a]), gates[1].update(b, obs[b])
+        for key in ("gate", "motion", "threshold", "velocity", "feedforward", "turn"):
+            split = np.empty_like(whole[key])
+            split[a], split[b] = first[key], second[key]
+            assert np.array_equal(whole[key], split), f"{key} at step {step}"
+        opened += int((whole["gate"] > 0).sum())
+    assert opened > 0  # the windows filled and the parents' motion opened gates: the fits were compared
