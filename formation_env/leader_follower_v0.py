@@ -169,7 +169,7 @@ from formation_env.observation import ObservationModel, check_shape
 from formation_env.render import Renderer, Scene
 from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
-from formation_env.starts import InitFn, check_init_name, check_random_start, make_start
+from formation_env.starts import InitFn, check_init_name, check_random_start, check_start_fits, make_start
 from formation_env.validation import flag, integer, number
 from formation_env.vector_env import LeaderFollowerVectorEnv
 from formation_env.worlds import WORLDS
@@ -310,6 +310,7 @@ class LeaderFollowerEnv(ParallelEnv):
                 )
         if init == "random":
             check_random_start(formation, robot, arena)
+        check_start_fits(init, formation, robot, arena)
 
         self.spec = LeaderFollowerSpec(
             formation=formation,

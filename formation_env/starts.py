@@ -151,6 +151,24 @@ def _real_array(poses: object, n: int) -> np.ndarray:
     return raw.astype(float)
 
 
+#: the named starts that draw nothing at random: the env checks up front that they fit its arena
+FIXED_INITS = ("formation", "paper_outside", "paper_inside")
+
+
+def check_start_fits(init: str | InitFn, formation: FormationSpec, robot: RobotParams, arena: float | None) -> None:
+    """``ValueError`` naming ``init`` and the arena if ``init``, one of :data:`FIXED_INITS`, puts a
+    robot's centre outside the arena (half-width ``arena`` m), so that an env refuses such a start
+    when it is made, not at its first reset; ``"random"`` keeps inside by construction
+    (:func:`check_random_start`), a callable's poses are checked at each reset."""
+    if arena is None or not isinstance(init, str) or init not in FIXED_INITS:
+        return
+    poses = INITS[init](np.random.default_rng(0), formation, robot, arena)
+    for i, (x, y, _) in enumerate(poses):
+        if not (-arena <= x <= arena and -arena <= y <= arena):
+            raise ValueError(f"init={init!r} starts robot {i} at ({x:g}, {y:g}) m, outside the arena "
+                             f"(half-width {arena} m): use a larger arena or another start")
+
+
 def check_init_name(init: str | InitFn, formation: FormationSpec) -> None:
     """Raise ``ValueError`` for an unknown name or a paper start on the wrong formation."""
     if callable(init):

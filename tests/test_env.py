@@ -242,6 +242,29 @@ def test_random_starts_in_a_small_arena_always_fit(arena):
         assert all(abs(x) <= room and abs(y) <= room for x, y, _ in env.unwrapped.poses())
 
 
+def test_a_fixed_start_that_leaves_the_arena_is_refused_when_the_env_is_made():
+    """The paper's outside start puts follower 1 at (−0.8, 0.15) m: in an arena of half-width
+    0.75 m the env refuses it when made, naming the start and the arena (it used to be accepted
+    and fail at the first reset); in a larger arena it runs."""
+    with pytest.raises(ValueError, match="init='paper_outside'.*arena"):
+        leader_follower_v0.parallel_env(formation="triangle", init="paper_outside", arena=0.75)
+    obs, _ = leader_follower_v0.parallel_env(formation="triangle", init="paper_outside", arena=1.5).reset(seed=0)
+    assert len(obs) == 2
+
+
+@pytest.mark.parametrize("init", ["paper_outside", "paper_inside", "formation"])
+@pytest.mark.parametrize("arena", [0.5, 0.7, 0.75, 0.8, 0.85, 1.0, 1.3])
+def test_a_fixed_start_is_refused_up_front_or_every_reset_runs(init, arena):
+    try:
+        env = leader_follower_v0.parallel_env(formation="triangle", init=init, arena=arena)
+    except ValueError as err:
+        assert "arena" in str(err)
+        return
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        assert len(obs) == 2
+
+
 def test_random_starts_in_a_large_arena_are_those_of_no_arena():
     """The arena only rejects draws that leave it: starts far from the walls do not change."""
     for seed in range(5):
