@@ -229,8 +229,8 @@ def tampered(draw) -> dict:
             with np.errstate(all="ignore"):  # inf to int: whatever the cast gives
                 arrays[key] = value.astype(draw(st.sampled_from((np.float16, np.float64, np.int64, np.int8, np.bool_))))
         elif action == "scale" and value.dtype.kind in "fiu":
-            with np.errstate(all="ignore"):
-                arrays[key] = (value * draw(st.sampled_from((-1, 0, 2, 1e30)))).astype(value.dtype)
+            with np.errstate(all="ignore"):  # in float64, then cast back: an unsigned −1 is whatever the cast gives
+                arrays[key] = (value.astype(np.float64) * draw(st.sampled_from((-1, 0, 2, 1e30)))).astype(value.dtype)
         elif action == "extend" and value.ndim >= 1:
             arrays[key] = np.concatenate([value, value[:1]])
     return arrays
