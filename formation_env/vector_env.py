@@ -40,8 +40,9 @@ are drawn at once and its block from the next step on. That per-env call, and dr
 normals themselves, is the cost of matching the single env. Leader programs run batched
 without per-env Python (:class:`~formation_env.leaders.BatchedLeader`, ``random`` turning its
 phases on by angle addition step by step; callables excepted). ``tests/test_vector_env.py``
-holds every env of the batch equal to a single kinematic env (within 1e-9) over random
-configurations, seeds and actions.
+holds every env of the batch equal to a single kinematic env (within 1e-9; a float32
+observation entry within one float32 step, since two float64 values equal to 1e-16 may round to
+neighbouring float32 numbers) over random configurations, seeds and actions.
 
 Per-env leader programs and starts: ``vector_env(n, leader=[...], init=[...])`` (sequences of
 length ``n``; either or both) gives env ``i`` the program ``leader[i]`` and the start ``init[i]``,

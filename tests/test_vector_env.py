@@ -161,9 +161,13 @@ def _single_row(obs, infos, agents) -> np.ndarray:
 
 
 def _compare(vec_rows, single_rows, labels, what: str) -> None:
+    """Every entry within :data:`TOL`; an observation entry (float32) within one float32 step more:
+    two float64 values equal to 1e-16 can round to neighbouring float32 numbers."""
     vec_rows, single_rows = np.array(vec_rows), np.array(single_rows)
     assert vec_rows.shape == single_rows.shape, what
-    bad = ~(np.abs(vec_rows - single_rows) <= TOL)
+    observed = np.array([" obs[" in label for label in labels])
+    tol = TOL + np.where(observed, np.spacing(np.abs(single_rows).astype(np.float32)).astype(float), 0.0)
+    bad = ~(np.abs(vec_rows - single_rows) <= tol)
     if bad.any():
         step, env, j = np.argwhere(bad)[0]
         pytest.fail(f"{what}: record {step}, env {env}, {labels[j]}: vector {vec_rows[step, env, j]!r} "
