@@ -535,27 +535,27 @@ def relay_rows(members: Sequence[tuple[FormationSpec, int]]) -> np.ndarray:
     (formation, n)``, as every env × follower layout of this module has them; ``ValueError``
     naming the first row that breaks this."""
     out = np.full((len(members), MAX_PARENTS), -1, dtype=np.intp)
+
+    def holds(j: int, formation: FormationSpec, k: int) -> bool:  # row j is follower k of this formation
+        return 0 <= j < len(members) and members[j][1] == k and (members[j][0] is formation
+                                                                  or members[j][0] == formation)
+
     for i, (formation, k) in enumerate(members):
-        above = members[i - 1] if i > 0 else None
-        below = members[i + 1] if i + 1 < len(members) else None
-        if k > 1 and not (above is not None and above[1] == k - 1
-                          and (above[0] is formation or above[0] == formation)):
-            raise ValueError(f"row {i} (follower {k} of {formation.name or 'a formation'}) does not follow its "
-                             f"copy's follower {k - 1}: give each copy's followers together, in order")
-        if k < formation.n_followers and not (below is not None and below[1] == k + 1
-                                              and (below[0] is formation or below[0] == formation)):
-            raise ValueError(f"row {i} (follower {k} of {formation.name or 'a formation'}) ends its copy before "
-                             f"follower {formation.n_followers}: give each copy's followers together, in order")
+        name = formation.name or "a formation"
+        if k > 1 and not holds(i - 1, formation, k - 1):
+            raise ValueError(f"row {i} (follower {k} of {name}) does not follow its copy's follower {k - 1}: "
+                             "give each copy's followers together, in order")
+        if k < formation.n_followers and not holds(i + 1, formation, k + 1):
+            raise ValueError(f"row {i} (follower {k} of {name}) ends its copy before follower "
+                             f"{formation.n_followers}: give each copy's followers together, in order")
         for slot, parent in enumerate(formation.parents(k)):
             if parent == LEADER:
                 continue
             j = i - k + parent  # the parent's row in this copy of the formation
-            if not (0 <= j < len(members) and members[j][1] == parent
-                    and (members[j][0] is formation or members[j][0] == formation)):
+            if not holds(j, formation, parent):
                 raise ValueError(
-                    f"row {i} (follower {k} of {formation.name or 'a formation'}) relays the gate of its parent, "
-                    f"follower {parent}, which must be row {j} of the same formation copy: give each copy's "
-                    "followers together, in order")
+                    f"row {i} (follower {k} of {name}) relays the gate of its parent, follower {parent}, which "
+                    f"must be row {j} of the same formation copy: give each copy's followers together, in order")
             out[i, slot] = j
     return out
 

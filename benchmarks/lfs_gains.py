@@ -39,7 +39,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from _common import machine_facts, section_foot, section_head, write_section  # noqa: E402
 from contacts import POLICIES, cost_table  # noqa: E402
-from residual_cells import ratio, verdict  # noqa: E402
+from residual_cells import ratio, target_text, verdict  # noqa: E402
 
 from formation_env.apps.compare import run_compare  # noqa: E402
 
@@ -120,14 +120,10 @@ def verdict_table(report) -> tuple[list[str], dict]:
             v = verdict(lead, (res["mean_error_mean"], res["steady_error_mean"]),
                         (nf["mean_error_mean"], nf["steady_error_mean"]))
             tally["worse"] += v["worse"]
-            if lead == "stop":
-                target = f"stopped: Δsteady {v['delta_mm']:+.2f} mm {'met' if v['met'] else 'MISSED'}"
-            else:
+            if v["moving"]:
                 tally["moving"] += 1
                 tally["moving_met"] += v["met"]
-                target = f"moving: {100 * v['gain']:.0f} % lower {'met' if v['met'] else 'MISSED'}"
-            if v["worse"]:
-                target += "; worse than NF by > 5 %"
+            target = target_text(v)
             lines.append(
                 f"| {f} | {lead} | {nf['n_episodes']} | {nf['mean_error_mean']:.4f} / {nf['steady_error_mean']:.4f} "
                 f"/ {nf['global_mean_error_mean']:.4f} | {res['mean_error_mean']:.4f} / "

@@ -82,6 +82,15 @@ def verdict(leader: str, res: tuple[float, ...], nf: tuple[float, ...]) -> dict:
     return out
 
 
+def target_text(v: dict) -> str:
+    """The verdict ``v`` of :func:`verdict` in words: the cell's target, met or not, and whether
+    it is more than 5 % worse than NF."""
+    met = "met" if v["met"] else "NOT met"
+    text = (f"moving: {100 * v['gain']:.0f} % lower {met}" if v["moving"]
+            else f"stopped: Δsteady {v['delta_mm']:+.2f} mm {met}")
+    return text + ("; > 5 % worse" if v["worse"] else "")
+
+
 def _shown(stat: tuple[float, float, int]) -> str:
     mean, steady, hits = stat
     return f"{mean:.4f} / {steady:.4f}" + (f" ({hits} coll.)" if hits else "")
@@ -102,17 +111,12 @@ def table(cells: dict, nf: str, residual: str, others: list[str]) -> tuple[list[
         stats = {p: cell_means(per[p]) for p in labels}
         v = verdict(key[1], stats[residual], stats[nf])
         tally["cells"] += 1
-        if v["moving"]:
-            tally["moving"] += 1
-            tally["moving_met"] += v["met"]
-            target = f"moving: {100 * v['gain']:.0f} % lower {'met' if v['met'] else 'NOT met'}"
-        else:
-            tally["stopped"] += 1
-            tally["stopped_met"] += v["met"]
-            target = f"stopped: Δsteady {v['delta_mm']:+.2f} mm {'met' if v['met'] else 'NOT met'}"
+        kind = "moving" if v["moving"] else "stopped"
+        tally[kind] += 1
+        tally[kind + "_met"] += v["met"]
         if v["worse"]:
             tally["worse"].append("/".join(key))
-            target += "; > 5 % worse"
+        target = target_text(v)
         rest = stats[nf][0] < AT_REST and stats[residual][0] < AT_REST  # both at rest: no ratio to show
         ratios = " | ".join("at rest" if rest else f"{v[r]:.2f}" for r in ("mean_ratio", "steady_ratio"))
         lines.append(f"| {' | '.join(key)} | " + " | ".join(_shown(stats[p]) for p in labels)

@@ -169,7 +169,14 @@ from formation_env.observation import ObservationModel, check_shape
 from formation_env.render import Renderer, Scene
 from formation_env.reward import RewardWeights
 from formation_env.robot import DriveModel, RobotParams
-from formation_env.starts import InitFn, check_init_name, check_random_start, check_start_fits, make_start
+from formation_env.starts import (
+    InitFn,
+    check_init_name,
+    check_random_start,
+    check_start_fits,
+    first_outside,
+    make_start,
+)
 from formation_env.validation import flag, integer, number
 from formation_env.vector_env import LeaderFollowerVectorEnv
 from formation_env.worlds import WORLDS
@@ -425,13 +432,12 @@ class LeaderFollowerEnv(ParallelEnv):
         if init == "random":
             check_random_start(self.spec.formation, self.spec.robot, self.spec.arena)
         poses = make_start(init, start_rng, self.spec.formation, self.spec.robot, self.spec.arena)
-        arena = self.spec.arena
-        if arena is not None:
-            for i, (x, y, _) in enumerate(poses):
-                if not (-arena <= x <= arena and -arena <= y <= arena):
-                    raise ValueError(
-                        f"start: robot {i} at ({x:g}, {y:g}) m is outside the arena (half-width {arena} m)"
-                    )
+        i = first_outside(poses, self.spec.arena)
+        if i is not None:
+            x, y, _ = poses[i]
+            raise ValueError(
+                f"start: robot {i} at ({x:g}, {y:g}) m is outside the arena (half-width {self.spec.arena} m)"
+            )
         self._rng = rng
         self.leader.reset(leader_rng)
         self._noise_rng = noise_rng

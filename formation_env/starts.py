@@ -163,10 +163,21 @@ def check_start_fits(init: str | InitFn, formation: FormationSpec, robot: RobotP
     if arena is None or not isinstance(init, str) or init not in FIXED_INITS:
         return
     poses = INITS[init](np.random.default_rng(0), formation, robot, arena)
-    for i, (x, y, _) in enumerate(poses):
-        if not (-arena <= x <= arena and -arena <= y <= arena):
-            raise ValueError(f"init={init!r} starts robot {i} at ({x:g}, {y:g}) m, outside the arena "
-                             f"(half-width {arena} m): use a larger arena or another start")
+    i = first_outside(poses, arena)
+    if i is not None:
+        x, y, _ = poses[i]
+        raise ValueError(f"init={init!r} starts robot {i} at ({x:g}, {y:g}) m, outside the arena "
+                         f"(half-width {arena} m): use a larger arena or another start")
+
+
+def first_outside(poses: Sequence[Pose], arena: float | None) -> int | None:
+    """The index of the first robot whose centre is outside the arena (half-width ``arena`` m),
+    ``None`` if every one is inside or there is no arena."""
+    if arena is not None:
+        for i, (x, y, _) in enumerate(poses):
+            if not (-arena <= x <= arena and -arena <= y <= arena):
+                return i
+    return None
 
 
 def check_init_name(init: str | InitFn, formation: FormationSpec) -> None:

@@ -2,21 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
 
 @pytest.fixture
-def step_throughput(monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCH))  # the scripts import their sibling _common
-    spec = importlib.util.spec_from_file_location("step_throughput", BENCH / "step_throughput.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def step_throughput(load_bench):
+    return load_bench("step_throughput.py")
 
 
 def test_spread_peer_is_found_under_either_name(step_throughput):
@@ -48,12 +41,8 @@ def test_mpe_system_says_which_env_it_runs(step_throughput):
 
 
 @pytest.fixture
-def neighbours_bench(monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCH))
-    spec = importlib.util.spec_from_file_location("neighbours_bench", BENCH / "neighbours.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def neighbours_bench(load_bench):
+    return load_bench("neighbours.py", "neighbours_bench")
 
 
 @pytest.mark.parametrize("n", [2, 5, 10, 50])
@@ -132,12 +121,8 @@ def test_the_contacts_timing_crowds_the_neighbour_slot_in_either_layout(contacts
 
 
 @pytest.fixture
-def residual_cells(monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCH))
-    spec = importlib.util.spec_from_file_location("residual_cells", BENCH / "residual_cells.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def residual_cells(load_bench):
+    return load_bench("residual_cells.py")
 
 
 def _episodes_csv(folder: Path, rows: list[tuple]) -> Path:
@@ -180,13 +165,10 @@ def test_a_cell_verdict_of_zero_errors_is_not_worse_and_any_error_beside_zero_is
     assert residual_cells.verdict("circle_0.1", (0.1, 0.0526), (0.1, 0.05))["worse"]  # steady 5.2 % above
 
 
-def test_the_lfs_plot_draws_gains_over_decades_and_zero_at_its_floor(monkeypatch, tmp_path):
+def test_the_lfs_plot_draws_gains_over_decades_and_zero_at_its_floor(load_bench, tmp_path):
     """γ̂ from 0 (an exact feedforward) to seconds (a plain policy) on one log axis, zero at the floor."""
     pytest.importorskip("matplotlib")
-    monkeypatch.syspath_prepend(str(BENCH))
-    spec = importlib.util.spec_from_file_location("lfs_gains", BENCH / "lfs_gains.py")
-    lfs = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(lfs)
+    lfs = load_bench("lfs_gains.py")
     rows = [{"policy": p, "formation": f, "leader": "straight", "gamma_hat_n": 2, "gamma_hat_median": g,
              "gamma_hat_min": g, "gamma_hat_max": 1.1 * g}
             for f in ("triangle", "line") for p, g in (("nf", 0.5), ("ppo_general", 7.0), ("nf+ff_est", 0.0))]

@@ -57,14 +57,17 @@ def policy_path(tmp_path_factory, request):
     return write_policy_npz(arrays, tmp_path_factory.mktemp("residual") / "residual.npz")
 
 
-def run(env, policy, seed):
-    """Actions of every step and the last infos of one episode."""
+def run(env, policy, seed, gates: list | None = None):
+    """Actions of every step (followers in order) and the last infos of one episode; ``gates``
+    collects a residual's per-follower gates of every step."""
     obs, infos = env.reset(seed=seed)
     policy.reset()
     actions = []
     while env.agents:
         a = policy(obs)
         actions.append(np.array([a[k] for k in sorted(a)]))
+        if gates is not None:
+            gates.append([policy.diagnostics[k]["gate"] for k in env.possible_agents])
         obs, _, _, _, infos = env.step(a)
     return np.array(actions), infos
 

@@ -16,10 +16,11 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_residual import random_arrays, run
 
 from baselines.nf_policy import NavigationFunctionPolicy
-from baselines.policy_file import mlp_arrays, read_policy_arrays
-from baselines.residual import FEATURE_SIZE, GateOptions, ResidualCore, ResidualPolicy, relay_rows, residual_file_arrays
+from baselines.policy_file import read_policy_arrays
+from baselines.residual import GateOptions, ResidualCore, ResidualPolicy, relay_rows
 from baselines.rl.general import random_formation
 from formation_env import RobotParams, leader_follower_v0
 from formation_env.formation import PRESETS, preset
@@ -32,13 +33,8 @@ FUZZ = settings(max_examples=int(os.environ.get("FUZZ_EXAMPLES", "12")), deadlin
 WINDOW = GateOptions().window
 
 
-def strong_file(tmp_path, relay: bool, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    hidden = 32
-    mlp = mlp_arrays([(rng.normal(0, 1, (hidden, FEATURE_SIZE)).astype(np.float32), np.zeros(hidden, np.float32)),
-                      (rng.normal(0, 1, (2, hidden)).astype(np.float32), np.zeros(2, np.float32))])
-    mlp.update(obs_norm=np.int64(0), env_json=np.str_("{}"), meta_json=np.str_("{}"))
-    arrays = residual_file_arrays(mlp, delta_max=(0.3, 3.0), gate=GateOptions(feedforward=True, relay=relay))
+def strong_file(tmp_path, relay: bool):
+    arrays = random_arrays(gate=GateOptions(feedforward=True, relay=relay))  # unit-scale weights, δ_max (0.3, 3)
     return write_policy_npz(arrays, tmp_path / f"strong_{int(relay)}.npz")
 
 
@@ -50,21 +46,6 @@ def relayed(tmp_path_factory):
 @pytest.fixture(scope="module")
 def unrelayed(tmp_path_factory):
     return strong_file(tmp_path_factory.mktemp("no_relay"), relay=False)
-
-
-def run(env, policy, seed, gates: list | None = None):
-    """Every step's actions (followers in order) of one episode; ``gates`` collects the
-    residual's per-follower gates."""
-    obs, _ = env.reset(seed=seed)
-    policy.reset()
-    actions = []
-    while env.agents:
-        a = policy(obs)
-        actions.append(np.array([a[k] for k in sorted(a)]))
-        if gates is not None:
-            gates.append([policy.diagnostics[k]["gate"] for k in env.possible_agents])
-        obs, *_ = env.step(a)
-    return np.array(actions)
 
 
 # --- which gate a row reads ---------------------------------------------------------------------
@@ -104,9 +85,9 @@ def test_with_the_leader_at_rest_every_follower_of_any_formation_is_nf_bit_for_b
     formation = random_formation(np.random.default_rng(formation_seed))
     env = leader_follower_v0.parallel_env(formation=formation, leader="stop", init="random", dynamics="kinematic",
                                           max_cycles=240, latency=latency)
-    nf = run(env, NavigationFunctionPolicy.for_env(env), seed)
+    nf = run(env, NavigationFunctionPolicy.for_env(env), seed)[0]
     gates: list = []
-    res = run(env, ResidualPolicy.for_env(env, relayed), seed, gates)
+    res = run(env, ResidualPolicy.for_env(env, relayed), seed, gates)[0]
     assert np.array_equal(res, nf)
     assert not np.any(gates)
 
@@ -118,24 +99,24 @@ def test_without_the_relay_a_follower_of_a_follower_acts_on_its_parents_approach
     relay and in the pymunk world they stay NF's."""
     env = leader_follower_v0.parallel_env(formation=formation, leader="stop", init="random", dynamics="kinematic",
                                           max_cycles=240)
-    nf = run(env, NavigationFunctionPolicy.for_env(env), 3)
+    nf = run(env, NavigationFunctionPolicy.for_env(env), 3)[0]
     gates: list = []
-    old = run(env, ResidualPolicy.for_env(env, unrelayed), 3, gates)
+    old = run(env, ResidualPolicy.for_env(env, unrelayed), 3, gates)[0]
     spec = preset(formation)
     deeper = [k - 1 for k in range(1, spec.n_followers + 1) if any(spec.parents(k))]  # a follower parent
     assert np.max(np.array(gates)[:, deeper]) > 0 and not np.array_equal(old, nf)
     pymunk = leader_follower_v0.parallel_env(formation=formation, leader="stop", init="random", dynamics="pymunk",
                                              max_cycles=240)
-    assert np.array_equal(run(pymunk, ResidualPolicy.for_env(pymunk, relayed), 3),
-                          run(pymunk, NavigationFunctionPolicy.for_env(pymunk), 3))
+    assert np.array_equal(run(pymunk, ResidualPolicy.for_env(pymunk, relayed), 3)[0],
+                          run(pymunk, NavigationFunctionPolicy.for_env(pymunk), 3)[0])
 
 
 def test_with_noise_and_the_leader_at_rest_the_relayed_gates_stay_shut(relayed):
     env = leader_follower_v0.parallel_env(formation="wedge", leader="stop", init="random", dynamics="kinematic",
                                           max_cycles=600, pose_noise=0.005, heading_noise=0.02, latency=1)
     for seed in (0, 1):
-        assert np.array_equal(run(env, ResidualPolicy.for_env(env, relayed), seed),
-                              run(env, NavigationFunctionPolicy.for_env(env), seed))
+        assert np.array_equal(run(env, ResidualPolicy.for_env(env, relayed), seed)[0],
+                              run(env, NavigationFunctionPolicy.for_env(env), seed)[0])
 
 
 # --- with a moving leader the gates open down the hierarchy, and shut when it stops ----------------

@@ -320,6 +320,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     model, venv, wrapped, task, params = build(args)
     formats = ["csv", "tensorboard"]
     model.set_logger(configure(str(out), formats))
+    gate = gate_options(args) if args.algo == "residual" else None
     config: dict[str, Any] = {
         "command": command_line(args, task, params),
         "argv": list(sys.argv),
@@ -338,8 +339,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "followers": venv.agents,
         "history": args.history,
         "delta_max": list(delta_max(args)) if args.algo == "residual" else None,
-        "feedforward": gate_options(args).feedforward if args.algo == "residual" else None,
-        "gate_relay": gate_options(args).relay if args.algo == "residual" else None,
+        "feedforward": gate.feedforward if gate else None,
+        "gate_relay": gate.relay if gate else None,
         "action_low": venv.robot_action_space.low.tolist(),
         "action_high": venv.robot_action_space.high.tolist(),
         "versions": versions(),
